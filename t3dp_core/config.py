@@ -1,0 +1,91 @@
+"""Typed dataclass configs read from and written to YAML.
+
+Every config in t3dp is a (possibly nested) dataclass. ``load_config(Cls, "cfg.yaml")`` builds one with
+strict type checks (an unknown key or a wrong type is an error naming the field); ``save_config`` writes it back.
+
+    >>> from t3dp_core.pointcloud import PreprocessConfig
+    >>> cfg = load_config(PreprocessConfig, {"num_points": 512})
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, TypeVar
+
+import dacite
+import yaml
+
+T = TypeVar("T")
+
+__all__ = ["ConfigError", "load_config", "save_config", "config_to_dict"]
+
+
+class ConfigError(ValueError):
+    """A config file or mapping does not match its dataclass."""
+
+
+def _dacite_config() -> dacite.Config:
+    return dacite.Config(strict=True, cast=[tuple], type_hooks={float: float})
+
+
+def load_config(cls: type[T], source: str | os.PathLike | dict[str, Any] | None, **overrides: Any) -> T:
+    """Build ``cls`` from a YAML path or a mapping; ``overrides`` replace top-level keys."""
+    if source is None:
+        data: dict[str, Any] = {}
+    elif isinstance(source, dict):
+        data = dict(source)
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    data.update(overrides)
+    try:
+        return dacite.from_dict(cls, _coerce_numbers(cls, data), config=_dacite_config())
+    except (dacite.DaciteError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{cls.__name__}: {exc}") from exc
+
+
+def _coerce_numbers(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """YAML writes 1e-4 as a string and 1 as an int where a float is wanted: fix those before type checks."""
+    hints = {f.name: f.type for f in dataclasses.fields(cls)}
+    import typing
+
+    resolved = typing.get_type_hints(cls)
+    out = {}
+    for key, value in data.items():
+        t = resolved.get(key, hints.get(key))
+        if t is float and isinstance(value, (int, str)) and not isinstance(value, bool):
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        elif dataclasses.is_dataclass(t) and isinstance(value, dict):
+            value = _coerce_numbers(t, value)
+        out[key] = value
+    return out
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain, YAML-safe dict of a dataclass instance (tuples become lists)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def save_config(cfg: Any, path: str | os.PathLike) -> Path:
+    """Write ``cfg`` as YAML; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    return path

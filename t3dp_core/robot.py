@@ -1,0 +1,32 @@
+"""The AgileX PiPer as t3dp sees it: driver joint names, units and limits.
+
+Facts from the PiPer robot description and the ``piper_ros`` driver (see docs/ and
+``../shared/piper/kinematics.md``). The proprioceptive state and the action of every t3dp dataset and
+policy use this order and these units: joint1..joint6 [rad], then the gripper opening [m] (0 .. 0.07).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Names the AgileX driver uses on ``/joint_states_single`` and ``/joint_ctrl_single``, in t3dp order.
+JOINT_NAMES: tuple[str, ...] = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
+ARM_JOINT_NAMES: tuple[str, ...] = JOINT_NAMES[:6]
+
+#: Dimensions of the proprioceptive state and of one action (6 joint positions + gripper opening).
+STATE_DIM = 7
+ACTION_DIM = 7
+
+#: Position limits, lower and upper, per entry of JOINT_NAMES [rad, rad, ..., m].
+POSITION_LOWER = np.array([-2.618, 0.0, -2.967, -1.745, -1.22, -2.0944, 0.0], dtype=np.float64)
+POSITION_UPPER = np.array([2.618, 3.14, 0.0, 1.745, 1.22, 2.0944, 0.07], dtype=np.float64)
+
+#: Velocity limits per entry of JOINT_NAMES [rad/s, ..., m/s] (the gripper opening moves two fingers at 1 m/s each).
+VELOCITY_LIMIT = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 3.0, 2.0], dtype=np.float64)
+
+#: Gripper opening range reported by the driver [m].
+GRIPPER_MAX_OPENING = 0.07
+
+#: Frame names shared by calibration, perception and the twin.
+BASE_FRAME = "base_link"
+CAMERA_FRAME = "camera_depth_optical_frame"
