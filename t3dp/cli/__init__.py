@@ -1,0 +1,50 @@
+"""``t3dp``: one entry point, a subcommand per concern.
+
+    t3dp --help
+    t3dp data info demos.zarr
+    t3dp bench preprocess --json
+
+Each subcommand module under ``t3dp.cli`` exposes ``register(subparsers)``; it adds its parser and sets
+``func`` to a handler returning an exit code. Heavy imports happen inside handlers so ``--help`` is instant.
+Failures print one line ``t3dp: error: <reason>`` and exit non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: Subcommand modules, in ``--help`` order. New issues add their module here.
+COMMAND_MODULES: tuple[str, ...] = ("data", "bench", "calib")
+
+
+class CommandError(RuntimeError):
+    """A user-facing failure: printed as one line, exit code 1."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="t3dp", description="T3DP: language-conditioned point-cloud diffusion policy on ROS 2 and the PiPer.")
+    parser.add_argument("--version", action="version", version="t3dp 0.1.0")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"t3dp.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("t3dp: interrupted", file=sys.stderr)
+        return 130
+    except (CommandError, ValueError, FileNotFoundError, OSError) as exc:
+        print(f"t3dp: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

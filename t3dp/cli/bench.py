@@ -1,0 +1,62 @@
+"""``t3dp bench TARGET --json``: speed and memory figures as one JSON object (never timed tests).
+
+    t3dp bench preprocess --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from typing import Callable
+
+from t3dp.cli import CommandError
+
+#: bench target -> (help, add_arguments, run). Other issues add their targets here.
+BENCHES: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], dict]]] = {}
+
+
+def bench(name: str, help: str, add_arguments: Callable[[argparse.ArgumentParser], None] = lambda p: None):
+    def deco(run: Callable[[argparse.Namespace], dict]):
+        BENCHES[name] = (help, add_arguments, run)
+        return run
+
+    return deco
+
+
+def _preprocess_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--iters", type=int, default=200, help="timed runs (>= 100)")
+    p.add_argument("--calibration", default=None, help="calibration YAML (default: the twin's)")
+
+
+@bench("preprocess", "decode + transform + crop + 512-point FPS of a 640x480 realsense cloud", _preprocess_args)
+def _preprocess(args: argparse.Namespace) -> dict:
+    from t3dp_core.calibration import load_calibration
+    from t3dp_core.calibration.defaults import twin_calibration
+    from t3dp_core.pointcloud.bench import bench_preprocess, pin_to_one_core
+
+    if args.iters < 100:
+        raise CommandError("--iters must be >= 100")
+    cpu = pin_to_one_core()
+    calib = load_calibration(args.calibration) if args.calibration else twin_calibration()
+    result = bench_preprocess(calibration=calib, iters=args.iters, progress=not args.json)
+    result["cpu"] = cpu
+    return result
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmarks that print JSON")
+    bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")
+    bsub.required = True
+    for name, (help_text, add_arguments, run) in BENCHES.items():
+        bp = bsub.add_parser(name, help=help_text)
+        bp.add_argument("--json", action="store_true", help="print only the JSON object")
+        add_arguments(bp)
+        bp.set_defaults(func=lambda args, run=run: _run(args, run))
+
+
+def _run(args: argparse.Namespace, run: Callable[[argparse.Namespace], dict]) -> int:
+    result = run(args)
+    result.setdefault("machine", f"{platform.machine()} {platform.processor() or ''}".strip())
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0

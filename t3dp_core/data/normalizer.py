@@ -1,0 +1,108 @@
+"""Min-max normaliser to [-1, 1], fit on training data only, saved as safetensors + JSON beside checkpoints.
+
+    norm = MinMaxNormalizer.fit({"state": states, "action": actions})
+    x = norm.normalize("action", actions); actions == norm.unnormalize("action", x)
+    norm.save("ckpt/normalizer.safetensors")
+
+Dimensions whose training range is below ``eps`` (constant) map to 0 and unnormalise to their constant.
+Works on numpy arrays and torch tensors (last axis = feature axis).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+
+class NormalizerError(ValueError):
+    """A normaliser file or key is missing or inconsistent."""
+
+
+class MinMaxNormalizer:
+    def __init__(self, stats: dict[str, tuple[np.ndarray, np.ndarray]], *, eps: float = 1e-6) -> None:
+        self.eps = float(eps)
+        self.stats = {k: (np.asarray(lo, np.float32), np.asarray(hi, np.float32)) for k, (lo, hi) in stats.items()}
+        for k, (lo, hi) in self.stats.items():
+            if lo.shape != hi.shape or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)) or np.any(hi < lo):
+                raise NormalizerError(f"invalid range for {k!r}")
+
+    @classmethod
+    def fit(cls, data: dict[str, np.ndarray], *, eps: float = 1e-6) -> MinMaxNormalizer:
+        """Per-feature min and max over all leading axes of each array (fit on training data only)."""
+        stats = {}
+        for k, v in data.items():
+            v = np.asarray(v, np.float32)
+            flat = v.reshape(-1, v.shape[-1]) if v.ndim > 1 else v.reshape(-1, 1)
+            if flat.shape[0] == 0:
+                raise NormalizerError(f"cannot fit {k!r} on zero samples")
+            stats[k] = (flat.min(axis=0), flat.max(axis=0))
+        return cls(stats, eps=eps)
+
+    def keys(self) -> list[str]:
+        return list(self.stats)
+
+    def _scale_offset(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if key not in self.stats:
+            raise NormalizerError(f"normaliser has no statistics for {key!r} (has {sorted(self.stats)})")
+        lo, hi = self.stats[key]
+        rng = hi - lo
+        const = rng < self.eps
+        scale = np.where(const, 0.0, 2.0 / np.where(const, 1.0, rng)).astype(np.float32)
+        offset = np.where(const, 0.0, -1.0 - lo * scale).astype(np.float32)
+        return scale, offset, const
+
+    def normalize(self, key: str, x: Any) -> Any:
+        scale, offset, _ = self._scale_offset(key)
+        return x * _like(scale, x) + _like(offset, x)
+
+    def unnormalize(self, key: str, x: Any) -> Any:
+        scale, offset, const = self._scale_offset(key)
+        lo = self.stats[key][0]
+        inv = np.where(const, 0.0, 1.0 / np.where(const, 1.0, scale)).astype(np.float32)
+        base = np.where(const, lo, -offset * inv).astype(np.float32)
+        return x * _like(inv, x) + _like(base, x)
+
+    def to_tensors(self) -> dict[str, np.ndarray]:
+        out = {}
+        for k, (lo, hi) in self.stats.items():
+            out[f"{k}.min"] = lo
+            out[f"{k}.max"] = hi
+        return out
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write ``path`` (safetensors) and ``path`` with suffix .json (keys, eps, shapes)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_file(self.to_tensors(), str(path), metadata={"format": "t3dp-minmax", "eps": repr(self.eps)})
+        path.with_suffix(".json").write_text(
+            json.dumps({"format": "t3dp-minmax", "eps": self.eps, "keys": {k: list(v[0].shape) for k, v in self.stats.items()}}, indent=2)
+        )
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> MinMaxNormalizer:
+        path = Path(path)
+        if not path.is_file():
+            raise NormalizerError(f"normaliser file not found: {path}")
+        tensors = load_file(str(path))
+        meta_path = path.with_suffix(".json")
+        eps = json.loads(meta_path.read_text())["eps"] if meta_path.is_file() else 1e-6
+        keys = sorted({k.rsplit(".", 1)[0] for k in tensors})
+        missing = [k for k in keys if f"{k}.min" not in tensors or f"{k}.max" not in tensors]
+        if missing:
+            raise NormalizerError(f"{path}: missing min/max for {missing}")
+        return cls({k: (tensors[f"{k}.min"], tensors[f"{k}.max"]) for k in keys}, eps=eps)
+
+
+def _like(a: np.ndarray, x: Any) -> Any:
+    """``a`` as the same array type / device / dtype as ``x``."""
+    if hasattr(x, "device") and hasattr(x, "dtype") and not isinstance(x, np.ndarray):
+        import torch
+
+        return torch.as_tensor(a, dtype=x.dtype, device=x.device)
+    return a.astype(np.asarray(x).dtype if np.asarray(x).dtype.kind == "f" else np.float32, copy=False)

@@ -1,0 +1,1 @@
+"""PiPer kinematics."""

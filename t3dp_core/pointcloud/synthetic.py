@@ -1,0 +1,134 @@
+"""Analytic depth scenes in the D435i's geometry, for benchmarks and tests that must not need MuJoCo.
+
+A pinhole camera (640x480, fx = fy = 385, cx = 320, cy = 240 by default) posed by a :class:`Calibration`
+looks at a table top (z = 0 in base_link), the floor beyond it and a few primitive objects. Every pixel hits
+something, so a frame is exactly width * height points, as a realsense cloud of that size would be.
+
+    python -c "from t3dp_core.pointcloud.synthetic import *; print(scene_cloud().num_points)"
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from t3dp_core.calibration import Calibration
+from t3dp_core.pointcloud.layout import CloudBuffer, encode_realsense_cloud
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the depth stream [px]."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 385.0
+    fy: float = 385.0
+    cx: float = 320.0
+    cy: float = 240.0
+
+    def rays(self) -> np.ndarray:
+        """(H*W, 3) camera-frame ray directions with z = 1, row-major over pixels."""
+        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
+        d = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, dtype=float)], axis=-1)
+        return d.reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """Upright cylinder standing on the table: centre (x, y) [m, base_link], radius and height [m]."""
+
+    x: float
+    y: float
+    radius: float
+    height: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned box: min and max corners [m, base_link]."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+
+DEFAULT_OBJECTS: tuple[Cylinder | Box, ...] = (
+    Cylinder(x=0.30, y=0.08, radius=0.02, height=0.08),
+    Box(lo=(0.22, -0.12, 0.0), hi=(0.30, -0.09, 0.03)),
+)
+
+TABLE_HALF_EXTENT = (0.2, 0.8, -0.6, 0.6)  # x_min, x_max, y_min, y_max [m] of the table top
+FLOOR_Z = -0.75
+
+
+def _hit_plane(origin: np.ndarray, dirs: np.ndarray, z: float, bounds=None) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (z - origin[2]) / dirs[:, 2]
+    t = np.where(t > 0, t, np.inf)
+    if bounds is not None:
+        p = origin + t[:, None] * dirs
+        inside = (p[:, 0] >= bounds[0]) & (p[:, 0] <= bounds[1]) & (p[:, 1] >= bounds[2]) & (p[:, 1] <= bounds[3])
+        t = np.where(inside, t, np.inf)
+    return t
+
+
+def _hit_cylinder(origin: np.ndarray, dirs: np.ndarray, c: Cylinder) -> np.ndarray:
+    ox, oy = origin[0] - c.x, origin[1] - c.y
+    a = dirs[:, 0] ** 2 + dirs[:, 1] ** 2
+    b = 2 * (ox * dirs[:, 0] + oy * dirs[:, 1])
+    cc = ox * ox + oy * oy - c.radius**2
+    disc = b * b - 4 * a * cc
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (-b - np.sqrt(disc)) / (2 * a)
+    z_side = origin[2] + t_side * dirs[:, 2]
+    t_side = np.where((disc >= 0) & (t_side > 0) & (z_side >= 0) & (z_side <= c.height), t_side, np.inf)
+    t_top = _hit_plane(origin, dirs, c.height)
+    p = origin + np.where(np.isfinite(t_top), t_top, 0)[:, None] * dirs
+    on_cap = (p[:, 0] - c.x) ** 2 + (p[:, 1] - c.y) ** 2 <= c.radius**2
+    t_top = np.where(on_cap, t_top, np.inf)
+    return np.minimum(t_side, t_top)
+
+
+def _hit_box(origin: np.ndarray, dirs: np.ndarray, box: Box) -> np.ndarray:
+    lo, hi = np.asarray(box.lo), np.asarray(box.hi)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - origin) / dirs
+        t2 = (hi - origin) / dirs
+    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf)
+
+
+def render_points(
+    calibration: Calibration,
+    *,
+    intrinsics: Intrinsics = Intrinsics(),
+    objects: tuple[Cylinder | Box, ...] = DEFAULT_OBJECTS,
+) -> np.ndarray:
+    """Camera-frame points (H*W, 3) [m] of the scene, one per pixel (z forward, x right, y down)."""
+    R, origin = calibration.rotation, np.asarray(calibration.translation)
+    rays_cam = intrinsics.rays()
+    dirs = rays_cam @ R.T  # base-frame directions, scaled so that camera z = 1
+    t = np.minimum(_hit_plane(origin, dirs, 0.0, TABLE_HALF_EXTENT), _hit_plane(origin, dirs, FLOOR_Z))
+    for obj in objects:
+        t = np.minimum(t, _hit_cylinder(origin, dirs, obj) if isinstance(obj, Cylinder) else _hit_box(origin, dirs, obj))
+    t = np.where(np.isfinite(t), t, 10.0)  # rays that see nothing read the far clip
+    return (rays_cam * t[:, None]).astype(np.float32)  # camera z of a hit equals its ray parameter
+
+
+def scene_cloud(
+    calibration: Calibration | None = None,
+    *,
+    intrinsics: Intrinsics = Intrinsics(),
+    objects: tuple[Cylinder | Box, ...] = DEFAULT_OBJECTS,
+    stamp_ns: int = 0,
+) -> CloudBuffer:
+    """A realsense-layout cloud (point_step 20, unorganised) of the analytic scene."""
+    if calibration is None:
+        from t3dp_core.calibration.defaults import twin_calibration
+
+        calibration = twin_calibration()
+    pts = render_points(calibration, intrinsics=intrinsics, objects=objects)
+    rgb = np.full((pts.shape[0], 3), 128, np.uint8)
+    return encode_realsense_cloud(pts, rgb=rgb, stamp_ns=stamp_ns)
