@@ -43,6 +43,17 @@ class MinMaxNormalizer:
             stats[k] = (flat.min(axis=0), flat.max(axis=0))
         return cls(stats, eps=eps)
 
+    @classmethod
+    def fit_dataset(cls, dataset: Any, *, keys: tuple[str, ...] = ("state", "action"), split: str = "train", episodes: list[int] | None = None) -> MinMaxNormalizer:
+        """Fit on the frames of ``dataset``'s ``split`` episodes (or the given episode indices) only."""
+        chosen = dataset.episode_indices(split=split) if episodes is None else list(episodes)
+        if not chosen:
+            raise NormalizerError(f"no {split!r} episodes to fit the normaliser on")
+        starts, ends = dataset.episode_starts, dataset.episode_ends
+        frames = np.concatenate([np.arange(starts[i], ends[i]) for i in chosen])
+        data = {k: dataset.array(k)[frames] for k in keys}
+        return cls.fit({k: (v[:, None] if v.ndim == 1 else v) for k, v in data.items()})
+
     def keys(self) -> list[str]:
         return list(self.stats)
 

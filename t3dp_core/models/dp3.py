@@ -380,8 +380,11 @@ class DP3Policy(nn.Module):
 
         scheduler = self.noise_scheduler
         scheduler.set_timesteps(cfg.num_inference_steps, device=global_cond.device)
-        for t in scheduler.timesteps:
-            model_output = self.model(trajectory, t, global_cond)
+        # The condition is fixed over the loop: evaluate every block's FiLM for all steps at once.
+        film = self.model.precompute_film(scheduler.timesteps, global_cond if cfg.global_cond_dim > 0 else None,
+                                          batch=bsz)
+        for i, t in enumerate(scheduler.timesteps):
+            model_output = self.model(trajectory, t, film=[f[i] for f in film])
             trajectory = scheduler.step(model_output, t, trajectory, generator=generator).prev_sample
         return trajectory
 

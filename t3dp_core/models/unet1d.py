@@ -124,11 +124,18 @@ class ConditionalResidualBlock1D(nn.Module):
             nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+    def film(self, cond: Tensor) -> Tensor:
+        """FiLM parameters (N, 2, C_out, 1) — [:, 0] scale, [:, 1] bias — from cond (N, cond_dim)."""
+        return self.cond_encoder(cond).reshape(cond.shape[0], 2, self.out_channels, 1)
+
+    def forward(self, x: Tensor, cond: Tensor | None = None, *, film: Tensor | None = None) -> Tensor:
+        """x (B, C_in, T) and either cond (B, cond_dim) or precomputed ``film`` (B, 2, C_out, 1)."""
+        if film is None:
+            if cond is None:
+                raise ValueError("ConditionalResidualBlock1D: pass cond or film")
+            film = self.film(cond)
         out = self.blocks[0](x)
-        film = self.cond_encoder(cond).reshape(cond.shape[0], 2, self.out_channels, 1)
-        scale, bias = film[:, 0], film[:, 1]
-        out = scale * out + bias
+        out = film[:, 0] * out + film[:, 1]
         out = self.blocks[1](out)
         return out + self.residual_conv(x)
 
@@ -227,8 +234,82 @@ class ConditionalUnet1D(nn.Module):
             nn.Conv1d(start_dim, input_dim, 1),
         )
 
-    def forward(self, sample: Tensor, timestep: Tensor | int | float, global_cond: Tensor | None = None) -> Tensor:
-        """Denoise. sample (B, T, input_dim); timestep scalar, (1,) or (B,); global_cond (B, global_cond_dim)."""
+    def residual_blocks(self) -> list[ConditionalResidualBlock1D]:
+        """All FiLM residual blocks in execution order (down, mid, up)."""
+        blocks: list[ConditionalResidualBlock1D] = []
+        for res1, res2, _ in self.down_modules:
+            blocks += [res1, res2]
+        blocks += list(self.mid_modules)
+        for res1, res2, _ in self.up_modules:
+            blocks += [res1, res2]
+        return blocks
+
+    def _check_global_cond(self, global_cond: Tensor | None, batch: int) -> None:
+        if self.global_cond_dim > 0:
+            if global_cond is None:
+                raise ValueError(f"ConditionalUnet1D: global_cond of shape (B, {self.global_cond_dim}) is required")
+            if global_cond.shape != (batch, self.global_cond_dim):
+                raise ValueError(
+                    f"ConditionalUnet1D: global_cond must have shape ({batch}, {self.global_cond_dim}), "
+                    f"got {tuple(global_cond.shape)}"
+                )
+        elif global_cond is not None and global_cond.numel() > 0:
+            raise ValueError("ConditionalUnet1D: global_cond given but the network was built with global_cond_dim=0")
+
+    def condition(self, timesteps: Tensor, global_cond: Tensor | None) -> Tensor:
+        """FiLM input (N, diffusion_step_embed_dim + global_cond_dim): step embedding ++ global cond.
+
+        timesteps (N,); global_cond (N, global_cond_dim) or None when global_cond_dim == 0.
+        """
+        cond = self.diffusion_step_encoder(timesteps)
+        if self.global_cond_dim > 0 and global_cond is not None:
+            cond = torch.cat([cond.to(global_cond.dtype), global_cond], dim=-1)
+        return cond
+
+    def precompute_film(self, timesteps: Tensor, global_cond: Tensor | None, *, batch: int | None = None) -> list[Tensor]:
+        """FiLM parameters of every residual block for a whole sampling schedule, in one batched pass.
+
+        During sampling the global condition is fixed and only the step changes, so the FiLM linears can be
+        evaluated once for all S steps (reading their weights once instead of S times; exact same result).
+
+        Args:
+            timesteps: (S,) diffusion steps in the order they will be used.
+            global_cond: (B, global_cond_dim), or None when global_cond_dim == 0 (then pass ``batch``).
+
+        Returns: one tensor per block of :meth:`residual_blocks`, shape (S, B, 2, C_out, 1); pass
+        ``[f[i] for f in film]`` as ``forward(..., film=...)`` for step i.
+        """
+        if timesteps.ndim != 1:
+            raise ValueError(f"precompute_film: timesteps must have shape (S,), got {tuple(timesteps.shape)}")
+        if global_cond is not None and global_cond.ndim == 2:
+            batch = global_cond.shape[0]
+        if batch is None:
+            raise ValueError("precompute_film: batch is required when global_cond is None")
+        self._check_global_cond(global_cond, batch)
+        steps = timesteps.shape[0]
+        step_cond = self.condition(timesteps, None)  # (S, dsed)
+        cond = step_cond[:, None, :].expand(steps, batch, step_cond.shape[-1])
+        if self.global_cond_dim > 0:
+            assert global_cond is not None
+            g = global_cond[None].expand(steps, batch, self.global_cond_dim)
+            cond = torch.cat([cond.to(g.dtype), g], dim=-1)
+        cond = cond.reshape(steps * batch, -1)
+        return [blk.film(cond).reshape(steps, batch, 2, blk.out_channels, 1) for blk in self.residual_blocks()]
+
+    def forward(
+        self,
+        sample: Tensor,
+        timestep: Tensor | int | float,
+        global_cond: Tensor | None = None,
+        *,
+        film: list[Tensor] | None = None,
+    ) -> Tensor:
+        """Denoise. sample (B, T, input_dim); timestep scalar, (1,) or (B,); global_cond (B, global_cond_dim).
+
+        ``film``: optional precomputed FiLM parameters for this step (one (B, 2, C, 1) tensor per residual
+        block, see :meth:`precompute_film`); when given, ``timestep`` and ``global_cond`` are not used.
+        Returns (B, T, input_dim).
+        """
         if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
             raise ValueError(
                 f"ConditionalUnet1D: sample must have shape (B, T, {self.input_dim}), got {tuple(sample.shape)}"
@@ -240,39 +321,38 @@ class ConditionalUnet1D(nn.Module):
                 f"for down_dims {self.down_dims}"
             )
 
-        timesteps = torch.as_tensor(timestep, device=sample.device)
-        if timesteps.ndim == 0:
-            timesteps = timesteps[None]
-        if timesteps.ndim != 1 or timesteps.shape[0] not in (1, batch):
-            raise ValueError(f"ConditionalUnet1D: timestep must be a scalar, (1,) or ({batch},), got {tuple(timesteps.shape)}")
-        timesteps = timesteps.expand(batch)
-        cond = self.diffusion_step_encoder(timesteps).to(sample.dtype)
-
-        if self.global_cond_dim > 0:
-            if global_cond is None:
-                raise ValueError(f"ConditionalUnet1D: global_cond of shape (B, {self.global_cond_dim}) is required")
-            if global_cond.shape != (batch, self.global_cond_dim):
+        blocks = self.residual_blocks()
+        if film is None:
+            timesteps = torch.as_tensor(timestep, device=sample.device)
+            if timesteps.ndim == 0:
+                timesteps = timesteps[None]
+            if timesteps.ndim != 1 or timesteps.shape[0] not in (1, batch):
                 raise ValueError(
-                    f"ConditionalUnet1D: global_cond must have shape ({batch}, {self.global_cond_dim}), "
-                    f"got {tuple(global_cond.shape)}"
+                    f"ConditionalUnet1D: timestep must be a scalar, (1,) or ({batch},), got {tuple(timesteps.shape)}"
                 )
-            cond = torch.cat([cond, global_cond.to(cond.dtype)], dim=-1)
-        elif global_cond is not None and global_cond.numel() > 0:
-            raise ValueError("ConditionalUnet1D: global_cond given but the network was built with global_cond_dim=0")
+            self._check_global_cond(global_cond, batch)
+            cond = self.condition(timesteps.expand(batch), global_cond).to(sample.dtype)
+            film = [blk.film(cond) for blk in blocks]
+        elif len(film) != len(blocks):
+            raise ValueError(f"ConditionalUnet1D: film must hold {len(blocks)} tensors, got {len(film)}")
 
         x = sample.transpose(1, 2)  # (B, C, T)
         skips: list[Tensor] = []
+        k = 0
         for res1, res2, down in self.down_modules:
-            x = res1(x, cond)
-            x = res2(x, cond)
+            x = res1(x, film=film[k])
+            x = res2(x, film=film[k + 1])
+            k += 2
             skips.append(x)
             x = down(x)
         for mid in self.mid_modules:
-            x = mid(x, cond)
+            x = mid(x, film=film[k])
+            k += 1
         for res1, res2, up in self.up_modules:
             x = torch.cat((x, skips.pop()), dim=1)
-            x = res1(x, cond)
-            x = res2(x, cond)
+            x = res1(x, film=film[k])
+            x = res2(x, film=film[k + 1])
+            k += 2
             x = up(x)
         x = self.final_conv(x)
         return x.transpose(1, 2)

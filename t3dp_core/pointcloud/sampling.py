@@ -1,9 +1,10 @@
 """Subsampling a cropped cloud to a fixed number of points: voxel pre-filter + farthest point sampling.
 
 Why these choices (docs/preprocessing.md has the measurements):
-- FPS is ``fpsample.bucket_fps_kdline_sampling`` (a compiled KD-tree/bucket FPS, exact farthest point
-  sampling like the naive O(N k) loop but far faster on 10^4-10^5 points). open3d's
-  ``farthest_point_down_sample`` is the baseline; it is exact too but O(N k) and has no start index.
+- FPS is ``fpsample.bucket_fps_kdline_sampling`` (QuickFPS: compiled, KD-tree buckets). It is not
+  bit-identical to the O(N k) loop but its covering radius is within a few percent of it (tests check
+  <= 10 %) at ~1 ms for 4k -> 512 points, 4x faster than fpsample's exact loop. open3d's
+  ``farthest_point_down_sample`` (exact, O(N k), no start index) is the benchmark's baseline.
 - The voxel pre-filter keeps the first point of each occupied voxel (a dense integer grid over the workspace
   box, O(N) with two numpy scatter/gathers, no sort), so FPS never sees more than one point per voxel.
   Its effect on coverage is bounded by the voxel diagonal.
@@ -21,8 +22,15 @@ import numpy as np
 FpsBackend = Literal["fpsample", "open3d", "numpy"]
 
 
+#: Above this many voxels (32 MB of int32) the grid is not allocated and np.unique (a sort) is used instead.
+MAX_DENSE_VOXELS = 8_000_000
+
+
 class VoxelGrid:
-    """Keeps one point per occupied cubic voxel inside a fixed box [m]; reuses its grid between calls."""
+    """Keeps one point per occupied cubic voxel inside a fixed box [m]; reuses its grid between calls.
+
+    Workspace-sized boxes use a dense index grid (O(N), no sort); huge boxes fall back to ``np.unique``.
+    """
 
     def __init__(self, *, lo: np.ndarray, hi: np.ndarray, voxel_size: float) -> None:
         if voxel_size <= 0:
@@ -30,7 +38,8 @@ class VoxelGrid:
         self.lo = np.asarray(lo, np.float32)
         self.voxel_size = float(voxel_size)
         self.dims = np.maximum(np.ceil((np.asarray(hi, np.float64) - self.lo) / voxel_size).astype(np.int64) + 1, 1)
-        self._grid = np.empty(int(np.prod(self.dims)), dtype=np.int32)
+        cells = int(np.prod(self.dims))
+        self._grid = np.empty(cells, dtype=np.int32) if cells <= MAX_DENSE_VOXELS else None
         self._strides = np.array([self.dims[1] * self.dims[2], self.dims[2], 1], dtype=np.int64)
 
     def select(self, points: np.ndarray) -> np.ndarray:
@@ -38,6 +47,8 @@ class VoxelGrid:
         cell = ((points - self.lo) * (1.0 / self.voxel_size)).astype(np.int64)
         np.clip(cell, 0, self.dims - 1, out=cell)
         key = cell @ self._strides
+        if self._grid is None:
+            return np.sort(np.unique(key, return_index=True)[1])
         order = np.arange(key.size, dtype=np.int32)
         # Scatter in reverse so that the FIRST point of each voxel wins, then keep the points that won.
         self._grid[key[::-1]] = order[::-1]
@@ -53,7 +64,7 @@ def farthest_point_indices(points: np.ndarray, k: int, *, start: int = 0, backen
         if k == n:
             return np.arange(n)
         pts = np.ascontiguousarray(points, dtype=np.float32)
-        height = 5 if n < 20000 else 7
+        height = 3 if n < 2000 else 5 if n < 20000 else 7
         return np.asarray(fpsample.bucket_fps_kdline_sampling(pts, k, h=height, start_idx=int(start)), dtype=np.int64)
     if backend == "open3d":
         import open3d as o3d

@@ -1,0 +1,51 @@
+"""The t3dp CLI surface and the package boundaries a user relies on."""
+
+from __future__ import annotations
+
+import json
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import t3dp_core
+from t3dp.cli import COMMAND_MODULES, build_parser
+from t3dp.cli import main as cli
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_subcommand_has_help(capsys):
+    parser = build_parser()
+    for name in COMMAND_MODULES:
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args([name, "--help"])
+        assert exc.value.code == 0
+    assert "bench" in capsys.readouterr().out
+
+
+def test_t3dp_core_never_imports_rclpy():
+    modules = [m.name for m in pkgutil.walk_packages(t3dp_core.__path__, "t3dp_core.")]
+    code = "import sys, importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules) + "print('rclpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.strip() == "False", out.stderr
+    offenders = [p for p in (REPO / "t3dp_core").rglob("*.py") if "import rclpy" in p.read_text() or "from rclpy" in p.read_text()]
+    assert offenders == []
+
+
+def test_bench_preprocess_prints_one_json_object():
+    # In a subprocess: the benchmark pins its process to one core.
+    out = subprocess.run([sys.executable, "-m", "t3dp", "bench", "preprocess", "--json", "--iters", "100"],
+                         capture_output=True, text=True, check=True, cwd=REPO)
+    result = json.loads(out.stdout)
+    assert result["points_in"] == 640 * 480 and result["point_step"] == 20 and result["points_out"] == 512
+    for key in ("p50_ms", "p99_ms", "baseline_p50_ms"):
+        assert result[key] > 0
+    assert result["p50_ms"] <= result["p99_ms"]
+
+
+def test_bench_rejects_too_few_iterations(capsys):
+    assert cli(["bench", "preprocess", "--iters", "10"]) == 1
+    assert "--iters must be >= 100" in capsys.readouterr().err
