@@ -1,0 +1,303 @@
+"""Stage-III policy: ConditionalUnet1D, DP3 encoder, DP3Policy (DDIM sampling, loss), optimiser, EMA, bench."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from t3dp_core.bench_policy import bench_policy
+from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.models.dp3 import (
+    PRESETS,
+    DP3Config,
+    DP3PointEncoder,
+    DP3Policy,
+    PolicyTrainConfig,
+    build_ema,
+    build_lr_scheduler,
+    build_optimizer,
+    make_config,
+)
+from t3dp_core.models.unet1d import ConditionalUnet1D
+
+NUM_POINTS = 64
+
+
+def small_cfg(**overrides) -> DP3Config:
+    base = dict(num_points=NUM_POINTS, cond_dim=16, down_dims=(16, 32, 64), diffusion_step_embed_dim=32)
+    base.update(overrides)
+    return DP3Config(**base)
+
+
+def make_obs(cfg: DP3Config, batch: int, seed: int = 0) -> dict[str, torch.Tensor | None]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "point_cloud": torch.rand(batch, cfg.n_obs_steps, cfg.num_points, 3, generator=g) - 0.5,
+        "state": torch.rand(batch, cfg.n_obs_steps, cfg.state_dim, generator=g) * 2 - 1,
+        "cond": torch.randn(batch, cfg.cond_dim, generator=g) if cfg.cond_dim > 0 else None,
+    }
+
+
+@pytest.fixture(scope="module")
+def policy() -> DP3Policy:
+    torch.manual_seed(0)
+    return DP3Policy(small_cfg()).eval()
+
+
+# ------------------------------------------------------------------------------------------- config
+def test_presets_and_yaml_roundtrip() -> None:
+    assert PRESETS["paper"].down_dims == (512, 1024, 2048)
+    assert set(PRESETS) >= {"paper", "cpu"}
+    paper = PRESETS["paper"]
+    assert (paper.horizon, paper.n_obs_steps, paper.n_action_steps) == (16, 2, 8)
+    assert (paper.action_dim, paper.state_dim, paper.num_points) == (7, 7, 512)
+    assert (paper.num_train_timesteps, paper.num_inference_steps) == (100, 10)
+    assert paper.global_cond_dim == 2 * (64 + 64) + 256
+    assert make_config("cpu", cond_dim=0).cond_dim == 0
+    with pytest.raises(KeyError, match="unknown DP3 preset"):
+        make_config("gpu-huge")
+    cfg = load_config(DP3Config, config_to_dict(PRESETS["cpu"]))
+    assert cfg == PRESETS["cpu"]
+    train = load_config(PolicyTrainConfig, config_to_dict(PolicyTrainConfig()))
+    assert train == PolicyTrainConfig()
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="horizon"):
+        DP3Config(horizon=12, down_dims=(16, 32, 64, 128))  # needs a multiple of 8
+    with pytest.raises(ValueError, match="n_groups"):
+        DP3Config(down_dims=(12, 24))
+    with pytest.raises(ValueError, match="prediction_type"):
+        DP3Config(prediction_type="noise")
+
+
+# ---------------------------------------------------------------------------------------- scheduler
+def test_scheduler_configuration(policy: DP3Policy) -> None:
+    sc = policy.noise_scheduler.config
+    assert sc.num_train_timesteps == 100
+    assert sc.beta_schedule == "squaredcos_cap_v2"
+    assert sc.clip_sample is True
+    assert sc.prediction_type == "sample"
+    assert sc.set_alpha_to_one is True
+    assert sc.steps_offset == 0
+    obs = make_obs(policy.cfg, 1)
+    policy.sample(obs["point_cloud"], obs["state"], obs["cond"], generator=torch.Generator().manual_seed(0))
+    timesteps = policy.noise_scheduler.timesteps
+    assert len(timesteps) == 10
+    assert timesteps.tolist() == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+
+
+# ---------------------------------------------------------------------------------------- sampling
+def test_sample_shape_range_and_determinism(policy: DP3Policy) -> None:
+    obs = make_obs(policy.cfg, 3)
+    run = lambda seed: policy.sample(  # noqa: E731
+        obs["point_cloud"], obs["state"], obs["cond"], generator=torch.Generator().manual_seed(seed)
+    )
+    a, b, c = run(7), run(7), run(8)
+    assert a.shape == (3, 16, 7)
+    assert torch.isfinite(a).all()
+    assert a.abs().max() <= 1.0
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+    chunk = policy.action_chunk(a)
+    assert chunk.shape == (3, 8, 7)
+    assert torch.equal(chunk, a[:, 1:9])
+
+
+def test_cond_changes_output(policy: DP3Policy) -> None:
+    obs = make_obs(policy.cfg, 2)
+    other = torch.randn(2, policy.cfg.cond_dim, generator=torch.Generator().manual_seed(99))
+    a = policy.sample(obs["point_cloud"], obs["state"], obs["cond"], generator=torch.Generator().manual_seed(1))
+    b = policy.sample(obs["point_cloud"], obs["state"], other, generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="cond"):
+        policy.sample(obs["point_cloud"], obs["state"], None)
+    with pytest.raises(ValueError, match="cond"):
+        policy.sample(obs["point_cloud"], obs["state"], torch.zeros(2, 5))
+
+
+def test_cond_dim_zero_baseline() -> None:
+    torch.manual_seed(0)
+    cfg = small_cfg(cond_dim=0, down_dims=(16, 32))
+    pol = DP3Policy(cfg)
+    assert pol.model.global_cond_dim == 2 * 128
+    obs = make_obs(cfg, 2)
+    batch = {"point_cloud": obs["point_cloud"], "state": obs["state"], "action": torch.rand(2, 16, 7) * 2 - 1}
+    loss = pol.compute_loss(batch)  # no "cond" key at all
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    loss_none = pol.compute_loss({**batch, "cond": None})
+    assert torch.isfinite(loss_none)
+    out = pol.sample(obs["point_cloud"], obs["state"], None, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, 16, 7)
+    with pytest.raises(ValueError, match="cond_dim=0"):
+        pol.sample(obs["point_cloud"], obs["state"], torch.zeros(2, 16))
+
+
+def test_input_shape_errors(policy: DP3Policy) -> None:
+    obs = make_obs(policy.cfg, 2)
+    with pytest.raises(ValueError, match="point_cloud"):
+        policy.sample(obs["point_cloud"][:, :, :10], obs["state"], obs["cond"])
+    with pytest.raises(ValueError, match="point_cloud"):
+        policy.sample(obs["point_cloud"][:, :1], obs["state"], obs["cond"])
+    with pytest.raises(ValueError, match="state"):
+        policy.sample(obs["point_cloud"], obs["state"][..., :6], obs["cond"])
+    with pytest.raises(ValueError, match="action"):
+        policy.compute_loss({**obs, "action": torch.zeros(2, 8, 7)})
+    with pytest.raises(KeyError, match="action"):
+        policy.compute_loss(obs)
+
+
+def test_longer_observation_window_uses_first_steps(policy: DP3Policy) -> None:
+    obs = make_obs(policy.cfg, 1)
+    pc_long = torch.cat([obs["point_cloud"], torch.rand(1, 3, NUM_POINTS, 3)], dim=1)
+    st_long = torch.cat([obs["state"], torch.rand(1, 3, 7)], dim=1)
+    a = policy.sample(obs["point_cloud"], obs["state"], obs["cond"], generator=torch.Generator().manual_seed(3))
+    b = policy.sample(pc_long, st_long, obs["cond"], generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+
+
+# ------------------------------------------------------------------------------------------- U-Net
+def test_unet_horizon16_three_levels_and_film_precompute() -> None:
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(7, global_cond_dim=10, diffusion_step_embed_dim=32, down_dims=(16, 32, 64))
+    x = torch.randn(2, 16, 7)
+    g = torch.randn(2, 10)
+    out = net(x, torch.tensor([3, 50]), g)
+    assert out.shape == (2, 16, 7)
+    # Precomputed FiLM for a schedule reproduces the per-step path.
+    steps = torch.tensor([90, 40, 0])
+    film = net.precompute_film(steps, g)
+    for i, t in enumerate(steps):
+        ref = net(x, t, g)
+        fast = net(x, t, film=[f[i] for f in film])
+        torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        net(torch.randn(1, 10, 7), 0, g[:1])
+    with pytest.raises(ValueError, match="global_cond"):
+        net(x, 0, None)
+
+
+# -------------------------------------------------------------------------------------- encoder
+def test_point_encoder_permutation_invariant_and_dim() -> None:
+    torch.manual_seed(0)
+    enc = DP3PointEncoder(out_dim=64)
+    pts = torch.randn(3, 100, 3)
+    perm = torch.randperm(100)
+    out = enc(pts)
+    assert out.shape == (3, 64)
+    torch.testing.assert_close(enc(pts[:, perm]), out, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(enc(pts * 2.0), out)
+    with pytest.raises(ValueError, match="points"):
+        enc(torch.randn(3, 100, 6))
+
+
+# -------------------------------------------------------------------------------------- training
+def test_tiny_overfit_on_cond_dependent_actions() -> None:
+    torch.manual_seed(0)
+    cfg = small_cfg(down_dims=(32, 64), cond_dim=8, num_points=32)
+    pol = DP3Policy(cfg)
+    g = torch.Generator().manual_seed(0)
+    b = 8
+    cond = torch.randn(b, 8, generator=g)
+    # Same observation for every sample: only the language condition tells the targets apart.
+    pc = (torch.rand(1, 2, 32, 3, generator=g) - 0.5).expand(b, -1, -1, -1).contiguous()
+    state = (torch.rand(1, 2, 7, generator=g) * 2 - 1).expand(b, -1, -1).contiguous()
+    t = torch.linspace(0, 1, 16)
+    w = torch.randn(8, 7, generator=g) * 0.5
+    action = torch.tanh((cond @ w)[:, None, :] * (1 + t[None, :, None]))  # (8, 16, 7) in (-1, 1)
+    batch = {"point_cloud": pc, "state": state, "action": action, "cond": cond}
+
+    opt = build_optimizer(pol, PolicyTrainConfig(lr=1e-3))
+    sched = build_lr_scheduler(opt, PolicyTrainConfig(lr=1e-3, lr_warmup_steps=10), total_steps=150)
+    losses = []
+    for _ in range(150):
+        loss = pol.compute_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.25 * first, (first, last)
+
+
+def test_optimizer_and_lr_schedule() -> None:
+    pol = DP3Policy(small_cfg(down_dims=(16, 32)))
+    opt = build_optimizer(pol)
+    group = opt.param_groups[0]
+    assert isinstance(opt, torch.optim.AdamW)
+    assert group["lr"] == pytest.approx(1e-4)
+    assert tuple(group["betas"]) == (0.95, 0.999)
+    assert group["weight_decay"] == pytest.approx(1e-6)
+    n_params = sum(p.numel() for p in pol.parameters())
+    assert sum(p.numel() for p in group["params"]) == n_params
+    sched = build_lr_scheduler(opt, PolicyTrainConfig(lr_warmup_steps=10), total_steps=110)
+    lrs = []
+    for _ in range(110):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(0.0)
+    assert lrs[5] == pytest.approx(0.5e-4)
+    assert lrs[10] == pytest.approx(1e-4)
+    assert lrs[60] == pytest.approx(0.5e-4, rel=1e-6)  # half-way through the cosine
+    assert lrs[-1] < 1e-6
+    with pytest.raises(ValueError, match="total_steps"):
+        build_lr_scheduler(opt, total_steps=0)
+
+
+def test_ema_moves_toward_online_weights() -> None:
+    torch.manual_seed(0)
+    pol = DP3Policy(small_cfg(down_dims=(16, 32)))
+    ema = build_ema(pol)
+    assert ema.use_ema_warmup and ema.inv_gamma == 1.0 and ema.power == 0.75
+    # DP3's warm-up schedule: decay_k = 1 - (1 + (k - 1)) ** -0.75.
+    assert ema.get_decay(1) == 0.0
+    assert ema.get_decay(11) == pytest.approx(1 - 11**-0.75)
+    assert ema.get_decay(10**9) == pytest.approx(0.9999)
+
+    def dist() -> float:
+        return math.sqrt(sum(((s - p) ** 2).sum().item() for s, p in zip(ema.shadow_params, pol.parameters())))
+
+    ema.step(pol.parameters())  # decay 0 at step 1: shadow == online
+    assert dist() == 0.0
+    with torch.no_grad():
+        for p in pol.parameters():
+            p.add_(1.0)
+    before = dist()
+    snapshot = [s.clone() for s in ema.shadow_params]
+    ema.step(pol.parameters())
+    after = dist()
+    assert 0.0 < after < before
+    decay = ema.cur_decay_value
+    assert decay == pytest.approx(1 - 2**-0.75)
+    assert after == pytest.approx(decay * before, rel=1e-4)
+    for s, old, p in zip(ema.shadow_params, snapshot, pol.parameters()):
+        torch.testing.assert_close(s, decay * old + (1 - decay) * p.detach())
+    # copy_to puts the averaged weights into an evaluation copy.
+    eval_pol = DP3Policy(pol.cfg)
+    ema.copy_to(eval_pol.parameters())
+    for s, p in zip(ema.shadow_params, eval_pol.parameters()):
+        assert torch.equal(s, p)
+
+
+# ------------------------------------------------------------------------------------------ bench
+def test_bench_policy_smoke() -> None:
+    res = bench_policy(preset="cpu", iters=2, warmup=1, threads=1, cond_dim=256)
+    assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "params", "threads", "horizon", "inference_steps", "iters"}
+    assert res["preset"] == "cpu" and res["iters"] == 2 and res["threads"] == 1
+    assert res["horizon"] == 16 and res["inference_steps"] == 10
+    assert res["params"] > 0 and res["p50_ms"] > 0 and res["p99_ms"] >= res["p50_ms"]
+    assert torch.get_num_threads() >= 1
+    with pytest.raises(KeyError):
+        bench_policy(preset="nope", iters=1)
+
+
+def test_dataclass_fields_are_yaml_friendly() -> None:
+    allowed = (str, int, float, bool, tuple)
+    for cls in (DP3Config, PolicyTrainConfig):
+        for f in dataclasses.fields(cls):
+            assert isinstance(getattr(cls(), f.name), allowed), f.name
