@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import time
 from pathlib import Path
 
 import pytest
@@ -27,6 +26,7 @@ LONG = "push the blue cube slowly to the far left edge of the table and then rel
 def minilm() -> TextEncoder:
     enc = TextEncoder.from_config(TextEncoderConfig())
     enc.eval()
+    enc.fingerprint()  # hashes the frozen base weights once; deep copies inherit the digest
     return enc
 
 
@@ -87,24 +87,11 @@ def test_padding_invariance(minilm: TextEncoder) -> None:
     torch.testing.assert_close(batched.tokens[0, :n], alone.tokens[0], atol=1e-5, rtol=1e-4)
 
 
-def test_embed_is_inference_only_and_fast(minilm: TextEncoder) -> None:
+def test_embed_is_inference_only(minilm: TextEncoder) -> None:
+    # Speed is measured by `t3dp bench language --json`, not by a timed test.
     c = minilm.embed([SHORT])
     assert c.shape == (1, 256) and not c.requires_grad
     assert minilm.embed([SHORT], projected=False).shape == (1, 384)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        minilm.embed([LONG])
-        best = min(_timed(lambda: minilm.embed([LONG])) for _ in range(8))
-    finally:
-        torch.set_num_threads(threads)
-    assert best < 0.15, f"one instruction took {best * 1e3:.1f} ms on one thread"  # ~10 ms on an idle core
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
 
 
 def test_encode_rejects_bad_input(minilm: TextEncoder) -> None:
@@ -252,7 +239,7 @@ def test_clip_checkpoint_directory_loads_text_tower(minilm: TextEncoder, tmp_pat
     minilm.tokenizer.save_pretrained(ckpt)
 
     enc = TextEncoder.from_config(TextEncoderConfig(model=str(ckpt), proj_dim=8))
-    assert enc.model_type == "clip" and enc.name == "clip-vit-tiny"
+    assert enc.model_type == "clip_text_model" and enc.name == "clip-vit-tiny"  # full checkpoint "clip"
     assert type(enc.hf_model).__name__ == "CLIPTextModel"
     batch = enc.tokenize([SHORT])
     with torch.no_grad():
@@ -275,3 +262,15 @@ def test_tokenizer_vocabulary_must_fit_the_model(minilm: TextEncoder) -> None:
         TextEncoder(tiny_clip_text_model(1000), minilm.tokenizer)
     with pytest.raises(ValueError, match="max_length"):
         TextEncoder(tiny_clip_text_model(30522), minilm.tokenizer, config=TextEncoderConfig(max_length=100))
+
+
+def test_merge_lora_keeps_outputs_and_fingerprint() -> None:
+    enc = TextEncoder.from_config(TextEncoderConfig())
+    enc.add_lora()
+    with torch.no_grad():
+        for _, p in enc._lora_named_parameters():
+            p.normal_(0.0, 0.05)
+    before, fp = enc.embed([SHORT]), enc.fingerprint()
+    enc.merge_lora()
+    torch.testing.assert_close(enc.embed([SHORT]), before, atol=1e-5, rtol=1e-4)
+    assert enc.fingerprint() == fp

@@ -44,6 +44,21 @@ def _preprocess(args: argparse.Namespace) -> dict:
     return result
 
 
+def _language_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--iters", type=int, default=100)
+    p.add_argument("--model", default="minilm", help="text encoder: minilm, clip or a local path")
+    p.add_argument("--threads", type=int, default=1)
+
+
+@bench("language", "one instruction through the (LoRA) text encoder", _language_args)
+def _language(args: argparse.Namespace) -> dict:
+    from t3dp_core.models.bench_language import bench_language
+    from t3dp_core.pointcloud.bench import pin_to_one_core
+
+    cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
+    return {**bench_language(model=args.model, iters=args.iters, threads=args.threads), "cpu": cpu}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")

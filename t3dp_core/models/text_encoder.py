@@ -15,15 +15,20 @@ Weights load strictly offline (``local_files_only=True``):
 
 Usage::
 
-    >>> from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
-    >>> enc = TextEncoder.from_config(TextEncoderConfig(model="minilm"))
-    >>> out = enc.encode(["open the drawer", "push the cube to the left edge"])
-    >>> out.tokens.shape, out.pooled_proj.shape      # (2, M, 384), (2, 256)
-    >>> enc.add_lora()                                 # stage II: LoRA on query/key/value, base frozen
-    >>> opt = torch.optim.AdamW(enc.trainable_parameters(), lr=1e-4)
-    >>> sd = enc.text_state_dict()                     # LoRA + projection tensors only (safetensors-ready)
-    >>> c_l = enc.embed(["open the drawer"])           # (1, 256), inference mode
-    >>> enc.fingerprint()                              # e.g. '3f0c9a1d2b4e5f60'
+    from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
+
+    enc = TextEncoder.from_config(TextEncoderConfig(model="minilm"))
+    out = enc.encode(["open the drawer", "push the cube to the left edge"])
+    out.tokens.shape, out.pooled_proj.shape       # (2, M, 384), (2, 256)
+    enc.add_lora()                                  # stage II: LoRA on query/key/value, base frozen
+    opt = torch.optim.AdamW(enc.trainable_parameters(), lr=1e-4)
+    sd = enc.text_state_dict()                      # LoRA + projection tensors only (safetensors-ready)
+    enc2 = TextEncoder.from_config(TextEncoderConfig(model="minilm"))
+    enc2.load_text_state_dict(sd)                   # adds LoRA itself; enc2.fingerprint() == enc.fingerprint()
+    c_l = enc.embed(["open the drawer"])            # (1, 256) policy condition, inference mode
+    enc.fingerprint()                               # 16 hex digits, e.g. '3f0c9a1d2b4e5f60'
+
+Importing this module sets ``HF_HUB_OFFLINE=1`` and ``TRANSFORMERS_OFFLINE=1`` unless already set.
 """
 
 from __future__ import annotations
@@ -337,6 +342,18 @@ class TextEncoder(nn.Module):
         for n, p in self.hf_model.named_parameters():
             p.requires_grad_("lora_" in n)
         self.has_lora = True
+
+    def merge_lora(self) -> None:
+        """Fold the LoRA adapters into the base weights for inference (same outputs, no extra matmuls).
+
+        Used by the deployed encoder (language node, benchmarks); the fingerprint is unchanged since it is
+        computed from the adapter tensors and the digest of the un-merged base weights.
+        """
+        if not self.has_lora or getattr(self, "_lora_merged", False):
+            return
+        self._ensure_base_digest()
+        self.hf_model.merge_adapter()
+        self._lora_merged = True
 
     def freeze(self) -> None:
         """Freeze every tensor (stage III) and switch to eval mode."""
