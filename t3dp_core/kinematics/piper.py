@@ -24,22 +24,42 @@ midpoint does not move with the opening: :data:`TOOL_OFFSET` = (0, 0, 0.1258) m 
 frame (within 1e-7 m; computed from the table). The tool z axis is the approach direction (from the
 gripper base out between the fingers); the fingers close along the tool y axis.
 
-Top-down reachability (computed with :func:`top_down_reachability`, yaw free, joint limits enforced)
------------------------------------------------------------------------------------------------------
-With the tool z axis along -z of ``base_link`` ("straight down") the arm reaches, within 1 mm:
+Zero pose
+---------
+At q = 0 the arm is folded (that is what the URDF table gives; it does not "stand upright"): link2 points
+backwards (link3 origin at x = -0.282, z = 0.162 m), the forearm comes forward over it and the tool sits at (0.1815, 0, 0.2241) m pointing forward
+(tool z ~ +x). Working poses have joint2 ~ 1.3 .. 1.9 and joint3 ~ -0.9 .. -1.3 rad.
 
-* tool height z = 0.02 m (grasping the centre of a 4 cm object on the table): x 0.20 .. 0.40 m for
-  |y| <= 0.20 m wherever the horizontal radius sqrt(x^2 + y^2) lies in about 0.19 .. 0.42 m;
-* tool heights 0.02 .. 0.25 m: every grid point of x 0.20..0.40, |y| <= 0.20 (step 0.05 m) is reachable
-  except a few far corners (radius > ~0.42 m at the lower heights, see the test) - the regional table
-  printed by ``python -m t3dp_core.kinematics.piper`` is the authoritative one.
+Top-down reachability (computed with :func:`top_down_reachability`; IK within 1e-5 m / 1e-4 rad, joint limits
+enforced, collisions not checked)
+--------------------------------------------------------------------------------------------------------
+Joint 1 turns the whole arm about the base z axis, so reachability depends on the horizontal radius
+r = sqrt(x^2 + y^2) and the tool height z only. Straight down (tool z along -z of base_link), rotation about the
+vertical free, the tool point reaches:
 
-Joint 5 (|q5| <= 1.22 rad) is what limits low, near targets; joint 2 >= 0 and joint 3 <= 0 limit far ones.
+    =========  ==================
+    tool z     radius r [m]
+    =========  ==================
+    0.00-0.01  0.05 .. 0.47
+    0.02       0.05 .. 0.46
+    0.05       0.05 .. 0.43
+    0.08       0.09 .. 0.39
+    0.10       0.13 .. 0.36
+    0.12       0.19 .. 0.29
+    >= 0.13    nowhere
+    =========  ==================
+
+So the region x 0.20-0.40 m, |y| <= 0.20 m is fully reachable straight-down for tool heights 0.00 .. 0.05 m
+except the far corners (r > 0.43 .. 0.46 m, e.g. (0.40, 0.20)); at 0.08 m for r <= 0.39, at 0.10 m for r <= 0.36;
+higher than about 0.125 m the gripper cannot point straight down at all: joint 5 (|q5| <= 1.22 rad) saturates -
+the wrist must bend further the higher the wrist is carried. Lift/transfer above that height with a tilted
+gripper, or keep pre-grasp heights <= 0.10 m. Within the region every grasp yaw is reachable once a yaw and
+its pi-flip are both allowed (joint 6 spans 240 degrees; ``gripper_flip=True`` in :func:`solve_ik`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -59,6 +79,7 @@ __all__ = [
     "PAD_LENGTH",
     "TOOL_OFFSET",
     "TOOL_FRAME",
+    "READY_Q",
     "IKResult",
     "KinematicsError",
     "rpy_to_matrix",
@@ -288,14 +309,15 @@ TOOL_OFFSET.setflags(write=False)
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _as_batch(q: np.ndarray, *, width: int = 7, what: str = "q") -> tuple[np.ndarray, bool]:
+def _as_batch(q: np.ndarray, *, what: str = "q") -> tuple[np.ndarray, bool]:
+    """(7,)/(6,)/(N,7)/(N,6) -> ((N, 7) float array, whether the input was a single vector)."""
     arr = np.asarray(q, dtype=np.float64)
     single = arr.ndim == 1
     if single:
         arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] not in (6, 7) or (width == 7 and arr.shape[1] != 7 and arr.shape[1] != 6):
-        raise KinematicsError(f"{what} must have shape (7,) or (N, 7) (joint1..joint6 [rad], gripper opening [m]); "
-                              f"got {np.shape(q)}")
+    if arr.ndim != 2 or arr.shape[1] not in (6, 7):
+        raise KinematicsError(f"{what} must have shape (7,) or (N, 7) (joint1..joint6 [rad], gripper opening [m]), "
+                              f"or (6,) / (N, 6) for the arm only; got shape {np.shape(q)}")
     if not np.all(np.isfinite(arr)):
         raise KinematicsError(f"{what} contains non-finite values")
     if arr.shape[1] == 6:  # arm only: gripper closed
@@ -381,17 +403,21 @@ def tool_jacobian(q: np.ndarray, *, orientation: bool = True) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def top_down_rotation(yaw: float = 0.0) -> np.ndarray:
-    """Tool orientation pointing straight down (tool z = -z of base_link).
+#: Straight-down tool orientation at joint1 = joint6 = 0 (columns = tool axes in base_link): tool x along base
+#: -x, the fingers closing along base +y, tool z (approach) along base -z.
+_TOP_DOWN_0 = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 
-    ``yaw`` [rad] is the heading of the tool x axis in the base xy plane (0: tool x along base +x); the fingers
-    close along tool y.
+
+def top_down_rotation(yaw: float = 0.0) -> np.ndarray:
+    """Tool orientation pointing straight down (tool z along -z of base_link), as a 3x3 rotation.
+
+    ``yaw`` [rad] turns the gripper about the vertical: ``Rz(yaw) @ R0`` where ``R0`` is the natural top-down
+    orientation in front of the base (joint1 = joint6 = 0): tool x along base -x, fingers closing along base
+    +y. A parallel grasp at ``yaw`` equals one at ``yaw + pi`` (see ``gripper_flip`` in :func:`solve_ik`).
     """
     c, s = np.cos(yaw), np.sin(yaw)
-    x = np.array([c, s, 0.0])
-    z = np.array([0.0, 0.0, -1.0])
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ _TOP_DOWN_0
 
 
 @dataclass(frozen=True)
@@ -400,9 +426,10 @@ class IKResult:
 
     ``q`` (7,) is within the joint limits (the gripper opening is carried over from ``q0``);
     ``position_error`` [m] is the distance from the reached tool point to the target, ``orientation_error``
-    [rad] the angle between the reached and the target orientation (tool z axes only with ``free_yaw``; 0
-    without a target rotation). ``residual = position_error + rot_weight * orientation_error`` [m];
-    ``converged`` is True only when both errors are within the tolerances.
+    [rad] the angle between the reached and the target orientation (between the tool z axes only with
+    ``free_yaw``; 0 without a target rotation). ``residual = position_error + rot_weight * orientation_error``
+    [m]. ``converged`` is True only when both errors are within the tolerances. ``target_rot`` is the
+    orientation actually solved for (the flipped one when ``gripper_flip`` chose it; ``None`` without one).
     """
 
     q: np.ndarray
@@ -411,22 +438,48 @@ class IKResult:
     residual: float
     converged: bool
     iterations: int
-    attempts: int = field(default=1)
+    attempts: int
+    target_rot: np.ndarray | None
+
+
+_ARM_CHAIN = tuple((_ORIGINS[j.name][:3, :3].copy(), _ORIGINS[j.name][:3, 3].copy(), np.asarray(j.axis, dtype=float))
+                   for j in ARM_JOINTS)
+_GRIPPER_IN_LINK6 = _ORIGINS[PIPER_JOINTS[6].name]
+_FLIP = np.diag([-1.0, -1.0, 1.0])  # rotation by pi about the tool z axis
+
+
+def _arm_pose_jacobian(q6: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Single-configuration fast path: tool rotation (3,3), tool point (3,), Jacobian (6,6) in base_link."""
+    rot = np.eye(3)
+    pos = np.zeros(3)
+    axes = np.empty((6, 3))
+    origins = np.empty((6, 3))
+    for i, (r_o, t_o, axis) in enumerate(_ARM_CHAIN):
+        pos = pos + rot @ t_o
+        rot = rot @ r_o
+        axes[i] = rot @ axis
+        origins[i] = pos
+        rot = rot @ _axis_rotation(axis, np.array([q6[i]]))[0]
+    pos = pos + rot @ _GRIPPER_IN_LINK6[:3, 3]
+    rot = rot @ _GRIPPER_IN_LINK6[:3, :3]
+    tool = pos + rot @ TOOL_OFFSET
+    jac = np.concatenate([np.cross(axes, tool - origins).T, axes.T])
+    return rot, tool, jac
 
 
 def _orientation_error(rot: np.ndarray, target: np.ndarray, free_yaw: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Error rotation vector (world) and the row selector for the angular part; plus the angle [rad]."""
+    """World-frame error rotation vector, the rows of the angular part that count, and the error angle [rad]."""
     if free_yaw:
         z, zt = rot[:, 2], target[:, 2]
         axis = np.cross(z, zt)
-        sin, cos = np.linalg.norm(axis), float(np.dot(z, zt))
+        sin, cos = float(np.linalg.norm(axis)), float(np.dot(z, zt))
         angle = float(np.arctan2(sin, cos))
-        err = axis * (angle / sin) if sin > 1e-12 else (np.zeros(3) if cos > 0 else np.pi * rot[:, 0])
+        if sin > 1e-12:
+            err = axis * (angle / sin)
+        else:
+            err = np.zeros(3) if cos > 0 else np.pi * rot[:, 0]
         # rows perpendicular to the current tool z: the rotation about it is left free
-        helper = rot[:, 0]
-        b1 = helper - np.dot(helper, z) * z
-        b1 /= np.linalg.norm(b1)
-        select = np.stack([b1, np.cross(z, b1)])
+        select = np.stack([rot[:, 0], rot[:, 1]])
         return err, select, angle
     err = _rotation_log((target @ rot.T)[None])[0]
     return err, np.eye(3), float(np.linalg.norm(err))
@@ -436,24 +489,31 @@ def _solve_once(target_pos: np.ndarray, target_rot: np.ndarray | None, q: np.nda
                 rot_weight: float, damping: float, max_iterations: int, max_step: float,
                 tol_pos: float, tol_rot: float, lower: np.ndarray, upper: np.ndarray
                 ) -> tuple[np.ndarray, float, float, int]:
+    """One DLS run from ``q``; returns the best iterate (q, position error, orientation error, iterations)."""
     q = np.clip(q.copy(), lower, upper)
-    pos_err = rot_err = np.inf
+    best = (np.inf, q.copy(), np.inf, np.inf)
+    since_improved = 0
     it = 0
     for it in range(1, max_iterations + 1):
-        pose = tool_pose(q)
-        e_pos = target_pos - pose[:3, 3]
+        rot, tool, jac = _arm_pose_jacobian(q)
+        e_pos = target_pos - tool
         pos_err = float(np.linalg.norm(e_pos))
-        jac = tool_jacobian(q)
         if target_rot is None:
             rot_err = 0.0
             j, e = jac[:3], e_pos
         else:
-            e_rot, select, rot_err = _orientation_error(pose[:3, :3], target_rot, free_yaw)
+            e_rot, select, rot_err = _orientation_error(rot, target_rot, free_yaw)
             j = np.concatenate([jac[:3], rot_weight * (select @ jac[3:])])
             e = np.concatenate([e_pos, rot_weight * (select @ e_rot)])
-        if pos_err <= tol_pos and rot_err <= tol_rot:
+        residual = pos_err + rot_weight * rot_err
+        if residual < best[0] - 1e-9:
+            best = (residual, q.copy(), pos_err, rot_err)
+            since_improved = 0
+        else:
+            since_improved += 1
+        if (pos_err <= tol_pos and rot_err <= tol_rot) or since_improved > 40:
             break
-        # damping scaled down near the solution so the last iterations converge quadratically
+        # damping shrinks near the solution so the last iterations converge fast
         lam2 = damping**2 * min(1.0, float(np.linalg.norm(e)) / 0.01)
         dq = j.T @ np.linalg.solve(j @ j.T + lam2 * np.eye(j.shape[0]), e)
         step = float(np.max(np.abs(dq)))
@@ -461,97 +521,109 @@ def _solve_once(target_pos: np.ndarray, target_rot: np.ndarray | None, q: np.nda
             dq *= max_step / step
         q_new = np.clip(q[:6] + dq, lower[:6], upper[:6])
         if np.allclose(q_new, q[:6], atol=1e-12, rtol=0.0):
-            break  # stuck against the limits
+            break  # pinned against the limits
         q[:6] = q_new
-    return q, pos_err, rot_err, it
+    _, q_best, pe, re = best
+    return q_best, pe, re, it
 
 
 def solve_ik(target_pos: np.ndarray, *, target_rot: np.ndarray | None = None, q0: np.ndarray,
-             free_yaw: bool = False, rot_weight: float = 0.2, damping: float = 0.05,
-             max_iterations: int = 300, max_step: float = 0.3, tol_pos: float = 1e-4,
-             tol_rot: float = 1e-3, restarts: int = 8, seed: int = 0) -> IKResult:
-    """Damped-least-squares IK of the tool frame, joint limits enforced by clamping every step.
+             free_yaw: bool = False, gripper_flip: bool = False, rot_weight: float = 0.2,
+             damping: float = 0.05, max_iterations: int = 300, max_step: float = 0.3, tol_pos: float = 1e-5,
+             tol_rot: float = 1e-4, restarts: int = 8, seed: int = 0) -> IKResult:
+    """Damped-least-squares IK of the tool frame, joint limits enforced by clamping after every step.
+
+    Uses the analytic Jacobian (:func:`tool_jacobian`); the damping factor shrinks near the solution.
 
     Args:
         target_pos: (3,) tool point target [m, in base_link].
-        target_rot: optional (3, 3) target orientation of the tool frame in base_link (columns = tool axes);
-            e.g. :func:`top_down_rotation`. ``None`` solves for the position only.
+        target_rot: optional (3, 3) target orientation of the tool frame in base_link (columns = tool axes), e.g.
+            :func:`top_down_rotation`. ``None`` solves for the position only.
         q0: (7,) or (6,) initial joint vector (t3dp order); the gripper opening is carried over unchanged.
-        free_yaw: with ``target_rot``, constrain only the tool z axis (rotation about it is free).
+        free_yaw: with ``target_rot``, constrain only the tool z axis (the rotation about it is free).
+        gripper_flip: with ``target_rot``, also accept ``target_rot`` turned by pi about the tool z axis (the
+            same parallel grasp); the better of the two is returned (``IKResult.target_rot`` says which).
         rot_weight: metres per radian weighting the orientation error against the position error.
         damping: DLS damping factor lambda [m].
-        max_iterations: iterations per attempt; max_step: largest joint change per iteration [rad].
+        max_iterations: iterations per attempt; ``max_step``: largest joint change per iteration [rad].
         tol_pos, tol_rot: convergence tolerances [m], [rad].
-        restarts: extra attempts from random in-limit seeds (deterministic, ``seed``) when the first attempt
-            from ``q0`` does not converge; the best attempt is returned.
+        restarts: extra attempts from random in-limit seeds (deterministic via ``seed``) when the attempt from
+            ``q0`` does not converge; the best attempt is returned.
 
     Returns:
-        :class:`IKResult`. An unreachable target returns the closest in-limit configuration found with
-        ``converged=False`` and a large residual; it never claims success.
+        :class:`IKResult`. For an unreachable target the closest in-limit configuration found is returned with
+        ``converged=False`` and its (large) residual: it never claims success it did not reach.
 
     Raises:
-        KinematicsError: on a malformed target, rotation or q0.
+        KinematicsError: on a malformed target, rotation, q0 or option.
     """
     tp = np.asarray(target_pos, dtype=np.float64)
     if tp.shape != (3,) or not np.all(np.isfinite(tp)):
-        raise KinematicsError(f"target_pos must be a finite (3,) position [m], got {np.shape(target_pos)}")
-    tr: np.ndarray | None = None
+        raise KinematicsError(f"target_pos must be a finite (3,) position [m], got shape {np.shape(target_pos)}")
+    rotations: list[np.ndarray | None] = [None]
     if target_rot is not None:
         tr = np.asarray(target_rot, dtype=np.float64)
         if tr.shape != (3, 3) or not np.allclose(tr @ tr.T, np.eye(3), atol=1e-6) or np.linalg.det(tr) < 0:
-            raise KinematicsError("target_rot must be a proper 3x3 rotation matrix")
-    elif free_yaw:
-        raise KinematicsError("free_yaw needs a target_rot (its z axis is the approach direction)")
+            raise KinematicsError("target_rot must be a proper 3x3 rotation matrix (columns = tool axes)")
+        rotations = [tr, tr @ _FLIP] if gripper_flip else [tr]
+    elif free_yaw or gripper_flip:
+        raise KinematicsError("free_yaw and gripper_flip need a target_rot")
     q_init, single = _as_batch(q0, what="q0")
     if not single:
-        raise KinematicsError(f"q0 must be a single (7,) joint vector, got {np.shape(q0)}")
+        raise KinematicsError(f"q0 must be a single (7,) or (6,) joint vector, got shape {np.shape(q0)}")
     if rot_weight <= 0 or damping < 0 or max_iterations < 1 or max_step <= 0 or restarts < 0:
-        raise KinematicsError("rot_weight, max_step > 0; damping >= 0; max_iterations >= 1; restarts >= 0")
-    lower = POSITION_LOWER.copy()
-    upper = POSITION_UPPER.copy()
+        raise KinematicsError("need rot_weight > 0, damping >= 0, max_iterations >= 1, max_step > 0, restarts >= 0")
+    lower, upper = POSITION_LOWER.copy(), POSITION_UPPER.copy()
     rng = np.random.default_rng(seed)
-    best: tuple[float, np.ndarray, float, float, int] | None = None
-    attempts = 0
     seeds = [q_init[0]]
     for _ in range(restarts):
         s = q_init[0].copy()
         s[:6] = rng.uniform(lower[:6], upper[:6])
         seeds.append(s)
+    best: tuple[float, np.ndarray, float, float, int, np.ndarray | None] | None = None
+    attempts = 0
+    done = False
     for start in seeds:
-        attempts += 1
-        q, pe, re, it = _solve_once(tp, tr, start, free_yaw=free_yaw, rot_weight=rot_weight, damping=damping,
-                                    max_iterations=max_iterations, max_step=max_step, tol_pos=tol_pos,
-                                    tol_rot=tol_rot, lower=lower, upper=upper)
-        residual = pe + rot_weight * re
-        if best is None or residual < best[0]:
-            best = (residual, q, pe, re, it)
-        if pe <= tol_pos and re <= tol_rot:
+        for rot in rotations:
+            attempts += 1
+            q, pe, re, it = _solve_once(tp, rot, start, free_yaw=free_yaw, rot_weight=rot_weight, damping=damping,
+                                        max_iterations=max_iterations, max_step=max_step, tol_pos=tol_pos,
+                                        tol_rot=tol_rot, lower=lower, upper=upper)
+            residual = pe + rot_weight * re
+            if best is None or residual < best[0]:
+                best = (residual, q, pe, re, it, rot)
+            if pe <= tol_pos and re <= tol_rot:
+                done = True
+                break
+        if done:
             break
     assert best is not None
-    residual, q, pe, re, it = best
+    residual, q, pe, re, it, rot = best
     return IKResult(q=q, position_error=pe, orientation_error=re, residual=residual,
-                    converged=bool(pe <= tol_pos and re <= tol_rot), iterations=it, attempts=attempts)
+                    converged=bool(pe <= tol_pos and re <= tol_rot), iterations=it, attempts=attempts,
+                    target_rot=None if rot is None else rot.copy())
 
 
-def top_down_reachability(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, *, q0: np.ndarray | None = None,
-                          free_yaw: bool = True, yaw: float = 0.0, restarts: int = 8) -> np.ndarray:
+#: A top-down configuration: tool straight down at about (0.25, 0, 0.10) m in base_link, natural yaw (a good
+#: IK seed for the grasp region).
+READY_Q: np.ndarray = np.array([0.0, 1.4893, -0.9457, 0.0, 1.1149, 0.0, 0.0])
+READY_Q.setflags(write=False)
+
+
+def top_down_reachability(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, *, yaw: float | None = None,
+                          restarts: int = 8) -> np.ndarray:
     """Boolean grid (len(xs), len(ys), len(zs)): is the straight-down tool pose at (x, y, z) reachable?
 
-    Positions [m, in base_link]; the tool z axis points along -z of base; with ``free_yaw`` any rotation about
-    it is allowed, otherwise the tool x axis has heading ``yaw`` [rad].
+    Positions [m, in base_link]. The tool z axis points along -z of base; ``yaw=None`` leaves the rotation about
+    it free, otherwise :func:`top_down_rotation` ``(yaw)`` or its pi-flip is required. Reachable means the IK
+    converged (1e-4 m, 1e-3 rad) within the joint limits; collisions are not checked.
     """
-    start = READY_Q if q0 is None else np.asarray(q0, dtype=np.float64)
     out = np.zeros((len(xs), len(ys), len(zs)), dtype=bool)
-    rot = top_down_rotation(yaw)
+    rot = top_down_rotation(0.0 if yaw is None else yaw)
     for i, x in enumerate(xs):
         for j, y in enumerate(ys):
             for k, z in enumerate(zs):
-                res = solve_ik(np.array([x, y, z]), target_rot=rot, q0=start, free_yaw=free_yaw,
-                               restarts=restarts)
+                res = solve_ik(np.array([x, y, z], dtype=np.float64), target_rot=rot, q0=READY_Q,
+                               free_yaw=yaw is None, gripper_flip=yaw is not None, restarts=restarts)
                 out[i, j, k] = res.converged
     return out
-
-
-#: A configuration with the gripper pointing straight down in front of the base (a good IK seed).
-READY_Q: np.ndarray = np.array([0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.0])
-__all__.append("READY_Q")

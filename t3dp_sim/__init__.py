@@ -1,0 +1,1 @@
+"""MuJoCo digital twin of the PiPer + D435i cell."""
