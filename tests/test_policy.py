@@ -41,6 +41,15 @@ def make_obs(cfg: DP3Config, batch: int, seed: int = 0) -> dict[str, torch.Tenso
     }
 
 
+@pytest.fixture(scope="module", autouse=True)
+def single_thread():
+    """One intra-op thread: these models are tiny and OpenMP spinning on a busy 2-core box costs 10-20x."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
 @pytest.fixture(scope="module")
 def policy() -> DP3Policy:
     torch.manual_seed(0)
@@ -222,6 +231,10 @@ def test_tiny_overfit_on_cond_dependent_actions() -> None:
         losses.append(loss.item())
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
     assert last < 0.25 * first, (first, last)
+    # The DDIM sampler reproduces the cond-specific targets it was fitted to.
+    pol.eval()
+    pred = pol.sample(pc, state, cond, generator=torch.Generator().manual_seed(0))
+    assert ((pred - action) ** 2).mean() < 0.1 * action.var()
 
 
 def test_optimizer_and_lr_schedule() -> None:

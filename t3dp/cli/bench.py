@@ -59,6 +59,23 @@ def _language(args: argparse.Namespace) -> dict:
     return {**bench_language(model=args.model, iters=args.iters, threads=args.threads), "cpu": cpu}
 
 
+def _policy_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cpu", help="DP3 size preset: cpu or paper")
+    p.add_argument("--iters", type=int, default=50)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--cond-dim", type=int, default=256, help="language condition width (0: the DP3 baseline)")
+
+
+@bench("policy", "one 10-step DDIM action chunk of the DP3 policy", _policy_args)
+def _policy(args: argparse.Namespace) -> dict:
+    from t3dp_core.bench_policy import bench_policy
+    from t3dp_core.pointcloud.bench import pin_to_one_core
+
+    cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
+    iters = args.iters if args.preset != "paper" else min(args.iters, 10)
+    return {**bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim), "cpu": cpu, "target_p50_ms": 30.0}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")

@@ -27,17 +27,19 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler
 from diffusers.optimization import get_scheduler
-from diffusers.training_utils import EMAModel
 from torch import Tensor, nn
 
 from t3dp_core.models.unet1d import ConditionalUnet1D
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
+
+if TYPE_CHECKING:  # diffusers.training_utils imports transformers (~2 s): load it only in build_ema.
+    from diffusers.training_utils import EMAModel
 
 __all__ = [
     "DP3Config",
@@ -166,11 +168,15 @@ class PolicyTrainConfig:
             raise ValueError("PolicyTrainConfig: need 0 <= ema_min_decay <= ema_max_decay <= 1")
 
 
-#: Named architecture presets. ``paper``: DP3's U-Net widths. ``cpu``: sized so one 10-step DDIM chunk
-#: (batch 1) runs in <= 30 ms p50 on one CPU core (see ``t3dp_core.bench_policy``).
+#: Named architecture presets. ``paper``: DP3's U-Net widths (262 M parameters with cond_dim 256).
+#: ``cpu``: sized so one 10-step DDIM chunk (batch 1) runs in <= 30 ms p50 on one CPU core
+#: (``t3dp_core.bench_policy``; 2.3 M parameters). Measured with torch.set_num_threads(1) on the 2-core
+#: Xeon dev VM (AVX-512, load ~0.7), p50 / p99: (32, 64, 128) 21.7 / 22.3 ms, (48, 96, 192) 28.5 / 29.3 ms
+#: (no margin), (64, 128, 256) 37.3 / 38.9 ms, (128, 256, 512) ~134 ms; paper preset ~1.45 s. At batch 1 and horizon 16 the step is bound by weight
+#: traffic and per-op overhead, not FLOPs; ~3 ms of each chunk is the point encoder (2 x 512 points).
 PRESETS: dict[str, DP3Config] = {
     "paper": DP3Config(down_dims=(512, 1024, 2048)),
-    "cpu": DP3Config(down_dims=(128, 256, 512)),
+    "cpu": DP3Config(down_dims=(32, 64, 128)),
 }
 
 
@@ -424,7 +430,7 @@ def build_lr_scheduler(
     )
 
 
-def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig | None = None) -> EMAModel:
+def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig | None = None) -> "EMAModel":
     """diffusers ``EMAModel`` with DP3's warm-up schedule: decay_k = 1 - (1 + k / inv_gamma) ** -power,
     clipped to [ema_min_decay, ema_max_decay] (inv_gamma 1.0, power 0.75, max 0.9999).
 
@@ -432,6 +438,8 @@ def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig
     (or ``ema.store`` / ``copy_to`` / ``restore``) for evaluation, and ``ema.state_dict()`` for checkpoints.
     The policy has no buffers (LayerNorm / GroupNorm only), so parameters are its whole state.
     """
+    from diffusers.training_utils import EMAModel
+
     cfg = cfg or PolicyTrainConfig()
     params = policy.parameters() if isinstance(policy, nn.Module) else policy
     return EMAModel(
