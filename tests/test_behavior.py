@@ -38,13 +38,7 @@ def window(b: int, l: int, *, seed: int = 0) -> tuple[torch.Tensor, ...]:
     )
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """These models are tiny: intra-op threading only adds overhead (and thrashes on busy CPUs)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture()

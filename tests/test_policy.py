@@ -41,13 +41,7 @@ def make_obs(cfg: DP3Config, batch: int, seed: int = 0) -> dict[str, torch.Tenso
     }
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """One intra-op thread: these models are tiny and OpenMP spinning on a busy 2-core box costs 10-20x."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from t3dp.cli import main as cli
 from t3dp_core.checkpoint import read_checkpoint
@@ -16,12 +15,7 @@ from t3dp_core.models.behavior import BehaviorEncoderConfig, RewardDecoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")
