@@ -1,0 +1,229 @@
+"""The task families: instruction templates, specification vectors, feasible regions and the 20/20 splits.
+
+ROS-free and sim-free so that the language node (which checks instructions), the twin (which builds the
+scenes) and the evaluators share one definition.
+
+    >>> task = get_task("move_pill_bottle")
+    >>> task.format_instruction((0.31, -0.04))
+    'Pick up the pill bottle and place it at x 31 cm, y -4 cm.'
+    >>> task.parse_instruction("Pick up the pill bottle and place it at x 31 cm, y -4 cm.")
+    array([ 0.31, -0.04])
+
+Location format: integer centimetres, "x 31 cm, y -4 cm" (``../shared/design/instructions.md`` lists the
+alternatives; this one reads as the paper's templates do and is fixed per task).
+Specifications are in ``base_link`` [m]: the object's final centre on the table (placement tasks) or the tool
+point (reach). The feasible region is a box intersected with a maximum radius from the base axis, derived from
+the PiPer's straight-down reachability (t3dp_core.kinematics: carry height <= 0.10 m needs r <= 0.36 m).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+NUM_TRAIN = 20
+NUM_HELDOUT = 20
+
+
+class InstructionError(ValueError):
+    """An instruction does not follow the task's template or asks for an infeasible specification."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task family. Lengths in [m], ``base_link``; instructions in integer cm."""
+
+    name: str
+    #: Instruction with ``{x}``, ``{y}`` (and ``{z}``) placeholders, filled with integer centimetres.
+    template: str
+    spec_names: tuple[str, ...]
+    spec_low: tuple[float, ...]
+    spec_high: tuple[float, ...]
+    #: Largest horizontal distance of the specified point from the base axis [m].
+    max_radius: float
+    #: Success when the final error (object in the table plane, or tool point in 3-D) is below this [m].
+    success_threshold: float
+    #: Object being moved ("" for reach) and its nominal start (x, y) [m] with the jitter of the 20 starts.
+    object_name: str = ""
+    nominal_start: tuple[float, float] = (0.27, -0.15)
+    start_jitter: float = 0.015
+    start_yaw_range: float = 0.0  # [rad], +- around 0
+
+    @property
+    def dim(self) -> int:
+        return len(self.spec_names)
+
+    def format_instruction(self, spec) -> str:
+        spec = np.asarray(spec, dtype=float).reshape(-1)
+        if spec.size != self.dim:
+            raise ValueError(f"{self.name}: spec must have {self.dim} values ({', '.join(self.spec_names)}), got {spec.size}")
+        cm = {n: int(round(v * 100)) for n, v in zip(self.spec_names, spec)}
+        return self.template.format(**cm)
+
+    def _pattern(self) -> re.Pattern:
+        escaped = re.escape(self.template)
+        for n in self.spec_names:
+            escaped = escaped.replace(re.escape("{" + n + "}"), rf"(?P<{n}>[+-]?\d+)")
+        return re.compile(r"^\s*" + escaped + r"\s*$", re.IGNORECASE)
+
+    def parse_instruction(self, text: str, *, check_feasible: bool = True) -> np.ndarray:
+        """The specification [m] an instruction asks for; InstructionError naming the problem otherwise."""
+        if not isinstance(text, str) or not text.strip():
+            raise InstructionError(f"{self.name}: empty instruction")
+        m = self._pattern().match(text)
+        if m is None:
+            example = self.format_instruction(np.add(self.spec_low, self.spec_high) / 2)
+            raise InstructionError(f"{self.name}: instruction {text!r} does not follow the template, e.g. {example!r}")
+        spec = np.array([int(m.group(n)) / 100.0 for n in self.spec_names])
+        if check_feasible:
+            self.check_feasible(spec)
+        return spec
+
+    def feasible(self, spec) -> bool:
+        try:
+            self.check_feasible(spec)
+        except InstructionError:
+            return False
+        return True
+
+    def check_feasible(self, spec) -> None:
+        spec = np.asarray(spec, dtype=float).reshape(-1)
+        for n, v, lo, hi in zip(self.spec_names, spec, self.spec_low, self.spec_high):
+            if not lo - 1e-9 <= v <= hi + 1e-9:
+                raise InstructionError(
+                    f"{self.name}: {n} = {v * 100:.0f} cm is outside the feasible range {lo * 100:.0f} .. {hi * 100:.0f} cm"
+                )
+        r = float(np.hypot(spec[0], spec[1]))
+        if r > self.max_radius + 1e-9:
+            raise InstructionError(f"{self.name}: the target is {r * 100:.1f} cm from the base axis; the arm reaches {self.max_radius * 100:.0f} cm")
+
+    def candidate_grid(self) -> np.ndarray:
+        """Every feasible specification on the 1 cm grid (K, dim) [m]."""
+        axes = [np.arange(round(lo * 100), round(hi * 100) + 1) / 100.0 for lo, hi in zip(self.spec_low, self.spec_high)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.dim)
+        return grid[np.hypot(grid[:, 0], grid[:, 1]) <= self.max_radius + 1e-9]
+
+    def splits(self) -> dict[str, np.ndarray]:
+        """20 training and 20 disjoint held-out specifications covering the feasible region evenly.
+
+        Deterministic: 40 centroidal-Voronoi sites of the feasible 1 cm grid (k-means from a farthest-point
+        start, so no bias toward the boundary), snapped to distinct grid points, then split alternately in a
+        farthest-point order of the sites so both sets interleave over the whole region.
+        """
+        grid = self.candidate_grid()
+        span = np.asarray(self.spec_high) - np.asarray(self.spec_low)
+        scaled = grid / span  # equal weight per axis
+        k = NUM_TRAIN + NUM_HELDOUT
+        sites = scaled[_fps(scaled, k)]
+        for _ in range(50):
+            owner = np.argmin(((scaled[:, None, :] - sites[None]) ** 2).sum(-1), axis=1)
+            sites = np.stack([scaled[owner == i].mean(0) if np.any(owner == i) else sites[i] for i in range(k)])
+        chosen: list[int] = []
+        for site in sites:
+            d = np.linalg.norm(scaled - site, axis=1)
+            d[chosen] = np.inf
+            chosen.append(int(np.argmin(d)))
+        train, heldout = [], []
+        for i, (a, b) in enumerate(_nearest_pairs(scaled[chosen])):
+            first, second = sorted((a, b), key=lambda j: tuple(grid[chosen[j]]))
+            (train if i % 2 == 0 else heldout).append(chosen[first])
+            (heldout if i % 2 == 0 else train).append(chosen[second])
+        return {"train": grid[train].copy(), "heldout": grid[heldout].copy()}
+
+    def start_configurations(self, n: int = NUM_TRAIN, *, seed: int = 0) -> np.ndarray:
+        """``n`` reproducible object starts (x, y, yaw) [m, m, rad] around the nominal start."""
+        rng = np.random.default_rng([seed, 7919])
+        xy = np.asarray(self.nominal_start) + rng.uniform(-self.start_jitter, self.start_jitter, (n, 2))
+        yaw = rng.uniform(-self.start_yaw_range, self.start_yaw_range, (n, 1)) if self.start_yaw_range else np.zeros((n, 1))
+        return np.concatenate([xy, yaw], axis=1)
+
+
+def _nearest_pairs(points: np.ndarray) -> list[tuple[int, int]]:
+    """Greedy perfect matching: repeatedly pair the two closest unmatched points (len(points) must be even)."""
+    d = np.linalg.norm(points[:, None] - points[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    pairs = []
+    for _ in range(len(points) // 2):
+        a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+        pairs.append((int(a), int(b)))
+        d[[a, b], :] = np.inf
+        d[:, [a, b]] = np.inf
+    return pairs
+
+
+def _fps(points: np.ndarray, k: int) -> list[int]:
+    """Farthest-point order of ``k`` points, starting nearest the centroid (deterministic)."""
+    order = [int(np.argmin(np.linalg.norm(points - points.mean(0), axis=1)))]
+    dist = np.linalg.norm(points - points[order[0]], axis=1)
+    for _ in range(k - 1):
+        order.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[order[-1]], axis=1))
+    return order
+
+
+TASKS: dict[str, TaskSpec] = {
+    "move_pill_bottle": TaskSpec(
+        name="move_pill_bottle",
+        template="Pick up the pill bottle and place it at x {x} cm, y {y} cm.",
+        spec_names=("x", "y"),
+        spec_low=(0.20, -0.06),
+        spec_high=(0.34, 0.16),
+        max_radius=0.355,
+        success_threshold=0.03,
+        object_name="pill_bottle",
+    ),
+    "move_stapler": TaskSpec(
+        name="move_stapler",
+        template="Pick up the stapler and place it at x {x} cm, y {y} cm.",
+        spec_names=("x", "y"),
+        spec_low=(0.20, -0.06),
+        spec_high=(0.34, 0.16),
+        max_radius=0.355,
+        success_threshold=0.03,
+        object_name="stapler",
+        start_yaw_range=0.35,
+    ),
+    "reach": TaskSpec(
+        name="reach",
+        template="Move the gripper to x {x} cm, y {y} cm, z {z} cm.",
+        spec_names=("x", "y", "z"),
+        spec_low=(0.20, -0.14, 0.03),
+        spec_high=(0.34, 0.14, 0.10),
+        max_radius=0.355,
+        success_threshold=0.025,
+    ),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in TASKS:
+        raise KeyError(f"unknown task {name!r}; choose from {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def plot_splits(task: TaskSpec, path) -> None:
+    """PNG of the training (blue) and held-out (orange) targets over the feasible region, like the paper's figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = task.splits()
+    fig, ax = plt.subplots(figsize=(4.5, 4), dpi=120)
+    g = task.candidate_grid()
+    ax.scatter(g[:, 1] * 100, g[:, 0] * 100, s=2, c="0.85", label="feasible")
+    ax.scatter(s["train"][:, 1] * 100, s["train"][:, 0] * 100, c="tab:blue", label="train (20)")
+    ax.scatter(s["heldout"][:, 1] * 100, s["heldout"][:, 0] * 100, c="tab:orange", marker="s", label="held-out (20)")
+    if task.object_name:
+        ax.scatter([task.nominal_start[1] * 100], [task.nominal_start[0] * 100], c="k", marker="x", label="object start")
+    ax.set_xlabel("y [cm] (base_link)")
+    ax.set_ylabel("x [cm] (base_link)")
+    ax.invert_xaxis()
+    ax.set_aspect("equal")
+    ax.set_title(task.name)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,57 @@
+"""Task families: instruction round trips, template and feasibility errors, disjoint even 20/20 splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from t3dp_core.tasks import TASKS, InstructionError, get_task, plot_splits
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_splits_are_disjoint_feasible_and_cover_the_region_evenly(name):
+    task = get_task(name)
+    s = task.splits()
+    assert s["train"].shape == (20, task.dim) and s["heldout"].shape == (20, task.dim)
+    assert not ({tuple(x) for x in s["train"]} & {tuple(x) for x in s["heldout"]})
+    assert all(task.feasible(x) for x in np.concatenate([s["train"], s["heldout"]]))
+    span = np.subtract(task.spec_high, task.spec_low)
+    # Same region: the means agree to within 10 % of the span and every held-out target has a training target near it.
+    assert np.all(np.abs(s["train"].mean(0) - s["heldout"].mean(0)) < 0.1 * span)
+    d = np.linalg.norm((s["heldout"][:, None] - s["train"][None]) / span, axis=-1).min(1)
+    assert d.max() < 0.35
+    np.testing.assert_array_equal(task.splits()["train"], s["train"])  # deterministic
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_instruction_round_trip(name):
+    task = get_task(name)
+    for spec in task.splits()["heldout"]:
+        np.testing.assert_allclose(task.parse_instruction(task.format_instruction(spec)), spec)
+
+
+def test_instruction_errors_name_the_problem():
+    task = get_task("move_pill_bottle")
+    with pytest.raises(InstructionError, match="does not follow the template"):
+        task.parse_instruction("put the bottle somewhere nice")
+    with pytest.raises(InstructionError, match="x = 50 cm is outside the feasible range 20 .. 34 cm"):
+        task.parse_instruction("Pick up the pill bottle and place it at x 50 cm, y 0 cm.")
+    with pytest.raises(InstructionError, match="from the base axis"):
+        task.parse_instruction("Pick up the pill bottle and place it at x 34 cm, y 16 cm.")
+    with pytest.raises(InstructionError, match="empty"):
+        task.parse_instruction("  ")
+    with pytest.raises(KeyError, match="unknown task"):
+        get_task("juggle")
+
+
+def test_start_configurations_reproducible_and_near_nominal():
+    task = get_task("move_stapler")
+    a, b = task.start_configurations(20, seed=0), task.start_configurations(20, seed=0)
+    np.testing.assert_array_equal(a, b)
+    assert np.all(np.abs(a[:, :2] - task.nominal_start) <= task.start_jitter)
+    assert np.all(np.abs(a[:, 2]) <= task.start_yaw_range) and a[:, 2].std() > 0
+
+
+def test_split_plot(tmp_path):
+    plot_splits(get_task("move_pill_bottle"), tmp_path / "targets.png")
+    assert (tmp_path / "targets.png").stat().st_size > 5000
