@@ -19,7 +19,7 @@ def test_splits_are_disjoint_feasible_and_cover_the_region_evenly(name):
     # Same region: the means agree to within 10 % of the span and every held-out target has a training target near it.
     assert np.all(np.abs(s["train"].mean(0) - s["heldout"].mean(0)) < 0.1 * span)
     d = np.linalg.norm((s["heldout"][:, None] - s["train"][None]) / span, axis=-1).min(1)
-    assert d.max() < 0.35
+    assert d.max() < 1.5 * 20 ** (-1 / task.dim)  # about the spacing of 20 evenly spread points
     np.testing.assert_array_equal(task.splits()["train"], s["train"])  # deterministic
 
 
