@@ -23,6 +23,7 @@ from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
 from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, WindowSampler
 from t3dp_core.models.behavior import BehaviorEncoderConfig, BehaviorModel, RewardDecoderConfig
+from t3dp_core.training import distributed
 from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
 NORMALIZED_KEYS = ("state", "action", "reward")
@@ -76,8 +77,10 @@ def fit_normalizer(dataset: DemoDataset, episodes: list[int]) -> MinMaxNormalize
 def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTrainConfig, resume: bool = False, progress: bool = True) -> dict:
     """Run stage I; returns {"best_val_loss", "final_train_loss", "steps", "best": path}."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(config, out / "config.yaml")
+    ctx = distributed.setup(config.device)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "config.yaml")
     seed_everything(config.seed)
     train_eps, val_eps = split_validation(dataset.episode_indices(split="train"), fraction=config.val_fraction, seed=config.seed)
     normalizer = fit_normalizer(dataset, train_eps)
@@ -85,7 +88,7 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
     val = WindowBatches(dataset, val_eps or train_eps, window=config.window, normalizer=normalizer)
     val_batch = val.batch(np.random.default_rng(config.seed + 1), config.val_windows, config.device)
 
-    model = BehaviorModel(config.encoder, config.decoder).to(config.device)
+    model = BehaviorModel(config.encoder, config.decoder).to(config.device)  # same init on every rank (same seed)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     step, best = 0, math.inf
     if resume and (out / "last" / "trainer.json").is_file():
@@ -93,13 +96,14 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
         load_weights(model, tensors, where=str(out / "last"))
         step, extra = load_trainer_state(out / "last", optimizer=optimizer, scheduler=None)
         best = float(extra.get("best_val_loss", math.inf))
-    log = LossLog(out, columns=("train", "val"), resume=resume)
-    rng = np.random.default_rng([config.seed, step])
+    log = LossLog(out, columns=("train", "val"), resume=resume) if ctx.is_main else None
+    rng = np.random.default_rng([config.seed, step, ctx.rank])
     running = []
-    bar = tqdm(total=config.steps, initial=step, desc="stage I (behaviour)", disable=not progress)
+    ddp = ctx.wrap(model)  # forward == loss(batch)
+    bar = tqdm(total=config.steps, initial=step, desc="stage I (behaviour)", disable=not (progress and ctx.is_main))
     while step < config.steps:
         model.train()
-        loss = model.loss(train.batch(rng, config.batch_size, config.device))
+        loss = ddp(train.batch(rng, config.batch_size // ctx.world_size or 1, config.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -110,10 +114,12 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
             model.eval()
             with torch.no_grad():
                 val_loss = float(model.loss(val_batch))
-            train_loss = float(np.mean(running))
+            train_loss = ctx.mean(float(np.mean(running)))
             running.clear()
-            log.write(step, train=train_loss, val=val_loss)
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
+            if not ctx.is_main:
+                continue
+            log.write(step, train=train_loss, val=val_loss)
             if val_loss < best:
                 best = val_loss
                 save_checkpoint(out / "best", model=model, config=config, normalizer=normalizer,
@@ -121,6 +127,9 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
             save_checkpoint(out / "last", model=model, config=config, normalizer=normalizer, extra={"step": step})
             save_trainer_state(out / "last", optimizer=optimizer, scheduler=None, step=step, extra={"best_val_loss": best})
     bar.close()
+    ctx.barrier()
+    if not ctx.is_main:
+        return {"steps": step, "rank": ctx.rank}
     log.plot("stage I: reward prediction MSE")
     series = log.read()
     return {

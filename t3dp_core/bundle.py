@@ -1,0 +1,156 @@
+"""The deployable bundle: text side + policy + normaliser + a fingerprint, and the inference API.
+
+    bundle = PolicyBundle.load("runs/pill/policy_fine/bundle")
+    c = bundle.condition("Pick up the pill bottle and place it at x 31 cm, y -4 cm.")
+    actions = bundle.predict([obs_prev, obs_now], c)      # (16, 7) joint targets [rad] + gripper [m]
+
+    t3dp bundle info runs/pill/policy_fine/bundle
+
+Folder layout: ``bundle.json`` (format, task, variant, fingerprint, DP3Config, control period),
+``text.json`` / ``text.safetensors`` (the text side, :class:`TextConditioner`), ``policy.safetensors`` (EMA
+weights), ``normalizer.safetensors`` (+ .json). Safetensors and JSON only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from t3dp_core.checkpoint import CheckpointError, load_weights
+from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.data.normalizer import MinMaxNormalizer
+from t3dp_core.models.condition import TextConditioner
+from t3dp_core.models.dp3 import DP3Config, DP3Policy
+from t3dp_core.robot import ACTION_DIM, STATE_DIM
+
+BUNDLE_FORMAT = "t3dp-bundle"
+BUNDLE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One policy observation: ``points`` (512, 3) float32 [m, base_link], ``state`` (7,) joint1..6 [rad] +
+    gripper opening [m], ``stamp_ns`` the cloud's header stamp."""
+
+    points: np.ndarray
+    state: np.ndarray
+    stamp_ns: int = 0
+
+
+def write_bundle(directory: str | os.PathLike, *, conditioner: TextConditioner, policy: DP3Policy, normalizer: MinMaxNormalizer,
+                 task: str, control_period_s: float, extra: dict[str, Any] | None = None) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    conditioner.save(directory)
+    save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, str(directory / "policy.safetensors"))
+    normalizer.save(directory / "normalizer.safetensors")
+    meta = {
+        "format": BUNDLE_FORMAT,
+        "version": BUNDLE_VERSION,
+        "task": task,
+        "variant": conditioner.variant.name,
+        "fingerprint": conditioner.fingerprint,
+        "cond_dim": conditioner.cond_dim,
+        "control_period_s": control_period_s,
+        "policy": config_to_dict(policy.cfg),
+        "extra": extra or {},
+    }
+    (directory / "bundle.json").write_text(json.dumps(meta, indent=2))
+    return directory
+
+
+class PolicyBundle:
+    """A loaded bundle; ``predict`` is what the ROS policy node and the twin's evaluator call."""
+
+    def __init__(self, *, meta: dict[str, Any], conditioner: TextConditioner, policy: DP3Policy, normalizer: MinMaxNormalizer, path: Path) -> None:
+        self.meta, self.conditioner, self.policy, self.normalizer, self.path = meta, conditioner, policy.eval(), normalizer, path
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> PolicyBundle:
+        directory = Path(directory)
+        meta_path = directory / "bundle.json"
+        if not meta_path.is_file():
+            raise CheckpointError(f"not a bundle: {directory} has no bundle.json")
+        meta = json.loads(meta_path.read_text())
+        if meta.get("format") != BUNDLE_FORMAT:
+            raise CheckpointError(f"{directory}: bundle.json format is {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}")
+        cfg = load_config(DP3Config, meta["policy"])
+        policy = DP3Policy(cfg)
+        load_weights(policy, load_file(str(directory / "policy.safetensors")), where=str(directory / "policy.safetensors"))
+        conditioner = TextConditioner.load(directory)
+        if conditioner.cond_dim != cfg.cond_dim:
+            raise CheckpointError(f"{directory}: text side gives cond_dim {conditioner.cond_dim} but the policy expects {cfg.cond_dim}")
+        if conditioner.fingerprint != meta["fingerprint"]:
+            raise CheckpointError(f"{directory}: text fingerprint {conditioner.fingerprint} != bundle.json {meta['fingerprint']}")
+        normalizer = MinMaxNormalizer.load(directory / "normalizer.safetensors")
+        return cls(meta=meta, conditioner=conditioner, policy=policy, normalizer=normalizer, path=directory)
+
+    @property
+    def fingerprint(self) -> str:
+        return self.meta["fingerprint"]
+
+    @property
+    def config(self) -> DP3Config:
+        return self.policy.cfg
+
+    @property
+    def control_period_s(self) -> float:
+        return float(self.meta["control_period_s"])
+
+    def condition(self, instruction: str) -> np.ndarray:
+        return self.conditioner.embed(instruction)
+
+    @torch.inference_mode()
+    def predict(self, obs_history: Sequence[Observation], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray:
+        """(horizon, 7) actions in robot units from the last ``n_obs_steps`` observations (the oldest is
+        repeated when fewer are given, as training pads episode starts) and a condition of ``cond_dim``."""
+        cfg = self.config
+        if not obs_history:
+            raise ValueError("predict needs at least one observation")
+        history = list(obs_history)[-cfg.n_obs_steps :]
+        history = [history[0]] * (cfg.n_obs_steps - len(history)) + history
+        points = np.stack([np.asarray(o.points, np.float32) for o in history])
+        state = np.stack([np.asarray(o.state, np.float32) for o in history])
+        if points.shape[1:] != (cfg.num_points, 3) or state.shape[1:] != (STATE_DIM,):
+            raise ValueError(f"observation points must be ({cfg.num_points}, 3) and state ({STATE_DIM},), got {points.shape[1:]} and {state.shape[1:]}")
+        if not (np.all(np.isfinite(points)) and np.all(np.isfinite(state))):
+            raise ValueError("observation holds NaN or inf")
+        cond = None
+        if cfg.cond_dim > 0:
+            c = np.asarray(condition, np.float32).reshape(-1) if condition is not None else np.zeros(0)
+            if c.size != cfg.cond_dim or not np.all(np.isfinite(c)):
+                raise ValueError(f"condition must be {cfg.cond_dim} finite values, got {c.size}")
+            cond = torch.from_numpy(c)[None]
+        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        norm_state = torch.from_numpy(self.normalizer.normalize("state", state))[None]
+        actions = self.policy.sample(torch.from_numpy(points)[None], norm_state, cond, generator=gen)[0].numpy()
+        out = self.normalizer.unnormalize("action", actions).astype(np.float64)
+        if out.shape != (cfg.horizon, ACTION_DIM) or not np.all(np.isfinite(out)):
+            raise RuntimeError(f"policy produced an invalid chunk of shape {out.shape}")
+        return out
+
+    def info(self) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "path": str(self.path),
+            "task": self.meta["task"],
+            "variant": self.meta["variant"],
+            "fingerprint": self.fingerprint,
+            "cond_dim": cfg.cond_dim,
+            "text_encoder": (self.conditioner.encoder.name if self.conditioner.encoder is not None else None),
+            "policy_params": sum(p.numel() for p in self.policy.parameters()),
+            "down_dims": list(cfg.down_dims),
+            "horizon": cfg.horizon,
+            "n_obs_steps": cfg.n_obs_steps,
+            "n_action_steps": cfg.n_action_steps,
+            "control_period_s": self.control_period_s,
+            "size_mb": round(sum(f.stat().st_size for f in self.path.iterdir() if f.is_file()) / 2**20, 2),
+            "extra": self.meta.get("extra", {}),
+        }

@@ -1,0 +1,142 @@
+"""The policy's language condition c_l per variant, and the text side of a checkpoint or bundle.
+
+Variants (all share one frozen behaviour encoder and one optimisation budget):
+
+| variant | text encoder | trained in stage II | condition given to the policy |
+|---|---|---|---|
+| ``none``   | -                     | -                                 | nothing (the DP3 baseline, cond_dim 0) |
+| ``raw``    | pretrained            | nothing                           | masked-mean pooled tokens (D_enc, 384 for MiniLM) |
+| ``global`` | pretrained + LoRA     | LoRA + projection, L_global       | projected pooled tokens (256) |
+| ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
+
+A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
+variants, ``text.safetensors`` (LoRA + projection tensors).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    uses_text: bool
+    trains_text: bool
+    local_loss: bool
+    projected: bool
+
+
+VARIANTS: dict[str, Variant] = {
+    "none": Variant("none", uses_text=False, trains_text=False, local_loss=False, projected=False),
+    "raw": Variant("raw", uses_text=True, trains_text=False, local_loss=False, projected=False),
+    "global": Variant("global", uses_text=True, trains_text=True, local_loss=False, projected=True),
+    "fine": Variant("fine", uses_text=True, trains_text=True, local_loss=True, projected=True),
+}
+
+TEXT_META = "text.json"
+TEXT_WEIGHTS = "text.safetensors"
+
+
+class ConditionError(ValueError):
+    """A text checkpoint is missing, inconsistent, or asked for an unknown variant."""
+
+
+def get_variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise ConditionError(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+class TextConditioner:
+    """Instruction -> condition vector for one variant (frozen; inference only)."""
+
+    def __init__(self, variant: Variant, encoder: TextEncoder | None) -> None:
+        if variant.uses_text and encoder is None:
+            raise ConditionError(f"variant {variant.name!r} needs a text encoder")
+        self.variant = variant
+        self.encoder = encoder
+        self._cache: dict[str, np.ndarray] = {}
+
+    @property
+    def cond_dim(self) -> int:
+        if self.encoder is None:
+            return 0
+        return self.encoder.config.proj_dim if self.variant.projected else self.encoder.hidden_size
+
+    @property
+    def fingerprint(self) -> str:
+        """Digest of everything that shapes the condition (variant + encoder + LoRA + projection)."""
+        return f"{self.variant.name}-{self.encoder.fingerprint()}" if self.encoder is not None else "none"
+
+    def embed(self, instruction: str) -> np.ndarray:
+        """(cond_dim,) float32 condition for one instruction (cached)."""
+        if self.encoder is None:
+            return np.zeros(0, np.float32)
+        if instruction not in self._cache:
+            vec = self.encoder.embed([instruction], projected=self.variant.projected)[0]
+            self._cache[instruction] = vec.detach().cpu().numpy().astype(np.float32)
+        return self._cache[instruction]
+
+    def save(self, directory: str | os.PathLike) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        meta = {"variant": self.variant.name, "fingerprint": self.fingerprint, "cond_dim": self.cond_dim}
+        if self.encoder is not None:
+            meta["text_encoder"] = config_to_dict(self.encoder.config)
+            meta["has_lora"] = bool(self.encoder.has_lora)
+            if self.variant.trains_text:
+                save_file(self.encoder.text_state_dict(), str(directory / TEXT_WEIGHTS))
+        (directory / TEXT_META).write_text(json.dumps(meta, indent=2))
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike, *, merge_lora: bool = True) -> TextConditioner:
+        directory = Path(directory)
+        meta_path = directory / TEXT_META
+        if not meta_path.is_file():
+            raise ConditionError(f"{directory}: missing {TEXT_META}")
+        meta = json.loads(meta_path.read_text())
+        variant = get_variant(meta["variant"])
+        encoder = None
+        if variant.uses_text:
+            encoder = TextEncoder.from_config(load_config(TextEncoderConfig, meta["text_encoder"]))
+            if variant.trains_text:
+                weights = directory / TEXT_WEIGHTS
+                if not weights.is_file():
+                    raise ConditionError(f"{directory}: variant {variant.name!r} needs {TEXT_WEIGHTS}")
+                encoder.load_text_state_dict(load_file(str(weights)))
+            if merge_lora:
+                encoder.merge_lora()
+        out = cls(variant, encoder)
+        if out.fingerprint != meta["fingerprint"]:
+            raise ConditionError(
+                f"{directory}: the loaded text encoder has fingerprint {out.fingerprint} but the checkpoint was saved "
+                f"with {meta['fingerprint']} (different base weights or a damaged file)"
+            )
+        return out
+
+
+def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None) -> TextConditioner:
+    """A fresh (untrained) conditioner: pretrained encoder, LoRA added for trainable variants."""
+    v = get_variant(variant)
+    if not v.uses_text:
+        return TextConditioner(v, None)
+    enc = TextEncoder.from_config(text_config or TextEncoderConfig())
+    if v.trains_text:
+        enc.add_lora()
+    return TextConditioner(v, enc)
+
+
+def torch_condition(vectors: list[np.ndarray], device: str = "cpu") -> torch.Tensor | None:
+    return torch.from_numpy(np.stack(vectors)).to(device) if vectors and vectors[0].size else None

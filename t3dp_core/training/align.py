@@ -1,0 +1,165 @@
+"""Stage II: align the text encoder (LoRA + projection) with the frozen behaviour encoder.
+
+    t3dp train align --variant fine --behavior runs/pill/behavior/best --dataset demos.zarr --out runs/pill/align_fine
+
+Each training demonstration is encoded ONCE by the frozen stage I encoder (full trajectory): its pooled
+embedding c_tau and its state + action hidden states Z (reward tokens excluded). A step draws a batch of
+(trajectory, instruction) pairs; two demos of the same specification are not negatives of each other.
+``global`` optimises L_global; ``fine`` optimises L_global + 0.25 L_local. ``raw`` and ``none`` train nothing
+and just write their text checkpoint, so every variant has one. Validation: the same loss on held-back
+training demos; the best text checkpoint is kept in ``OUT/best``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from t3dp_core.checkpoint import load_weights, read_checkpoint
+from t3dp_core.config import save_config
+from t3dp_core.data import DemoDataset
+from t3dp_core.models.alignment_losses import AlignmentLoss, AlignmentLossConfig, global_infonce
+from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
+from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
+from t3dp_core.models.text_encoder import TextEncoderConfig
+from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.common import LossLog, seed_everything, split_validation
+
+
+@dataclass
+class AlignTrainConfig:
+    """Stage II options (paper: 375 epochs, batch 128, AdamW, weight decay 1e-6)."""
+
+    variant: str = "fine"
+    batch_size: int = 128
+    steps: int = 1000
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    val_fraction: float = 0.15
+    eval_every: int = 50
+    seed: int = 0
+    device: str = "cpu"
+    text: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+    loss: AlignmentLossConfig = field(default_factory=AlignmentLossConfig)
+
+
+@dataclass
+class BehaviorFeatures:
+    """Frozen stage I features of one demonstration."""
+
+    c_tau: torch.Tensor  # (256,)
+    Z: torch.Tensor  # (2T, 256) state + action hidden states, temporal order
+    instruction: str
+    spec_id: int
+
+
+def encode_demonstrations(dataset: DemoDataset, episodes: list[int], behavior_dir: str | Path, *, progress: bool = False) -> list[BehaviorFeatures]:
+    """Run the frozen stage I encoder over full demonstrations (normalised with stage I's normaliser)."""
+    cfg, tensors, normalizer, _ = read_checkpoint(behavior_dir, BehaviorTrainConfig)
+    model = BehaviorModel(cfg.encoder, cfg.decoder)
+    load_weights(model, tensors, where=str(behavior_dir))
+    model.eval()
+    specs: dict[tuple, int] = {}
+    feats = []
+    for e in tqdm(episodes, desc="encoding demonstrations", disable=not progress):
+        ep = dataset.episode(e)
+        out = encode_trajectory(
+            model.encoder,
+            ep.point_cloud,
+            normalizer.normalize("state", ep.state),
+            normalizer.normalize("action", ep.action),
+            normalizer.normalize("reward", ep.reward[:, None])[:, 0],
+        )
+        spec_id = ep.meta.spec_id if ep.meta.spec_id >= 0 else specs.setdefault((ep.meta.task, ep.meta.spec), len(specs))
+        feats.append(BehaviorFeatures(out.embedding[0], out.state_action_hidden[0][out.state_action_mask[0]], ep.meta.instruction, int(spec_id)))
+    return feats
+
+
+def _batch(feats: list[BehaviorFeatures]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    n = max(f.Z.shape[0] for f in feats)
+    Z = torch.zeros(len(feats), n, feats[0].Z.shape[1])
+    mask = torch.zeros(len(feats), n, dtype=torch.bool)
+    for i, f in enumerate(feats):
+        Z[i, : f.Z.shape[0]] = f.Z
+        mask[i, : f.Z.shape[0]] = True
+    return torch.stack([f.c_tau for f in feats]), Z, mask, torch.tensor([f.spec_id for f in feats])
+
+
+class AlignmentObjective(torch.nn.Module):
+    """L_global (``global``) or L_global + w L_local (``fine``) over a batch of frozen features."""
+
+    def __init__(self, config: AlignTrainConfig) -> None:
+        super().__init__()
+        self.local = get_variant(config.variant).local_loss
+        self.loss = AlignmentLoss(config.loss)
+
+    def forward(self, conditioner: TextConditioner, feats: list[BehaviorFeatures]) -> dict[str, torch.Tensor]:
+        c_tau, Z, z_mask, spec_ids = _batch(feats)
+        text = conditioner.encoder.encode([f.instruction for f in feats])
+        if self.local:
+            out = self.loss(c_tau, text.pooled_proj, Z, z_mask, text.tokens_proj, text.mask, spec_ids=spec_ids)
+            return {"total": out.total, "global": out.global_loss, "local": out.local_loss}
+        cfg = self.loss.config
+        g = global_infonce(c_tau, text.pooled_proj, self.loss.temperature, spec_ids, min_temperature=cfg.min_temperature, max_temperature=cfg.max_temperature)
+        return {"total": g, "global": g}
+
+
+def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, progress: bool = True) -> dict:
+    """Run stage II for ``config.variant``; returns a summary with the best validation loss and paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.yaml")
+    seed_everything(config.seed)
+    variant = get_variant(config.variant)
+    conditioner = build_conditioner(variant.name, config.text)
+    if not variant.trains_text:
+        conditioner.save(out / "best")
+        return {"variant": variant.name, "steps": 0, "best": str(out / "best"), "fingerprint": conditioner.fingerprint}
+
+    train_eps, val_eps = split_validation(dataset.episode_indices(split="train"), fraction=config.val_fraction, seed=config.seed)
+    train_feats = encode_demonstrations(dataset, train_eps, behavior, progress=progress)
+    val_feats = encode_demonstrations(dataset, val_eps, behavior) if len(val_eps) >= 2 else []
+    objective = AlignmentObjective(config)
+    params = list(conditioner.encoder.trainable_parameters()) + list(objective.parameters())
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    log = LossLog(out, columns=("train", "train_global", "train_local", "val"))
+    rng = np.random.default_rng(config.seed)
+    batch_size = min(config.batch_size, len(train_feats))
+    best, running = math.inf, []
+    for step in tqdm(range(1, config.steps + 1), desc=f"stage II ({variant.name})", disable=not progress):
+        conditioner.encoder.train()
+        idx = rng.choice(len(train_feats), size=batch_size, replace=False)
+        losses = objective(conditioner, [train_feats[i] for i in idx])
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimizer.step()
+        running.append({k: v.item() for k, v in losses.items()})
+        if step % config.eval_every == 0 or step == config.steps:
+            conditioner.encoder.eval()
+            with torch.no_grad():
+                val = objective(conditioner, val_feats)["total"].item() if val_feats else None
+            mean = {k: float(np.mean([r[k] for r in running])) for k in running[0]}
+            running.clear()
+            log.write(step, train=mean["total"], train_global=mean["global"], train_local=mean.get("local"), val=val)
+            score = val if val is not None else mean["total"]
+            if score < best:
+                best = score
+                conditioner.save(out / "best")
+            conditioner.save(out / "last")
+    log.plot(f"stage II: alignment ({variant.name})")
+    series = log.read()
+    return {
+        "variant": variant.name,
+        "steps": config.steps,
+        "best_score": best,
+        "first_train_loss": series["train"][0][1],
+        "final_train_loss": series["train"][-1][1],
+        "best": str(out / "best"),
+        "fingerprint": TextConditioner.load(out / "best").fingerprint,
+        "loss_csv": str(log.csv_path),
+    }

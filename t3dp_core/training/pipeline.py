@@ -1,0 +1,40 @@
+"""``t3dp train all``: stage I -> II -> III for one variant, in one run folder.
+
+    RUN/behavior/best   stage I checkpoint (reused when present)
+    RUN/align_<variant>/best   stage II text checkpoint
+    RUN/policy_<variant>/bundle   the deployable bundle
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from t3dp_core.data import DemoDataset
+from t3dp_core.training.align import AlignTrainConfig, train_align
+from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
+from t3dp_core.training.policy import PolicyStageConfig, train_policy
+
+
+@dataclass
+class PipelineConfig:
+    behavior: BehaviorTrainConfig = field(default_factory=BehaviorTrainConfig)
+    align: AlignTrainConfig = field(default_factory=AlignTrainConfig)
+    policy: PolicyStageConfig = field(default_factory=PolicyStageConfig)
+
+
+def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, variant: str, seed: int | None = None,
+              reuse_behavior: bool = True, progress: bool = True) -> dict:
+    out = Path(out)
+    b_cfg, a_cfg, p_cfg = config.behavior, replace(config.align, variant=variant), replace(config.policy, variant=variant)
+    if seed is not None:
+        b_cfg, a_cfg, p_cfg = replace(b_cfg, seed=seed), replace(a_cfg, seed=seed), replace(p_cfg, seed=seed)
+    behavior_dir = out / "behavior"
+    results: dict = {}
+    if not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
+        results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, progress=progress)
+    results["align"] = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg, progress=progress)
+    text = out / f"align_{variant}" / "best"
+    results["policy"] = train_policy(dataset=dataset, text=text, out=out / f"policy_{variant}", config=p_cfg, progress=progress)
+    results["bundle"] = results["policy"]["bundle"]
+    return results

@@ -1,0 +1,126 @@
+"""A tiny three-stage run on synthetic data: each loss falls, the bundle predicts in robot units, fingerprints guard it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from t3dp.cli import main as cli
+from t3dp_core.bundle import Observation, PolicyBundle
+from t3dp_core.checkpoint import CheckpointError
+from t3dp_core.config import save_config
+from t3dp_core.models.behavior import BehaviorEncoderConfig, RewardDecoderConfig
+from t3dp_core.models.dp3 import PolicyTrainConfig
+from t3dp_core.models.text_encoder import TextEncoderConfig
+from t3dp_core.training.align import AlignTrainConfig
+from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.pipeline import PipelineConfig, train_all
+from t3dp_core.training.policy import PolicyStageConfig
+
+from toy_data import write_toy_dataset
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tiny_pipeline() -> PipelineConfig:
+    enc = BehaviorEncoderConfig(d_model=32, out_dim=32, n_heads=2, ff_dim=64, pointnet_dims=(16, 32), state_hidden_dim=16, token_hidden_dim=32, dropout=0.0)
+    dec = RewardDecoderConfig(embed_dim=32, pointnet_dims=(16, 32), state_hidden_dim=16, obs_proj_dim=16, act_proj_dim=16, hidden_dims=(64, 64))
+    return PipelineConfig(
+        behavior=BehaviorTrainConfig(window=6, batch_size=16, steps=60, lr=3e-3, eval_every=20, val_windows=32, encoder=enc, decoder=dec),
+        align=AlignTrainConfig(batch_size=8, steps=24, lr=1e-3, eval_every=8, text=TextEncoderConfig(proj_dim=32)),
+        policy=PolicyStageConfig(down_dims=(16, 32), batch_size=16, steps=80, eval_every=20, optim=PolicyTrainConfig(lr=1e-3, lr_warmup_steps=5)),
+    )
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_toy_dataset(tmp_path_factory.mktemp("toy") / "toy.zarr")
+
+
+@pytest.fixture(scope="module")
+def fine_run(toy, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    return out, train_all(dataset=toy, out=out, config=tiny_pipeline(), variant="fine", progress=False)
+
+
+def test_three_stages_each_loss_falls(fine_run):
+    _, r = fine_run
+    for stage in ("behavior", "align", "policy"):
+        assert r[stage]["final_train_loss"] < r[stage]["first_train_loss"], stage
+
+
+def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
+    _, r = fine_run
+    b = PolicyBundle.load(r["bundle"])
+    assert b.meta["variant"] == "fine" and b.config.cond_dim == 32 and b.fingerprint.startswith("fine-")
+    ep = toy.episode(0)
+    obs = [Observation(ep.point_cloud[i], ep.state[i]) for i in (0, 1)]
+    c = b.condition(ep.meta.instruction)
+    a1, a2 = b.predict(obs, c, seed=3), b.predict(obs, c, seed=3)
+    assert a1.shape == (16, 7) and np.all(np.isfinite(a1))
+    np.testing.assert_array_equal(a1, a2)
+    lo, hi = b.normalizer.stats["action"]
+    assert np.all(a1 >= lo - 1e-4) and np.all(a1 <= hi + 1e-4)  # clip_sample keeps it in the demonstrated range
+    with pytest.raises(ValueError, match="condition must be 32"):
+        b.predict(obs, np.zeros(5), seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        b.predict([Observation(np.full((512, 3), np.nan, np.float32), ep.state[0])], c)
+
+
+def test_bundle_info_cli(fine_run, capsys):
+    _, r = fine_run
+    assert cli(["bundle", "info", r["bundle"], "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["variant"] == "fine" and info["horizon"] == 16 and info["size_mb"] > 0
+
+
+def test_bundle_with_other_shapes_or_text_is_refused(fine_run, tmp_path):
+    _, r = fine_run
+    bad = tmp_path / "bad"
+    shutil.copytree(r["bundle"], bad)
+    meta = json.loads((bad / "bundle.json").read_text())
+    meta["policy"]["down_dims"] = [16, 64]
+    (bad / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="has shape"):
+        PolicyBundle.load(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(r["bundle"], bad)
+    meta = json.loads((bad / "bundle.json").read_text())
+    meta["fingerprint"] = "fine-0000"
+    (bad / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="fingerprint"):
+        PolicyBundle.load(bad)
+
+
+def test_none_and_raw_variants_share_the_behavior_checkpoint(fine_run, toy):
+    out, _ = fine_run
+    cfg = tiny_pipeline()
+    for variant, cond_dim in (("none", 0), ("raw", 384)):
+        r = train_all(dataset=toy, out=out, config=cfg, variant=variant, progress=False)
+        assert "behavior" not in r  # reused
+        assert PolicyBundle.load(r["bundle"]).config.cond_dim == cond_dim
+
+
+def test_policy_training_under_torchrun_two_processes(toy, tmp_path):
+    cfg = tiny_pipeline()
+    save_config(dataclasses.replace(cfg.behavior, steps=20), tmp_path / "b.yaml")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = Path(sys.executable).with_name("torchrun")
+    out = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "t3dp", "train", "behavior", "--dataset", str(toy.path),
+         "--out", str(tmp_path / "ddp"), "--config", str(tmp_path / "b.yaml")],
+        capture_output=True, text=True, env=env, cwd=REPO, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (tmp_path / "ddp" / "best" / "model.safetensors").is_file()
+    rows = (tmp_path / "ddp" / "loss.csv").read_text().splitlines()
+    assert len(rows) == 1 + 1  # header + one evaluation at step 20, written once (rank 0 only)
