@@ -124,3 +124,20 @@ def test_policy_training_under_torchrun_two_processes(toy, tmp_path):
     assert (tmp_path / "ddp" / "best" / "model.safetensors").is_file()
     rows = (tmp_path / "ddp" / "loss.csv").read_text().splitlines()
     assert len(rows) == 1 + 1  # header + one evaluation at step 20, written once (rank 0 only)
+
+
+def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
+    from t3dp_core.training.align import train_align
+    from t3dp_core.training.policy import train_policy
+
+    out, _ = fine_run
+    cfg = tiny_pipeline()
+    a_cfg = dataclasses.replace(cfg.align, steps=16)
+    train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a", config=a_cfg, progress=False)
+    r = train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a", config=dataclasses.replace(a_cfg, steps=24), resume=True, progress=False)
+    assert [int(l.split(",")[0]) for l in (tmp_path / "a" / "loss.csv").read_text().splitlines()[1:]] == [8, 16, 24]
+    p_cfg = dataclasses.replace(cfg.policy, variant="fine", steps=40)
+    train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=p_cfg, progress=False)
+    r = train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=dataclasses.replace(p_cfg, steps=60), resume=True, progress=False)
+    assert [int(l.split(",")[0]) for l in (tmp_path / "p" / "loss.csv").read_text().splitlines()[1:]] == [20, 40, 60]
+    assert PolicyBundle.load(r["bundle"]).meta["extra"]["step"] in (20, 40, 60)

@@ -23,6 +23,7 @@ def _common(p: argparse.ArgumentParser, *, out_help: str) -> None:
     p.add_argument("--config", default=None, help="YAML of the stage's config dataclass")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last (weights, optimiser, schedule)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +32,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     tsub.required = True
     b = tsub.add_parser("behavior", help="stage I: behaviour encoder + reward decoder")
     _common(b, out_help="run folder (best/, last/, config.yaml, loss.csv, loss.png)")
-    b.add_argument("--resume", action="store_true", help="continue from OUT/last")
     b.set_defaults(func=_behavior)
     a = tsub.add_parser("align", help="stage II: language-behaviour alignment (LoRA + projection)")
     _common(a, out_help="run folder (best/ holds the text checkpoint)")
@@ -74,7 +74,7 @@ def _align(args: argparse.Namespace) -> int:
     if VARIANTS[args.variant].trains_text and not args.behavior:
         raise CommandError(f"--variant {args.variant} needs --behavior (a stage I checkpoint)")
     config = load_config(AlignTrainConfig, args.config, **_overrides(args, variant=args.variant))
-    print(json.dumps(train_align(dataset=DemoDataset(args.dataset), behavior=args.behavior, out=args.out, config=config)))
+    print(json.dumps(train_align(dataset=DemoDataset(args.dataset), behavior=args.behavior, out=args.out, config=config, resume=args.resume)))
     return 0
 
 
@@ -84,7 +84,7 @@ def _policy(args: argparse.Namespace) -> int:
     from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
     config = load_config(PolicyStageConfig, args.config, **_overrides(args, variant=args.variant, preset=args.preset))
-    print(json.dumps(train_policy(dataset=DemoDataset(args.dataset), text=args.text, out=args.out, config=config)))
+    print(json.dumps(train_policy(dataset=DemoDataset(args.dataset), text=args.text, out=args.out, config=config, resume=args.resume)))
     return 0
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from t3dp_core.checkpoint import load_weights, read_checkpoint
@@ -28,7 +29,7 @@ from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
 from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
-from t3dp_core.training.common import LossLog, seed_everything, split_validation
+from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
 
 @dataclass
@@ -109,7 +110,8 @@ class AlignmentObjective(torch.nn.Module):
         return {"total": g, "global": g}
 
 
-def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, progress: bool = True) -> dict:
+def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, resume: bool = False,
+                progress: bool = True) -> dict:
     """Run stage II for ``config.variant``; returns a summary with the best validation loss and paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -127,11 +129,18 @@ def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, 
     objective = AlignmentObjective(config)
     params = list(conditioner.encoder.trainable_parameters()) + list(objective.parameters())
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    log = LossLog(out, columns=("train", "train_global", "train_local", "val"))
-    rng = np.random.default_rng(config.seed)
+    start, best = 0, math.inf
+    last = out / "last"
+    if resume and (last / "trainer.json").is_file():
+        conditioner.encoder.load_text_state_dict(load_file(str(last / "text.safetensors")))
+        objective.load_state_dict(load_file(str(last / "objective.safetensors")))
+        start, extra = load_trainer_state(last, optimizer=optimizer, scheduler=None)
+        best = float(extra["best_score"])
+    log = LossLog(out, columns=("train", "train_global", "train_local", "val"), resume=resume)
+    rng = np.random.default_rng([config.seed, start])
     batch_size = min(config.batch_size, len(train_feats))
-    best, running = math.inf, []
-    for step in tqdm(range(1, config.steps + 1), desc=f"stage II ({variant.name})", disable=not progress):
+    running: list[dict[str, float]] = []
+    for step in tqdm(range(start + 1, config.steps + 1), desc=f"stage II ({variant.name})", initial=start, total=config.steps, disable=not progress):
         conditioner.encoder.train()
         idx = rng.choice(len(train_feats), size=batch_size, replace=False)
         losses = objective(conditioner, [train_feats[i] for i in idx])
@@ -150,7 +159,9 @@ def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, 
             if score < best:
                 best = score
                 conditioner.save(out / "best")
-            conditioner.save(out / "last")
+            conditioner.save(last)
+            save_file({k: v.detach().cpu().contiguous() for k, v in objective.state_dict().items()}, str(last / "objective.safetensors"))
+            save_trainer_state(last, optimizer=optimizer, scheduler=None, step=step, extra={"best_score": best})
     log.plot(f"stage II: alignment ({variant.name})")
     series = log.read()
     return {

@@ -21,13 +21,15 @@ import torch
 from tqdm import tqdm
 
 from t3dp_core.bundle import write_bundle
-from t3dp_core.checkpoint import save_checkpoint
+from safetensors.torch import load_file, save_file
+
+from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
 from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, SequenceSampler
 from t3dp_core.models.condition import TextConditioner, get_variant
-from t3dp_core.models.dp3 import DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
+from t3dp_core.models.dp3 import DP3Config, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
 from t3dp_core.training import distributed
-from t3dp_core.training.common import LossLog, seed_everything, split_validation
+from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
 
 @dataclass
@@ -82,7 +84,25 @@ class _LossModule(torch.nn.Module):
         return self.policy.compute_loss(batch)
 
 
-def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Path, config: PolicyStageConfig, progress: bool = True) -> dict:
+def _save_last(directory: Path, *, policy: DP3Policy, ema, optimizer, scheduler, step: int, best: float, normalizer) -> None:
+    """Online weights, EMA shadow weights, optimiser and schedule: everything ``--resume`` needs."""
+    save_checkpoint(directory, model=policy, config=policy.cfg, normalizer=normalizer, extra={"step": step})
+    sd = ema.state_dict()
+    save_file({f"shadow.{i}": t.detach().cpu().contiguous() for i, t in enumerate(sd.pop("shadow_params"))}, str(directory / "ema.safetensors"))
+    save_trainer_state(directory, optimizer=optimizer, scheduler=scheduler, step=step, extra={"best_val_loss": best, "ema": sd})
+
+
+def _load_last(directory: Path, *, policy: DP3Policy, ema, optimizer, scheduler) -> tuple[int, float]:
+    _, tensors, _, _ = read_checkpoint(directory, DP3Config)
+    load_weights(policy, tensors, where=str(directory))
+    step, extra = load_trainer_state(directory, optimizer=optimizer, scheduler=scheduler)
+    shadow = load_file(str(directory / "ema.safetensors"))
+    ema.load_state_dict({**extra["ema"], "shadow_params": [shadow[f"shadow.{i}"] for i in range(len(shadow))]})
+    return step, float(extra["best_val_loss"])
+
+
+def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Path, config: PolicyStageConfig, resume: bool = False,
+                 progress: bool = True) -> dict:
     out = Path(out)
     ctx = distributed.setup(config.device)
     variant = get_variant(config.variant)
@@ -114,12 +134,17 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     scheduler = build_lr_scheduler(optimizer, config.optim, total_steps=config.steps)
     ema = build_ema(policy, config.optim)
     ema_policy = copy.deepcopy(policy).eval()
+    start, best = 0, math.inf
+    if resume and (out / "last" / "trainer.json").is_file():
+        start, best = _load_last(out / "last", policy=policy, ema=ema, optimizer=optimizer, scheduler=scheduler)
     ddp = ctx.wrap(_LossModule(policy))
-    log = LossLog(out, columns=("train", "val_ema"), resume=False) if ctx.is_main else None
-    rng = np.random.default_rng([config.seed, ctx.rank])
+    log = LossLog(out, columns=("train", "val_ema"), resume=resume) if ctx.is_main else None
+    rng = np.random.default_rng([config.seed, ctx.rank, start])
     per_rank = max(1, config.batch_size // ctx.world_size)
-    best, running = math.inf, []
-    for step in tqdm(range(1, config.steps + 1), desc=f"stage III ({variant.name})", disable=not (progress and ctx.is_main)):
+    running: list[float] = []
+    bar = tqdm(range(start + 1, config.steps + 1), desc=f"stage III ({variant.name})", initial=start, total=config.steps,
+               disable=not (progress and ctx.is_main))
+    for step in bar:
         policy.train()
         loss = ddp(train.batch(rng.integers(len(train.sampler), size=per_rank), config.device))
         optimizer.zero_grad(set_to_none=True)
@@ -145,6 +170,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
                 write_bundle(out / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
                              task=dataset.episodes[train_eps[0]].task, control_period_s=config.control_period_s,
                              extra={"step": step, "val_loss": val_loss, "train_episodes": len(train_eps), "seed": config.seed})
+            _save_last(out / "last", policy=policy, ema=ema, optimizer=optimizer, scheduler=scheduler, step=step, best=best, normalizer=normalizer)
     ctx.barrier()
     if not ctx.is_main:
         return {"steps": config.steps, "rank": ctx.rank}
