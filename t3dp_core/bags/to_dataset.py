@@ -1,0 +1,116 @@
+"""Bags -> the training dataset, through the same preprocessing the perception node runs.
+
+    t3dp bag to-dataset bags/pill_000 bags/pill_001 --out demos.zarr [--calibration calibration/twin_d435i.yaml] [--task move_pill_bottle]
+
+Per bag one episode. Frame k is the k-th cloud on ``/camera/camera/depth/color/points`` (header stamp t_k):
+- points: ``CloudPreprocessor(cloud, seed=k)`` with the calibration file (the twin's recorder uses the same seeds,
+  so its dataset and the one rebuilt from its bags are identical);
+- state: the newest ``/joint_states_single`` with stamp <= t_k, joints matched by name;
+- action: the first ``/joint_ctrl_single`` command with stamp in [t_k, t_{k+1}) (the last frame: [t_k, inf));
+- reward: the ``/t3dp/reward`` message in the same interval (twin recordings). Real recordings have no reward
+  topic: pass ``reward="tool_distance"`` to use minus the horizontal distance of the FK tool point to the
+  specified target [m] (a proxy; document it with your data).
+Episode metadata comes from ``/t3dp/episode`` (JSON, twin recordings) or from the instruction parsed with the
+task's template (``task=...``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from bisect import bisect_left, bisect_right
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from t3dp_core.bags.io import BagError, cloud_from_rosbags, joint_vector, read_messages
+from t3dp_core.bags.topics import CLOUD, EPISODE, INSTRUCTION, JOINT_COMMANDS, JOINT_STATES, REWARD
+from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
+from t3dp_core.pointcloud import CloudPreprocessor
+from t3dp_core.tasks import get_task
+
+RewardSource = Literal["topic", "tool_distance"]
+
+
+def _stamp(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor, task: str | None = None, split: str | None = None,
+                     reward: RewardSource = "topic") -> Episode:
+    path = Path(path)
+    clouds, states, commands, rewards = [], [], [], []
+    instruction, meta_json = None, None
+    for topic, t, msg in read_messages(path, topics=(CLOUD, JOINT_STATES, JOINT_COMMANDS, REWARD, INSTRUCTION, EPISODE)):
+        if topic == CLOUD:
+            clouds.append(msg)
+        elif topic == JOINT_STATES:
+            states.append((_stamp(msg), joint_vector(msg)))
+        elif topic == JOINT_COMMANDS:
+            commands.append((_stamp(msg), joint_vector(msg)))
+        elif topic == REWARD:
+            rewards.append((t, float(msg.data)))
+        elif topic == INSTRUCTION and instruction is None:
+            instruction = msg.data
+        elif topic == EPISODE and meta_json is None:
+            meta_json = json.loads(msg.data)
+    for name, items in ((CLOUD, clouds), (JOINT_STATES, states), (JOINT_COMMANDS, commands)):
+        if not items:
+            raise BagError(f"{path}: no messages on {name}")
+    if instruction is None:
+        raise BagError(f"{path}: no instruction on {INSTRUCTION}")
+    meta = _meta(path, instruction, meta_json, task=task, split=split)
+    states.sort(key=lambda s: s[0])
+    commands.sort(key=lambda c: c[0])
+    rewards.sort(key=lambda r: r[0])
+    s_t, c_t, r_t = [s[0] for s in states], [c[0] for c in commands], [r[0] for r in rewards]
+    stamps = [_stamp(c) for c in clouds]
+    points, st, act, rew = [], [], [], []
+    for k, cloud in enumerate(clouds):
+        t0 = stamps[k]
+        t1 = stamps[k + 1] if k + 1 < len(clouds) else None
+        i = bisect_right(s_t, t0) - 1
+        if i < 0:
+            raise BagError(f"{path}: no joint state at or before cloud {k} (t={t0} ns)")
+        j = bisect_left(c_t, t0)
+        if j >= len(c_t) or (t1 is not None and c_t[j] >= t1):
+            raise BagError(f"{path}: no command between cloud {k} and the next one")
+        points.append(preprocessor(cloud_from_rosbags(cloud), seed=k).points)
+        st.append(states[i][1])
+        act.append(commands[j][1])
+        if reward == "topic":
+            m = bisect_left(r_t, t0)
+            if m >= len(r_t) or (t1 is not None and r_t[m] >= t1):
+                raise BagError(f"{path}: no {REWARD} for cloud {k}; a real recording needs reward='tool_distance'")
+            rew.append(rewards[m][1])
+        else:
+            from t3dp_core.kinematics.piper import tool_position
+
+            rew.append(-float(np.linalg.norm(tool_position(states[i][1]).reshape(-1)[:2] - np.asarray(meta.spec[:2]))))
+    ts = (np.asarray(stamps, np.float64) - stamps[0]) / 1e9
+    return Episode(point_cloud=np.stack(points), state=np.stack(st), action=np.stack(act), reward=np.asarray(rew), meta=meta, timestamp=ts)
+
+
+def _meta(path: Path, instruction: str, meta_json: dict | None, *, task: str | None, split: str | None) -> EpisodeMeta:
+    if meta_json is not None:
+        meta = EpisodeMeta.from_dict({**meta_json, "instruction": instruction})
+    else:
+        if task is None:
+            raise BagError(f"{path}: no {EPISODE} metadata; pass the task to parse the instruction")
+        spec = get_task(task).parse_instruction(instruction)
+        meta = EpisodeMeta(task=task, spec=tuple(spec), instruction=instruction, split="train", source=str(path))
+    if split is not None:
+        meta.split = split
+    return meta
+
+
+def bags_to_dataset(bags: list[str | os.PathLike], out: str | os.PathLike, *, preprocessor: CloudPreprocessor, task: str | None = None,
+                    split: str | None = None, reward: RewardSource = "topic", overwrite: bool = False, progress: bool = True) -> DemoDataset:
+    if not bags:
+        raise BagError("no bags given")
+    with DemoWriter(out, overwrite=overwrite) as writer:
+        for bag in tqdm(sorted(str(b) for b in bags), desc="bags -> dataset", disable=not progress):
+            writer.add(episode_from_bag(bag, preprocessor=preprocessor, task=task, split=split, reward=reward))
+    return DemoDataset(out)

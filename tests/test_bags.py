@@ -1,0 +1,93 @@
+"""Bags: the real robot's topics written with rosbags, read back, and turned into the same dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from t3dp.cli import main as cli
+from t3dp_core.bags import BagError, BagWriter, bag_info
+from t3dp_core.bags.io import read_messages
+from t3dp_core.bags.to_dataset import bags_to_dataset
+from t3dp_core.bags.topics import CLOUD, EPISODE, INSTRUCTION, JOINT_COMMANDS, JOINT_STATES
+from t3dp_core.calibration.defaults import twin_calibration
+from t3dp_core.data import EpisodeMeta
+from t3dp_core.pointcloud import CloudPreprocessor
+from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, Cylinder, scene_cloud
+from t3dp_core.robot import JOINT_NAMES
+from t3dp_core.tasks import get_task
+
+PERIOD_NS = 100_000_000
+TASK = get_task("move_pill_bottle")
+SPEC = (0.30, 0.05)
+
+
+def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitter_ns=0):
+    calib = twin_calibration()
+    states = np.linspace(0, 0.3, frames)[:, None] * np.ones((1, 7))
+    with BagWriter(path) as bag:
+        bag.string(INSTRUCTION, TASK.format_instruction(SPEC), stamp_ns=0)
+        if with_meta:
+            bag.string(EPISODE, json.dumps(EpisodeMeta(task=TASK.name, spec=SPEC, instruction="", split="train", source="twin").to_dict()), stamp_ns=0)
+        for k in range(frames):
+            t = (k + 1) * PERIOD_NS
+            objs = (Cylinder(x=0.25 + 0.01 * k, y=0.08, radius=0.02, height=0.08),) + DEFAULT_OBJECTS[1:]
+            bag.joint_state(states[k], stamp_ns=t - 1_000_000)
+            bag.cloud(scene_cloud(calib, objects=objs, stamp_ns=t))
+            bag.command(states[k] + 0.01, stamp_ns=t + jitter_ns)
+            if with_reward:
+                bag.reward(-0.1 * k, stamp_ns=t)
+    return states
+
+
+def test_bag_has_the_robot_topics_types_frames_and_units(tmp_path):
+    write_episode_bag(tmp_path / "ep")
+    info = bag_info(tmp_path / "ep")
+    assert info["topics"][CLOUD] == {"type": "sensor_msgs/msg/PointCloud2", "count": 4}
+    assert info["topics"][JOINT_STATES]["type"] == "sensor_msgs/msg/JointState"
+    assert info["topics"][JOINT_COMMANDS]["count"] == 4
+    for topic, _, msg in read_messages(tmp_path / "ep", topics=(CLOUD, JOINT_STATES)):
+        if topic == CLOUD:
+            assert msg.header.frame_id == "camera_depth_optical_frame" and msg.point_step == 20 and msg.height == 1
+            assert [(f.name, f.offset) for f in msg.fields] == [("x", 0), ("y", 4), ("z", 8), ("rgb", 16)]
+        else:
+            assert list(msg.name) == list(JOINT_NAMES)
+    assert (tmp_path / "ep" / "ep.mcap").is_file()
+
+
+def test_to_dataset_rebuilds_frames_through_the_same_preprocessing(tmp_path):
+    states = write_episode_bag(tmp_path / "ep")
+    pre = CloudPreprocessor(calibration=twin_calibration())
+    ds = bags_to_dataset([tmp_path / "ep"], tmp_path / "d.zarr", preprocessor=pre, progress=False)
+    ep = ds.episode(0)
+    assert len(ep) == 4 and ep.meta.task == TASK.name and ep.meta.spec == SPEC and ep.meta.instruction == TASK.format_instruction(SPEC)
+    np.testing.assert_allclose(ep.state, states, atol=1e-6)
+    np.testing.assert_allclose(ep.action, states + 0.01, atol=1e-6)
+    np.testing.assert_allclose(ep.reward, [0, -0.1, -0.2, -0.3], atol=1e-6)
+    calib = twin_calibration()
+    objs = (Cylinder(x=0.27, y=0.08, radius=0.02, height=0.08),) + DEFAULT_OBJECTS[1:]
+    np.testing.assert_array_equal(ep.point_cloud[2], pre(scene_cloud(calib, objects=objs), seed=2).points)
+    np.testing.assert_allclose(ep.timestamp, [0, 0.1, 0.2, 0.3])
+
+
+def test_real_recording_without_metadata_or_reward(tmp_path):
+    write_episode_bag(tmp_path / "ep", with_meta=False, with_reward=False)
+    pre = CloudPreprocessor(calibration=twin_calibration())
+    with pytest.raises(BagError, match="pass the task"):
+        bags_to_dataset([tmp_path / "ep"], tmp_path / "a.zarr", preprocessor=pre, progress=False)
+    with pytest.raises(BagError, match="tool_distance"):
+        bags_to_dataset([tmp_path / "ep"], tmp_path / "b.zarr", preprocessor=pre, task=TASK.name, progress=False)
+    ds = bags_to_dataset([tmp_path / "ep"], tmp_path / "c.zarr", preprocessor=pre, task=TASK.name, reward="tool_distance", progress=False)
+    assert ds.episode(0).meta.spec == SPEC and np.all(ds.episode(0).reward <= 0)
+
+
+def test_bag_cli_info_and_errors(tmp_path, capsys):
+    write_episode_bag(tmp_path / "ep")
+    assert cli(["bag", "info", str(tmp_path / "ep"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["topics"][CLOUD]["count"] == 4
+    assert cli(["bag", "info", str(tmp_path / "missing")]) == 1
+    assert "bag not found" in capsys.readouterr().err
+    with pytest.raises(BagError, match="exists"):
+        BagWriter(tmp_path / "ep")
