@@ -25,12 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import rerun as rr
-
     from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_calibration
     from t3dp_core.pointcloud import CloudPreprocessor, xyz_view
     from t3dp_core.pointcloud.bench import ARM_PROXY, bench_preprocess
-    from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, Intrinsics, scene_cloud
+    from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, scene_cloud
+    from t3dp_core.viz import RerunRecorder
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,18 +45,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"[3/4] dataset {dataset.path}: {len(dataset)} episode, {dataset.num_frames} frames; inspect with: t3dp data info {dataset.path}")
 
     rrd = out / "demo.rrd"
-    rr.init("t3dp_demo", spawn=False)
-    rr.save(str(rrd))
-    rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rr.log("world/camera", rr.Transform3D(translation=calib.translation, mat3x3=calib.rotation), static=True)
-    K = Intrinsics()
-    rr.log("world/camera/depth", rr.Pinhole(focal_length=K.fx, principal_point=(K.cx, K.cy), width=K.width, height=K.height, camera_xyz=rr.ViewCoordinates.RDF), static=True)
-    raw = np.asarray(xyz_view(cloud))[::8]
-    rr.log("world/camera/raw_points", rr.Points3D(raw, colors=(150, 150, 150), radii=0.002))
-    lo, hi = calib.workspace.as_arrays()
-    rr.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=(80, 160, 255)), static=True)
-    rr.log("world/policy_points", rr.Points3D(obs.points, colors=(255, 120, 0), radii=0.004))
-    rr.disconnect()
+    with RerunRecorder("t3dp_demo", rrd_path=rrd) as rec:
+        rec.workspace(calib.workspace.min, calib.workspace.max)
+        rec.raw_cloud(np.asarray(xyz_view(cloud)), calib.T_base_camera, stamp_ns=0)
+        rec.policy_points(obs.points, stamp_ns=0)
     print(f"[4/4] rerun recording: {rrd} (open with: rerun {rrd})")
 
     result = bench_preprocess(calibration=calib, iters=100, baseline_iters=5)
