@@ -1,7 +1,8 @@
 """Analytic depth scenes in the D435i's geometry, for benchmarks and tests that must not need MuJoCo.
 
 A pinhole camera (640x480, fx = fy = 385, cx = 320, cy = 240 by default) posed by a :class:`Calibration`
-looks at a table top (z = 0 in base_link), the floor beyond it and a few primitive objects. Every pixel hits
+looks at a table top (z = 0 in base_link), the floor beyond it and a few primitive objects (upright cylinders,
+axis-aligned boxes, spheres). Every pixel hits
 something, so a frame is exactly width * height points, as a realsense cloud of that size would be.
 
     python -c "from t3dp_core.pointcloud.synthetic import *; print(scene_cloud().num_points)"
@@ -53,6 +54,18 @@ class Box:
     hi: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class Sphere:
+    """Sphere anywhere in the scene (e.g. the calibration target held by the gripper): centre [m, base_link],
+    radius [m]."""
+
+    center: tuple[float, float, float]
+    radius: float
+
+
+#: Any primitive :func:`render_points` can intersect.
+SceneObject = Cylinder | Box | Sphere
+
 DEFAULT_OBJECTS: tuple[Cylinder | Box, ...] = (
     Cylinder(x=0.30, y=0.08, radius=0.02, height=0.08),
     Box(lo=(0.22, -0.12, 0.0), hi=(0.30, -0.09, 0.03)),
@@ -100,11 +113,33 @@ def _hit_box(origin: np.ndarray, dirs: np.ndarray, box: Box) -> np.ndarray:
     return np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf)
 
 
+def _hit_sphere(origin: np.ndarray, dirs: np.ndarray, s: Sphere) -> np.ndarray:
+    """Ray parameter of the first hit of the (outside) sphere surface; inf where a ray misses it."""
+    oc = origin - np.asarray(s.center, dtype=np.float64)
+    a = np.einsum("ij,ij->i", dirs, dirs)
+    b = 2.0 * (dirs @ oc)
+    cc = float(oc @ oc) - s.radius**2
+    disc = b * b - 4.0 * a * cc
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / (2.0 * a)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def _hit(origin: np.ndarray, dirs: np.ndarray, obj: SceneObject) -> np.ndarray:
+    if isinstance(obj, Cylinder):
+        return _hit_cylinder(origin, dirs, obj)
+    if isinstance(obj, Sphere):
+        return _hit_sphere(origin, dirs, obj)
+    if isinstance(obj, Box):
+        return _hit_box(origin, dirs, obj)
+    raise TypeError(f"render_points: unsupported scene object {type(obj).__name__} (Cylinder, Box or Sphere)")
+
+
 def render_points(
     calibration: Calibration,
     *,
     intrinsics: Intrinsics = Intrinsics(),
-    objects: tuple[Cylinder | Box, ...] = DEFAULT_OBJECTS,
+    objects: tuple[SceneObject, ...] = DEFAULT_OBJECTS,
 ) -> np.ndarray:
     """Camera-frame points (H*W, 3) [m] of the scene, one per pixel (z forward, x right, y down)."""
     R, origin = calibration.rotation, np.asarray(calibration.translation)
@@ -112,7 +147,7 @@ def render_points(
     dirs = rays_cam @ R.T  # base-frame directions, scaled so that camera z = 1
     t = np.minimum(_hit_plane(origin, dirs, 0.0, TABLE_HALF_EXTENT), _hit_plane(origin, dirs, FLOOR_Z))
     for obj in objects:
-        t = np.minimum(t, _hit_cylinder(origin, dirs, obj) if isinstance(obj, Cylinder) else _hit_box(origin, dirs, obj))
+        t = np.minimum(t, _hit(origin, dirs, obj))
     t = np.where(np.isfinite(t), t, 10.0)  # rays that see nothing read the far clip
     return (rays_cam * t[:, None]).astype(np.float32)  # camera z of a hit equals its ray parameter
 
@@ -121,7 +156,7 @@ def scene_cloud(
     calibration: Calibration | None = None,
     *,
     intrinsics: Intrinsics = Intrinsics(),
-    objects: tuple[Cylinder | Box, ...] = DEFAULT_OBJECTS,
+    objects: tuple[SceneObject, ...] = DEFAULT_OBJECTS,
     stamp_ns: int = 0,
 ) -> CloudBuffer:
     """A realsense-layout cloud (point_step 20, unorganised) of the analytic scene."""
