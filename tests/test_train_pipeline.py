@@ -61,7 +61,7 @@ def test_three_stages_each_loss_falls(fine_run):
 def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
     _, r = fine_run
     b = PolicyBundle.load(r["bundle"])
-    assert b.meta["variant"] == "fine" and b.config.cond_dim == 32 and b.fingerprint.startswith("fine-")
+    assert b.meta["variant"] == "fine" and b.config.cond_dim == 32 and len(b.fingerprint) == 16 and b.fingerprint == b.conditioner.fingerprint
     ep = toy.episode(0)
     obs = [Observation(ep.point_cloud[i], ep.state[i]) for i in (0, 1)]
     c = b.condition(ep.meta.instruction)
@@ -95,7 +95,7 @@ def test_bundle_with_other_shapes_or_text_is_refused(fine_run, tmp_path):
     shutil.rmtree(bad)
     shutil.copytree(r["bundle"], bad)
     meta = json.loads((bad / "bundle.json").read_text())
-    meta["fingerprint"] = "fine-0000"
+    meta["fingerprint"] = "0000000000000000"
     (bad / "bundle.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="fingerprint"):
         PolicyBundle.load(bad)

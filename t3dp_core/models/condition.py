@@ -76,8 +76,11 @@ class TextConditioner:
 
     @property
     def fingerprint(self) -> str:
-        """Digest of everything that shapes the condition (variant + encoder + LoRA + projection)."""
-        return f"{self.variant.name}-{self.encoder.fingerprint()}" if self.encoder is not None else "none"
+        """16 hex digits over everything that shapes the condition (variant + encoder + LoRA + projection)."""
+        import hashlib
+
+        encoder = self.encoder.fingerprint() if self.encoder is not None else ""
+        return hashlib.sha256(f"{self.variant.name}:{encoder}".encode()).hexdigest()[:16]
 
     def embed(self, instruction: str) -> np.ndarray:
         """(cond_dim,) float32 condition for one instruction (cached)."""
