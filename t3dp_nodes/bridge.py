@@ -1,0 +1,467 @@
+"""The safety logic between the policy's action chunks and the PiPer driver, without ROS.
+
+:class:`BridgeLogic` receives action chunks (16 absolute joint targets from the policy), the measured joint
+state, enable/disable requests and the e-stop, and on every control tick (``control_rate_hz``, 10 Hz) returns
+the next command for ``/joint_ctrl_single`` or ``None``. :mod:`t3dp_nodes.bridge_node` only converts
+messages and calls it from a timer.
+
+Units and order everywhere: ``JOINT_NAMES`` order, joint1..joint6 [rad] then the gripper opening [m]; times
+in integer nanoseconds of the node's clock (``/clock`` when replaying or running the twin).
+
+Execution
+    A valid chunk is executed from its first point: one target per tick, the first ``n_execute`` (8) points,
+    then nothing until the next chunk. A new chunk replaces what is left of the previous one (its first point
+    goes out on the next tick). Chunk times: ``header.stamp`` is the observation stamp, and the chunk counts
+    as stale once ``now - stamp > chunk_timeout_ms`` (so ``chunk_timeout_ms`` must cover inference latency plus
+    ``n_execute`` control periods). Two commands are never issued less than half a period apart, so a burst of
+    timer callbacks cannot speed the arm up.
+
+Clamping (every command)
+    First to the PiPer position limits (:data:`t3dp_core.robot.POSITION_LOWER` / ``UPPER``), then to at most
+    ``max_step_rad`` per joint and ``max_step_gripper_m`` for the gripper away from the *reference*: the last
+    commanded target while commanding continuously, otherwise (first command after enable, after any hold of
+    the watchdog, or when an arm joint's last command is more than ``max_tracking_rad`` away from the measured
+    position, e.g. the arm is blocked) the measured position. Position limits always win: a reference outside
+    the limits is brought back to the nearest limit.
+
+Holding = publishing nothing
+    When disabled, e-stopped, out of actions, or when the watchdog trips (no joint state, joint state older
+    than ``state_timeout_ms``, chunk older than ``chunk_timeout_ms``), :meth:`BridgeLogic.tick` returns ``None``
+    and the node publishes nothing. The AgileX driver servos to the last command it received, which is at most
+    one step away from where the arm was, so the arm stays where it is; a silent bridge can never move the arm.
+    A watchdog trip also drops the current chunk: only a fresh chunk resumes motion.
+    ``hold_reason`` tells why the last tick returned ``None``.
+
+Enable and e-stop
+    The bridge starts **disabled** (safe default): nothing is commanded until ``set_enabled(True)``
+    (service ``/t3dp/enable``). Chunks received while disabled are validated and dropped; enabling also drops
+    any pending chunk, so only chunks that arrive after enabling are executed. ``on_estop(True)`` disables at
+    once and *latches*: releasing the e-stop (``on_estop(False)``) does not resume; an explicit
+    ``set_enabled(True)`` after the release does, and it is refused while the e-stop is pressed.
+
+Rejections (:class:`ChunkRejectedError`, the whole chunk is dropped, nothing of it is executed)
+    any NaN/inf position or time, a missing, duplicated or unknown joint name (names are matched by name and
+    reordered, never by index), a point count other than ``chunk_length`` (16), points with the wrong number of
+    positions, ``time_from_start`` not spaced at the control period (5 % tolerance; the first point at 0 or one
+    period), a stamp older than ``chunk_timeout_ms`` or that far in the future.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
+
+NS_PER_S = 1_000_000_000
+NS_PER_MS = 1_000_000
+
+
+class BridgeConfigError(ValueError):
+    """A bridge setting is out of its safe range."""
+
+
+class ChunkRejectedError(ValueError):
+    """An action chunk is invalid; nothing of it is executed."""
+
+
+class StateRejectedError(ValueError):
+    """A measured joint state has the wrong size or holds NaN/inf."""
+
+
+class HoldReason(str, enum.Enum):
+    """Why a tick produced no command."""
+
+    DISABLED = "disabled"
+    ESTOP = "e-stop latched"
+    NO_CHUNK = "no actions to execute"
+    NO_STATE = "no joint state received"
+    STALE_STATE = "joint state is stale"
+    STALE_CHUNK = "action chunk is stale"
+    TOO_EARLY = "less than half a control period since the last command"
+
+
+#: Hold reasons that are the watchdog tripping (reported as warnings by the node).
+WATCHDOG_REASONS = frozenset({HoldReason.NO_STATE, HoldReason.STALE_STATE, HoldReason.STALE_CHUNK})
+
+
+@dataclass(frozen=True, kw_only=True)
+class BridgeConfig:
+    """Bridge settings; every value is checked against the PiPer's limits on construction.
+
+    control_rate_hz: command rate [Hz]; also the spacing expected of the chunk's ``time_from_start``.
+    n_execute: points of each chunk executed (the first ones) [1 .. chunk_length].
+    chunk_length: points a chunk must have.
+    max_step_rad: largest change of a joint target per command [rad]; ``max_step_rad * control_rate_hz`` may
+        not exceed the slowest joint's velocity limit (3 rad/s, joint6).
+    max_step_gripper_m: largest change of the gripper opening per command [m].
+    chunk_timeout_ms: a chunk older than this (``now - header.stamp``) is not executed [ms]; at least
+        ``n_execute`` periods.
+    state_timeout_ms: joint states older than this (time of receipt) trip the watchdog [ms].
+    max_tracking_rad: when an arm joint's last command is further than this from its measured position, steps
+        are taken from the measured position [rad].
+    period_tolerance: relative tolerance on the ``time_from_start`` spacing.
+    """
+
+    control_rate_hz: float = 10.0
+    n_execute: int = 8
+    chunk_length: int = 16
+    max_step_rad: float = 0.1
+    max_step_gripper_m: float = 0.01
+    chunk_timeout_ms: float = 1500.0
+    state_timeout_ms: float = 100.0
+    max_tracking_rad: float = 0.3
+    period_tolerance: float = 0.05
+    joint_names: tuple[str, ...] = JOINT_NAMES
+
+    def __post_init__(self) -> None:
+        def bad(msg: str) -> None:
+            raise BridgeConfigError(msg)
+
+        if not 0.5 <= self.control_rate_hz <= 200.0:
+            bad(f"control_rate_hz must be in 0.5 .. 200 Hz, got {self.control_rate_hz}")
+        if self.chunk_length < 1:
+            bad(f"chunk_length must be >= 1, got {self.chunk_length}")
+        if not 1 <= self.n_execute <= self.chunk_length:
+            bad(f"n_execute must be in 1 .. chunk_length ({self.chunk_length}), got {self.n_execute}")
+        arm_vmax = float(np.min(VELOCITY_LIMIT[:6]))
+        if not 0.0 < self.max_step_rad <= arm_vmax / self.control_rate_hz:
+            bad(
+                f"max_step_rad must be in (0, {arm_vmax / self.control_rate_hz:.4g}] rad "
+                f"(velocity limit {arm_vmax} rad/s at {self.control_rate_hz} Hz), got {self.max_step_rad}"
+            )
+        grip_vmax = float(VELOCITY_LIMIT[6])
+        if not 0.0 < self.max_step_gripper_m <= grip_vmax / self.control_rate_hz:
+            bad(
+                f"max_step_gripper_m must be in (0, {grip_vmax / self.control_rate_hz:.4g}] m "
+                f"at {self.control_rate_hz} Hz, got {self.max_step_gripper_m}"
+            )
+        min_timeout = self.n_execute * 1000.0 / self.control_rate_hz
+        if not self.chunk_timeout_ms >= min_timeout:
+            bad(
+                f"chunk_timeout_ms must be >= n_execute control periods ({min_timeout:.0f} ms), "
+                f"got {self.chunk_timeout_ms}"
+            )
+        if not self.state_timeout_ms > 0.0:
+            bad(f"state_timeout_ms must be > 0, got {self.state_timeout_ms}")
+        if not self.max_tracking_rad >= self.max_step_rad:
+            bad(f"max_tracking_rad must be >= max_step_rad ({self.max_step_rad}), got {self.max_tracking_rad}")
+        if not 0.0 < self.period_tolerance < 0.5:
+            bad(f"period_tolerance must be in (0, 0.5), got {self.period_tolerance}")
+        if tuple(self.joint_names) != JOINT_NAMES:
+            bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(NS_PER_S / self.control_rate_hz))
+
+    @property
+    def max_step(self) -> np.ndarray:
+        """(7,) largest change per command [rad x6, m]."""
+        return np.array([self.max_step_rad] * 6 + [self.max_step_gripper_m], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ActionChunk:
+    """A policy action chunk as received (ROS-free).
+
+    names: joint names of the columns of ``positions`` (any order).
+    positions: (T, len(names)) absolute targets [rad, m].
+    time_from_start_s: (T,) time of each point after ``stamp_ns`` [s].
+    stamp_ns: ``header.stamp`` = the stamp of the observation the chunk was computed from [ns].
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    time_from_start_s: np.ndarray
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command for ``/joint_ctrl_single``: ``positions`` (7,) in JOINT_NAMES order [rad x6, m]."""
+
+    positions: np.ndarray
+    #: Index of the chunk point this command executes.
+    index: int
+    #: Stamp of the chunk (observation) it came from [ns].
+    chunk_stamp_ns: int
+    #: Entries moved by the position limits.
+    limited: np.ndarray
+    #: Entries moved by the max-step clamp.
+    step_limited: np.ndarray
+
+
+def clamp_target(
+    target: np.ndarray,
+    reference: np.ndarray,
+    *,
+    max_step: np.ndarray,
+    lower: np.ndarray = POSITION_LOWER,
+    upper: np.ndarray = POSITION_UPPER,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``target`` clamped to [lower, upper] and to ``reference +- max_step``; (clamped, limited, step_limited).
+
+    Where the two intervals do not meet (a reference outside the limits by more than a step) the nearest limit
+    is used: position limits always win.
+    """
+    target = np.asarray(target, dtype=np.float64)
+    reference = np.asarray(reference, dtype=np.float64)
+    in_limits = np.clip(target, lower, upper)
+    lo = np.maximum(lower, reference - max_step)
+    hi = np.minimum(upper, reference + max_step)
+    empty = lo > hi
+    if np.any(empty):
+        edge = np.where(reference > upper, upper, lower)
+        lo = np.where(empty, edge, lo)
+        hi = np.where(empty, edge, hi)
+    out = np.clip(in_limits, lo, hi)
+    return out, in_limits != target, out != in_limits
+
+
+@dataclass
+class _Active:
+    targets: np.ndarray  # (n_execute, 7) in JOINT_NAMES order
+    stamp_ns: int
+    next_index: int = 0
+
+
+@dataclass
+class BridgeLogic:
+    """Chunk execution with limits, step clamp, watchdog, enable and latching e-stop (see the module doc)."""
+
+    config: BridgeConfig = field(default_factory=BridgeConfig)
+
+    def __post_init__(self) -> None:
+        self._enabled = False
+        self._estop_pressed = False
+        self._estop_latched = False
+        self._chunk: _Active | None = None
+        self._measured: np.ndarray | None = None
+        self._measured_rx_ns: int | None = None
+        self._last_cmd: np.ndarray | None = None
+        self._last_cmd_ns: int | None = None
+        self._continuous = False
+        self.hold_reason: HoldReason | None = HoldReason.DISABLED
+
+    # ------------------------------------------------------------------------------------------- state
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    @property
+    def estop_pressed(self) -> bool:
+        return self._estop_pressed
+
+    @property
+    def estop_latched(self) -> bool:
+        return self._estop_latched
+
+    @property
+    def has_chunk(self) -> bool:
+        return self._chunk is not None
+
+    @property
+    def measured(self) -> np.ndarray | None:
+        """The last accepted measured state (7,) [rad x6, m], or None before the first."""
+        return None if self._measured is None else self._measured.copy()
+
+    @property
+    def last_command(self) -> np.ndarray | None:
+        return None if self._last_cmd is None else self._last_cmd.copy()
+
+    def _drop_motion(self) -> None:
+        self._chunk = None
+        self._continuous = False
+
+    def reset(self) -> None:
+        """Back to the start-up state (disabled, no chunk); the e-stop latch is kept."""
+        self._enabled = False
+        self._drop_motion()
+        self._last_cmd_ns = None
+        self.hold_reason = HoldReason.DISABLED
+
+    # ------------------------------------------------------------------------------------------- inputs
+    def set_enabled(self, enable: bool) -> tuple[bool, str]:
+        """Enable or disable; (success, message). Enabling is refused while the e-stop is pressed."""
+        if not enable:
+            self._enabled = False
+            self._drop_motion()
+            return True, "disabled"
+        if self._estop_pressed:
+            return False, "refused: the e-stop is pressed; release it (false on /t3dp/estop) before enabling"
+        was_latched = self._estop_latched
+        self._estop_latched = False
+        self._enabled = True
+        self._drop_motion()
+        return True, "enabled" + (" (e-stop latch cleared)" if was_latched else "")
+
+    def on_estop(self, pressed: bool) -> str:
+        """E-stop input (True = pressed). Pressing latches and disables; releasing alone resumes nothing."""
+        pressed = bool(pressed)
+        self._estop_pressed = pressed
+        if pressed:
+            self._estop_latched = True
+            self._enabled = False
+            self._drop_motion()
+            return "e-stop pressed: all commands stopped until released and re-enabled via /t3dp/enable"
+        if self._estop_latched:
+            return "e-stop released: still latched, re-enable via /t3dp/enable"
+        return "e-stop released"
+
+    def on_joint_state(self, positions: np.ndarray, now_ns: int) -> None:
+        """Measured positions (7,) in JOINT_NAMES order [rad x6, m], received at ``now_ns``."""
+        q = np.asarray(positions, dtype=np.float64).reshape(-1)
+        if q.size != len(JOINT_NAMES):
+            raise StateRejectedError(f"joint state must have {len(JOINT_NAMES)} positions, got {q.size}")
+        if not np.all(np.isfinite(q)):
+            raise StateRejectedError("joint state holds NaN/inf positions")
+        self._measured = q.copy()
+        self._measured_rx_ns = int(now_ns)
+
+    def validate_chunk(self, chunk: ActionChunk, now_ns: int) -> np.ndarray:
+        """The chunk's targets (chunk_length, 7) in JOINT_NAMES order, or :class:`ChunkRejectedError`."""
+        cfg = self.config
+        names = tuple(chunk.names)
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ChunkRejectedError(f"joint names appear more than once: {', '.join(dupes)}")
+        missing = [n for n in JOINT_NAMES if n not in names]
+        if missing:
+            raise ChunkRejectedError(f"chunk lacks {', '.join(missing)} (has {', '.join(names) or 'no names'})")
+        unknown = [n for n in names if n not in JOINT_NAMES]
+        if unknown:
+            raise ChunkRejectedError(f"chunk has unknown joints {', '.join(unknown)}; expected {', '.join(JOINT_NAMES)}")
+        try:
+            pos = np.asarray(chunk.positions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ChunkRejectedError("chunk points have differing numbers of positions") from None
+        if pos.ndim != 2 or pos.shape[0] != cfg.chunk_length:
+            n = pos.shape[0] if pos.ndim >= 1 else 0
+            raise ChunkRejectedError(f"chunk has {n} points, expected {cfg.chunk_length}")
+        if pos.shape[1] != len(names):
+            raise ChunkRejectedError(f"chunk points have {pos.shape[1]} positions for {len(names)} joint names")
+        bad = ~np.isfinite(pos)
+        if np.any(bad):
+            i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise ChunkRejectedError(
+                f"chunk holds {int(bad.sum())} non-finite value(s), first at point {i} for {names[j]}"
+            )
+        t = np.asarray(chunk.time_from_start_s, dtype=np.float64).reshape(-1)
+        if t.size != cfg.chunk_length or not np.all(np.isfinite(t)):
+            raise ChunkRejectedError("time_from_start must be finite, one per point")
+        period = 1.0 / cfg.control_rate_hz
+        tol = cfg.period_tolerance * period
+        dt = np.diff(t)
+        if dt.size and np.any(np.abs(dt - period) > tol):
+            k = int(np.argmax(np.abs(dt - period)))
+            raise ChunkRejectedError(
+                f"time_from_start must step by the control period {period * 1e3:.0f} ms "
+                f"(control_rate_hz {cfg.control_rate_hz:g}); points {k}->{k + 1} step {dt[k] * 1e3:.1f} ms"
+            )
+        if not (abs(t[0]) <= tol or abs(t[0] - period) <= tol):
+            raise ChunkRejectedError(f"the first time_from_start must be 0 or {period * 1e3:.0f} ms, got {t[0] * 1e3:.1f} ms")
+        age_ms = (int(now_ns) - int(chunk.stamp_ns)) / NS_PER_MS
+        if age_ms > cfg.chunk_timeout_ms:
+            raise ChunkRejectedError(f"chunk is stale: stamp is {age_ms:.0f} ms old (chunk_timeout_ms {cfg.chunk_timeout_ms:g})")
+        if -age_ms > cfg.chunk_timeout_ms:
+            raise ChunkRejectedError(f"chunk stamp lies {-age_ms:.0f} ms in the future (clock mismatch?)")
+        order = [names.index(n) for n in JOINT_NAMES]
+        return pos[:, order]
+
+    def on_chunk(self, chunk: ActionChunk, now_ns: int) -> bool:
+        """Validate ``chunk`` and make it the one executed from the next tick.
+
+        Returns False when it is valid but dropped because the bridge is disabled or e-stopped; raises
+        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
+        """
+        targets = self.validate_chunk(chunk, now_ns)
+        if not self._enabled or self._estop_latched:
+            return False
+        self._chunk = _Active(targets=targets[: self.config.n_execute].copy(), stamp_ns=int(chunk.stamp_ns))
+        return True
+
+    # ------------------------------------------------------------------------------------------- tick
+    def _hold(self, reason: HoldReason, *, drop: bool = False) -> None:
+        self.hold_reason = reason
+        if drop:
+            self._drop_motion()
+        return None
+
+    def tick(self, now_ns: int) -> Command | None:
+        """The command for this control period, or None (hold: publish nothing; see ``hold_reason``)."""
+        cfg = self.config
+        now_ns = int(now_ns)
+        if self._estop_latched:
+            return self._hold(HoldReason.ESTOP)
+        if not self._enabled:
+            return self._hold(HoldReason.DISABLED)
+        if self._chunk is None:
+            return self._hold(HoldReason.NO_CHUNK)
+        if self._measured is None or self._measured_rx_ns is None:
+            return self._hold(HoldReason.NO_STATE, drop=True)
+        if now_ns - self._measured_rx_ns > cfg.state_timeout_ms * NS_PER_MS:
+            return self._hold(HoldReason.STALE_STATE, drop=True)
+        if now_ns - self._chunk.stamp_ns > cfg.chunk_timeout_ms * NS_PER_MS:
+            return self._hold(HoldReason.STALE_CHUNK, drop=True)
+        if self._last_cmd_ns is not None and now_ns - self._last_cmd_ns < cfg.period_ns // 2:
+            return self._hold(HoldReason.TOO_EARLY)
+
+        chunk = self._chunk
+        index = chunk.next_index
+        target = chunk.targets[index]
+        chunk.next_index += 1
+        if chunk.next_index >= chunk.targets.shape[0]:
+            self._chunk = None
+
+        measured = self._measured
+        if self._continuous and self._last_cmd is not None:
+            reference = self._last_cmd.copy()
+            off = np.abs(reference[:6] - measured[:6]) > cfg.max_tracking_rad
+            reference[:6] = np.where(off, measured[:6], reference[:6])
+        else:
+            reference = measured
+        out, limited, step_limited = clamp_target(target, reference, max_step=cfg.max_step)
+        if not np.all(np.isfinite(out)):  # unreachable by construction; never forward NaN/inf
+            return self._hold(HoldReason.NO_STATE, drop=True)
+        self._last_cmd = out.copy()
+        self._last_cmd_ns = now_ns
+        self._continuous = True
+        self.hold_reason = None
+        return Command(
+            positions=out, index=index, chunk_stamp_ns=chunk.stamp_ns, limited=limited, step_limited=step_limited
+        )
+
+
+def make_chunk(
+    positions: np.ndarray,
+    *,
+    stamp_ns: int,
+    names: Sequence[str] = JOINT_NAMES,
+    control_rate_hz: float = 10.0,
+    first_at_zero: bool = False,
+) -> ActionChunk:
+    """An :class:`ActionChunk` with ``time_from_start`` at the control period (k+1 periods, or k with
+    ``first_at_zero``); for tests and for the policy side."""
+    pos = np.asarray(positions, dtype=np.float64)
+    period = 1.0 / control_rate_hz
+    t = (np.arange(pos.shape[0]) + (0 if first_at_zero else 1)) * period
+    return ActionChunk(names=tuple(names), positions=pos, time_from_start_s=t, stamp_ns=int(stamp_ns))
+
+
+__all__ = [
+    "ActionChunk",
+    "BridgeConfig",
+    "BridgeConfigError",
+    "BridgeLogic",
+    "ChunkRejectedError",
+    "Command",
+    "HoldReason",
+    "StateRejectedError",
+    "WATCHDOG_REASONS",
+    "clamp_target",
+    "make_chunk",
+]

@@ -1,0 +1,320 @@
+"""Bridge: action chunks -> joint commands for the PiPer driver (lifecycle node ``bridge``).
+
+A thin wrapper around :class:`t3dp_nodes.bridge.BridgeLogic` (every safety rule lives and is tested there):
+
+* ``/t3dp/action_chunk`` (trajectory_msgs/JointTrajectory, reliable depth 1): 16 points, names joint1..joint6 +
+  gripper in any order, ``time_from_start`` at the control period, ``header.stamp`` = observation stamp.
+* ``joint_state_topic`` (default ``/joint_states_single``, best effort depth 20): the measured state, matched
+  by name; its time of receipt feeds the watchdog.
+* ``/t3dp/estop`` (std_msgs/Bool, reliable, transient local): true = stop now and latch; subscribed from
+  ``on_configure`` on, so the e-stop also latches while the node is inactive.
+* service ``/t3dp/enable`` (std_srvs/SetBool): the bridge starts **disabled**; enabling is refused while the
+  e-stop is pressed or the node is not active, and clears the e-stop latch once the e-stop is released.
+* A timer at ``control_rate_hz`` (10 Hz) calls ``tick`` and publishes the command, if any, on
+  ``command_topic`` (default ``/joint_ctrl_single``; sensor_msgs/JointState, names joint1..joint6 + gripper,
+  positions [rad, m], reliable depth 1, stamp = now). ``velocity``/``effort`` are left empty (the driver's
+  default speed). Holding means publishing nothing.
+
+Never ``/joint_states``: a ``command_topic`` (after remapping) whose last name is ``joint_states`` makes
+configure fail, because the AgileX launch file remaps the driver's command input to ``/joint_states``.
+
+Deactivating disables the bridge (a later activate needs a new ``/t3dp/enable``). Refusals, watchdog holds,
+clamps and e-stop events go to ``/t3dp/status`` as ``bridge: <level>: <reason>`` (throttled).
+
+Run: ``python -m t3dp_nodes.bridge_node [--ros-args -p max_step_rad:=0.05]``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, String
+from std_srvs.srv import SetBool
+from trajectory_msgs.msg import JointTrajectory
+
+from t3dp_core.robot import JOINT_NAMES
+from t3dp_nodes import qos
+from t3dp_nodes.bridge import (
+    WATCHDOG_REASONS,
+    ActionChunk,
+    BridgeConfig,
+    BridgeLogic,
+    ChunkRejectedError,
+    Command,
+    StateRejectedError,
+)
+from t3dp_nodes.conversions import JointStateError, joint_positions_from_msg, joint_state_msg, stamp_to_ns
+from t3dp_nodes.params import (
+    ParameterValidationError,
+    ParamSpec,
+    as_bool,
+    as_float,
+    as_int,
+    declare_parameters,
+    read_parameters,
+    topic_name,
+)
+from t3dp_nodes.status import StatusReporter, ros_reporter
+
+NODE_NAME = "bridge"
+CHUNK_TOPIC = "/t3dp/action_chunk"
+ESTOP_TOPIC = "/t3dp/estop"
+ENABLE_SERVICE = "/t3dp/enable"
+STATUS_TOPIC = "/t3dp/status"
+FORBIDDEN_COMMAND_TOPICS = ("joint_states",)
+
+
+def chunk_from_msg(msg: JointTrajectory) -> ActionChunk:
+    """A JointTrajectory as an :class:`ActionChunk` (ragged points raise :class:`ChunkRejectedError`)."""
+    names = tuple(msg.joint_names)
+    rows = []
+    for k, point in enumerate(msg.points):
+        pos = np.asarray(point.positions, dtype=np.float64)
+        if pos.size != len(names):
+            raise ChunkRejectedError(f"point {k} has {pos.size} positions for {len(names)} joint names")
+        rows.append(pos)
+    positions = np.stack(rows) if rows else np.zeros((0, len(names)))
+    t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points], dtype=np.float64)
+    return ActionChunk(names=names, positions=positions, time_from_start_s=t, stamp_ns=stamp_to_ns(msg.header.stamp))
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("control_rate_hz", 10.0, "command rate [Hz]; chunks must be spaced at this period",
+              check=as_float(lo=0.5, hi=200.0)),
+    ParamSpec("n_execute", 8, "actions executed from each chunk (the first ones)", check=as_int(lo=1, hi=1024)),
+    ParamSpec("chunk_length", 16, "points a chunk must have", check=as_int(lo=1, hi=1024)),
+    ParamSpec("max_step_rad", 0.1, "largest joint target change per command [rad]", check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("max_step_gripper_m", 0.01, "largest gripper opening change per command [m]",
+              check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("chunk_timeout_ms", 1500.0, "chunks older than this (now - header.stamp) are not executed [ms]",
+              check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("state_timeout_ms", 100.0, "joint states older than this trip the watchdog [ms]",
+              check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("max_tracking_rad", 0.3, "last command further than this from the measured arm -> step from measured [rad]",
+              check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("command_topic", "/joint_ctrl_single", "driver command topic (never /joint_states)",
+              check=topic_name(forbidden=("/joint_states",))),
+    ParamSpec("joint_state_topic", "/joint_states_single", "measured joint states of the driver", check=topic_name()),
+    ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
+              check=as_float(lo=0.0, hi=3600.0)),
+    ParamSpec("autostart", True, "main(): configure and activate on start (the bridge stays disabled)",
+              check=as_bool()),
+)
+
+
+def config_from_values(values: dict[str, Any]) -> BridgeConfig:
+    """:class:`BridgeConfig` from checked parameter values (raises ``BridgeConfigError``)."""
+    return BridgeConfig(
+        control_rate_hz=values["control_rate_hz"],
+        n_execute=values["n_execute"],
+        chunk_length=values["chunk_length"],
+        max_step_rad=values["max_step_rad"],
+        max_step_gripper_m=values["max_step_gripper_m"],
+        chunk_timeout_ms=values["chunk_timeout_ms"],
+        state_timeout_ms=values["state_timeout_ms"],
+        max_tracking_rad=values["max_tracking_rad"],
+    )
+
+
+class BridgeNode(Node):
+    """Lifecycle node; everything is made in on_configure and freed in on_cleanup, commands flow only while
+    active *and* enabled."""
+
+    def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        declare_parameters(self, PARAMS)
+        self._lock = threading.Lock()
+        self.logic: BridgeLogic | None = None
+        self.status: StatusReporter | None = None
+        self._active = False
+        self._entities: dict[str, Any] = {}
+        self._cmd_pub = None
+
+    # lifecycle ---------------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            values = read_parameters(self, PARAMS)
+            config = config_from_values(values)
+        except (ParameterValidationError, ValueError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._cmd_pub = self.create_lifecycle_publisher(JointState, values["command_topic"], qos.JOINT_COMMAND)
+        resolved = self._cmd_pub.topic_name
+        if resolved.rstrip("/").rsplit("/", 1)[-1] in FORBIDDEN_COMMAND_TOPICS:
+            self.destroy_lifecycle_publisher(self._cmd_pub)
+            self._cmd_pub = None
+            self.get_logger().error(
+                f"configure failed: command topic resolves to {resolved!r}; the bridge never publishes joint_states"
+            )
+            return TransitionCallbackReturn.FAILURE
+        self.logic = BridgeLogic(config)
+        status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
+        self.status = ros_reporter(self, status_pub, period_s=values["status_period_s"])
+        self._entities = {
+            "status_pub": status_pub,
+            "chunk_sub": self.create_subscription(JointTrajectory, CHUNK_TOPIC, self._on_chunk, qos.ACTION_CHUNK),
+            "state_sub": self.create_subscription(
+                JointState, values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES
+            ),
+            "estop_sub": self.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, qos.LATCHED),
+            "enable_srv": self.create_service(SetBool, ENABLE_SERVICE, self._on_enable),
+            "timer": self.create_timer(1.0 / config.control_rate_hz, self._on_timer),
+        }
+        self.get_logger().info(
+            f"configured: {CHUNK_TOPIC} -> {resolved} at {config.control_rate_hz:g} Hz, first {config.n_execute} of "
+            f"{config.chunk_length} actions, max step {config.max_step_rad} rad / {config.max_step_gripper_m} m; "
+            f"disabled until {ENABLE_SERVICE}"
+        )
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        with self._lock:
+            self._active = True
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        with self._lock:
+            self._active = False
+            if self.logic is not None:
+                self.logic.reset()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_shutdown(state)
+
+    def _release(self) -> None:
+        with self._lock:
+            self._active = False
+            self.logic = None
+        ents, self._entities = self._entities, {}
+        for name, ent in ents.items():
+            if name == "timer":
+                self.destroy_timer(ent)
+            elif name.endswith("_sub"):
+                self.destroy_subscription(ent)
+            elif name.endswith("_srv"):
+                self.destroy_service(ent)
+            else:
+                self.destroy_publisher(ent)
+        if self._cmd_pub is not None:
+            self.destroy_lifecycle_publisher(self._cmd_pub)
+            self._cmd_pub = None
+        self.status = None
+
+    # callbacks ---------------------------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        return int(self.get_clock().now().nanoseconds)
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        now = self._now_ns()
+        with self._lock:
+            if self.logic is None:
+                return
+            try:
+                self.logic.on_joint_state(joint_positions_from_msg(msg), now)
+            except (JointStateError, StateRejectedError) as exc:
+                self.status.warn(f"joint state ignored: {exc}")
+
+    def _on_chunk(self, msg: JointTrajectory) -> None:
+        now = self._now_ns()
+        with self._lock:
+            if self.logic is None:
+                return
+            try:
+                accepted = self.logic.on_chunk(chunk_from_msg(msg), now)
+            except ChunkRejectedError as exc:
+                self.status.error(f"chunk rejected: {exc}")
+                return
+            if not accepted:
+                why = "e-stop latched" if self.logic.estop_latched else "bridge disabled (call /t3dp/enable)"
+                self.status.info(f"chunk ignored: {why}", key="chunk:ignored")
+
+    def _on_estop(self, msg: Bool) -> None:
+        with self._lock:
+            if self.logic is None:
+                return
+            text = self.logic.on_estop(bool(msg.data))
+            if msg.data:
+                self.status.throttle.reset("estop")
+                self.status.error(text, key="estop")
+            else:
+                self.status.info(text, key="estop:released")
+
+    def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        with self._lock:
+            if self.logic is None or not self._active:
+                response.success, response.message = False, "refused: the bridge node is not active"
+            else:
+                response.success, response.message = self.logic.set_enabled(bool(request.data))
+            if self.status is not None:
+                level = "info" if response.success else "warn"
+                self.status.throttle.reset()
+                self.status.report(level, f"/t3dp/enable {bool(request.data)}: {response.message}")
+        return response
+
+    def _on_timer(self) -> None:
+        now = self._now_ns()
+        with self._lock:
+            if self.logic is None or not self._active:
+                return
+            cmd = self.logic.tick(now)
+            if cmd is None:
+                reason = self.logic.hold_reason
+                if reason in WATCHDOG_REASONS:
+                    self.status.warn(f"holding (no command published): {reason.value}", key=f"hold:{reason.name}")
+                return
+            self._publish(cmd, now)
+
+    def _publish(self, cmd: Command, now_ns: int) -> None:
+        if not np.all(np.isfinite(cmd.positions)):  # BridgeLogic guarantees this; never forward NaN/inf anyway
+            self.status.error("internal: non-finite command suppressed", key="cmd:nonfinite")
+            return
+        self._cmd_pub.publish(joint_state_msg(cmd.positions, stamp_ns=now_ns, names=JOINT_NAMES))
+        if cmd.limited.any():
+            joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited) if f)
+            self.status.warn(f"target clamped to the position limits for {joints}", key="clamp:limits")
+        if cmd.step_limited.any():
+            joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.step_limited) if f)
+            self.status.info(f"target change clamped to the max step for {joints}", key="clamp:step")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node (configure + activate unless ``autostart`` is false; it stays disabled) until Ctrl-C."""
+    rclpy.init(args=args)
+    node = BridgeNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    code = 0
+    try:
+        if node.get_parameter("autostart").value:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+        if code == 0:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+__all__ = ["BridgeNode", "chunk_from_msg", "config_from_values", "main"]
+
+if __name__ == "__main__":
+    sys.exit(main())

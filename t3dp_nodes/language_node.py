@@ -1,0 +1,285 @@
+"""Language: instruction text -> instruction embedding for the policy (lifecycle node ``language``).
+
+Input ``/t3dp/instruction`` (std_msgs/String, reliable, transient local depth 1: publishers must be transient
+local too). Each instruction is checked with the task's ``parse_instruction`` (param ``task``, one of
+:data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification.
+Accepted instructions are embedded with the text encoder (param ``text_encoder``, ``"minilm"`` by default: the
+projected, LoRA-free c_l of :meth:`TextEncoder.embed`) and published on ``/t3dp/instruction_embedding``
+(std_msgs/Float32MultiArray, reliable, transient local, depth 1; encoding in :mod:`t3dp_nodes.embedding_msg`,
+with the encoder fingerprint and the instruction in the layout labels). A late subscriber (the policy starting
+after the instruction was given) still gets the last embedding.
+
+A rejected instruction produces ``language: warn: instruction rejected: <why>`` on ``/t3dp/status`` and in the
+log, and no embedding: the policy keeps the previous one.
+
+Embeddings are cached per instruction text (LRU, ``cache_size``): repeating an instruction re-publishes it
+without running the encoder. The encoder is built in ``on_configure`` by :func:`build_embedder` (the one place
+a later checkpoint-bundle loader replaces) and freed in ``on_cleanup``.
+
+Run: ``python -m t3dp_nodes.language_node --ros-args -p task:=move_pill_bottle``.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from std_msgs.msg import Float32MultiArray, String
+
+from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
+from t3dp_nodes import qos
+from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg
+from t3dp_nodes.params import (
+    ParameterValidationError,
+    ParamSpec,
+    as_bool,
+    as_float,
+    as_int,
+    declare_parameters,
+    non_empty_string,
+    one_of,
+    read_parameters,
+)
+from t3dp_nodes.status import StatusReporter, ros_reporter
+
+NODE_NAME = "language"
+INSTRUCTION_TOPIC = "/t3dp/instruction"
+EMBEDDING_TOPIC = "/t3dp/instruction_embedding"
+STATUS_TOPIC = "/t3dp/status"
+
+Embed = Callable[[str], np.ndarray]
+
+
+class EmbedderError(RuntimeError):
+    """The text encoder cannot be built or returned an unusable embedding."""
+
+
+@dataclass(frozen=True)
+class Embedder:
+    """An embedding function (one instruction -> (D,) float32) and the fingerprint of what computes it."""
+
+    embed: Embed
+    fingerprint: str
+    name: str = ""
+
+
+def build_embedder(name: str) -> Embedder:
+    """The text encoder named by param ``text_encoder`` (alias, HF cache id or local path), loaded offline.
+
+    Projected, LoRA-free embedding for now; a checkpoint-bundle loader (trained LoRA + projection) will
+    replace this function.
+    """
+    from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig, TextEncoderNotFoundError
+
+    try:
+        encoder = TextEncoder.from_config(TextEncoderConfig(model=name))
+    except (TextEncoderNotFoundError, OSError, ValueError) as exc:
+        raise EmbedderError(f"cannot load text encoder {name!r}: {exc}") from exc
+
+    def embed(text: str) -> np.ndarray:
+        return encoder.embed([text], projected=True)[0].detach().cpu().numpy().astype(np.float32)
+
+    return Embedder(embed=embed, fingerprint=encoder.fingerprint(), name=name)
+
+
+@dataclass(frozen=True)
+class LanguageResult:
+    """Outcome of one instruction: ``embedding`` when accepted, else ``error`` (why it was rejected)."""
+
+    instruction: str
+    embedding: InstructionEmbedding | None
+    error: str | None = None
+    cached: bool = False
+
+
+class LanguageLogic:
+    """Check + embed + cache; ROS-free. ``embed`` maps one instruction to a (D,) vector."""
+
+    def __init__(self, task: TaskSpec, *, embed: Embed, fingerprint: str, cache_size: int = 64) -> None:
+        if cache_size < 1:
+            raise ValueError(f"cache_size must be >= 1, got {cache_size}")
+        self.task = task
+        self._embed = embed
+        self.fingerprint = fingerprint
+        self.cache_size = cache_size
+        self._cache: OrderedDict[str, InstructionEmbedding] = OrderedDict()
+        self.calls = 0  # encoder invocations (for tests and diagnostics)
+
+    @staticmethod
+    def normalise(text: str) -> str:
+        """Whitespace runs (newlines included) collapsed to one space, ends stripped."""
+        return " ".join(str(text).split())
+
+    def on_instruction(self, text: str) -> LanguageResult:
+        """Check ``text`` against the task and embed it (or return the cached embedding)."""
+        instruction = self.normalise(text)
+        try:
+            self.task.parse_instruction(instruction)
+        except InstructionError as exc:
+            return LanguageResult(instruction, None, str(exc))
+        hit = self._cache.get(instruction)
+        if hit is not None:
+            self._cache.move_to_end(instruction)
+            return LanguageResult(instruction, hit, None, cached=True)
+        self.calls += 1
+        vector = np.asarray(self._embed(instruction), dtype=np.float32).reshape(-1)
+        if vector.size == 0 or not np.all(np.isfinite(vector)):
+            return LanguageResult(instruction, None, "the text encoder returned an empty or non-finite embedding")
+        emb = InstructionEmbedding(vector=vector, fingerprint=self.fingerprint, instruction=instruction)
+        self._cache[instruction] = emb
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return LanguageResult(instruction, emb, None)
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("task", "move_pill_bottle", "task family whose template and feasible region instructions must follow",
+              check=one_of(TASKS)),
+    ParamSpec("text_encoder", "minilm", "text encoder: alias (minilm, clip), HF cache id or local directory",
+              check=non_empty_string()),
+    ParamSpec("cache_size", 64, "instructions whose embeddings are kept", check=as_int(lo=1, hi=100_000)),
+    ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
+              check=as_float(lo=0.0, hi=3600.0)),
+    ParamSpec("autostart", True, "main(): configure and activate on start", check=as_bool()),
+)
+
+
+class LanguageNode(Node):
+    """Lifecycle node; the encoder and publishers are made in on_configure, the subscription in on_activate.
+
+    ``embedder_factory`` (default :func:`build_embedder`) maps the ``text_encoder`` parameter to an
+    :class:`Embedder`; tests inject a cheap one.
+    """
+
+    def __init__(
+        self,
+        *,
+        node_name: str = NODE_NAME,
+        embedder_factory: Callable[[str], Embedder] = build_embedder,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(node_name, **kwargs)
+        declare_parameters(self, PARAMS)
+        self._factory = embedder_factory
+        self.logic: LanguageLogic | None = None
+        self.status: StatusReporter | None = None
+        self._status_pub = None
+        self._emb_pub = None
+        self._sub = None
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            values = read_parameters(self, PARAMS)
+            embedder = self._factory(values["text_encoder"])
+            self.logic = LanguageLogic(
+                get_task(values["task"]),
+                embed=embedder.embed,
+                fingerprint=embedder.fingerprint,
+                cache_size=values["cache_size"],
+            )
+        except (ParameterValidationError, EmbedderError, ValueError, KeyError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
+        self.status = ros_reporter(self, self._status_pub, period_s=values["status_period_s"])
+        self._emb_pub = self.create_lifecycle_publisher(Float32MultiArray, EMBEDDING_TOPIC, qos.LATCHED)
+        self.get_logger().info(
+            f"configured: task {values['task']}, encoder {values['text_encoder']} (fingerprint {embedder.fingerprint})"
+        )
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)  # enable the publisher before a latched instruction arrives
+        self._sub = self.create_subscription(String, INSTRUCTION_TOPIC, self._on_instruction, qos.LATCHED)
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._destroy_subscription()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_shutdown(state)
+
+    def _destroy_subscription(self) -> None:
+        if self._sub is not None:
+            self.destroy_subscription(self._sub)
+            self._sub = None
+
+    def _release(self) -> None:
+        self._destroy_subscription()
+        if self._emb_pub is not None:
+            self.destroy_lifecycle_publisher(self._emb_pub)
+        if self._status_pub is not None:
+            self.destroy_publisher(self._status_pub)
+        self._emb_pub = self._status_pub = None
+        self.logic = None  # frees the encoder
+        self.status = None
+
+    def _on_instruction(self, msg: String) -> None:
+        if self.logic is None or self.status is None:
+            return
+        try:
+            result = self.logic.on_instruction(msg.data)
+        except Exception as exc:  # noqa: BLE001 - an encoder failure must not kill the node
+            self.status.error(f"embedding failed ({type(exc).__name__}): {exc}", key="embed:internal")
+            return
+        if result.embedding is None:
+            self.status.warn(f"instruction rejected: {result.error}", key=f"rejected:{result.instruction}")
+            return
+        self._emb_pub.publish(
+            embedding_to_msg(
+                result.embedding.vector,
+                fingerprint=result.embedding.fingerprint,
+                instruction=result.embedding.instruction,
+            )
+        )
+        self.status.info(f"instruction accepted: {result.instruction!r}", key=f"accepted:{result.instruction}")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
+    rclpy.init(args=args)
+    node = LanguageNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    code = 0
+    try:
+        if node.get_parameter("autostart").value:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+        if code == 0:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+__all__ = [
+    "Embedder",
+    "EmbedderError",
+    "LanguageLogic",
+    "LanguageNode",
+    "LanguageResult",
+    "build_embedder",
+    "main",
+]
+
+if __name__ == "__main__":
+    sys.exit(main())

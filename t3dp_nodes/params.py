@@ -1,0 +1,214 @@
+"""Declaring node parameters with descriptors, and validating them when a lifecycle node configures.
+
+Each node lists its parameters as :class:`ParamSpec` values, declares them in ``__init__`` (so that
+``--ros-args -p`` / ``--params-file`` overrides apply) and reads them in ``on_configure`` with
+:func:`read_parameters`, which checks every value and raises one :class:`ParameterValidationError` naming
+every bad parameter. The node logs that message and returns ``FAILURE``: a bad value makes *configure* fail
+with a reason instead of crashing the process.
+
+Parameters are declared with ``dynamic_typing=True`` so that ``-p control_rate_hz:=10`` (an integer for a
+float parameter) does not abort the process at declaration; the checkers below coerce ints to floats and
+reject everything else at configure time. Values are read once per ``on_configure``: to apply a change,
+``cleanup`` then ``configure`` again.
+
+    SPECS = (ParamSpec("control_rate_hz", 10.0, "command rate [Hz]", check=as_float(lo=1.0, hi=200.0)),)
+    declare_parameters(node, SPECS)
+    values = read_parameters(node, SPECS)      # {'control_rate_hz': 10.0} or ParameterValidationError
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+from rcl_interfaces.msg import ParameterDescriptor
+
+ParamValue = bool | int | float | str
+Checker = Callable[[Any], Any]
+
+
+class ParameterValidationError(ValueError):
+    """One or more parameters hold invalid values (the message names each one and why)."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter: name, default, description (with units) and a checker returning the clean value.
+
+    ``check`` receives the raw value and returns the value to use or raises ``ValueError`` with a reason.
+    ``constraints`` is shown to users in the descriptor (``additional_constraints``); when empty, the
+    checker's own description is used.
+    """
+
+    name: str
+    default: ParamValue
+    description: str
+    check: Checker | None = None
+    constraints: str = ""
+
+    def descriptor(self) -> ParameterDescriptor:
+        return ParameterDescriptor(
+            name=self.name,
+            description=self.description,
+            additional_constraints=self.constraints or getattr(self.check, "__doc__", None) or "",
+            dynamic_typing=True,
+        )
+
+
+def declare_parameters(node: Any, specs: Iterable[ParamSpec]) -> None:
+    """Declare every spec on ``node`` (an rclpy Node) with its default and descriptor."""
+    for spec in specs:
+        node.declare_parameter(spec.name, spec.default, spec.descriptor())
+
+
+def check_values(values: dict[str, Any], specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Run the checkers on ``values`` (missing names take their defaults); ROS-free for tests."""
+    out: dict[str, Any] = {}
+    problems: list[str] = []
+    for spec in specs:
+        raw = values.get(spec.name, spec.default)
+        try:
+            out[spec.name] = spec.check(raw) if spec.check is not None else raw
+        except (TypeError, ValueError) as exc:
+            problems.append(f"{spec.name}={raw!r}: {exc}")
+    if problems:
+        raise ParameterValidationError("invalid parameters: " + "; ".join(problems))
+    return out
+
+
+def read_parameters(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Current values of ``specs`` on ``node``, checked (raises :class:`ParameterValidationError`)."""
+    return check_values({s.name: node.get_parameter(s.name).value for s in specs}, specs)
+
+
+# ------------------------------------------------------------------------------------------------ checkers
+def _describe(checker: Checker, text: str) -> Checker:
+    checker.__doc__ = text
+    return checker
+
+
+def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
+    parts = []
+    if lo is not None:
+        parts.append(f"{'>' if lo_open else '>='} {lo}")
+    if hi is not None:
+        parts.append(f"<= {hi}")
+    return " and ".join(parts)
+
+
+def as_float(*, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> Checker:
+    """A finite number (ints accepted) within [lo, hi] (``lo_open``: strictly above ``lo``)."""
+    bounds = _bound_text(lo, hi, lo_open)
+
+    def check(value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"must be a number, got {type(value).__name__}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise ValueError("must be finite")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise ValueError(f"must be {bounds}")
+        if hi is not None and v > hi:
+            raise ValueError(f"must be {bounds}")
+        return v
+
+    return _describe(check, f"number {bounds}".strip())
+
+
+def as_int(*, lo: int | None = None, hi: int | None = None) -> Checker:
+    """An integer within [lo, hi]."""
+    bounds = _bound_text(lo, hi, False)
+
+    def check(value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"must be an integer, got {type(value).__name__}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ValueError(f"must be {bounds}")
+        return int(value)
+
+    return _describe(check, f"integer {bounds}".strip())
+
+
+def as_bool() -> Checker:
+    """A boolean."""
+
+    def check(value: Any) -> bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"must be a boolean, got {type(value).__name__}")
+        return value
+
+    return _describe(check, "boolean")
+
+
+def one_of(choices: Iterable[str]) -> Checker:
+    """A string among ``choices``."""
+    options = tuple(choices)
+
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in options:
+            raise ValueError(f"must be one of {', '.join(options)}")
+        return value
+
+    return _describe(check, "one of " + ", ".join(options))
+
+
+def non_empty_string() -> Checker:
+    """A non-empty string."""
+
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError("must be a non-empty string")
+        return value.strip()
+
+    return _describe(check, "non-empty string")
+
+
+def existing_file() -> Checker:
+    """Path of an existing file (``~`` expanded); returned as a :class:`Path`."""
+
+    def check(value: Any) -> Path:
+        if not isinstance(value, str) or not value:
+            raise ValueError("must be a file path")
+        path = Path(os.path.expanduser(value))
+        if not path.is_file():
+            raise ValueError(f"no such file: {path}")
+        return path
+
+    return _describe(check, "path of an existing file")
+
+
+_TOPIC = re.compile(r"^/?[A-Za-z_~][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+def topic_name(*, forbidden: Iterable[str] = ()) -> Checker:
+    """A valid ROS topic name, none of ``forbidden`` (compared without a leading '/')."""
+    banned = {f.strip("/") for f in forbidden}
+
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or not _TOPIC.match(value):
+            raise ValueError("must be a valid ROS topic name")
+        if value.strip("/") in banned:
+            raise ValueError(f"must not be {', '.join('/' + b for b in sorted(banned))}")
+        return value
+
+    return _describe(check, "ROS topic name" + (f" other than {', '.join('/' + b for b in sorted(banned))}" if banned else ""))
+
+
+__all__ = [
+    "ParamSpec",
+    "ParameterValidationError",
+    "as_bool",
+    "as_float",
+    "as_int",
+    "check_values",
+    "declare_parameters",
+    "existing_file",
+    "non_empty_string",
+    "one_of",
+    "read_parameters",
+    "topic_name",
+]

@@ -1,0 +1,423 @@
+"""Perception: camera cloud + joint state -> the policy observation (lifecycle node ``perception``).
+
+Inputs
+    ``cloud_topic`` (default ``/camera/camera/depth/color/points``): sensor_msgs/PointCloud2 in
+    ``camera_depth_optical_frame`` [m], subscribed best effort depth 1 (connects to reliable publishers too).
+    ``joint_state_topic`` (default ``/joint_states_single``): sensor_msgs/JointState, matched by name
+    (joint1..joint6 [rad], gripper opening [m]), best effort depth 20.
+
+Processing
+    Every cloud goes through :class:`t3dp_core.pointcloud.CloudPreprocessor` - the function that builds the
+    training data - with the calibration in ``calibration_file`` (camera -> ``base_link``, workspace crop,
+    voxel pre-filter, farthest point sampling to ``num_points`` = 512). The joint state paired with a cloud is
+    the *newest* one whose header stamp lies within ``max_state_age_ms`` of the cloud's header stamp (either
+    side); the last 2 s of joint states are kept for this.
+
+Outputs
+    ``/t3dp/points``: sensor_msgs/PointCloud2, the 512 points in ``base_link`` [m] (x, y, z float32), stamp =
+    the cloud's stamp, sensor-data QoS. Published for every usable cloud, also when no joint state pairs (for
+    visualisation).
+
+    ``/t3dp/observation``: std_msgs/Float32MultiArray, reliable depth 1 (:data:`t3dp_nodes.qos.OBSERVATION`),
+    published only when a joint state pairs. One message, so the points and the state can never be mismatched
+    (no message_filters needed on the policy side). Encoding (:func:`observation_to_msg`)::
+
+        data               N*3 point coordinates, row-major (x0, y0, z0, x1, ...) [m, base_link],
+                           then the 7 state values joint1..joint6 [rad], gripper [m]       (float32)
+        layout.dim[0]      label "observation", size N*3 + 7, stride N*3 + 7
+        layout.dim[1..]    size-1 metadata labels (t3dp_nodes.embedding_msg.metadata_dims):
+                           "points=<N>x3", "state=joint1,joint2,...,gripper",
+                           "frame_id=base_link", "stamp_ns=<cloud stamp, int ns>",
+                           "state_stamp_ns=<paired joint state stamp, int ns>"
+
+    Decode with :func:`observation_from_msg` -> :class:`Observation`.
+
+    ``/t3dp/status``: ``perception: <level>: <reason>`` for every refused input, throttled per kind of problem
+    (:mod:`t3dp_nodes.status`), as is the log.
+
+Bad input (no x/y/z field, all NaN, empty cloud, a frame other than the calibration's, too few points in the
+workspace, a joint state lacking a joint or holding NaN, no joint state near the cloud stamp): a status
+message and a throttled log line, nothing derived from it is published, the node keeps running.
+
+Run: ``python -m t3dp_nodes.perception_node [--ros-args -p calibration_file:=...]`` (configures and activates
+itself unless ``autostart`` is false).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
+
+from t3dp_core.calibration import Calibration, CalibrationError, load_calibration
+from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
+from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
+from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
+from t3dp_nodes import qos
+from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
+from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
+from t3dp_nodes.params import (
+    ParameterValidationError,
+    ParamSpec,
+    as_bool,
+    as_float,
+    as_int,
+    declare_parameters,
+    existing_file,
+    read_parameters,
+    topic_name,
+)
+from t3dp_nodes.status import StatusReporter, ros_reporter
+
+NODE_NAME = "perception"
+POINTS_TOPIC = "/t3dp/points"
+OBSERVATION_TOPIC = "/t3dp/observation"
+STATUS_TOPIC = "/t3dp/status"
+OBSERVATION_LABEL = "observation"
+NS_PER_MS = 1_000_000
+
+
+# ------------------------------------------------------------------------------------------------ observation
+class ObservationMessageError(ValueError):
+    """A Float32MultiArray does not follow the observation encoding."""
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the policy consumes.
+
+    points: (N, 3) float32 [m, base_link] (N = 512).
+    state: (7,) joint1..joint6 [rad], gripper opening [m] (float32 on the wire).
+    stamp_ns: the cloud's header stamp [ns] (the action chunk's header.stamp must repeat it).
+    state_stamp_ns: header stamp of the paired joint state [ns].
+    """
+
+    points: np.ndarray
+    state: np.ndarray
+    stamp_ns: int
+    state_stamp_ns: int
+    frame_id: str = BASE_FRAME
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=np.float32)
+        st = np.asarray(self.state, dtype=np.float32).reshape(-1)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise ObservationMessageError(f"points must be (N, 3) with N > 0, got {pts.shape}")
+        if st.size != STATE_DIM:
+            raise ObservationMessageError(f"state must have {STATE_DIM} values, got {st.size}")
+        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(st))):
+            raise ObservationMessageError("observation holds NaN/inf values")
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "state", st)
+
+
+def observation_to_msg(obs: Observation) -> Float32MultiArray:
+    """Encode ``obs`` (see the module docstring for the layout)."""
+    n = int(obs.points.shape[0])
+    total = 3 * n + STATE_DIM
+    msg = Float32MultiArray()
+    msg.layout.data_offset = 0
+    msg.layout.dim = [MultiArrayDimension(label=OBSERVATION_LABEL, size=total, stride=total)] + metadata_dims(
+        {
+            "points": f"{n}x3",
+            "state": ",".join(JOINT_NAMES),
+            "frame_id": obs.frame_id,
+            "stamp_ns": int(obs.stamp_ns),
+            "state_stamp_ns": int(obs.state_stamp_ns),
+        }
+    )
+    msg.data = np.concatenate([obs.points.reshape(-1), obs.state]).astype(np.float32).tolist()
+    return msg
+
+
+def observation_from_msg(msg: Float32MultiArray) -> Observation:
+    """Decode; raises :class:`ObservationMessageError` naming the problem."""
+    dims = list(msg.layout.dim)
+    if not dims or dims[0].label != OBSERVATION_LABEL:
+        raise ObservationMessageError(f"first layout dimension must be labelled {OBSERVATION_LABEL!r}")
+    try:
+        meta = read_metadata(msg.layout)
+    except MetadataError as exc:
+        raise ObservationMessageError(str(exc)) from None
+    for key in ("points", "state", "frame_id", "stamp_ns", "state_stamp_ns"):
+        if key not in meta:
+            raise ObservationMessageError(f"layout has no '{key}=...' label")
+    if meta["state"] != ",".join(JOINT_NAMES):
+        raise ObservationMessageError(f"state order {meta['state']!r} is not {','.join(JOINT_NAMES)!r}")
+    count, sep, three = meta["points"].partition("x")
+    try:
+        n = int(count)
+        stamp_ns, state_stamp_ns = int(meta["stamp_ns"]), int(meta["state_stamp_ns"])
+    except ValueError:
+        raise ObservationMessageError(f"malformed points/stamp labels: {meta}") from None
+    if sep != "x" or three != "3" or n <= 0:
+        raise ObservationMessageError(f"points label must be '<N>x3', got {meta['points']!r}")
+    data = np.asarray(msg.data, dtype=np.float32)
+    if data.size != 3 * n + STATE_DIM or int(dims[0].size) != data.size:
+        raise ObservationMessageError(f"expected {3 * n + STATE_DIM} values for {n} points + state, got {data.size}")
+    return Observation(
+        points=data[: 3 * n].reshape(n, 3),
+        state=data[3 * n :],
+        stamp_ns=stamp_ns,
+        state_stamp_ns=state_stamp_ns,
+        frame_id=meta["frame_id"],
+    )
+
+
+# ------------------------------------------------------------------------------------------------ logic
+class StaleStateError(ValueError):
+    """No joint state lies within ``max_state_age_ms`` of the cloud stamp."""
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    """One processed cloud: ``cloud`` always, ``observation`` when a joint state paired, else ``state_problem``."""
+
+    cloud: ProcessedCloud
+    stamp_ns: int
+    observation: Observation | None
+    state_problem: StaleStateError | None
+
+
+class PerceptionLogic:
+    """Pairs clouds with joint states and runs the preprocessor; ROS-free.
+
+    ``max_state_age_ms``: largest |joint state stamp - cloud stamp| accepted [ms].
+    ``history_s``: how much joint-state history is kept [s] (states older than the newest by more are dropped).
+    ``seed``: FPS start seed (the same for every cloud, as in training data construction).
+    """
+
+    def __init__(
+        self,
+        preprocessor: CloudPreprocessor,
+        *,
+        max_state_age_ms: float = 100.0,
+        history_s: float = 2.0,
+        seed: int = 0,
+    ) -> None:
+        if not max_state_age_ms > 0:
+            raise ValueError(f"max_state_age_ms must be > 0, got {max_state_age_ms}")
+        self.preprocessor = preprocessor
+        self.max_state_age_ns = int(max_state_age_ms * NS_PER_MS)
+        self.history_ns = int(history_s * 1e9)
+        self.seed = int(seed)
+        self._states: deque[tuple[int, np.ndarray]] = deque()
+
+    def on_joint_state(self, positions: np.ndarray, stamp_ns: int) -> None:
+        """A measured state (7,) in JOINT_NAMES order [rad x6, m] with its header stamp [ns]."""
+        q = np.asarray(positions, dtype=np.float64).reshape(-1)
+        if q.size != STATE_DIM or not np.all(np.isfinite(q)):
+            raise ValueError(f"joint state must be {STATE_DIM} finite values")
+        stamp_ns = int(stamp_ns)
+        if self._states and stamp_ns < self._states[-1][0]:
+            self._states.clear()  # time went backwards (bag loop, twin reset): start over
+        self._states.append((stamp_ns, q))
+        while self._states and stamp_ns - self._states[0][0] > self.history_ns:
+            self._states.popleft()
+
+    @property
+    def num_states(self) -> int:
+        """Joint states currently kept for pairing."""
+        return len(self._states)
+
+    def pair(self, stamp_ns: int) -> tuple[int, np.ndarray]:
+        """(stamp, state) of the newest joint state within ``max_state_age_ms`` of ``stamp_ns``."""
+        if not self._states:
+            raise StaleStateError("no joint state received yet")
+        for t, q in reversed(self._states):
+            if abs(t - stamp_ns) <= self.max_state_age_ns:
+                return t, q
+        nearest = min(self._states, key=lambda s: abs(s[0] - stamp_ns))[0]
+        dt_ms = (nearest - stamp_ns) / NS_PER_MS
+        side = "after" if dt_ms > 0 else "before"
+        raise StaleStateError(
+            f"no joint state within {self.max_state_age_ns / NS_PER_MS:g} ms of the cloud stamp "
+            f"(nearest is {abs(dt_ms):.0f} ms {side} it)"
+        )
+
+    def on_cloud(self, cloud: CloudBuffer) -> PerceptionResult:
+        """Preprocess ``cloud`` (raises a ``CloudError`` subclass for bad clouds) and pair a joint state."""
+        processed = self.preprocessor(cloud, seed=self.seed)
+        try:
+            t_state, q = self.pair(cloud.stamp_ns)
+        except StaleStateError as exc:
+            return PerceptionResult(processed, cloud.stamp_ns, None, exc)
+        obs = Observation(points=processed.points, state=q, stamp_ns=cloud.stamp_ns, state_stamp_ns=t_state)
+        return PerceptionResult(processed, cloud.stamp_ns, obs, None)
+
+
+# ------------------------------------------------------------------------------------------------ node
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("cloud_topic", "/camera/camera/depth/color/points", "input PointCloud2 (camera optical frame, m)",
+              check=topic_name()),
+    ParamSpec("joint_state_topic", "/joint_states_single", "input JointState of the driver (rad, gripper m)",
+              check=topic_name()),
+    ParamSpec("calibration_file", str(TWIN_CALIBRATION_FILE), "calibration YAML: base_link <- camera + workspace",
+              check=existing_file()),
+    ParamSpec("max_state_age_ms", 100.0, "largest |joint state stamp - cloud stamp| paired [ms]",
+              check=as_float(lo=0.0, hi=10_000.0, lo_open=True)),
+    ParamSpec("num_points", 512, "points per observation (must match the policy)", check=as_int(lo=1, hi=65536)),
+    ParamSpec("min_points", PreprocessConfig.min_points, "fewer points in the workspace is a rejected cloud",
+              check=as_int(lo=1, hi=65536)),
+    ParamSpec("voxel_size", PreprocessConfig.voxel_size, "voxel pre-filter edge [m], 0 = off",
+              check=as_float(lo=0.0, hi=0.1)),
+    ParamSpec("fps_seed", 0, "farthest point sampling start seed", check=as_int(lo=0, hi=2**31 - 1)),
+    ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
+              check=as_float(lo=0.0, hi=3600.0)),
+    ParamSpec("autostart", True, "main(): configure and activate on start", check=as_bool()),
+)
+
+
+def build_logic(values: dict[str, Any]) -> tuple[PerceptionLogic, Calibration]:
+    """Logic from checked parameter values; raises ``ValueError`` (CalibrationError included) naming the problem."""
+    calibration = load_calibration(values["calibration_file"])
+    if calibration.parent_frame != BASE_FRAME:
+        raise CalibrationError(f"calibration parent frame is {calibration.parent_frame!r}, expected {BASE_FRAME!r}")
+    config = PreprocessConfig(
+        num_points=values["num_points"], voxel_size=values["voxel_size"], min_points=values["min_points"]
+    )
+    pre = CloudPreprocessor(calibration=calibration, config=config)
+    return PerceptionLogic(pre, max_state_age_ms=values["max_state_age_ms"], seed=values["fps_seed"]), calibration
+
+
+class PerceptionNode(Node):
+    """Lifecycle node; publishers made in on_configure, subscriptions in on_activate (see the module doc)."""
+
+    def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        declare_parameters(self, PARAMS)
+        self.values: dict[str, Any] = {}
+        self.logic: PerceptionLogic | None = None
+        self.status: StatusReporter | None = None
+        self._status_pub = None
+        self._points_pub = None
+        self._obs_pub = None
+        self._subs: list = []
+
+    # lifecycle ---------------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.values = read_parameters(self, PARAMS)
+            self.logic, calibration = build_logic(self.values)
+        except (ParameterValidationError, CalibrationError, ValueError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
+        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"])
+        self._points_pub = self.create_lifecycle_publisher(PointCloud2, POINTS_TOPIC, qos.SENSOR_DATA)
+        self._obs_pub = self.create_lifecycle_publisher(Float32MultiArray, OBSERVATION_TOPIC, qos.OBSERVATION)
+        self.get_logger().info(
+            f"configured: {self.values['cloud_topic']} in {calibration.child_frame} -> {POINTS_TOPIC}, "
+            f"{OBSERVATION_TOPIC} ({self.values['num_points']} points, {BASE_FRAME})"
+        )
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._subs = [
+            self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA),
+            self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES),
+        ]
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._destroy_subscriptions()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_shutdown(state)
+
+    def _destroy_subscriptions(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+
+    def _release(self) -> None:
+        self._destroy_subscriptions()
+        for pub in (self._points_pub, self._obs_pub):
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+        if self._status_pub is not None:
+            self.destroy_publisher(self._status_pub)
+        self._points_pub = self._obs_pub = self._status_pub = None
+        self.logic = None
+        self.status = None
+
+    # callbacks ---------------------------------------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        if self.logic is None or self.status is None:
+            return
+        try:
+            q = joint_positions_from_msg(msg)
+            self.logic.on_joint_state(q, stamp_to_ns(msg.header.stamp))
+        except (JointStateError, ValueError) as exc:
+            self.status.warn(f"joint state ignored: {exc}", key="joint_state")
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        if self.logic is None or self.status is None:
+            return
+        try:
+            result = self.logic.on_cloud(cloud_from_msg(msg))
+        except CloudError as exc:
+            self.status.warn(f"cloud rejected: {exc}", key=f"cloud:{type(exc).__name__}")
+            return
+        except Exception as exc:  # noqa: BLE001 - a sensor callback must not kill the node
+            self.status.error(f"cloud processing failed ({type(exc).__name__}): {exc}", key="cloud:internal")
+            return
+        self._points_pub.publish(points_to_msg(result.cloud.points, stamp_ns=result.stamp_ns))
+        if result.observation is None:
+            self.status.warn(f"no observation: {result.state_problem}", key="state:stale")
+            return
+        self._obs_pub.publish(observation_to_msg(result.observation))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
+    rclpy.init(args=args)
+    node = PerceptionNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    code = 0
+    try:
+        if node.get_parameter("autostart").value:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+        if code == 0:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+__all__ = [
+    "Observation",
+    "ObservationMessageError",
+    "PerceptionLogic",
+    "PerceptionNode",
+    "PerceptionResult",
+    "StaleStateError",
+    "main",
+    "observation_from_msg",
+    "observation_to_msg",
+]
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,411 @@
+"""BridgeLogic without ROS: limits, step clamp, rejection of bad chunks, watchdog, enable and e-stop latch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER
+from t3dp_nodes.bridge import (
+    ActionChunk,
+    BridgeConfig,
+    BridgeConfigError,
+    BridgeLogic,
+    ChunkRejectedError,
+    HoldReason,
+    StateRejectedError,
+    clamp_target,
+    make_chunk,
+)
+
+MS = 1_000_000
+PERIOD = 100 * MS  # 10 Hz
+HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
+
+
+def ramp(start: np.ndarray = HOME, step: float = 0.01, n: int = 16) -> np.ndarray:
+    """n targets moving every entry by ``step`` per point (gripper by step/10)."""
+    inc = np.array([step] * 6 + [step / 10])
+    return start + inc * np.arange(1, n + 1)[:, None]
+
+
+def ready(config: BridgeConfig | None = None, *, now: int = 10_000 * MS, state: np.ndarray = HOME) -> BridgeLogic:
+    logic = BridgeLogic(config or BridgeConfig())
+    logic.on_joint_state(state, now)
+    ok, _ = logic.set_enabled(True)
+    assert ok
+    return logic
+
+
+def run(logic: BridgeLogic, start: int, n: int, *, feed_state: bool = True) -> list:
+    """Tick n times at the control period, feeding the last command back as the measured state."""
+    out = []
+    for k in range(n):
+        now = start + k * PERIOD
+        if feed_state:
+            q = logic.last_command if logic.last_command is not None else HOME
+            logic.on_joint_state(q, now)
+        out.append(logic.tick(now))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ config
+def test_config_defaults_and_validation():
+    cfg = BridgeConfig()
+    assert cfg.n_execute == 8 and cfg.chunk_length == 16 and cfg.period_ns == PERIOD
+    with pytest.raises(BridgeConfigError, match="max_step_rad"):
+        BridgeConfig(max_step_rad=0.5)  # 5 rad/s at 10 Hz exceeds joint6's 3 rad/s
+    with pytest.raises(BridgeConfigError, match="n_execute"):
+        BridgeConfig(n_execute=17)
+    with pytest.raises(BridgeConfigError, match="chunk_timeout_ms"):
+        BridgeConfig(chunk_timeout_ms=500)  # shorter than 8 periods
+    with pytest.raises(BridgeConfigError, match="control_rate_hz"):
+        BridgeConfig(control_rate_hz=float("nan"))
+    with pytest.raises(TypeError):
+        BridgeConfig(10.0)  # keyword-only
+
+
+# ------------------------------------------------------------------------------------------------ execution
+def test_executes_exactly_the_first_8_actions_at_the_control_period():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    targets = ramp()
+    assert logic.on_chunk(make_chunk(targets, stamp_ns=t0), t0)
+    cmds = run(logic, t0 + PERIOD, 12)
+    sent = [c for c in cmds if c is not None]
+    assert len(sent) == 8 and all(c is not None for c in cmds[:8]) and all(c is None for c in cmds[8:])
+    assert [c.index for c in sent] == list(range(8))
+    np.testing.assert_allclose(np.stack([c.positions for c in sent]), targets[:8])
+    assert logic.hold_reason is HoldReason.NO_CHUNK
+
+
+def test_ticks_faster_than_half_a_period_do_not_advance():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert logic.tick(t0 + 10 * MS).index == 0
+    assert logic.tick(t0 + 20 * MS) is None and logic.hold_reason is HoldReason.TOO_EARLY
+    logic.on_joint_state(HOME, t0 + PERIOD)
+    assert logic.tick(t0 + 10 * MS + PERIOD).index == 1
+
+
+def test_new_chunk_replaces_the_rest_of_the_old_one():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    first = ramp()
+    logic.on_chunk(make_chunk(first, stamp_ns=t0), t0)
+    cmds = run(logic, t0 + PERIOD, 3)
+    np.testing.assert_allclose(cmds[-1].positions, first[2])
+    t1 = t0 + 3 * PERIOD
+    second = ramp(start=first[2], step=-0.01)
+    logic.on_chunk(make_chunk(second, stamp_ns=t1), t1)
+    cmds = run(logic, t1 + PERIOD, 10)
+    sent = [c for c in cmds if c is not None]
+    assert len(sent) == 8 and [c.index for c in sent] == list(range(8))
+    np.testing.assert_allclose(np.stack([c.positions for c in sent]), second[:8])
+
+
+def test_reordered_joint_names_are_matched_by_name():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    targets = ramp()
+    perm = [6, 5, 4, 3, 2, 1, 0]
+    chunk = make_chunk(targets[:, perm], stamp_ns=t0, names=[JOINT_NAMES[i] for i in perm])
+    assert logic.on_chunk(chunk, t0)
+    cmd = logic.tick(t0 + PERIOD)
+    np.testing.assert_allclose(cmd.positions, targets[0])
+
+
+def test_time_from_start_may_begin_at_zero_or_one_period():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t0, first_at_zero=True), t0)
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+
+
+# ------------------------------------------------------------------------------------------------ clamping
+def test_targets_are_clamped_to_the_piper_limits():
+    t0 = 10_000 * MS
+    big = BridgeConfig(max_step_rad=0.3, max_step_gripper_m=0.2)
+    start = np.array([2.55, 3.1, -0.05, 1.7, 1.2, 2.05, 0.065])
+    logic = ready(big, now=t0, state=start)
+    targets = np.tile(np.array([9.0, 9.0, 9.0, 9.0, 9.0, 9.0, 9.0]), (16, 1))
+    logic.on_chunk(make_chunk(targets, stamp_ns=t0), t0)
+    cmd = logic.tick(t0 + PERIOD)
+    np.testing.assert_allclose(cmd.positions, POSITION_UPPER)
+    assert cmd.limited.all()
+    low = np.tile(np.full(7, -9.0), (16, 1))
+    logic.on_chunk(make_chunk(low, stamp_ns=t0 + PERIOD), t0 + PERIOD)
+    for k in range(2, 40):
+        logic.on_joint_state(logic.last_command, t0 + k * PERIOD)
+        cmd = logic.tick(t0 + k * PERIOD)
+        if cmd is None:
+            logic.on_chunk(make_chunk(low, stamp_ns=t0 + k * PERIOD), t0 + k * PERIOD)
+            continue
+        assert np.all(cmd.positions >= POSITION_LOWER - 1e-12) and np.all(cmd.positions <= POSITION_UPPER + 1e-12)
+    np.testing.assert_allclose(logic.last_command, POSITION_LOWER)
+
+
+def test_max_step_clamp_from_the_measured_then_the_last_commanded_position():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(max_step_rad=0.05, max_step_gripper_m=0.005)
+    logic = ready(cfg, now=t0)
+    far = np.tile(HOME + np.array([1.0, 1.0, -1.0, 1.0, 0.5, 1.0, 0.03]), (16, 1))
+    logic.on_chunk(make_chunk(far, stamp_ns=t0), t0)
+    # the measured state does not follow (arm slow): steps still continue from the last command
+    prev = HOME
+    for k in range(1, 5):
+        logic.on_joint_state(HOME, t0 + k * PERIOD)
+        cmd = logic.tick(t0 + k * PERIOD)
+        np.testing.assert_allclose(np.abs(cmd.positions - prev), cfg.max_step, atol=1e-12)
+        assert cmd.step_limited.all()
+        prev = cmd.positions
+    np.testing.assert_allclose(prev, HOME + 4 * cfg.max_step * np.sign(far[0] - HOME))
+
+
+def test_tracking_guard_takes_steps_from_the_measured_position_when_the_arm_lags():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(max_step_rad=0.1, max_tracking_rad=0.15)
+    logic = ready(cfg, now=t0)
+    far = np.tile(HOME + np.array([1.0, 0, 0, 0, 0, 0, 0]), (16, 1))
+    logic.on_chunk(make_chunk(far, stamp_ns=t0), t0)
+    joint1 = []
+    for k in range(1, 9):
+        logic.on_joint_state(HOME, t0 + k * PERIOD)  # blocked arm: never moves
+        joint1.append(logic.tick(t0 + k * PERIOD).positions[0])
+    assert max(joint1) <= 0.15 + 0.1 + 1e-12  # never runs away from the real arm
+
+
+def test_clamp_target_limits_win_over_the_step():
+    out, limited, step = clamp_target(
+        np.zeros(7), np.array([3.0, 0, 0, 0, 0, 0, 0]), max_step=np.full(7, 0.1)
+    )
+    assert out[0] == pytest.approx(POSITION_UPPER[0]) and step[0]
+
+
+# ------------------------------------------------------------------------------------------------ rejection
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_chunk_with_any_non_finite_value_is_rejected_whole(bad):
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    targets = ramp()
+    targets[11, 3] = bad  # beyond n_execute: still rejected whole
+    with pytest.raises(ChunkRejectedError, match="non-finite value.*point 11 for joint4"):
+        logic.on_chunk(make_chunk(targets, stamp_ns=t0), t0)
+    assert logic.tick(t0 + PERIOD) is None and not logic.has_chunk
+
+
+def test_non_finite_time_from_start_is_rejected():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    chunk = make_chunk(ramp(), stamp_ns=t0)
+    t = chunk.time_from_start_s.copy()
+    t[4] = np.nan
+    with pytest.raises(ChunkRejectedError, match="time_from_start"):
+        logic.on_chunk(ActionChunk(chunk.names, chunk.positions, t, t0), t0)
+
+
+def test_rejected_chunk_leaves_the_current_one_running():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    good = ramp()
+    logic.on_chunk(make_chunk(good, stamp_ns=t0), t0)
+    run(logic, t0 + PERIOD, 2)
+    bad = ramp()
+    bad[0, 0] = np.nan
+    with pytest.raises(ChunkRejectedError):
+        logic.on_chunk(make_chunk(bad, stamp_ns=t0), t0 + 2 * PERIOD)
+    cmd = run(logic, t0 + 3 * PERIOD, 1)[0]
+    assert cmd.index == 2 and np.allclose(cmd.positions, good[2])
+
+
+@pytest.mark.parametrize(
+    ("names", "match"),
+    [
+        (["joint1", "joint2", "joint3", "joint4", "joint5", "joint6"], "lacks gripper"),
+        (["j1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper"], "lacks joint1"),
+        (["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper", "joint7"], "unknown joints joint7"),
+        (["joint1", "joint1", "joint3", "joint4", "joint5", "joint6", "gripper"], "more than once: joint1"),
+    ],
+)
+def test_wrong_joint_names_are_rejected(names, match):
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    pos = np.zeros((16, len(names)))
+    with pytest.raises(ChunkRejectedError, match=match):
+        logic.on_chunk(make_chunk(pos, stamp_ns=t0, names=names), t0)
+
+
+@pytest.mark.parametrize("n", [1, 8, 15, 17])
+def test_wrong_point_count_is_rejected(n):
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    with pytest.raises(ChunkRejectedError, match=f"chunk has {n} points, expected 16"):
+        logic.on_chunk(make_chunk(ramp(n=n), stamp_ns=t0), t0)
+
+
+def test_points_with_missing_positions_are_rejected():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    chunk = make_chunk(np.zeros((16, 6)), stamp_ns=t0)
+    with pytest.raises(ChunkRejectedError, match="6 positions for 7 joint names"):
+        logic.on_chunk(chunk, t0)
+
+
+def test_time_from_start_at_another_rate_is_rejected():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    with pytest.raises(ChunkRejectedError, match="control period 100 ms"):
+        logic.on_chunk(make_chunk(ramp(), stamp_ns=t0, control_rate_hz=20.0), t0)
+
+
+def test_stale_or_future_chunk_is_rejected_on_arrival():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    with pytest.raises(ChunkRejectedError, match="stale"):
+        logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 - 2000 * MS), t0)
+    with pytest.raises(ChunkRejectedError, match="future"):
+        logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 2000 * MS), t0)
+
+
+def test_bad_joint_state_is_refused():
+    logic = BridgeLogic()
+    with pytest.raises(StateRejectedError, match="NaN"):
+        logic.on_joint_state(np.full(7, np.nan), 0)
+    with pytest.raises(StateRejectedError, match="7 positions"):
+        logic.on_joint_state(np.zeros(6), 0)
+
+
+# ------------------------------------------------------------------------------------------------ watchdog
+def test_chunk_older_than_the_timeout_holds():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(chunk_timeout_ms=1000.0)
+    logic = ready(cfg, now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 - 500 * MS), t0)  # 500 ms inference latency
+    cmds = run(logic, t0 + PERIOD, 8)
+    # stamp + 1000 ms = t0 + 500 ms: ticks at t0+100..t0+500 execute, later ones hold
+    assert [c is not None for c in cmds] == [True] * 5 + [False] * 3
+    assert logic.hold_reason is HoldReason.NO_CHUNK  # dropped after the trip
+    logic.on_joint_state(logic.last_command, t0 + 6 * PERIOD)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 6 * PERIOD), t0 + 6 * PERIOD)
+    assert logic.tick(t0 + 6 * PERIOD + 1) is not None
+
+
+def test_stale_chunk_reason_is_reported():
+    t0 = 10_000 * MS
+    logic = ready(BridgeConfig(chunk_timeout_ms=1000.0), now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    logic.on_joint_state(HOME, t0 + 1001 * MS)
+    assert logic.tick(t0 + 1001 * MS) is None and logic.hold_reason is HoldReason.STALE_CHUNK
+
+
+def test_stale_joint_state_holds_and_drops_the_chunk():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    logic.on_joint_state(HOME, t0 + PERIOD)
+    assert logic.tick(t0 + PERIOD) is not None
+    # no joint state for 200 ms (> state_timeout_ms 100)
+    assert logic.tick(t0 + 3 * PERIOD) is None and logic.hold_reason is HoldReason.STALE_STATE
+    logic.on_joint_state(HOME, t0 + 4 * PERIOD)
+    assert logic.tick(t0 + 4 * PERIOD) is None and logic.hold_reason is HoldReason.NO_CHUNK
+
+
+def test_no_joint_state_at_all_holds():
+    t0 = 10_000 * MS
+    logic = BridgeLogic()
+    logic.set_enabled(True)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert logic.tick(t0 + PERIOD) is None and logic.hold_reason is HoldReason.NO_STATE
+
+
+def test_after_a_hold_steps_start_from_the_measured_position():
+    t0 = 10_000 * MS
+    logic = ready(BridgeConfig(max_step_rad=0.05), now=t0)
+    logic.on_chunk(make_chunk(np.tile(HOME + 0.5, (16, 1)), stamp_ns=t0), t0)
+    run(logic, t0 + PERIOD, 3, feed_state=True)
+    t1 = t0 + 10 * PERIOD  # watchdog trip in between (state stale)
+    assert logic.tick(t1) is None
+    measured = HOME + np.array([0.01] * 6 + [0.0])
+    logic.on_joint_state(measured, t1)
+    logic.on_chunk(make_chunk(np.tile(HOME + 0.5, (16, 1)), stamp_ns=t1), t1)
+    cmd = logic.tick(t1 + 1)
+    np.testing.assert_allclose(cmd.positions[:6], measured[:6] + 0.05)
+
+
+# ------------------------------------------------------------------------------------------------ enable / e-stop
+def test_disabled_by_default_publishes_nothing():
+    t0 = 10_000 * MS
+    logic = BridgeLogic()
+    assert not logic.enabled
+    logic.on_joint_state(HOME, t0)
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0) is False  # valid, dropped
+    assert all(c is None for c in run(logic, t0 + PERIOD, 10))
+    assert logic.hold_reason is HoldReason.DISABLED
+
+
+def test_disabling_stops_and_enabling_needs_a_new_chunk():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert run(logic, t0 + PERIOD, 1)[0] is not None
+    assert logic.set_enabled(False) == (True, "disabled")
+    assert run(logic, t0 + 2 * PERIOD, 1)[0] is None
+    logic.set_enabled(True)
+    assert run(logic, t0 + 3 * PERIOD, 1)[0] is None and logic.hold_reason is HoldReason.NO_CHUNK
+
+
+def test_estop_latches_until_released_and_re_enabled():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert run(logic, t0 + PERIOD, 1)[0] is not None
+    assert "pressed" in logic.on_estop(True)
+    assert logic.estop_latched and not logic.enabled
+    t = t0 + 2 * PERIOD
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t), t) is False
+    assert all(c is None for c in run(logic, t, 3)) and logic.hold_reason is HoldReason.ESTOP
+    ok, msg = logic.set_enabled(True)
+    assert not ok and "pressed" in msg
+    assert "still latched" in logic.on_estop(False)
+    t = t0 + 6 * PERIOD
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t), t) is False  # release alone resumes nothing
+    assert all(c is None for c in run(logic, t, 3)) and logic.hold_reason is HoldReason.ESTOP
+    ok, msg = logic.set_enabled(True)
+    assert ok and "latch cleared" in msg and not logic.estop_latched
+    t = t0 + 10 * PERIOD
+    logic.on_joint_state(HOME, t)
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t), t)
+    assert run(logic, t + PERIOD, 1)[0] is not None
+
+
+def test_reset_disables_but_keeps_the_estop_latch():
+    logic = ready()
+    logic.on_estop(True)
+    logic.on_estop(False)
+    logic.reset()
+    assert not logic.enabled and logic.estop_latched
+
+
+def test_no_command_ever_holds_non_finite_values_under_random_input(rng):
+    """Fuzz: random chunks (some with NaN, random names order, out-of-range values) never yield a bad command."""
+    t = 10_000 * MS
+    logic = ready(now=t)
+    for _ in range(300):
+        t += PERIOD
+        q = logic.last_command if logic.last_command is not None else HOME
+        logic.on_joint_state(q, t)
+        if rng.random() < 0.3:
+            pos = rng.normal(scale=3.0, size=(16, 7))
+            if rng.random() < 0.3:
+                pos[rng.integers(16), rng.integers(7)] = np.nan
+            perm = rng.permutation(7)
+            try:
+                logic.on_chunk(make_chunk(pos[:, perm], stamp_ns=t, names=[JOINT_NAMES[i] for i in perm]), t)
+            except ChunkRejectedError:
+                pass
+        cmd = logic.tick(t)
+        if cmd is not None:
+            assert np.all(np.isfinite(cmd.positions))
+            assert np.all(cmd.positions >= POSITION_LOWER) and np.all(cmd.positions <= POSITION_UPPER)
+            assert np.all(np.abs(cmd.positions - q) <= logic.config.max_step + 1e-12)

@@ -1,0 +1,689 @@
+"""The three lifecycle nodes on a real in-process ROS graph (rclpy, Fast DDS, localhost, random domain).
+
+One rclpy context per module; every test builds its nodes, spins a SingleThreadedExecutor with timeouts and
+destroys them again. Bad inputs each get their own test: a status line arrives, nothing derived from the bad
+input is published, and the node still handles the next good input.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+# Large clouds over shared memory (must be set before the first participant is created).
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_shm.xml"))
+
+import rclpy  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
+from sensor_msgs.msg import PointField as PointFieldMsg  # noqa: E402
+from std_msgs.msg import Bool, Float32MultiArray, String  # noqa: E402
+from std_srvs.srv import SetBool  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+from builtin_interfaces.msg import Duration  # noqa: E402
+
+from t3dp_core.calibration.defaults import twin_calibration  # noqa: E402
+from t3dp_core.pointcloud import CloudBuffer, decode_xyz, encode_realsense_cloud  # noqa: E402
+from t3dp_core.pointcloud.synthetic import scene_cloud  # noqa: E402
+from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
+from t3dp_core.tasks import get_task  # noqa: E402
+from t3dp_nodes import qos  # noqa: E402
+from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
+from t3dp_nodes.conversions import cloud_from_msg, joint_state_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
+from t3dp_nodes.embedding_msg import embedding_from_msg  # noqa: E402
+from t3dp_nodes.language_node import Embedder, LanguageNode, build_embedder  # noqa: E402
+from t3dp_nodes.perception_node import PerceptionNode, observation_from_msg  # noqa: E402
+from t3dp_nodes.status import Level, parse_status  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+
+SUCCESS = TransitionCallbackReturn.SUCCESS
+CLOUD_TOPIC = "/camera/camera/depth/color/points"
+HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
+T_CLOUD = 1_000 * 10**9 + 123_456  # an arbitrary sensor stamp [ns]
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)
+
+
+class Harness:
+    """A plain test node plus an executor spinning it and the node(s) under test."""
+
+    def __init__(self, ctx, *nodes: Node) -> None:
+        self.ctx = ctx
+        self.node = rclpy.create_node(f"harness_{os.getpid()}_{time.monotonic_ns()}", context=ctx)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.nodes = list(nodes)
+        for n in (self.node, *nodes):
+            self.executor.add_node(n)
+        self.received: dict[str, list] = {}
+        self.status: list[str] = []
+        self.subscribe(String, "/t3dp/status", qos.STATUS, into=self.status)
+
+    def subscribe(self, msg_type, topic: str, profile, *, into: list | None = None) -> list:
+        box = [] if into is None else into
+        self.node.create_subscription(msg_type, topic, box.append, profile)
+        self.received[topic] = box
+        return box
+
+    def publisher(self, msg_type, topic: str, profile, *, wait: bool = True):
+        pub = self.node.create_publisher(msg_type, topic, profile)
+        if wait:
+            self.spin_until(lambda: pub.get_subscription_count() > 0, timeout=5.0, what=f"a subscriber on {topic}")
+        return pub
+
+    def spin_until(self, pred: Callable[[], bool], *, timeout: float = 5.0, what: str = "condition") -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return
+            self.executor.spin_once(timeout_sec=0.01)
+        if not pred():
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def status_of(self, node: str) -> list:
+        return [parse_status(s.data) for s in self.status if s.data.startswith(node + ":")]
+
+    def wait_status(self, node: str, contains: str, *, timeout: float = 5.0):
+        def found():
+            return [s for s in self.status_of(node) if contains in s.reason]
+
+        self.spin_until(lambda: bool(found()), timeout=timeout, what=f"a {node} status containing {contains!r}")
+        return found()[-1]
+
+    def close(self) -> None:
+        for n in self.nodes:
+            self.executor.remove_node(n)
+            n.destroy_node()
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.executor.shutdown()
+
+
+def configure_activate(node) -> None:
+    assert node.trigger_configure() == SUCCESS
+    assert node.trigger_activate() == SUCCESS
+
+
+# ------------------------------------------------------------------------------------------------ perception
+def cloud_msg(buf: CloudBuffer, *, stamp_ns: int = T_CLOUD, frame_id: str | None = None) -> PointCloud2:
+    """A PointCloud2 exactly as realsense-ros lays it out (x, y, z, rgb float32; point_step 20)."""
+    msg = PointCloud2()
+    msg.header.frame_id = buf.frame_id if frame_id is None else frame_id
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.height, msg.width = buf.height, buf.width
+    msg.fields = [PointFieldMsg(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in buf.fields]
+    msg.is_bigendian, msg.point_step, msg.row_step, msg.is_dense = False, buf.point_step, buf.row_step, True
+    msg.data = bytes(buf.data)
+    return msg
+
+
+@pytest.fixture(scope="module")
+def scene() -> CloudBuffer:
+    return scene_cloud(twin_calibration())
+
+
+class PerceptionRig:
+    def __init__(self, ctx, **overrides) -> None:
+        params = [Parameter(k, value=v) for k, v in overrides.items()]
+        self.node = PerceptionNode(context=ctx, parameter_overrides=params)
+        configure_activate(self.node)
+        self.h = Harness(ctx, self.node)
+        self.points = self.h.subscribe(PointCloud2, "/t3dp/points", qos.SENSOR_DATA)
+        self.obs = self.h.subscribe(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        self.cloud_pub = self.h.publisher(PointCloud2, CLOUD_TOPIC, QoSProfile(depth=1))  # reliable, as realsense-ros
+        self.js_pub = self.h.publisher(JointState, "/joint_states_single", qos.JOINT_STATES)
+        self.h.spin_until(
+            lambda: self.h.node.count_publishers("/t3dp/points") and self.h.node.count_publishers("/t3dp/observation"),
+            what="perception publishers",
+        )
+        self.h.spin_for(0.2)
+
+    def send_state(self, q=HOME, *, stamp_ns: int = T_CLOUD, msg: JointState | None = None) -> None:
+        before = self.node.logic.num_states
+        self.js_pub.publish(msg if msg is not None else joint_state_msg(q, stamp_ns=stamp_ns))
+        if msg is None:
+            self.h.spin_until(lambda: self.node.logic.num_states > before, what="the joint state to arrive")
+
+    def send_cloud(self, msg: PointCloud2) -> None:
+        self.cloud_pub.publish(msg)
+
+    def good_round(self, scene, stamp_ns: int) -> None:
+        """A fresh joint state + a good cloud -> points and an observation with the cloud's stamp."""
+        n_pts, n_obs = len(self.points), len(self.obs)
+        self.send_state(stamp_ns=stamp_ns)
+        self.send_cloud(cloud_msg(scene, stamp_ns=stamp_ns))
+        self.h.spin_until(lambda: len(self.points) > n_pts and len(self.obs) > n_obs, what="points and observation")
+        assert stamp_to_ns(self.points[-1].header.stamp) == stamp_ns
+        assert observation_from_msg(self.obs[-1]).stamp_ns == stamp_ns
+
+    def close(self) -> None:
+        self.h.close()
+
+
+@pytest.fixture
+def perception(ctx):
+    rig = PerceptionRig(ctx)
+    yield rig
+    rig.close()
+
+
+def test_perception_publishes_points_and_observation(perception, scene):
+    rig = perception
+    q = HOME + 0.01
+    rig.send_state(q, stamp_ns=T_CLOUD - 20_000_000)
+    rig.send_state(q + 0.001, stamp_ns=T_CLOUD + 5_000_000)  # newest within 100 ms: this one pairs
+    rig.send_state(q + 0.5, stamp_ns=T_CLOUD + 400_000_000)  # too far after the cloud
+    rig.send_cloud(cloud_msg(scene))
+    rig.h.spin_until(lambda: rig.points and rig.obs, what="points and observation")
+    pts_msg = rig.points[-1]
+    assert pts_msg.header.frame_id == "base_link" and pts_msg.width * pts_msg.height == 512
+    assert stamp_to_ns(pts_msg.header.stamp) == T_CLOUD
+    pts = decode_xyz(cloud_from_msg(pts_msg))
+    lo, hi = twin_calibration().workspace.as_arrays()
+    assert np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)
+    obs = observation_from_msg(rig.obs[-1])
+    assert obs.stamp_ns == T_CLOUD and obs.state_stamp_ns == T_CLOUD + 5_000_000 and obs.frame_id == "base_link"
+    np.testing.assert_allclose(obs.state, q + 0.001, rtol=1e-6)
+    np.testing.assert_array_equal(obs.points, pts)
+    assert obs.points.shape == (512, 3) and obs.points.dtype == np.float32
+
+
+def _no_z(msg: PointCloud2) -> PointCloud2:
+    msg.fields = [f for f in msg.fields if f.name != "z"]
+    return msg
+
+
+def _all_nan(scene: CloudBuffer) -> PointCloud2:
+    return cloud_msg(encode_realsense_cloud(np.full((5000, 3), np.nan, np.float32)))
+
+
+def _empty(scene: CloudBuffer) -> PointCloud2:
+    return cloud_msg(encode_realsense_cloud(np.zeros((0, 3), np.float32)))
+
+
+def _too_few(scene: CloudBuffer) -> PointCloud2:
+    far = np.tile(np.array([[0.0, 0.0, 9.0]], np.float32), (5000, 1))  # 9 m away: outside the workspace
+    return cloud_msg(encode_realsense_cloud(far))
+
+
+@pytest.mark.parametrize(
+    ("make", "expect"),
+    [
+        (lambda scene: _no_z(cloud_msg(scene)), "no z field"),
+        (_all_nan, "NaN"),
+        (_empty, "empty"),
+        (lambda scene: cloud_msg(scene, frame_id="camera_color_optical_frame"), "camera_color_optical_frame"),
+        (_too_few, "at least 64"),
+    ],
+    ids=["no_xyz_fields", "all_nan", "empty", "wrong_frame", "too_few_in_workspace"],
+)
+def test_perception_bad_cloud_reports_and_keeps_working(perception, scene, make, expect):
+    rig = perception
+    rig.send_state()
+    rig.send_cloud(make(scene))
+    line = rig.h.wait_status("perception", expect)
+    assert line.level is Level.WARN and line.reason.startswith("cloud rejected:")
+    rig.h.spin_for(0.3)
+    assert not rig.points and not rig.obs  # nothing derived from the bad cloud
+    rig.good_round(scene, T_CLOUD + 10**9)
+
+
+def test_perception_joint_state_missing_a_joint(perception, scene):
+    rig = perception
+    bad = joint_state_msg(HOME[:6], stamp_ns=T_CLOUD, names=JOINT_NAMES[:6])
+    rig.send_state(msg=bad)
+    line = rig.h.wait_status("perception", "lacks gripper")
+    assert line.reason.startswith("joint state ignored:")
+    assert rig.node.logic.num_states == 0
+    rig.send_cloud(cloud_msg(scene))
+    rig.h.wait_status("perception", "no joint state received yet")
+    assert not rig.obs  # the cloud is fine (points go out) but no observation without a state
+    rig.good_round(scene, T_CLOUD + 10**9)
+
+
+def test_perception_stale_joint_state_gives_no_observation(perception, scene):
+    rig = perception
+    rig.send_state(stamp_ns=T_CLOUD - 500_000_000)  # 500 ms before the cloud (max_state_age_ms 100)
+    rig.send_cloud(cloud_msg(scene))
+    line = rig.h.wait_status("perception", "no joint state within 100 ms")
+    assert "500 ms before" in line.reason
+    rig.h.spin_until(lambda: rig.points, what="the points of the good cloud")
+    rig.h.spin_for(0.3)
+    assert not rig.obs
+    rig.good_round(scene, T_CLOUD + 10**9)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{"calibration_file": "/nonexistent/calib.yaml"}, {"max_state_age_ms": -1.0}, {"num_points": "many"}],
+    ids=["missing_calibration", "negative_age", "wrong_type"],
+)
+def test_perception_bad_parameter_fails_configure(ctx, overrides):
+    node = PerceptionNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        node.set_parameters([Parameter(k, value=_default(k)) for k in overrides])
+        assert node.trigger_configure() == SUCCESS  # fixed -> configures
+        assert node.trigger_cleanup() == SUCCESS
+    finally:
+        node.destroy_node()
+
+
+def _default(name: str):
+    from t3dp_nodes.perception_node import PARAMS
+
+    return next(p.default for p in PARAMS if p.name == name)
+
+
+# ------------------------------------------------------------------------------------------------ language
+TASK = get_task("move_pill_bottle")
+GOOD = TASK.format_instruction((0.31, -0.04))
+
+
+@pytest.fixture(scope="module")
+def minilm() -> Embedder:
+    return build_embedder("minilm")
+
+
+class LanguageRig:
+    def __init__(self, ctx, embedder: Embedder) -> None:
+        self.node = LanguageNode(context=ctx, embedder_factory=lambda name: embedder)
+        configure_activate(self.node)
+        self.h = Harness(ctx, self.node)
+        self.emb = self.h.subscribe(Float32MultiArray, "/t3dp/instruction_embedding", qos.LATCHED)
+        self.pub = self.h.publisher(String, "/t3dp/instruction", qos.LATCHED)
+        self.h.spin_until(lambda: self.h.node.count_publishers("/t3dp/instruction_embedding"), what="embedding pub")
+
+    def close(self) -> None:
+        self.h.close()
+
+
+@pytest.fixture
+def language(ctx, minilm):
+    rig = LanguageRig(ctx, minilm)
+    yield rig
+    rig.close()
+
+
+def test_language_valid_instruction_gives_an_embedding_with_the_fingerprint(language, minilm):
+    rig = language
+    rig.pub.publish(String(data=GOOD))
+    rig.h.spin_until(lambda: rig.emb, what="an embedding")
+    emb = embedding_from_msg(rig.emb[-1])
+    assert emb.fingerprint == minilm.fingerprint and emb.instruction == GOOD and emb.vector.shape == (256,)
+    labels = [d.label for d in rig.emb[-1].layout.dim]
+    assert f"fingerprint={minilm.fingerprint}" in labels and f"instruction={GOOD}" in labels
+    np.testing.assert_allclose(emb.vector, minilm.embed(GOOD), rtol=1e-5, atol=1e-6)
+    rig.h.wait_status("language", "instruction accepted")
+    # repeated instruction: served from the cache
+    rig.pub.publish(String(data=GOOD))
+    rig.h.spin_until(lambda: len(rig.emb) >= 2, what="the cached embedding")
+    assert rig.node.logic.calls == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "expect"),
+    [
+        ("Pick up the pill bottle and place it at x 60 cm, y 0 cm.", "outside the feasible range"),
+        ("pick the bottle please", "does not follow the template"),
+        ("Pick up the stapler and place it at x 30 cm, y 0 cm.", "does not follow the template"),
+    ],
+    ids=["infeasible", "no_template", "other_task"],
+)
+def test_language_rejected_instruction_gives_status_and_no_embedding(language, text, expect):
+    rig = language
+    rig.pub.publish(String(data=text))
+    line = rig.h.wait_status("language", expect)
+    assert line.level is Level.WARN and line.reason.startswith("instruction rejected:")
+    rig.h.spin_for(0.3)
+    assert not rig.emb and rig.node.logic.calls == 0
+    rig.pub.publish(String(data=GOOD))  # still works afterwards
+    rig.h.spin_until(lambda: rig.emb, what="an embedding")
+
+
+def test_language_late_subscriber_gets_the_last_embedding(language):
+    rig = language
+    other = TASK.format_instruction((0.25, 0.10))
+    rig.pub.publish(String(data=GOOD))
+    rig.h.spin_until(lambda: len(rig.emb) >= 1, what="first embedding")
+    rig.pub.publish(String(data=other))
+    rig.h.spin_until(lambda: len(rig.emb) >= 2, what="second embedding")
+    late = rig.h.subscribe(Float32MultiArray, "/t3dp/instruction_embedding", qos.LATCHED)
+    rig.h.spin_until(lambda: late, what="the latched embedding for a late subscriber")
+    assert len(late) == 1 and embedding_from_msg(late[0]).instruction == other
+
+
+def test_language_latched_instruction_before_activation_is_embedded(ctx, minilm):
+    h = Harness(ctx)
+    pub = h.publisher(String, "/t3dp/instruction", qos.LATCHED, wait=False)
+    pub.publish(String(data=GOOD))
+    node = LanguageNode(context=ctx, embedder_factory=lambda name: minilm)
+    h.nodes.append(node)
+    h.executor.add_node(node)
+    try:
+        emb = h.subscribe(Float32MultiArray, "/t3dp/instruction_embedding", qos.LATCHED)
+        configure_activate(node)
+        h.spin_until(lambda: emb, what="embedding of the instruction given before the node started")
+        assert embedding_from_msg(emb[0]).instruction == GOOD
+    finally:
+        h.close()
+
+
+def test_language_bad_parameters_fail_configure(ctx, minilm):
+    node = LanguageNode(context=ctx, embedder_factory=lambda name: minilm,
+                        parameter_overrides=[Parameter("task", value="fold_laundry")])
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    finally:
+        node.destroy_node()
+    node = LanguageNode(context=ctx, parameter_overrides=[Parameter("text_encoder", value="/nonexistent/encoder")])
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    finally:
+        node.destroy_node()
+
+
+# ------------------------------------------------------------------------------------------------ bridge
+class BridgeRig:
+    """The bridge plus a fake driver: joint states at 50 Hz echoing the last command, a command recorder."""
+
+    def __init__(self, ctx, **overrides) -> None:
+        self.node = BridgeNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        configure_activate(self.node)
+        self.h = Harness(ctx, self.node)
+        self.q = HOME.copy()
+        self.silent = False
+        self.cmds = self.h.subscribe(JointState, "/joint_ctrl_single", qos.JOINT_COMMAND)
+        self.on_joint_states = self.h.subscribe(JointState, "/joint_states", qos.JOINT_STATES)
+        self.h.node.create_subscription(JointState, "/joint_ctrl_single", self._follow, qos.JOINT_COMMAND)
+        self.js_pub = self.h.publisher(JointState, "/joint_states_single", qos.JOINT_STATES)
+        self.chunk_pub = self.h.publisher(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        self.estop_pub = self.h.publisher(Bool, "/t3dp/estop", qos.LATCHED)
+        self.client = self.h.node.create_client(SetBool, "/t3dp/enable")
+        assert self.client.wait_for_service(timeout_sec=5.0)
+        self.h.node.create_timer(0.02, self._publish_state)
+        self.h.spin_until(lambda: self.h.node.count_publishers("/joint_ctrl_single"), what="command publisher")
+
+    def _follow(self, msg: JointState) -> None:
+        self.q = np.array(msg.position)
+
+    def _publish_state(self) -> None:
+        if self.silent:
+            return
+        now = self.h.node.get_clock().now().nanoseconds
+        self.js_pub.publish(joint_state_msg(self.q, stamp_ns=now))
+
+    def enable(self, flag: bool = True) -> SetBool.Response:
+        future = self.client.call_async(SetBool.Request(data=flag))
+        self.h.spin_until(future.done, what="the /t3dp/enable response")
+        return future.result()
+
+    def chunk(self, targets: np.ndarray, *, names=JOINT_NAMES, stamp_ns: int | None = None) -> JointTrajectory:
+        msg = JointTrajectory()
+        msg.header.stamp = ns_to_stamp(self.h.node.get_clock().now().nanoseconds if stamp_ns is None else stamp_ns)
+        msg.joint_names = list(names)
+        for k, row in enumerate(targets):
+            t = (k + 1) * 100_000_000
+            msg.points.append(
+                JointTrajectoryPoint(positions=[float(v) for v in row], time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9))
+            )
+        return msg
+
+    def close(self) -> None:
+        self.h.close()
+
+
+@pytest.fixture
+def bridge(ctx):
+    rig = BridgeRig(ctx)
+    yield rig
+    rig.close()
+
+
+def ramp(n: int = 16, step: float = 0.02) -> np.ndarray:
+    return HOME + np.array([step] * 6 + [step / 10]) * np.arange(1, n + 1)[:, None]
+
+
+def test_bridge_executes_chunks_within_limits_and_never_on_joint_states(bridge):
+    rig = bridge
+    rig.h.spin_for(0.2)
+    rig.chunk_pub.publish(rig.chunk(ramp()))
+    rig.h.wait_status("bridge", "chunk ignored: bridge disabled")
+    rig.h.spin_for(0.3)
+    assert not rig.cmds  # disabled by default
+    resp = rig.enable()
+    assert resp.success and resp.message == "enabled"
+    targets = ramp()
+    targets[:, 1] += 5.0  # joint2 far beyond its 3.14 rad limit
+    rig.chunk_pub.publish(rig.chunk(targets))
+    rig.h.spin_until(lambda: len(rig.cmds) >= 8, timeout=5.0, what="8 commands")
+    rig.h.spin_for(0.4)
+    assert len(rig.cmds) == 8  # the first n_execute only
+    prev = HOME
+    for msg in rig.cmds:
+        assert tuple(msg.name) == JOINT_NAMES
+        q = np.array(msg.position)
+        assert np.all(np.isfinite(q)) and np.all(q >= POSITION_LOWER) and np.all(q <= POSITION_UPPER)
+        assert np.all(np.abs(q - prev) <= np.array([0.1] * 6 + [0.01]) + 1e-9)
+        prev = q
+    np.testing.assert_allclose(np.array(rig.cmds[0].position)[[0, 2, 3, 4, 5, 6]], targets[0, [0, 2, 3, 4, 5, 6]])
+    assert not rig.on_joint_states
+    topics = dict(rig.h.node.get_publisher_names_and_types_by_node("bridge", "/"))
+    assert "/joint_states" not in topics and "/joint_ctrl_single" in topics
+
+
+def test_bridge_estop_stops_commands_and_latches(bridge):
+    rig = bridge
+    assert rig.enable().success
+    rig.chunk_pub.publish(rig.chunk(ramp(step=0.005)))
+    rig.h.spin_until(lambda: len(rig.cmds) >= 2, what="commands")
+    rig.estop_pub.publish(Bool(data=True))
+    rig.h.wait_status("bridge", "e-stop pressed")
+    n = len(rig.cmds)
+    rig.chunk_pub.publish(rig.chunk(ramp(step=0.005)))
+    rig.h.spin_for(0.5)
+    assert len(rig.cmds) == n  # nothing after the e-stop
+    resp = rig.enable()
+    assert not resp.success and "pressed" in resp.message
+    rig.estop_pub.publish(Bool(data=False))
+    rig.h.wait_status("bridge", "still latched")
+    rig.chunk_pub.publish(rig.chunk(ramp(step=0.005)))
+    rig.h.spin_for(0.4)
+    assert len(rig.cmds) == n  # released but not re-enabled
+    resp = rig.enable()
+    assert resp.success and "latch cleared" in resp.message
+    rig.chunk_pub.publish(rig.chunk(ramp(step=0.005)))
+    rig.h.spin_until(lambda: len(rig.cmds) > n, what="commands after re-enable")
+    assert not rig.on_joint_states
+
+
+def test_bridge_rejects_a_chunk_with_nan(bridge):
+    rig = bridge
+    assert rig.enable().success
+    bad = ramp()
+    bad[5, 2] = float("nan")
+    rig.chunk_pub.publish(rig.chunk(bad))
+    line = rig.h.wait_status("bridge", "non-finite")
+    assert line.level is Level.ERROR and line.reason.startswith("chunk rejected:")
+    rig.h.spin_for(0.4)
+    assert not rig.cmds
+    perm = [6, 0, 1, 2, 3, 4, 5]  # reordered names are fine
+    rig.chunk_pub.publish(rig.chunk(ramp()[:, perm], names=[JOINT_NAMES[i] for i in perm]))
+    rig.h.spin_until(lambda: rig.cmds, what="commands of the reordered chunk")
+    np.testing.assert_allclose(rig.cmds[0].position, ramp()[0])
+
+
+def test_bridge_stale_joint_states_hold(ctx):
+    rig = BridgeRig(ctx, state_timeout_ms=100.0)
+    try:
+        assert rig.enable().success
+        rig.h.spin_until(lambda: rig.node.logic.measured is not None, what="a joint state at the bridge")
+        rig.silent = True  # the driver goes silent
+        rig.h.spin_for(0.3)
+        rig.chunk_pub.publish(rig.chunk(ramp()))
+        rig.h.wait_status("bridge", "joint state is stale")
+        rig.h.spin_for(0.3)
+        assert not rig.cmds
+        rig.silent = False  # the driver is back: a new chunk moves again
+        rig.h.spin_for(0.2)
+        rig.chunk_pub.publish(rig.chunk(ramp()))
+        rig.h.spin_until(lambda: rig.cmds, what="commands once joint states flow again")
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "cli"),
+    [
+        ({"command_topic": "/joint_states"}, None),
+        ({}, ["--ros-args", "-r", "/joint_ctrl_single:=/joint_states"]),
+        ({"max_step_rad": 1.0}, None),
+        ({"control_rate_hz": "fast"}, None),
+    ],
+    ids=["param_joint_states", "remapped_to_joint_states", "step_too_large", "wrong_type"],
+)
+def test_bridge_bad_configuration_fails_configure(ctx, overrides, cli):
+    node = BridgeNode(
+        context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()], cli_args=cli
+    )
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert "/joint_states" not in dict(node.get_publisher_names_and_types_by_node("bridge", "/"))
+    finally:
+        node.destroy_node()
+
+
+def test_bridge_integer_rate_parameter_is_accepted(ctx):
+    node = BridgeNode(context=ctx, parameter_overrides=[Parameter("control_rate_hz", value=20)])
+    try:
+        assert node.trigger_configure() == SUCCESS
+        assert node.logic.config.control_rate_hz == 20.0
+    finally:
+        node.destroy_node()
+
+
+# ------------------------------------------------------------------------------------------------ pure helpers
+def test_status_format_parse_and_throttle():
+    from t3dp_nodes.status import StatusFormatError, StatusReporter, format_status
+
+    line = format_status("bridge", "error", "chunk rejected:\n  NaN at point 3")
+    assert line == "bridge: error: chunk rejected: NaN at point 3"
+    assert parse_status(line).reason == "chunk rejected: NaN at point 3"
+    with pytest.raises(StatusFormatError):
+        parse_status("bridge - oops")
+    published, logged, now = [], [], [0.0]
+    rep = StatusReporter("perception", publish=published.append, log=lambda lvl, t: logged.append(t),
+                         clock_s=lambda: now[0], period_s=2.0)
+    assert rep.warn("no joint state within 100 ms (nearest is 523 ms before it)")
+    now[0] = 0.5
+    assert not rep.warn("no joint state within 100 ms (nearest is 611 ms before it)")  # same kind, same burst
+    assert rep.warn("cloud rejected: cloud is empty")  # another kind goes out at once
+    now[0] = 2.6
+    assert rep.warn("no joint state within 100 ms (nearest is 700 ms before it)")
+    assert published[-1].endswith("(1 similar suppressed)") and len(published) == len(logged) == 3
+
+
+def test_observation_and_embedding_messages_round_trip():
+    from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_to_msg
+    from t3dp_nodes.perception_node import Observation, ObservationMessageError, observation_to_msg
+
+    rng = np.random.default_rng(0)
+    obs = Observation(points=rng.normal(size=(512, 3)), state=HOME, stamp_ns=T_CLOUD, state_stamp_ns=T_CLOUD - 3)
+    back = observation_from_msg(observation_to_msg(obs))
+    np.testing.assert_array_equal(back.points, obs.points)
+    np.testing.assert_allclose(back.state, HOME, rtol=1e-6)
+    assert (back.stamp_ns, back.state_stamp_ns, back.frame_id) == (T_CLOUD, T_CLOUD - 3, "base_link")
+    msg = observation_to_msg(obs)
+    msg.data = msg.data[:-1]
+    with pytest.raises(ObservationMessageError, match="expected 1543 values"):
+        observation_from_msg(msg)
+    text = "Pick up the pill bottle and place it at x 31 cm, y -4 cm. (a=b)"
+    emb = embedding_from_msg(embedding_to_msg(np.arange(4.0), fingerprint="00ff", instruction=text))
+    assert emb.instruction == text and emb.fingerprint == "00ff" and emb.vector.dtype == np.float32
+    with pytest.raises(EmbeddingMessageError, match="non-finite|NaN"):
+        embedding_to_msg(np.array([np.nan]), fingerprint="00", instruction="x")
+    with pytest.raises(EmbeddingMessageError, match="hex"):
+        embedding_to_msg(np.zeros(3), fingerprint="", instruction="x")
+
+
+def test_parameter_checkers():
+    from t3dp_nodes.params import ParameterValidationError, ParamSpec, as_float, as_int, check_values, topic_name
+
+    specs = (
+        ParamSpec("rate", 10.0, "[Hz]", check=as_float(lo=0.0, lo_open=True)),
+        ParamSpec("n", 8, "", check=as_int(lo=1, hi=16)),
+        ParamSpec("topic", "/joint_ctrl_single", "", check=topic_name(forbidden=("/joint_states",))),
+    )
+    assert check_values({"rate": 20}, specs) == {"rate": 20.0, "n": 8, "topic": "/joint_ctrl_single"}
+    with pytest.raises(ParameterValidationError) as err:
+        check_values({"rate": 0.0, "n": True, "topic": "joint_states"}, specs)
+    assert "rate=0.0" in str(err.value) and "n=True" in str(err.value) and "topic='joint_states'" in str(err.value)
+
+
+def test_language_logic_without_ros():
+    from t3dp_nodes.language_node import LanguageLogic
+
+    calls = []
+    logic = LanguageLogic(TASK, embed=lambda t: calls.append(t) or np.ones(8), fingerprint="abc1", cache_size=1)
+    assert logic.on_instruction("  " + GOOD + "\n").embedding.instruction == GOOD
+    assert logic.on_instruction(GOOD).cached and len(calls) == 1
+    other = TASK.format_instruction((0.25, 0.10))
+    logic.on_instruction(other)
+    assert not logic.on_instruction(GOOD).cached  # evicted (cache_size 1)
+    res = logic.on_instruction("Pick up the pill bottle and place it at x 20 cm, y 16 cm.")  # r = 25.6 cm: fine
+    assert res.embedding is not None
+    res = logic.on_instruction("Pick up the pill bottle and place it at x 10 cm, y 0 cm.")
+    assert res.embedding is None and "outside the feasible range" in res.error
+    bad = LanguageLogic(TASK, embed=lambda t: np.array([np.nan]), fingerprint="abc1")
+    assert "non-finite" in bad.on_instruction(GOOD).error
+
+
+def test_perception_logic_pairs_the_newest_state_within_the_window(scene):
+    from t3dp_core.pointcloud import CloudPreprocessor
+    from t3dp_nodes.perception_node import PerceptionLogic, StaleStateError
+
+    logic = PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()), max_state_age_ms=50.0)
+    with pytest.raises(StaleStateError, match="no joint state received yet"):
+        logic.pair(T_CLOUD)
+    for dt_ms in (-80, -30, 10, 60):
+        logic.on_joint_state(HOME + dt_ms, T_CLOUD + dt_ms * 1_000_000)
+    t, q = logic.pair(T_CLOUD)
+    assert t == T_CLOUD + 10_000_000 and q[0] == HOME[0] + 10
+    with pytest.raises(StaleStateError, match="nearest is 120 ms after"):
+        logic.pair(T_CLOUD - 200_000_000)
+    buf = scene_cloud(twin_calibration(), stamp_ns=T_CLOUD)
+    res = logic.on_cloud(buf)
+    assert res.observation is not None and res.observation.points.shape == (512, 3)
+
+
+def test_every_node_cycles_through_its_lifecycle(ctx):
+    fake = Embedder(embed=lambda text: np.ones(4, np.float32), fingerprint="0123", name="fake")
+    nodes = [PerceptionNode(context=ctx), LanguageNode(context=ctx, embedder_factory=lambda name: fake), BridgeNode(context=ctx)]
+    try:
+        for node in nodes:
+            for step in ("configure", "activate", "deactivate", "cleanup", "configure", "activate", "shutdown"):
+                assert getattr(node, f"trigger_{step}")() == SUCCESS, f"{node.get_name()}: {step}"
+    finally:
+        for node in nodes:
+            node.destroy_node()
