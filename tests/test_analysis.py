@@ -1,0 +1,42 @@
+"""Specification-geometry metrics and the same-state action probe on cases with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from t3dp_core.analysis.geometry import knn_preservation, specification_geometry
+from t3dp_core.analysis.probe import same_state_probe
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def test_geometry_of_a_faithful_and_of_a_scrambled_embedding(rng):
+    specs = rng.uniform(0, 1, (20, 2))
+    faithful = np.concatenate([specs, np.ones((20, 1))], axis=1) * 10  # cosine distance follows position
+    W, b = rng.normal(0, 3, (2, 500)), rng.uniform(0, 2 * np.pi, 500)
+    perfect = specification_geometry(specs, np.cos(specs @ W + b))  # random Fourier features: cosine ~ RBF kernel
+    assert perfect["knn@3"] > 0.6 and perfect["spearman"] > 0.5
+    scrambled = specification_geometry(specs, rng.normal(size=(20, 16)))
+    assert abs(scrambled["spearman"]) < 0.3 and scrambled["knn@3"] < 0.4
+    assert specification_geometry(specs, faithful)["spearman"] > scrambled["spearman"]
+
+
+def test_knn_hand_computed():
+    specs = np.array([[0.0], [1.0], [2.0], [10.0], [11.0]])
+    # Embeddings on a circle in the same order: cosine neighbours = spec neighbours for k=1.
+    ang = np.array([0.0, 0.1, 0.2, 1.0, 1.1])
+    emb = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    assert knn_preservation(specs, emb, k=1) == 1.0
+    with pytest.raises(ValueError, match="more than 3"):
+        knn_preservation(specs[:3], emb[:3], k=3)
+
+
+def test_probe_state_only_collapses_and_an_informative_condition_helps(rng):
+    S, K = 4, 12
+    spec = rng.uniform(-1, 1, (K, 2))
+    states = np.repeat(rng.normal(size=(S, 1, 7)), K, axis=1)  # same state for every spec of a source
+    targets = np.concatenate([np.repeat(spec[None], S, axis=0), np.zeros((S, K, 5))], axis=2) + states * 0.1
+    res = same_state_probe(states, targets, {"state_only": None, "informative": spec, "noise": rng.normal(size=(K, 2))}, steps=600)
+    assert res["informative"]["mae"] < 0.75 * res["state_only"]["mae"]
+    assert res["noise"]["mae"] > res["informative"]["mae"]
