@@ -39,7 +39,8 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
 fi
 
-stamp_key=$(cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)
+# Re-install when the pins or the set of top-level packages change (the editable finder maps them at install time).
+stamp_key=$( (cat pyproject.toml constraints.txt; ls -d */__init__.py 2>/dev/null) | sha256sum | cut -c1-16)
 stamp="$VENV/.t3dp-installed-$stamp_key"
 if [ ! -f "$stamp" ]; then
   say "installing t3dp and its pinned dependencies (first run: a few minutes)"
