@@ -1,0 +1,245 @@
+"""The unseen-specification experiment on the twin: DP3 (none) vs raw vs global (T2DA) vs fine (T3DP).
+
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu|paper] [--out results/move_pill_bottle]
+
+1. Demonstrations: the expert's 20 training demos (one per training specification, start i) — made once,
+   reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
+   probe (their instructions never reach training).
+2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
+   encoder, demos, splits and optimisation budget (``BUDGETS``).
+3. Closed-loop evaluation of every bundle on the 20 held-out specifications (and the 20 training ones).
+4. Representation geometry (Spearman, kNN@3) of the held-out instructions for raw / global / fine, and the
+   same-state action probe (state only / global / fine).
+5. ``OUT/results.json``, ``OUT/results.md`` (mean +- std per variant), ``OUT/success.png`` and
+   ``OUT/target_map.png`` (held-out targets coloured by final error, per variant).
+Nothing is tuned on held-out specifications: budgets and hyper-parameters are fixed in ``BUDGETS`` before.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from t3dp_core.config import config_to_dict
+from t3dp_core.data import DemoDataset
+from t3dp_core.models.behavior import BehaviorEncoderConfig
+from t3dp_core.models.dp3 import PolicyTrainConfig
+from t3dp_core.tasks import get_task
+from t3dp_core.training.align import AlignTrainConfig
+from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.pipeline import PipelineConfig
+from t3dp_core.training.policy import PolicyStageConfig
+
+VARIANT_ORDER = ("none", "raw", "global", "fine")
+
+#: Optimisation budgets, identical for every variant. ``cpu`` fits this 2-core machine; ``paper`` is the
+#: paper's (500 / 375 / 300 epochs at batch 128 / 128 / 512) for a GPU.
+BUDGETS: dict[str, PipelineConfig] = {
+    "cpu": PipelineConfig(
+        behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=400, lr=3e-4, eval_every=100, val_windows=128,
+                                     encoder=BehaviorEncoderConfig()),
+        align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
+        policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
+    ),
+    "paper": PipelineConfig(
+        behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
+        align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
+        policy=PolicyStageConfig(preset="paper", batch_size=512, steps=300 * 8, device="cuda"),
+    ),
+}
+
+
+def _save_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, default=float))
+
+
+def mean_std(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, float)
+    return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
+
+
+def demonstrations(task: str, out: Path, *, progress: bool = True) -> DemoDataset:
+    """The 20 training demonstrations (made once, then reused)."""
+    from t3dp_sim.demos import write_demos
+
+    path = out / "data" / f"{task}_train.zarr"
+    if path.exists():
+        return DemoDataset(path)
+    return write_demos(task=task, split="train", out=out / "data", bags=False, progress=progress)
+
+
+def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Same-state probe samples from expert runs (no rendering) on the held-out specifications.
+
+    For each source (a start configuration) every held-out specification is run; the state is taken at the
+    first step where the experts' actions for different targets diverge (identical across specifications),
+    the target is the action 8 steps later minus that state (the specification-dependent displacement).
+    """
+    from t3dp_sim.env import TwinEnv
+    from t3dp_sim.experts import run_expert
+
+    spec_task = get_task(task)
+    specs = spec_task.splits()["heldout"]
+    starts = spec_task.start_configurations(sources, seed=2) if spec_task.object_name else [None] * sources
+    states, targets = [], []
+    with TwinEnv(task, render=False) as env:
+        for start in starts:
+            runs = [run_expert(env, spec=s, start=start, seed=0) for s in specs]
+            n = min(len(r) for r in runs)
+            acts = np.stack([r.action[:n] for r in runs])
+            spread = np.abs(acts - acts[:1]).max(axis=(0, 2))
+            t = int(np.argmax(spread > 1e-6)) if np.any(spread > 1e-6) else 0
+            t8 = min(t + 8, n - 1)
+            states.append(np.stack([r.state[t] for r in runs]))
+            targets.append(np.stack([r.action[t8] - r.state[t] for r in runs]))
+    return np.stack(states), np.stack(targets)
+
+
+def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
+                   budget: str = "cpu", episodes: int | None = None, eval_train: bool = True, progress: bool = True) -> dict:
+    from t3dp_core.analysis.geometry import specification_geometry
+    from t3dp_core.analysis.probe import same_state_probe
+    from t3dp_core.models.condition import TextConditioner
+    from t3dp_core.training.align import train_align
+    from t3dp_core.training.behavior import train_behavior
+    from t3dp_core.training.policy import train_policy
+    from t3dp_sim.evaluate import evaluate_bundle
+
+    out = Path(out)
+    cfg = BUDGETS[budget]
+    t_start = time.time()
+    dataset = demonstrations(task, out, progress=progress)
+    behavior = out / "behavior"
+    if not (behavior / "best" / "model.safetensors").is_file():
+        train_behavior(dataset=dataset, out=behavior, config=replace(cfg.behavior, seed=0), progress=progress)
+    heldout = get_task(task).splits()["heldout"]
+    instructions = [get_task(task).format_instruction(s) for s in heldout]
+    probe_states, probe_targets = probe_data(task)
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    for seed in seeds:
+        for variant in variants:
+            run = out / "runs" / f"seed{seed}" / variant
+            result_path = run / "result.json"
+            if result_path.is_file():
+                runs[variant].append(json.loads(result_path.read_text()))
+                continue
+            t0 = time.time()
+            align = train_align(dataset=dataset, behavior=behavior / "best", out=run / "align",
+                                config=replace(cfg.align, variant=variant, seed=seed), progress=progress)
+            pol = train_policy(dataset=dataset, text=align["best"], out=run / "policy",
+                               config=replace(cfg.policy, variant=variant, seed=seed), progress=progress)
+            train_s = time.time() - t0
+            ev = {"heldout": evaluate_bundle(pol["bundle"], task=task, split="heldout", episodes=episodes, seed=seed, progress=progress)}
+            if eval_train:
+                ev["train"] = evaluate_bundle(pol["bundle"], task=task, split="train", episodes=episodes, seed=seed, progress=progress)
+            record: dict[str, Any] = {"seed": seed, "variant": variant, "train_seconds": round(train_s, 1), "eval": ev,
+                                      "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"]}
+            if variant != "none":
+                cond = TextConditioner.load(run / "align" / "best")
+                emb = np.stack([cond.embed(i) for i in instructions])
+                record["geometry"] = specification_geometry(heldout, emb)
+                record["probe_condition"] = emb.tolist()
+            _save_json(result_path, record)
+            runs[variant].append(record)
+    probe_conditions: dict[str, np.ndarray | None] = {"state_only": None}
+    for variant in ("raw", "global", "fine"):
+        if runs.get(variant):
+            probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
+    probe = same_state_probe(probe_states, probe_targets, probe_conditions)
+    summary = summarise(task=task, runs=runs, probe=probe, budget=budget, seeds=seeds, cfg=cfg, wall_s=time.time() - t_start)
+    _save_json(out / "results.json", summary)
+    (out / "results.md").write_text(markdown_table(summary))
+    plot_results(summary, out, task=task)
+    return summary
+
+
+def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: str, seeds, cfg: PipelineConfig, wall_s: float) -> dict:
+    variants: dict[str, Any] = {}
+    for variant, records in runs.items():
+        if not records:
+            continue
+        entry: dict[str, Any] = {}
+        for split in ("heldout", "train"):
+            evs = [r["eval"][split] for r in records if split in r["eval"]]
+            if evs:
+                entry[split] = {
+                    "success_rate": mean_std([e["success_rate"] for e in evs]),
+                    "final_error_cm": mean_std([e["mean_final_error_cm"] for e in evs]),
+                    "episode_length": mean_std([e["mean_episode_length"] for e in evs]),
+                    "per_spec": [e["per_spec"] for e in evs],
+                }
+        geo = [r["geometry"] for r in records if "geometry" in r]
+        if geo:
+            entry["geometry"] = {"spearman": mean_std([g["spearman"] for g in geo]), "knn@3": mean_std([g["knn@3"] for g in geo])}
+        entry["train_seconds"] = mean_std([r["train_seconds"] for r in records])
+        variants[variant] = entry
+    return {
+        "task": task,
+        "budget": budget,
+        "budget_config": config_to_dict(cfg),
+        "seeds": list(seeds),
+        "variants": variants,
+        "action_probe_mae": probe,
+        "machine": f"{platform.node()} {platform.machine()} ({platform.processor() or 'cpu'})",
+        "wall_seconds": round(wall_s, 1),
+    }
+
+
+def markdown_table(summary: dict) -> str:
+    lines = [f"# {summary['task']}: held-out specification success (budget {summary['budget']}, seeds {summary['seeds']})", "",
+             "| variant | held-out success | held-out error [cm] | train success | Spearman | kNN@3 |", "|---|---|---|---|---|---|"]
+    names = {"none": "DP3 (none)", "raw": "raw language", "global": "global (T2DA)", "fine": "fine (T3DP)"}
+    for v in VARIANT_ORDER:
+        e = summary["variants"].get(v)
+        if e is None:
+            continue
+        fmt = lambda m, scale=1.0, d=1: f"{m['mean'] * scale:.{d}f} ± {m['std'] * scale:.{d}f}"  # noqa: E731
+        geo = e.get("geometry")
+        lines.append(f"| {names[v]} | {fmt(e['heldout']['success_rate'], 100)} % | {fmt(e['heldout']['final_error_cm'])} | "
+                     f"{fmt(e['train']['success_rate'], 100) + ' %' if 'train' in e else '-'} | "
+                     f"{fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
+    lines += ["", "Same-state action probe, MAE (lower is better):", "", "| condition | MAE |", "|---|---|"]
+    for name, r in summary["action_probe_mae"].items():
+        lines.append(f"| {name} | {r['mae']:.4f} ± {r['mae_std']:.4f} |")
+    lines += ["", f"Machine: {summary['machine']}; wall time {summary['wall_seconds']} s."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_results(summary: dict, out: Path, *, task: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vs = [v for v in VARIANT_ORDER if v in summary["variants"]]
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    means = [summary["variants"][v]["heldout"]["success_rate"]["mean"] * 100 for v in vs]
+    stds = [summary["variants"][v]["heldout"]["success_rate"]["std"] * 100 for v in vs]
+    ax.bar(vs, means, yerr=stds, color=["0.6", "tab:gray", "tab:blue", "tab:orange"][: len(vs)], capsize=4)
+    ax.set_ylabel("held-out success [%]")
+    ax.set_ylim(0, 100)
+    ax.set_title(task)
+    fig.tight_layout()
+    fig.savefig(out / "success.png")
+    plt.close(fig)
+    specs = get_task(task).splits()["heldout"]
+    fig, axes = plt.subplots(1, len(vs), figsize=(3.2 * len(vs), 3.2), dpi=120, squeeze=False)
+    for ax, v in zip(axes[0], vs):
+        per = summary["variants"][v]["heldout"]["per_spec"][0]
+        err = [p["final_error_cm"] for p in per]
+        sc = ax.scatter(specs[: len(err), 1] * 100, specs[: len(err), 0] * 100, c=err, cmap="viridis_r", vmin=0, vmax=15, s=40)
+        ax.set_title(v)
+        ax.invert_xaxis()
+        ax.set_xlabel("y [cm]")
+        ax.set_aspect("equal")
+    axes[0][0].set_ylabel("x [cm]")
+    fig.colorbar(sc, ax=axes[0].tolist(), label="final error [cm] (seed 0)")
+    fig.savefig(out / "target_map.png")
+    plt.close(fig)
