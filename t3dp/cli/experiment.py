@@ -1,0 +1,32 @@
+"""``t3dp experiment run --task T``: the unseen-specification experiment on the twin (see t3dp_sim.experiment).
+
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu] [--episodes 20] [--out results/move_pill_bottle]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="DP3 vs raw vs global vs fine on held-out specifications in the twin")
+    esub = p.add_subparsers(dest="experiment_command", metavar="SUBCOMMAND")
+    esub.required = True
+    run = esub.add_parser("run", help="make/reuse demos, train all variants, evaluate, analyse, write results/")
+    run.add_argument("--task", required=True, choices=("move_pill_bottle", "move_stapler", "reach"))
+    run.add_argument("--seeds", type=int, nargs="+", default=[0])
+    run.add_argument("--variants", nargs="+", default=["none", "raw", "global", "fine"], choices=["none", "raw", "global", "fine"])
+    run.add_argument("--budget", default="cpu", choices=("cpu", "paper"))
+    run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
+    run.add_argument("--no-train-eval", action="store_true", help="evaluate on held-out specifications only")
+    run.add_argument("--out", default=None, help="default results/<task>")
+    run.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from t3dp_sim.experiment import markdown_table, run_experiment
+
+    summary = run_experiment(task=args.task, out=args.out or f"results/{args.task}", seeds=tuple(args.seeds), variants=tuple(args.variants),
+                             budget=args.budget, episodes=args.episodes, eval_train=not args.no_train_eval)
+    print(markdown_table(summary))
+    return 0
