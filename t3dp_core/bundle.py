@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -28,20 +27,11 @@ from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TextConditioner
 from t3dp_core.models.dp3 import DP3Config, DP3Policy
+from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
 BUNDLE_FORMAT = "t3dp-bundle"
 BUNDLE_VERSION = 1
-
-
-@dataclass(frozen=True)
-class Observation:
-    """One policy observation: ``points`` (512, 3) float32 [m, base_link], ``state`` (7,) joint1..6 [rad] +
-    gripper opening [m], ``stamp_ns`` the cloud's header stamp."""
-
-    points: np.ndarray
-    state: np.ndarray
-    stamp_ns: int = 0
 
 
 def write_bundle(directory: str | os.PathLike, *, conditioner: TextConditioner, policy: DP3Policy, normalizer: MinMaxNormalizer,

@@ -58,6 +58,7 @@ from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
 from t3dp_core.calibration import Calibration, CalibrationError, load_calibration
+from t3dp_core.observation import Observation, ObservationError
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
 from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
@@ -86,37 +87,8 @@ NS_PER_MS = 1_000_000
 
 
 # ------------------------------------------------------------------------------------------------ observation
-class ObservationMessageError(ValueError):
+class ObservationMessageError(ObservationError):
     """A Float32MultiArray does not follow the observation encoding."""
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What the policy consumes.
-
-    points: (N, 3) float32 [m, base_link] (N = 512).
-    state: (7,) joint1..joint6 [rad], gripper opening [m] (float32 on the wire).
-    stamp_ns: the cloud's header stamp [ns] (the action chunk's header.stamp must repeat it).
-    state_stamp_ns: header stamp of the paired joint state [ns].
-    """
-
-    points: np.ndarray
-    state: np.ndarray
-    stamp_ns: int
-    state_stamp_ns: int
-    frame_id: str = BASE_FRAME
-
-    def __post_init__(self) -> None:
-        pts = np.asarray(self.points, dtype=np.float32)
-        st = np.asarray(self.state, dtype=np.float32).reshape(-1)
-        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
-            raise ObservationMessageError(f"points must be (N, 3) with N > 0, got {pts.shape}")
-        if st.size != STATE_DIM:
-            raise ObservationMessageError(f"state must have {STATE_DIM} values, got {st.size}")
-        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(st))):
-            raise ObservationMessageError("observation holds NaN/inf values")
-        object.__setattr__(self, "points", pts)
-        object.__setattr__(self, "state", st)
 
 
 def observation_to_msg(obs: Observation) -> Float32MultiArray:
