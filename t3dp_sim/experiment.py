@@ -67,12 +67,12 @@ def mean_std(values: list[float]) -> dict[str, float]:
 
 def demonstrations(task: str, out: Path, *, progress: bool = True) -> DemoDataset:
     """The 20 training demonstrations (made once, then reused)."""
-    from t3dp_sim.demos import write_demos
+    from t3dp_sim.demos import record_demos
 
     path = out / "data" / f"{task}_train.zarr"
     if path.exists():
         return DemoDataset(path)
-    return write_demos(task=task, split="train", out=out / "data", bags=False, progress=progress)
+    return DemoDataset(record_demos(task, split="train", out=out / "data", bags=False, progress=progress)["dataset"])
 
 
 def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
