@@ -131,11 +131,17 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                 runs[variant].append(json.loads(result_path.read_text()))
                 continue
             t0 = time.time()
-            align = train_align(dataset=dataset, behavior=behavior / "best", out=run / "align",
-                                config=replace(cfg.align, variant=variant, seed=seed), progress=progress)
-            pol = train_policy(dataset=dataset, text=align["best"], out=run / "policy",
-                               config=replace(cfg.policy, variant=variant, seed=seed), progress=progress)
-            train_s = time.time() - t0
+            trained = run / "trained.json"
+            if trained.is_file():  # training finished before (e.g. the evaluation was interrupted): reuse it
+                pol = json.loads(trained.read_text())
+            else:
+                align = train_align(dataset=dataset, behavior=behavior / "best", out=run / "align",
+                                    config=replace(cfg.align, variant=variant, seed=seed), progress=progress)
+                pol = train_policy(dataset=dataset, text=align["best"], out=run / "policy",
+                                   config=replace(cfg.policy, variant=variant, seed=seed), progress=progress)
+                pol["train_seconds"] = round(time.time() - t0, 1)
+                _save_json(trained, pol)
+            train_s = pol["train_seconds"]
             ev = {"heldout": evaluate_bundle(pol["bundle"], task=task, split="heldout", episodes=episodes, seed=seed, progress=progress)}
             if eval_train:
                 ev["train"] = evaluate_bundle(pol["bundle"], task=task, split="train", episodes=episodes, seed=seed, progress=progress)
