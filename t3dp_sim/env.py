@@ -121,7 +121,7 @@ class TwinEnv:
     Args:
         task_name: ``move_pill_bottle``, ``move_stapler`` or ``reach``.
         control_period_s: one action's duration [s]; a multiple of the 2 ms physics step.
-        seed: default seed of :meth:`reset` (object start, camera noise, point sampling).
+        seed: default seed of :meth:`reset` (object start, camera noise); frame k's point sampling uses seed k.
         camera_noise: optional :class:`DepthNoise` of the D435i model.
         render: render the camera (``False``: observations without cloud / points, much faster).
         calibration_path: calibration file the observation points are computed with (the shipped twin file).
@@ -211,7 +211,8 @@ class TwinEnv:
             spec: the task's specification [m, base_link] ((x, y) target for placements, (x, y, z) for reach).
             start: object start (x, y, yaw) [m, m, rad]; ``None`` draws one uniformly from the task's start
                 region with ``seed``. Must be ``None`` for ``reach`` (no object).
-            seed: episode seed (start draw, camera noise, point sampling); default the env's seed.
+            seed: episode seed (start draw, camera noise); default the env's seed. The 512-point sampling of
+                frame k uses seed k (the bag converter's convention), whatever the episode seed.
             check_feasible: refuse a specification outside the task's feasible region.
 
         Raises:
@@ -318,8 +319,9 @@ class TwinEnv:
         cloud = points = None
         if self.camera is not None:
             cloud = self.camera.capture(stamp_ns=stamp)
-            sample_seed = int(np.random.SeedSequence([self._episode_seed, 2, self._steps]).generate_state(1)[0])
-            points = self.preprocessor(cloud, seed=sample_seed).points
+            # frame k of an episode (k = control steps taken) samples its 512 points with seed k: the convention
+            # of t3dp_core.bags.to_dataset, so a dataset rebuilt from the twin's bags is bit-identical
+            points = self.preprocessor(cloud, seed=self._steps).points
         return Observation(cloud=cloud, points=points, state=self.measured_state(), stamp_ns=stamp)
 
     # ------------------------------------------------------------------------------------------ task state

@@ -76,6 +76,43 @@ def _policy(args: argparse.Namespace) -> dict:
     return {**bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim), "cpu": cpu, "target_p50_ms": 30.0}
 
 
+def _sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--frames", type=int, default=30, help="depth frames timed (after 2 warm-up frames)")
+    p.add_argument("--task", default="move_pill_bottle", choices=("move_pill_bottle", "move_stapler", "reach"))
+    p.add_argument("--physics-steps", type=int, default=5000, help="mj_step calls timed")
+
+
+@bench("sim", "the twin: one 640x480 depth frame (render_ms) and physics steps per second", _sim_args)
+def _sim(args: argparse.Namespace) -> dict:
+    from t3dp_sim.bench import bench_sim
+
+    if args.frames < 1 or args.physics_steps < 1:
+        raise CommandError("--frames and --physics-steps must be >= 1")
+    return bench_sim(frames=args.frames, task=args.task, physics_steps=args.physics_steps)
+
+
+def _graph_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bag", default=None, help="bag to replay (default: twin frames recorded by the bench)")
+    p.add_argument("--bundle", default=None, help="bundle (default: an untrained cpu-preset bundle)")
+    p.add_argument("--rate-hz", type=float, default=30.0, help="cloud rate of the replay [Hz]")
+    p.add_argument("--frames", type=int, default=90, help="twin frames recorded when no --bag is given")
+    p.add_argument("--loops", type=int, default=2, help="times the bag is played")
+    p.add_argument("--threads", type=int, default=1, help="the policy's torch threads")
+    p.add_argument("--max-state-age-ms", type=float, default=100.0, help="perception's joint-state pairing window [ms]")
+    p.add_argument("--in-process", action="store_true", help="perception in the policy's process (as t3dp up)")
+
+
+@bench("graph", "a bag replayed at 30 Hz through perception + policy: cloud stamp -> chunk latency", _graph_args)
+def _graph(args: argparse.Namespace) -> dict:
+    from t3dp_nodes.bench_graph import bench_graph
+
+    if args.rate_hz <= 0 or args.frames < 3 or args.loops < 1:
+        raise CommandError("--rate-hz must be > 0, --frames >= 3 and --loops >= 1")
+    return bench_graph(bag=args.bag, bundle=args.bundle, rate_hz=args.rate_hz, frames=args.frames, loops=args.loops,
+                       torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
+                       perception_process=not args.in_process, progress=not args.json)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")

@@ -1,0 +1,148 @@
+"""``t3dp sim ...``: the MuJoCo twin: expert demonstrations (dataset + bags), closed-loop evaluation, splits.
+
+    t3dp sim demos --task reach --split train --out demos/ [--bags] [--noise] [--seed 0] [--camera 424x240]
+    t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--json] [--rrd run.rrd]
+    t3dp sim targets --task move_pill_bottle --out splits.png
+    t3dp sim expert --task move_stapler [--split heldout] [--json]
+
+Specification i of a split runs from start configuration i (train: ``start_configurations(20, seed=0)``,
+held-out: ``seed=1``; :data:`t3dp_sim.demos.START_SEEDS`). Off-screen rendering uses ``MUJOCO_GL`` (egl unless
+set).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from t3dp.cli import CommandError
+
+TASK_CHOICES = ("move_pill_bottle", "move_stapler", "reach")
+SPLIT_CHOICES = ("train", "heldout")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="MuJoCo twin: demos, eval, targets, expert")
+    ssub = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    ssub.required = True
+
+    d = ssub.add_parser("demos", help="expert demonstrations of a split -> DIR/<task>_<split>.zarr (+ bags)",
+                        description="Run the scripted expert with rendering on every specification of the split "
+                                    "(paired with start configuration i), keep the successful episodes and write "
+                                    "DIR/<task>_<split>.zarr; with --bags also one ROS 2 bag (MCAP) per episode "
+                                    "under DIR/bags/<task>_<split>_<i:03d> with the real robot's topics.")
+    d.add_argument("--task", required=True, choices=TASK_CHOICES)
+    d.add_argument("--split", required=True, choices=SPLIT_CHOICES)
+    d.add_argument("--out", required=True, help="output folder")
+    d.add_argument("--bags", action="store_true", help="also write one bag per kept episode")
+    d.add_argument("--noise", action="store_true", help="D435i depth noise (stereo z^2 noise + 1%% dropout)")
+    d.add_argument("--seed", type=int, default=0, help="base seed; episode i uses seed + i (default 0)")
+    d.add_argument("--episodes", type=int, default=None, help="only the first N specifications (default all 20)")
+    d.add_argument("--camera", default="640x480", choices=("640x480", "424x240", "212x120"),
+                   help="depth profile of the rendered cloud (212x120: 424x240 + decimation filter 2)")
+    d.add_argument("--max-frames", type=int, default=None, help="truncate each episode to N frames (use with --keep-failed)")
+    d.add_argument("--keep-failed", action="store_true", help="keep unsuccessful (or truncated) episodes too")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing dataset / bags of this task and split")
+    d.add_argument("--json", action="store_true", help="print the summary as one JSON object, no progress bar")
+    d.set_defaults(func=_demos)
+
+    e = ssub.add_parser("eval", help="closed-loop success of a policy bundle on a split",
+                        description="Closed loop in process: every n_action_steps control steps the bundle predicts "
+                                    "a chunk from the last two observations and the first n_action_steps actions are "
+                                    "executed, until success-and-settled or the step limit. Reports success rate, "
+                                    "final error [cm], episode length [steps] and policy latency p50 [ms].")
+    e.add_argument("--bundle", required=True, help="bundle folder (t3dp train ... output)")
+    e.add_argument("--task", required=True, choices=TASK_CHOICES)
+    e.add_argument("--split", default="heldout", choices=SPLIT_CHOICES)
+    e.add_argument("--episodes", type=int, default=None, help="only the first N specifications (default all 20)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--max-steps", type=int, default=None, help="episode step limit [control steps] (default the task's)")
+    e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
+    e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
+    e.set_defaults(func=_eval)
+
+    t = ssub.add_parser("targets", help="PNG of the training / held-out targets over the feasible region",
+                        description="Plot the task's 20 training and 20 held-out specifications (t3dp_core.tasks.plot_splits).")
+    t.add_argument("--task", required=True, choices=TASK_CHOICES)
+    t.add_argument("--out", required=True, help="PNG path")
+    t.set_defaults(func=_targets)
+
+    x = ssub.add_parser("expert", help="scripted expert success rate on a split (physics only)",
+                        description="Expert success on the split, specification i with start configuration i "
+                                    "(train: starts seed 0, heldout: seed 1; --seed overrides), without rendering.")
+    x.add_argument("--task", required=True, choices=TASK_CHOICES)
+    x.add_argument("--split", default="train", choices=SPLIT_CHOICES)
+    x.add_argument("--seed", type=int, default=None, help="start-configuration and episode seed (default per split)")
+    x.add_argument("--json", action="store_true", help="print one JSON object")
+    x.set_defaults(func=_expert)
+
+
+def _demos(args: argparse.Namespace) -> int:
+    from t3dp_sim.demos import DemoError, record_demos
+
+    try:
+        summary = record_demos(args.task, split=args.split, out=args.out, bags=args.bags, noise=args.noise, seed=args.seed,
+                               episodes=args.episodes, profile=args.camera, max_frames=args.max_frames,
+                               keep_failed=args.keep_failed, overwrite=args.overwrite, progress=not args.json)
+    except DemoError as exc:
+        raise CommandError(str(exc)) from None
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"{summary['task']} / {summary['split']}: expert success {summary['successes']}/{summary['episodes']} "
+          f"({summary['expert_success_rate'] * 100:.0f}%), kept {summary['kept']} episodes, {summary['frames']} frames "
+          f"({summary['camera']} clouds{', noisy' if summary['noise'] else ''})")
+    print(f"  dataset: {summary['dataset']}")
+    if summary["bags"]:
+        print(f"  bags:    {len(summary['bags'])} under {args.out}/bags/")
+    for f in summary["failures"]:
+        print(f"  spec {f['spec_id']}: {f['reason']}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from t3dp_sim.evaluate import EvaluationError, evaluate_bundle, format_report
+
+    try:
+        report = evaluate_bundle(args.bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
+                                 record=args.rrd, progress=not args.json, max_steps=args.max_steps)
+    except EvaluationError as exc:
+        raise CommandError(str(exc)) from None
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_report(report))
+        if args.rrd:
+            print(f"  recording: {args.rrd}")
+    if report["errors"]:
+        print(f"t3dp: warning: {report['errors']} episode(s) ended on a refused policy output (see per_spec errors)",
+              file=sys.stderr)
+    return 0
+
+
+def _targets(args: argparse.Namespace) -> int:
+    from t3dp_core.tasks import get_task, plot_splits
+
+    plot_splits(get_task(args.task), args.out)
+    print(args.out)
+    return 0
+
+
+def _expert(args: argparse.Namespace) -> int:
+    from t3dp_sim.demos import START_SEEDS
+    from t3dp_sim.experts import evaluate_expert
+
+    seed = START_SEEDS[args.split] if args.seed is None else args.seed
+    result = evaluate_expert(args.task, split=args.split, pairing="paired", render=False, seed=seed)
+    result["seed"] = seed
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{result['task']} / {result['split']}: expert success {result['successes']}/{result['episodes']} "
+          f"({result['success_rate'] * 100:.0f}%), final error mean {result['final_error_m']['mean'] * 100:.2f} cm, "
+          f"max {result['final_error_m']['max'] * 100:.2f} cm")
+    for f in result["failures"]:
+        reason = f["error"] if "error" in f else f"final error {f['final_error_m'] * 100:.1f} cm"
+        print(f"  spec {f['spec_id']}: {reason}")
+    return 0

@@ -1,0 +1,111 @@
+"""Closed-loop evaluation in the twin (t3dp_sim.evaluate, ``t3dp sim eval``) with a tiny bundle trained here on
+tiny twin demonstrations."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from t3dp.cli import main as cli
+from t3dp_core.bundle import PolicyBundle
+from t3dp_core.data import DemoDataset
+from t3dp_core.models.behavior import BehaviorEncoderConfig, RewardDecoderConfig
+from t3dp_core.models.dp3 import PolicyTrainConfig
+from t3dp_core.models.text_encoder import TextEncoderConfig
+from t3dp_core.training.align import AlignTrainConfig
+from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.pipeline import PipelineConfig, train_all
+from t3dp_core.training.policy import PolicyStageConfig
+from t3dp_sim.demos import record_demos
+from t3dp_sim.evaluate import EvaluationError, evaluate_bundle, format_report
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+KEYS = {"task", "split", "variant", "episodes", "success_rate", "mean_final_error_cm", "mean_episode_length", "per_spec",
+        "policy_ms_p50"}
+
+
+def _tiny_pipeline() -> PipelineConfig:
+    enc = BehaviorEncoderConfig(d_model=32, out_dim=32, n_heads=2, ff_dim=64, pointnet_dims=(16, 32), state_hidden_dim=16,
+                                token_hidden_dim=32, dropout=0.0)
+    dec = RewardDecoderConfig(embed_dim=32, pointnet_dims=(16, 32), state_hidden_dim=16, obs_proj_dim=16, act_proj_dim=16,
+                              hidden_dims=(64, 64))
+    return PipelineConfig(
+        behavior=BehaviorTrainConfig(window=6, batch_size=8, steps=10, lr=3e-3, eval_every=10, val_windows=8, encoder=enc,
+                                     decoder=dec),
+        align=AlignTrainConfig(batch_size=4, steps=8, lr=1e-3, eval_every=8, text=TextEncoderConfig(proj_dim=32)),
+        policy=PolicyStageConfig(down_dims=(16, 32), batch_size=8, steps=20, eval_every=20,
+                                 optim=PolicyTrainConfig(lr=1e-3, lr_warmup_steps=5)),
+    )
+
+
+@pytest.fixture(scope="module")
+def bundle_path(tmp_path_factory):
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny models: OpenMP spinning on a busy 2-core box costs more than it gives
+    try:
+        out = tmp_path_factory.mktemp("sim_eval")
+        demos = record_demos("reach", split="train", out=out, episodes=3, profile="212x120", progress=False)
+        run = train_all(dataset=DemoDataset(demos["dataset"]), out=out / "run", config=_tiny_pipeline(), variant="fine",
+                        progress=False)
+    finally:
+        torch.set_num_threads(prev)
+    return run["bundle"]
+
+
+def test_report_has_the_shape_and_finite_values(bundle_path, tmp_path):
+    rrd = tmp_path / "eval.rrd"
+    report = evaluate_bundle(bundle_path, task="reach", split="heldout", episodes=2, max_steps=12, progress=False, record=rrd)
+    assert KEYS <= set(report) and json.loads(json.dumps(report)) == report
+    assert (report["task"], report["split"], report["variant"], report["episodes"]) == ("reach", "heldout", "fine", 2)
+    assert report["start_seed"] == 1 and report["max_steps"] == 12 and report["errors"] == 0
+    assert 0.0 <= report["success_rate"] <= 1.0
+    for key in ("mean_final_error_cm", "mean_episode_length", "policy_ms_p50"):
+        assert math.isfinite(report[key]) and report[key] > 0, key
+    assert [e["spec_id"] for e in report["per_spec"]] == [0, 1]
+    for e in report["per_spec"]:
+        assert {"spec", "instruction", "success", "final_error_cm", "length"} <= set(e)
+        assert 1 <= e["length"] <= 12 and math.isfinite(e["final_error_cm"]) and e["instruction"].startswith("Move the gripper")
+    # 12 steps = 2 chunks of 8 (the second cut by the step limit), unless an episode settled earlier
+    assert report["policy_calls"] <= 4
+    assert rrd.stat().st_size > 10_000
+    assert "reach / heldout" in format_report(report)
+    # deterministic: same seeds, same closed loop
+    again = evaluate_bundle(PolicyBundle.load(bundle_path), task="reach", split="heldout", episodes=2, max_steps=12,
+                            progress=False)
+    assert [e["final_error_cm"] for e in again["per_spec"]] == [e["final_error_cm"] for e in report["per_spec"]]
+
+
+def test_refused_policy_output_is_a_failed_episode_not_a_crash(bundle_path, monkeypatch):
+    bundle = PolicyBundle.load(bundle_path)
+    horizon = bundle.config.horizon
+
+    def nan_sample(points, state, cond, generator=None):
+        return torch.full((points.shape[0], horizon, 7), float("nan"))
+
+    monkeypatch.setattr(bundle.policy, "sample", nan_sample)
+    report = evaluate_bundle(bundle, task="reach", split="train", episodes=1, max_steps=8, progress=False)
+    e = report["per_spec"][0]
+    assert report["errors"] == 1 and report["success_rate"] == 0.0 and not e["success"]
+    assert e["length"] == 0 and "invalid chunk" in e["error"] and math.isfinite(e["final_error_cm"])
+    assert math.isnan(report["policy_ms_p50"]) and report["policy_calls"] == 0
+
+
+def test_wiring_errors_are_refused(bundle_path):
+    with pytest.raises(EvaluationError, match="trained on 'reach'"):
+        evaluate_bundle(bundle_path, task="move_pill_bottle", episodes=1, progress=False)
+    with pytest.raises(EvaluationError, match="episodes must be"):
+        evaluate_bundle(bundle_path, task="reach", episodes=0, progress=False)
+
+
+def test_eval_cli_json(bundle_path, capsys):
+    assert cli(["sim", "eval", "--bundle", str(bundle_path), "--task", "reach", "--split", "heldout", "--episodes", "1",
+                "--max-steps", "8", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["episodes"] == 1 and report["per_spec"][0]["length"] <= 8
+    assert np.isfinite(report["mean_final_error_cm"])
+    assert cli(["sim", "eval", "--bundle", str(bundle_path), "--task", "move_stapler", "--json"]) == 1
+    assert "trained on 'reach'" in capsys.readouterr().err
