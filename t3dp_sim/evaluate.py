@@ -147,7 +147,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                         recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)
                         recorder.latency("policy_ms", latency_ms, stamp_ns=t)
                     chunk_index += 1
-                    for action in chunk[:n_act]:
+                    for action in bundle.executable(chunk):
                         try:
                             obs, _, done, info = env.step(action)
                         except ActionError as exc:
