@@ -3,7 +3,8 @@
 Input ``/t3dp/instruction`` (std_msgs/String, reliable, transient local depth 1: publishers must be transient
 local too). Each instruction is checked with the task's ``parse_instruction`` (param ``task``, one of
 :data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification.
-Accepted instructions are embedded with the text encoder (param ``text_encoder``, ``"minilm"`` by default: the
+Accepted instructions are embedded with the text side named by param ``text_encoder``: a policy bundle folder
+(its trained text side and fingerprint: what the policy accepts) or an encoder (``"minilm"`` by default: the
 projected, LoRA-free c_l of :meth:`TextEncoder.embed`) and published on ``/t3dp/instruction_embedding``
 (std_msgs/Float32MultiArray, reliable, transient local, depth 1; encoding in :mod:`t3dp_nodes.embedding_msg`,
 with the encoder fingerprint and the instruction in the layout labels). A late subscriber (the policy starting
@@ -70,12 +71,28 @@ class Embedder:
 
 
 def build_embedder(name: str) -> Embedder:
-    """The text encoder named by param ``text_encoder`` (alias, HF cache id or local path), loaded offline.
+    """The text side named by param ``text_encoder``, loaded offline.
 
-    Projected, LoRA-free embedding for now; a checkpoint-bundle loader (trained LoRA + projection) will
-    replace this function.
+    * A bundle (or text checkpoint) folder - one holding ``text.json`` - gives its trained text side
+      (:class:`t3dp_core.models.condition.TextConditioner`: LoRA merged, projection per variant) and its
+      fingerprint, the one the policy bundle checks. A ``none``-variant bundle has no text side:
+      :class:`EmbedderError`.
+    * Otherwise an alias, HF cache id or encoder directory: the projected, LoRA-free embedding of
+      :meth:`TextEncoder.embed` with the encoder's fingerprint (a bundle refuses it).
     """
+    from pathlib import Path
+
+    from t3dp_core.models.condition import TEXT_META, ConditionError, TextConditioner
     from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig, TextEncoderNotFoundError
+
+    if (Path(name).expanduser() / TEXT_META).is_file():
+        try:
+            conditioner = TextConditioner.load(Path(name).expanduser())
+        except (ConditionError, TextEncoderNotFoundError, OSError, ValueError, KeyError) as exc:
+            raise EmbedderError(f"cannot load the text side of {name!r}: {exc}") from exc
+        if conditioner.cond_dim == 0:
+            raise EmbedderError(f"{name!r} is a variant {conditioner.variant.name!r} bundle: it takes no instruction")
+        return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name)
 
     try:
         encoder = TextEncoder.from_config(TextEncoderConfig(model=name))
@@ -141,7 +158,8 @@ class LanguageLogic:
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("task", "move_pill_bottle", "task family whose template and feasible region instructions must follow",
               check=one_of(TASKS)),
-    ParamSpec("text_encoder", "minilm", "text encoder: alias (minilm, clip), HF cache id or local directory",
+    ParamSpec("text_encoder", "minilm", "text side: a policy bundle folder (its trained text side and fingerprint), "
+              "or an encoder alias (minilm, clip), HF cache id or local directory",
               check=non_empty_string()),
     ParamSpec("cache_size", 64, "instructions whose embeddings are kept", check=as_int(lo=1, hi=100_000)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",

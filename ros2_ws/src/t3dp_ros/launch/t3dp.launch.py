@@ -1,0 +1,40 @@
+"""Start the t3dp nodes, one process each, with one params file.
+
+    ros2 launch t3dp_ros t3dp.launch.py                              # robot: perception, language, policy, bridge
+    ros2 launch t3dp_ros t3dp.launch.py params_file:=/abs/params.yaml
+    ros2 launch t3dp_ros t3dp.launch.py twin:=true use_sim_time:=true  # the MuJoCo twin instead of camera + driver
+    ros2 launch t3dp_ros t3dp.launch.py viz:=true                     # + Rerun (set viz.rrd or viz.spawn in the file)
+
+Set ``policy.bundle`` (and ``language.text_encoder`` to the same bundle folder, ``language.task``) in the params
+file. The bridge starts disabled: ``ros2 service call /t3dp/enable std_srvs/srv/SetBool "{data: true}"``.
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    default_params = os.path.join(get_package_share_directory("t3dp_ros"), "config", "params.yaml")
+    params = [LaunchConfiguration("params_file"), {"use_sim_time": LaunchConfiguration("use_sim_time")}]
+    twin = IfCondition(LaunchConfiguration("twin"))
+    viz = IfCondition(LaunchConfiguration("viz"))
+    return LaunchDescription([
+        DeclareLaunchArgument("params_file", default_value=default_params, description="t3dp params file"),
+        DeclareLaunchArgument("use_sim_time", default_value="false", description="true with the twin or a bag + /clock"),
+        DeclareLaunchArgument("twin", default_value="false", description="start the MuJoCo twin node"),
+        DeclareLaunchArgument("viz", default_value="false", description="start the Rerun viz node"),
+        Node(package="t3dp_ros", executable="perception", name="perception", output="screen", parameters=params),
+        Node(package="t3dp_ros", executable="language", name="language", output="screen", parameters=params),
+        Node(package="t3dp_ros", executable="policy", name="policy", output="screen", parameters=params),
+        Node(package="t3dp_ros", executable="bridge", name="bridge", output="screen", parameters=params),
+        # the twin is the /clock source: it never runs on sim time (the node forces use_sim_time false)
+        Node(package="t3dp_ros", executable="twin", name="twin", output="screen",
+             parameters=[LaunchConfiguration("params_file")], condition=twin),
+        Node(package="t3dp_ros", executable="viz", name="viz", output="screen", parameters=params, condition=viz),
+    ])

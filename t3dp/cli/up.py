@@ -1,0 +1,63 @@
+"""``t3dp up``: the whole deployment graph in one process (perception, language, policy, bridge [+ twin, viz]).
+
+    t3dp up --bundle runs/reach/bundle --twin reach                 # closed loop on the twin, bridge enabled
+    t3dp up --config config/params.yaml --bundle B --instruction "Pick up the pill bottle and place it at x 30 cm, y 5 cm."
+    t3dp up --twin reach --bundle B --duration 10 --rrd run.rrd --bag out_bag
+
+Against the real robot (no ``--twin``) the bridge starts **disabled**: enable it explicitly with
+``ros2 service call /t3dp/enable std_srvs/srv/SetBool "{data: true}"`` (or any SetBool client) once the
+camera, the driver and the first chunks look right. ``--enable-bridge`` enables it at start-up anyway.
+At the end, per-episode final error / success (twin) and the policy's latency figures are printed
+(``--json``: as one JSON object). :mod:`t3dp_nodes.graph` describes the bring-up order and overrides.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from t3dp.cli import CommandError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="bring up the ROS 2 graph in one process (optionally with the twin)")
+    p.add_argument("--config", default=None, help="params file (default: config/params.yaml of this checkout)")
+    p.add_argument("--bundle", default=None, help="policy bundle folder (default: policy.bundle of the params file)")
+    p.add_argument("--twin", default=None, metavar="TASK", help="run the MuJoCo twin of TASK instead of the robot")
+    p.add_argument("--instruction", default=None, help="instruction to publish (and the twin's target)")
+    p.add_argument("--duration", type=float, default=0.0, help="wall seconds to run (default: until the twin's "
+                   "episodes end, or Ctrl-C)")
+    p.add_argument("--episodes", type=int, default=None, help="twin episodes (default: the params file's)")
+    p.add_argument("--rrd", default=None, help="record to this Rerun .rrd file (starts the viz node)")
+    p.add_argument("--bag", default=None, help="record the graph's topics into this new bag folder")
+    p.add_argument("--enable-bridge", action="store_true", help="enable the bridge at start-up also without --twin")
+    p.add_argument("--threads", type=int, default=6, help="executor threads")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_up)
+
+
+def _up(args: argparse.Namespace) -> int:
+    from t3dp_nodes.graph import DEFAULT_PARAMS_FILE, GraphError, GraphOptions, run_graph
+
+    options = GraphOptions(
+        config=args.config or DEFAULT_PARAMS_FILE,
+        bundle=args.bundle,
+        twin=args.twin,
+        instruction=args.instruction,
+        duration_s=args.duration,
+        episodes=args.episodes,
+        rrd=args.rrd,
+        bag=args.bag,
+        enable_bridge=True if args.enable_bridge else None,
+        num_threads=args.threads,
+    )
+    try:
+        result = run_graph(options, log=(lambda s: None) if args.json else print)
+    except GraphError as exc:
+        raise CommandError(str(exc)) from None
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        for line in result.summary_lines():
+            print(line)
+    return 0

@@ -1,0 +1,657 @@
+"""Policy: observation + instruction embedding -> action chunk (lifecycle node ``policy``).
+
+Inputs
+    ``/t3dp/observation`` (std_msgs/Float32MultiArray, reliable depth 1; :mod:`t3dp_nodes.perception_node`):
+    512 points [m, ``base_link``] + the 7-value state, stamped with the cloud's header stamp.
+    ``/t3dp/instruction_embedding`` (std_msgs/Float32MultiArray, reliable, transient local;
+    :mod:`t3dp_nodes.embedding_msg`): the condition c_l with the fingerprint of the text side that computed it.
+
+Model
+    ``bundle``: a :class:`t3dp_core.bundle.PolicyBundle` folder (text side + DP3 policy + normaliser +
+    fingerprint). One chunk = one ``bundle.predict`` call (``num_inference_steps`` = 10 DDIM steps) on the last
+    ``n_obs_steps`` (2) observations: the newest one and the one nearest to one control period before it
+    (``obs_spacing_ms``; -1 = the bundle's control period, 0 = simply the previous observation). When no
+    observation lies within half a spacing of that time the newest is repeated, as training pads episode
+    starts.
+
+Embedding checks
+    An embedding whose fingerprint differs from ``bundle.fingerprint`` (another encoder, another LoRA, another
+    variant) or whose size differs from the policy's ``cond_dim`` is **refused**: ``policy: error: embedding
+    refused: ...`` on ``/t3dp/status`` and in the log; the previous accepted embedding (if any) stays in use. A
+    bundle of variant ``none`` (``cond_dim`` 0) needs no embedding and ignores the topic. A conditioned bundle
+    publishes nothing until an accepted embedding arrived (status ``waiting for an instruction embedding``).
+
+Threading (run under a MultiThreadedExecutor)
+    The subscriptions live in one MutuallyExclusiveCallbackGroup, the inference in another (a guard condition
+    triggered by every new observation). While a chunk is being computed the subscriptions keep flowing; an
+    observation arriving meanwhile replaces the pending one (the newest wins, nothing queues up) and the
+    replaced one is counted in ``skipped``. ``torch_threads`` (default 1) bounds the intra-op threads of the
+    policy so that perception keeps a core.
+
+Outputs
+    ``/t3dp/action_chunk`` (trajectory_msgs/JointTrajectory, reliable depth 1): ``horizon`` (16) points, joint
+    names joint1..joint6 + gripper (the driver's), positions [rad x6, m], ``time_from_start`` = k * control
+    period (k = 0..15), ``header.stamp`` = the observation's (= the cloud's) stamp, ``header.frame_id``
+    ``base_link``. Point k is the target for ``stamp + k`` periods: point 0 is the policy's action for the
+    current observation step (index ``n_obs_steps - 1`` of the predicted sequence, as DP3 executes), the tail
+    is padded by repeating the last predicted action (``first_point: sequence`` publishes the raw sequence
+    instead).
+
+    ``/t3dp/policy_latency_ms`` (std_msgs/Float32, reliable depth 10): wall time of the ``predict`` call [ms].
+    ``/t3dp/graph_latency_ms`` (std_msgs/Float32): node clock at publication - observation stamp [ms], i.e.
+    camera stamp -> chunk out (meaningful when the node clock is the sensor clock: the system clock on the
+    robot, ``/clock`` with the twin or a bag). Both also appear in :meth:`PolicyNode.stats`.
+
+Refusals (status + throttled log, nothing published): a stale observation (node clock - stamp >
+``max_observation_age_ms``, checked on arrival and again before inference), an observation that fails to decode,
+no embedding yet, a predict error, and a chunk holding NaN/inf (never published).
+
+Run: ``python -m t3dp_nodes.policy_node --ros-args -p bundle:=runs/pill/policy_fine/bundle``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Duration
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from std_msgs.msg import Float32, Float32MultiArray, Header, String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
+from t3dp_nodes import qos
+from t3dp_nodes.conversions import ns_to_stamp
+from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
+from t3dp_nodes.params import (
+    ParameterValidationError,
+    ParamSpec,
+    as_bool,
+    as_float,
+    as_int,
+    declare_parameters,
+    one_of,
+    read_parameters,
+    topic_name,
+)
+from t3dp_nodes.perception_node import Observation, observation_from_msg
+from t3dp_nodes.status import StatusReporter, ros_reporter
+
+NODE_NAME = "policy"
+OBSERVATION_TOPIC = "/t3dp/observation"
+EMBEDDING_TOPIC = "/t3dp/instruction_embedding"
+CHUNK_TOPIC = "/t3dp/action_chunk"
+POLICY_LATENCY_TOPIC = "/t3dp/policy_latency_ms"
+GRAPH_LATENCY_TOPIC = "/t3dp/graph_latency_ms"
+STATUS_TOPIC = "/t3dp/status"
+NS_PER_MS = 1_000_000
+NS_PER_S = 1_000_000_000
+
+
+# ------------------------------------------------------------------------------------------------ errors
+class PolicyNodeError(RuntimeError):
+    """Base of the policy node's refusals."""
+
+
+class EmbeddingRefusedError(PolicyNodeError):
+    """An embedding was computed by another text side (fingerprint) or has the wrong size."""
+
+
+class StaleObservationError(PolicyNodeError):
+    """An observation is older than ``max_observation_age_ms`` on the node clock."""
+
+
+class NoConditionError(PolicyNodeError):
+    """The bundle is conditioned on language but no accepted embedding arrived yet."""
+
+
+class NonFiniteActionError(PolicyNodeError):
+    """The policy returned NaN/inf actions (never published)."""
+
+
+class InferenceError(PolicyNodeError):
+    """``predict`` raised or returned a chunk of the wrong shape."""
+
+
+class BundleParamError(ValueError):
+    """The ``bundle`` parameter does not name a bundle folder."""
+
+
+# ------------------------------------------------------------------------------------------------ logic
+class Predictor(Protocol):
+    """What the logic needs of a :class:`t3dp_core.bundle.PolicyBundle` (tests may pass a fake)."""
+
+    fingerprint: str
+
+    def predict(self, obs_history: Sequence[Any], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """One computed chunk: ``positions`` (horizon, 7) [rad x6, m] in JOINT_NAMES order, published as is."""
+
+    positions: np.ndarray
+    stamp_ns: int
+    inference_ms: float
+    history_stamps_ns: tuple[int, ...]
+
+
+@dataclass
+class PolicyStats:
+    """Counters and latencies since configure (latencies: the last ``keep`` values) [ms]."""
+
+    received: int = 0
+    chunks: int = 0
+    skipped: int = 0
+    stale: int = 0
+    refused_embeddings: int = 0
+    no_condition: int = 0
+    non_finite: int = 0
+    errors: int = 0
+    inference_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    graph_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: deque, q: float) -> float | None:
+            return float(np.percentile(np.asarray(values), q)) if values else None
+
+        return {
+            "received": self.received,
+            "chunks": self.chunks,
+            "skipped": self.skipped,
+            "stale": self.stale,
+            "refused_embeddings": self.refused_embeddings,
+            "no_condition": self.no_condition,
+            "non_finite": self.non_finite,
+            "errors": self.errors,
+            "inference_p50_ms": pct(self.inference_ms, 50),
+            "inference_p99_ms": pct(self.inference_ms, 99),
+            "graph_p50_ms": pct(self.graph_ms, 50),
+            "graph_p99_ms": pct(self.graph_ms, 99),
+        }
+
+
+class PolicyLogic:
+    """Observation history, embedding check and one inference; ROS-free and thread-safe.
+
+    Args:
+        bundle: the loaded bundle (``fingerprint``, ``config``, ``predict``).
+        control_period_s: spacing of the chunk's points [s] (the bundle's).
+        max_observation_age_ms: observations older than this on the caller's clock are refused [ms]; 0 = off.
+        obs_spacing_s: wanted spacing of the observation history [s]; 0 = consecutive observations.
+        seed: DDIM noise seed of every chunk; None = fresh noise.
+        first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
+    """
+
+    def __init__(
+        self,
+        bundle: Any,
+        *,
+        control_period_s: float,
+        max_observation_age_ms: float = 500.0,
+        obs_spacing_s: float = 0.1,
+        seed: int | None = 0,
+        first_point: str = "current",
+    ) -> None:
+        if not control_period_s > 0:
+            raise ValueError(f"control_period_s must be > 0 [s], got {control_period_s}")
+        if first_point not in ("current", "sequence"):
+            raise ValueError(f"first_point must be 'current' or 'sequence', got {first_point!r}")
+        self.bundle = bundle
+        cfg = bundle.config
+        self.n_obs_steps = int(cfg.n_obs_steps)
+        self.horizon = int(cfg.horizon)
+        self.cond_dim = int(cfg.cond_dim)
+        self.control_period_s = float(control_period_s)
+        self.max_age_ns = int(max_observation_age_ms * NS_PER_MS)
+        self.spacing_ns = int(round(obs_spacing_s * NS_PER_S))
+        self.seed = seed
+        self.first_point = first_point
+        self.stats = PolicyStats()
+        self._lock = threading.Lock()
+        self._history: deque[Observation] = deque()
+        self._pending: Observation | None = None
+        self._embedding: InstructionEmbedding | None = None
+
+    # inputs --------------------------------------------------------------------------------------------
+    @property
+    def needs_condition(self) -> bool:
+        return self.cond_dim > 0
+
+    @property
+    def embedding(self) -> InstructionEmbedding | None:
+        return self._embedding
+
+    def on_embedding(self, emb: InstructionEmbedding) -> None:
+        """Accept ``emb`` or raise :class:`EmbeddingRefusedError` (the previous embedding stays in use)."""
+        if emb.fingerprint != self.bundle.fingerprint:
+            with self._lock:
+                self.stats.refused_embeddings += 1
+            raise EmbeddingRefusedError(
+                f"embedding refused: fingerprint {emb.fingerprint} differs from the bundle's {self.bundle.fingerprint} "
+                f"(computed by another text encoder / variant; instruction {emb.instruction!r})"
+            )
+        if emb.vector.size != self.cond_dim:
+            with self._lock:
+                self.stats.refused_embeddings += 1
+            raise EmbeddingRefusedError(
+                f"embedding refused: {emb.vector.size} values but the policy expects cond_dim {self.cond_dim}"
+            )
+        with self._lock:
+            self._embedding = emb
+
+    def check_fresh(self, obs: Observation, now_ns: int) -> None:
+        """Raise :class:`StaleObservationError` when ``obs`` is older than the limit at ``now_ns``."""
+        age = int(now_ns) - int(obs.stamp_ns)
+        if self.max_age_ns > 0 and age > self.max_age_ns:
+            raise StaleObservationError(
+                f"observation stale: {age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
+            )
+
+    def on_observation(self, obs: Observation, now_ns: int) -> None:
+        """Keep ``obs`` in the history and make it the pending one (a pending one not yet taken is skipped).
+
+        Raises :class:`StaleObservationError` (the observation is not kept).
+        """
+        with self._lock:
+            self.stats.received += 1
+        try:
+            self.check_fresh(obs, now_ns)
+        except StaleObservationError:
+            with self._lock:
+                self.stats.stale += 1
+            raise
+        with self._lock:
+            if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
+                self._history.clear()  # time went backwards (bag loop, restarted camera): start over
+            self._history.append(obs)
+            keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
+            while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
+                self._history.popleft()
+            while len(self._history) > 64:
+                self._history.popleft()
+            if self._pending is not None:
+                self.stats.skipped += 1
+            self._pending = obs
+
+    def take_pending(self) -> tuple[Observation, list[Observation], InstructionEmbedding | None] | None:
+        """(newest observation, history for predict, embedding) and clear the pending slot; None if empty."""
+        with self._lock:
+            obs = self._pending
+            self._pending = None
+            if obs is None:
+                return None
+            return obs, self._select_history(obs), self._embedding
+
+    def _select_history(self, newest: Observation) -> list[Observation]:
+        older = [o for o in self._history if o.stamp_ns < newest.stamp_ns]
+        chosen = [newest]
+        for k in range(1, self.n_obs_steps):
+            if self.spacing_ns == 0:
+                pick = older[-k] if len(older) >= k else None
+            else:
+                target = newest.stamp_ns - k * self.spacing_ns
+                pick = min(older, key=lambda o: abs(o.stamp_ns - target), default=None)
+                if pick is not None and abs(pick.stamp_ns - target) > self.spacing_ns // 2:
+                    pick = None
+            chosen.insert(0, pick if pick is not None else chosen[0])
+        return chosen
+
+    # inference ----------------------------------------------------------------------------------------
+    def infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
+              now_ns: int) -> ChunkResult:
+        """One chunk for ``obs`` (see the module doc); raises a :class:`PolicyNodeError` subclass."""
+        try:
+            self.check_fresh(obs, now_ns)
+        except StaleObservationError:
+            with self._lock:
+                self.stats.stale += 1
+            raise
+        condition = None
+        if self.needs_condition:
+            if embedding is None:
+                with self._lock:
+                    self.stats.no_condition += 1
+                raise NoConditionError("no chunk: waiting for an instruction embedding on " + EMBEDDING_TOPIC)
+            condition = embedding.vector
+        t0 = time.perf_counter()
+        try:
+            seq = np.asarray(self.bundle.predict(history, condition, seed=self.seed), dtype=np.float64)
+        except (RuntimeError, ValueError) as exc:
+            with self._lock:
+                self.stats.errors += 1
+            if "invalid chunk" in str(exc):  # the bundle's own NaN/shape guard
+                with self._lock:
+                    self.stats.non_finite += 1
+                raise NonFiniteActionError(f"chunk not published: {exc}") from exc
+            raise InferenceError(f"predict failed ({type(exc).__name__}): {exc}") from exc
+        inference_ms = (time.perf_counter() - t0) * 1e3
+        if seq.shape != (self.horizon, ACTION_DIM):
+            with self._lock:
+                self.stats.errors += 1
+            raise InferenceError(f"predict returned shape {seq.shape}, expected ({self.horizon}, {ACTION_DIM})")
+        if not np.all(np.isfinite(seq)):
+            bad = sorted({JOINT_NAMES[j] for j in np.argwhere(~np.isfinite(seq))[:, 1]})
+            with self._lock:
+                self.stats.non_finite += 1
+            raise NonFiniteActionError(f"chunk not published: the policy returned NaN/inf for {', '.join(bad)}")
+        if self.first_point == "current":
+            start = self.n_obs_steps - 1
+            idx = np.minimum(np.arange(self.horizon) + start, self.horizon - 1)
+            positions = seq[idx]
+        else:
+            positions = seq
+        with self._lock:
+            self.stats.inference_ms.append(inference_ms)
+        return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
+                           history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
+
+    def record_published(self, graph_ms: float) -> None:
+        with self._lock:
+            self.stats.chunks += 1
+            self.stats.graph_ms.append(float(graph_ms))
+
+
+def chunk_to_msg(positions: np.ndarray, *, stamp_ns: int, period_s: float, frame_id: str = BASE_FRAME,
+                 names: tuple[str, ...] = JOINT_NAMES) -> JointTrajectory:
+    """A JointTrajectory: one point per row of ``positions`` [rad, m], ``time_from_start`` = k * ``period_s``."""
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != len(names):
+        raise ValueError(f"positions must be (T, {len(names)}), got {pos.shape}")
+    if not np.all(np.isfinite(pos)):
+        raise ValueError("refusing to build a JointTrajectory with NaN/inf positions")
+    msg = JointTrajectory()
+    msg.header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+    msg.joint_names = list(names)
+    period_ns = int(round(period_s * NS_PER_S))
+    for k, row in enumerate(pos):
+        t = k * period_ns
+        msg.points.append(JointTrajectoryPoint(
+            positions=[float(v) for v in row],
+            time_from_start=Duration(sec=int(t // NS_PER_S), nanosec=int(t % NS_PER_S)),
+        ))
+    return msg
+
+
+# ------------------------------------------------------------------------------------------------ params
+def existing_bundle() -> Callable[[Any], Path]:
+    """Path of a bundle folder (holds ``bundle.json``)."""
+
+    def check(value: Any) -> Path:
+        if not isinstance(value, str) or not value.strip():
+            raise BundleParamError("must be the path of a bundle folder (t3dp train ... writes one)")
+        path = Path(value).expanduser()
+        if not (path / "bundle.json").is_file():
+            raise BundleParamError(f"{path} is not a bundle folder (no bundle.json)")
+        return path
+
+    check.__doc__ = "path of a bundle folder (with bundle.json)"
+    return check
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("bundle", "", "policy bundle folder (text side + DP3 + normaliser + fingerprint)", check=existing_bundle()),
+    ParamSpec("observation_topic", OBSERVATION_TOPIC, "observations of the perception node", check=topic_name()),
+    ParamSpec("embedding_topic", EMBEDDING_TOPIC, "instruction embeddings of the language node", check=topic_name()),
+    ParamSpec("chunk_topic", CHUNK_TOPIC, "action chunks out (JointTrajectory)",
+              check=topic_name(forbidden=("/joint_states",))),
+    ParamSpec("max_observation_age_ms", 500.0, "observations older than this on the node clock are refused [ms]; 0 = off",
+              check=as_float(lo=0.0, hi=60_000.0)),
+    ParamSpec("obs_spacing_ms", -1.0, "spacing of the observation history [ms]; -1 = the bundle's control period, "
+              "0 = consecutive observations", check=as_float(lo=-1.0, hi=10_000.0)),
+    ParamSpec("first_point", "current", "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
+              "or 'sequence' (the raw predicted sequence)", check=one_of(("current", "sequence"))),
+    ParamSpec("seed", 0, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
+    ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
+    ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
+              check=as_float(lo=0.0, hi=3600.0)),
+    ParamSpec("autostart", True, "main(): configure and activate on start", check=as_bool()),
+)
+
+
+def load_bundle(path: Path) -> Any:
+    """Default bundle loader (:meth:`PolicyBundle.load`); tests inject their own."""
+    from t3dp_core.bundle import PolicyBundle
+
+    return PolicyBundle.load(path)
+
+
+# ------------------------------------------------------------------------------------------------ node
+class PolicyNode(Node):
+    """Lifecycle node; the bundle is loaded in on_configure, subscriptions made in on_activate.
+
+    ``bundle_loader`` maps the ``bundle`` path to a loaded bundle (default :func:`load_bundle`).
+    """
+
+    def __init__(self, *, node_name: str = NODE_NAME, bundle_loader: Callable[[Path], Any] = load_bundle,
+                 **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        declare_parameters(self, PARAMS)
+        self._loader = bundle_loader
+        self.values: dict[str, Any] = {}
+        self.bundle: Any = None
+        self.logic: PolicyLogic | None = None
+        self.status: StatusReporter | None = None
+        self._io_group = MutuallyExclusiveCallbackGroup()
+        self._infer_group = MutuallyExclusiveCallbackGroup()
+        self._pubs: dict[str, Any] = {}
+        self._status_pub = None
+        self._subs: list = []
+        self._wake = None
+        self._infer_lock = threading.Lock()
+
+    # lifecycle ---------------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.values = read_parameters(self, PARAMS)
+            bundle = self._loader(self.values["bundle"])
+            period = float(bundle.control_period_s)
+            spacing_ms = self.values["obs_spacing_ms"]
+            spacing_s = period if spacing_ms < 0 else spacing_ms / 1e3
+            seed = self.values["seed"]
+            logic = PolicyLogic(
+                bundle,
+                control_period_s=period,
+                max_observation_age_ms=self.values["max_observation_age_ms"],
+                obs_spacing_s=spacing_s,
+                seed=None if seed < 0 else seed,
+                first_point=self.values["first_point"],
+            )
+        except (ParameterValidationError, OSError, ValueError, KeyError, RuntimeError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        import torch
+
+        torch.set_num_threads(self.values["torch_threads"])
+        self.bundle, self.logic = bundle, logic
+        self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
+        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"])
+        latency_qos = 10
+        self._pubs = {
+            "chunk": self.create_lifecycle_publisher(JointTrajectory, self.values["chunk_topic"], qos.ACTION_CHUNK),
+            "policy_ms": self.create_lifecycle_publisher(Float32, POLICY_LATENCY_TOPIC, latency_qos),
+            "graph_ms": self.create_lifecycle_publisher(Float32, GRAPH_LATENCY_TOPIC, latency_qos),
+        }
+        cfg = bundle.config
+        self.get_logger().info(
+            f"configured: bundle {self.values['bundle']} (fingerprint {bundle.fingerprint}, cond_dim {cfg.cond_dim}, "
+            f"horizon {cfg.horizon}, {cfg.num_inference_steps} DDIM steps, period {period:g} s) -> "
+            f"{self.values['chunk_topic']}"
+        )
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)
+        self._wake = self.create_guard_condition(self._on_wake, callback_group=self._infer_group)
+        self._subs = [
+            self.create_subscription(Float32MultiArray, self.values["observation_topic"], self._on_observation,
+                                     qos.OBSERVATION, callback_group=self._io_group),
+            self.create_subscription(Float32MultiArray, self.values["embedding_topic"], self._on_embedding,
+                                     qos.LATCHED, callback_group=self._io_group),
+        ]
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._destroy_inputs()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_shutdown(state)
+
+    def _destroy_inputs(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self._wake is not None:
+            self.destroy_guard_condition(self._wake)
+            self._wake = None
+
+    def _release(self) -> None:
+        self._destroy_inputs()
+        with self._infer_lock:  # wait for a running inference to finish
+            for pub in self._pubs.values():
+                self.destroy_lifecycle_publisher(pub)
+            self._pubs = {}
+            if self._status_pub is not None:
+                self.destroy_publisher(self._status_pub)
+            self._status_pub = None
+            self.logic = None
+            self.bundle = None
+            self.status = None
+
+    # API -----------------------------------------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """Counters and latency percentiles since configure (see :class:`PolicyStats`); {} when unconfigured."""
+        logic = self.logic
+        return logic.stats.summary() if logic is not None else {}
+
+    # callbacks ---------------------------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        return int(self.get_clock().now().nanoseconds)
+
+    def _on_embedding(self, msg: Float32MultiArray) -> None:
+        logic, status = self.logic, self.status
+        if logic is None or status is None:
+            return
+        if not logic.needs_condition:
+            status.info("embedding ignored: the bundle (variant none) takes no language condition", key="emb:unused")
+            return
+        try:
+            emb = embedding_from_msg(msg)
+            logic.on_embedding(emb)
+        except EmbeddingMessageError as exc:
+            status.error(f"embedding refused: {exc}", key="emb:malformed")
+            return
+        except EmbeddingRefusedError as exc:
+            status.throttle.reset("emb:refused")
+            status.error(str(exc), key="emb:refused")
+            return
+        status.throttle.reset("emb:accepted")
+        status.info(f"embedding accepted for {emb.instruction!r}", key="emb:accepted")
+
+    def _on_observation(self, msg: Float32MultiArray) -> None:
+        logic, status = self.logic, self.status
+        if logic is None or status is None:
+            return
+        try:
+            obs = observation_from_msg(msg)
+            logic.on_observation(obs, self._now_ns())
+        except StaleObservationError as exc:
+            status.warn(str(exc), key="obs:stale")
+            return
+        except ValueError as exc:  # ObservationMessageError and the observation's own shape / NaN checks
+            status.warn(f"observation ignored: {exc}", key="obs:malformed")
+            return
+        wake = self._wake
+        if wake is not None:
+            wake.trigger()
+
+    def _on_wake(self) -> None:
+        with self._infer_lock:
+            logic, status = self.logic, self.status
+            if logic is None or status is None or not self._pubs:
+                return
+            item = logic.take_pending()
+            if item is None:
+                return
+            obs, history, embedding = item
+            try:
+                result = logic.infer(obs, history, embedding, self._now_ns())
+            except StaleObservationError as exc:
+                status.warn(str(exc), key="obs:stale")
+                return
+            except NoConditionError as exc:
+                status.warn(str(exc), key="obs:no_condition")
+                return
+            except NonFiniteActionError as exc:
+                status.error(str(exc), key="chunk:nonfinite")
+                return
+            except InferenceError as exc:
+                status.error(str(exc), key="chunk:error")
+                return
+            msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
+            self._pubs["chunk"].publish(msg)
+            graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS
+            logic.record_published(graph_ms)
+            self._pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
+            self._pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
+            if logic.stats.chunks == 1:
+                status.info(f"first chunk published ({result.inference_ms:.1f} ms inference, {graph_ms:.1f} ms "
+                            "from the camera stamp)", key="chunk:first")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node (configure + activate unless ``autostart`` is false) under a MultiThreadedExecutor."""
+    rclpy.init(args=args)
+    node = PolicyNode()
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(node)
+    code = 0
+    try:
+        if node.get_parameter("autostart").value:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                code = 1
+        if code == 0:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+__all__ = [
+    "ChunkResult",
+    "EmbeddingRefusedError",
+    "InferenceError",
+    "NoConditionError",
+    "NonFiniteActionError",
+    "PolicyLogic",
+    "PolicyNode",
+    "PolicyStats",
+    "StaleObservationError",
+    "chunk_to_msg",
+    "load_bundle",
+    "main",
+]
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,481 @@
+"""The deployment graph: policy and twin nodes, bag replay / recording, ``t3dp up``, the ament package.
+
+In-process rclpy on a random localhost domain (tests/conftest.py). One rclpy context per module; each test
+builds its nodes, spins a MultiThreadedExecutor in a background thread and tears everything down. Bundles are
+untrained (``t3dp_nodes.bench_graph.make_untrained_bundle``): the graph's plumbing does not depend on weights.
+"""
+
+from __future__ import annotations
+
+import ast
+import configparser
+import os
+import threading
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_shm.xml"))
+
+import rclpy  # noqa: E402
+from builtin_interfaces.msg import Duration  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
+from std_msgs.msg import Float32, Float32MultiArray, String  # noqa: E402
+from std_srvs.srv import SetBool  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+
+from t3dp_core.bags import read_messages  # noqa: E402
+from t3dp_core.kinematics.piper import READY_Q  # noqa: E402
+from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
+from t3dp_nodes import qos  # noqa: E402
+from t3dp_nodes.bag_tools import BagPlayer, BagRecorder, cdr_stamp_ns, restamp_cdr  # noqa: E402
+from t3dp_nodes.bench_graph import make_untrained_bundle, write_twin_bag  # noqa: E402
+from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
+from t3dp_nodes.conversions import ns_to_stamp, stamp_to_ns  # noqa: E402
+from t3dp_nodes.embedding_msg import embedding_to_msg  # noqa: E402
+from t3dp_nodes.language_node import LanguageNode  # noqa: E402
+from t3dp_nodes.perception_node import Observation, PerceptionNode, observation_to_msg  # noqa: E402
+from t3dp_nodes.policy_node import PolicyNode  # noqa: E402
+from t3dp_nodes.status import parse_status  # noqa: E402
+
+pytestmark = [pytest.mark.timeout(90), pytest.mark.usefixtures("torch_one_thread")]
+
+SUCCESS = TransitionCallbackReturn.SUCCESS
+CLOUD_TOPIC = "/camera/camera/depth/color/points"
+READY = np.r_[np.asarray(READY_Q[:6]), 0.07]
+REACH = "Move the gripper to x 30 cm, y 0 cm, z 6 cm."
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    """Untrained tiny bundles: ``none`` (no language) and ``global`` (MiniLM + untrained LoRA, 32-d)."""
+    root = tmp_path_factory.mktemp("bundles")
+    return {
+        "none": make_untrained_bundle(root / "none", task="reach", variant="none", down_dims=(16, 32)),
+        "global": make_untrained_bundle(root / "global", task="reach", variant="global", down_dims=(16, 32), proj_dim=32),
+    }
+
+
+@pytest.fixture(scope="module")
+def twin_bag(tmp_path_factory):
+    """20 twin frames of the reach scene (clouds at 31.25 Hz, joint states at 125 Hz) + the instruction."""
+    return write_twin_bag(tmp_path_factory.mktemp("bag") / "reach", task="reach", frames=20)
+
+
+class Graph:
+    """Nodes under test + a probe node, spun by a MultiThreadedExecutor in a background thread."""
+
+    def __init__(self, ctx, *nodes) -> None:
+        self.ctx = ctx
+        self.probe = rclpy.create_node(f"probe_{os.getpid()}_{time.monotonic_ns()}", context=ctx)
+        self.nodes = list(nodes)
+        self.executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+        for n in (self.probe, *self.nodes):
+            self.executor.add_node(n)
+        self.lock = threading.Lock()
+        self.status: list[str] = []
+        self.subscribe(String, "/t3dp/status", qos.STATUS, into=self.status)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def subscribe(self, msg_type, topic: str, profile, *, into: list | None = None) -> list:
+        box = [] if into is None else into
+
+        def cb(msg) -> None:
+            with self.lock:
+                box.append(msg)
+
+        self.probe.create_subscription(msg_type, topic, cb, profile)
+        return box
+
+    def publisher(self, msg_type, topic: str, profile):
+        pub = self.probe.create_publisher(msg_type, topic, profile)
+        wait_until(lambda: pub.get_subscription_count() > 0, what=f"a subscriber on {topic}")
+        return pub
+
+    def status_of(self, node: str) -> list:
+        with self.lock:
+            lines = list(self.status)
+        return [parse_status(s.data) for s in lines if s.data.startswith(node + ":")]
+
+    def wait_status(self, node: str, contains: str, *, timeout: float = 10.0):
+        def found():
+            return [s for s in self.status_of(node) if contains in s.reason]
+
+        wait_until(lambda: bool(found()), timeout=timeout, what=f"a {node} status containing {contains!r}")
+        return found()[-1]
+
+    def enable_bridge(self) -> None:
+        client = self.probe.create_client(SetBool, "/t3dp/enable")
+        assert client.wait_for_service(timeout_sec=5.0)
+        future = client.call_async(SetBool.Request(data=True))
+        wait_until(future.done, what="the /t3dp/enable response")
+        assert future.result().success, future.result().message
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=5.0)
+        self.thread.join(timeout=5.0)
+        for n in (*self.nodes, self.probe):
+            n.destroy_node()
+
+
+def wait_until(pred: Callable[[], bool], *, timeout: float = 10.0, what: str = "condition") -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.01)
+    if not pred():
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def configure_activate(*nodes) -> None:
+    for node in nodes:
+        assert node.trigger_configure() == SUCCESS, node.get_name()
+        assert node.trigger_activate() == SUCCESS, node.get_name()
+
+
+def policy_node(ctx, bundle: Path, **params) -> PolicyNode:
+    over = [Parameter("bundle", value=str(bundle))] + [Parameter(k, value=v) for k, v in params.items()]
+    node = PolicyNode(context=ctx, parameter_overrides=over)
+    return node
+
+
+def observation(stamp_ns: int, *, seed: int = 0) -> Float32MultiArray:
+    rng = np.random.default_rng(seed)
+    pts = (rng.uniform(-0.1, 0.1, (512, 3)) + [0.3, 0.0, 0.05]).astype(np.float32)
+    return observation_to_msg(Observation(points=pts, state=READY, stamp_ns=stamp_ns, state_stamp_ns=stamp_ns))
+
+
+def now_ns(node) -> int:
+    return int(node.get_clock().now().nanoseconds)
+
+
+# ------------------------------------------------------------------------------------------------ replay
+def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag, tmp_path):
+    # generous time limits: on 2 busy cores, processing a cloud can lag its stamp by a few hundred ms
+    perception = PerceptionNode(context=ctx, parameter_overrides=[Parameter("max_state_age_ms", value=300.0)])
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=3000.0)
+    bridge = BridgeNode(context=ctx)
+    configure_activate(perception, policy, bridge)
+    g = Graph(ctx, perception, policy, bridge)
+    try:
+        cloud_stamps: list[int] = []  # raw subscription: the stamp is read off the CDR bytes, no deserialisation
+        g.probe.create_subscription(PointCloud2, CLOUD_TOPIC, lambda raw: cloud_stamps.append(cdr_stamp_ns(raw)),
+                                    qos.SENSOR_DATA, raw=True)
+        points = g.subscribe(PointCloud2, "/t3dp/points", qos.SENSOR_DATA)
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        commands = g.subscribe(JointState, "/joint_ctrl_single", qos.JOINT_COMMAND)
+        on_joint_states = g.subscribe(JointState, "/joint_states", qos.JOINT_STATES)
+        latency = g.subscribe(Float32, "/t3dp/policy_latency_ms", 10)
+        g.enable_bridge()
+        recorder = BagRecorder(g.probe, tmp_path / "rec", topics=["/t3dp/action_chunk", "/joint_ctrl_single"])
+        player_node = rclpy.create_node("player", context=ctx)
+        try:
+            player = BagPlayer(player_node, twin_bag, rate=0.5, restamp=True, topics=[CLOUD_TOPIC, "/joint_states_single"])
+            assert player.wait_for_subscribers(5.0)
+            stats = player.play()
+        finally:
+            player_node.destroy_node()
+        assert stats.published[CLOUD_TOPIC] == 20
+        wait_until(lambda: len(chunks) >= 3 and len(commands) >= 2, what="chunks and bridge commands")
+        time.sleep(0.5)
+        recorder.close()
+        with g.lock:
+            stamps = set(cloud_stamps)
+            got = list(chunks)
+            cmds = list(commands)
+        assert len(stamps) >= 10 and points  # the raw CDR bytes went out and perception decoded them
+        assert points[0].header.frame_id == "base_link" and stamp_to_ns(points[0].header.stamp) in stamps
+        for msg in got:
+            assert len(msg.points) == 16 and tuple(msg.joint_names) == JOINT_NAMES
+            assert stamp_to_ns(msg.header.stamp) in stamps  # stamp = the cloud's (restamped) stamp
+            assert msg.header.frame_id == "base_link"
+            t = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points]
+            np.testing.assert_allclose(t, np.arange(16) * 0.1, atol=1e-9)
+        for msg in cmds:
+            q = np.array(msg.position)
+            assert tuple(msg.name) == JOINT_NAMES
+            assert np.all(np.isfinite(q)) and np.all(q >= POSITION_LOWER) and np.all(q <= POSITION_UPPER)
+        assert not on_joint_states and not g.probe.get_publishers_info_by_topic("/joint_states")
+        assert latency and all(m.data > 0 for m in latency)
+        stats_p = policy.stats()
+        assert stats_p["chunks"] == len(got) and stats_p["non_finite"] == 0
+        # the recorder wrote the raw bytes it received: they decode to the same chunks
+        recorded = [m for topic, _, m in read_messages(tmp_path / "rec", topics=("/t3dp/action_chunk",))]
+        assert recorder.counts["/t3dp/action_chunk"] == len(recorded) > 0
+        assert list(recorded[0].joint_names) == list(JOINT_NAMES) and len(recorded[0].points) == 16
+    finally:
+        g.close()
+
+
+def test_restamp_patches_only_the_header_stamp():
+    from t3dp_core.bags.io import TYPESTORE
+
+    T = TYPESTORE.types
+    msg = T["sensor_msgs/msg/JointState"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=5), frame_id="x"),
+        name=["joint1"], position=np.array([0.5]), velocity=np.zeros(0), effort=np.zeros(0))
+    raw = TYPESTORE.serialize_cdr(msg, msg.__msgtype__)
+    assert cdr_stamp_ns(raw) == 3_000_000_005
+    back = TYPESTORE.deserialize_cdr(restamp_cdr(raw, 1_700_000_000_123_456_789), msg.__msgtype__)
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+    assert back.header.frame_id == "x" and list(back.name) == ["joint1"] and back.position[0] == 0.5
+
+
+# ------------------------------------------------------------------------------------------------ policy
+def test_policy_refuses_a_foreign_embedding_and_accepts_the_bundles_own(ctx, bundles):
+    policy = policy_node(ctx, bundles["global"])
+    language = LanguageNode(context=ctx, parameter_overrides=[
+        Parameter("text_encoder", value=str(bundles["global"])), Parameter("task", value="reach")])
+    configure_activate(policy, language)
+    g = Graph(ctx, policy, language)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        emb_pub = g.publisher(Float32MultiArray, "/t3dp/instruction_embedding", qos.LATCHED)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        foreign = "0123456789abcdef"  # e.g. the LoRA-free MiniLM encoder or another bundle
+        emb_pub.publish(embedding_to_msg(np.ones(32, np.float32), fingerprint=foreign, instruction=REACH))
+        line = g.wait_status("policy", "embedding refused")
+        assert foreign in line.reason and policy.bundle.fingerprint in line.reason and line.level.value == "error"
+        for k in range(3):
+            obs_pub.publish(observation(now_ns(g.probe), seed=k))
+            time.sleep(0.05)
+        g.wait_status("policy", "waiting for an instruction embedding")
+        time.sleep(0.3)
+        assert not chunks and policy.stats()["refused_embeddings"] == 1
+        # the language node with the bundle's text side gives an embedding the policy accepts
+        instr = g.publisher(String, "/t3dp/instruction", qos.LATCHED)
+        instr.publish(String(data=REACH))
+        g.wait_status("policy", "embedding accepted")
+        obs_pub.publish(observation(now_ns(g.probe)))
+        wait_until(lambda: chunks, what="a chunk after the bundle's own embedding")
+        assert policy.logic.embedding.fingerprint == policy.bundle.fingerprint
+    finally:
+        g.close()
+
+
+def test_policy_refuses_stale_observations(ctx, bundles):
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=200.0)
+    configure_activate(policy)
+    g = Graph(ctx, policy)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        obs_pub.publish(observation(now_ns(g.probe) - 2_000_000_000))
+        line = g.wait_status("policy", "observation stale")
+        assert "limit 200 ms" in line.reason
+        time.sleep(0.3)
+        assert not chunks and policy.stats()["stale"] == 1
+        fresh = now_ns(g.probe)
+        obs_pub.publish(observation(fresh))
+        wait_until(lambda: chunks, what="a chunk for a fresh observation")
+        assert stamp_to_ns(chunks[-1].header.stamp) == fresh
+    finally:
+        g.close()
+
+
+def test_policy_never_publishes_a_nan_chunk(ctx, bundles):
+    policy = policy_node(ctx, bundles["none"])
+    configure_activate(policy)
+    policy.bundle.predict = lambda history, condition, *, seed=None: np.full((16, 7), np.nan)
+    g = Graph(ctx, policy)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        obs_pub.publish(observation(now_ns(g.probe)))
+        line = g.wait_status("policy", "NaN")
+        assert line.level.value == "error" and "not published" in line.reason
+        time.sleep(0.3)
+        assert not chunks and policy.stats()["non_finite"] == 1
+    finally:
+        g.close()
+
+
+def test_policy_skips_when_busy_and_the_newest_observation_wins(ctx, bundles):
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
+    configure_activate(policy)
+    real = policy.bundle.predict
+
+    def slow(history, condition, *, seed=None):
+        time.sleep(0.25)
+        return real(history, condition, seed=seed)
+
+    policy.bundle.predict = slow
+    g = Graph(ctx, policy)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        stamps = [10**9 * (k + 1) for k in range(12)]
+        for k, s in enumerate(stamps):
+            obs_pub.publish(observation(s, seed=k))
+            time.sleep(0.03)  # 33 Hz: the subscriptions keep flowing while a chunk is computed
+        wait_until(lambda: chunks and stamp_to_ns(chunks[-1].header.stamp) == stamps[-1], what="the newest chunk")
+        time.sleep(0.4)
+        st = policy.stats()
+        assert st["received"] == 12 and st["skipped"] > 0 and st["chunks"] + st["skipped"] == 12
+        assert len(chunks) == st["chunks"] < 12
+        got = [stamp_to_ns(c.header.stamp) for c in chunks]
+        assert got == sorted(got)
+    finally:
+        g.close()
+
+
+# ------------------------------------------------------------------------------------------------ twin
+def test_twin_closed_loop_with_the_bridge(ctx):
+    from t3dp_nodes.twin_node import TwinNode
+
+    twin = TwinNode(context=ctx, parameter_overrides=[
+        Parameter("task", value="reach"), Parameter("instruction", value=REACH), Parameter("episode_s", value=2.5)])
+    bridge = BridgeNode(context=ctx, parameter_overrides=[Parameter("use_sim_time", value=True)])
+    configure_activate(bridge)
+    g = Graph(ctx, twin, bridge)
+    try:
+        states = g.subscribe(JointState, "/joint_states_single", qos.JOINT_STATES)
+        clouds = g.subscribe(PointCloud2, CLOUD_TOPIC, qos.SENSOR_DATA)
+        on_joint_states = g.subscribe(JointState, "/joint_states", qos.JOINT_STATES)
+        wait_until(lambda: len(states) >= 10 and clouds, what="twin joint states and a cloud")
+        assert clouds[-1].header.frame_id == "camera_depth_optical_frame" and clouds[-1].point_step == 20
+        with g.lock:
+            q_hold = np.array(states[-1].position)
+        np.testing.assert_allclose(q_hold[:6], READY[:6], atol=0.02)  # no command: the arm holds the ready pose
+        g.enable_bridge()
+        wait_until(lambda: bridge.logic.measured is not None, what="the bridge to see joint states")
+        target = READY.copy()
+        target[0] += 0.4
+        chunk = JointTrajectory()
+        chunk.header.stamp = ns_to_stamp(twin.sim_time_ns)
+        chunk.joint_names = list(JOINT_NAMES)
+        for k in range(16):
+            t = k * 100_000_000
+            chunk.points.append(JointTrajectoryPoint(positions=[float(v) for v in target],
+                                                     time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9)))
+        pub = g.publisher(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        pub.publish(chunk)
+
+        def joint1() -> float:
+            with g.lock:
+                return float(states[-1].position[0])
+
+        wait_until(lambda: joint1() > READY[0] + 0.3, timeout=10.0, what="joint1 to move toward the command")
+        assert joint1() <= target[0] + 0.02
+        line = g.wait_status("twin", "episode 1/1 done", timeout=15.0)
+        assert "final error" in line.reason and twin.results and twin.results[0].commands > 0
+        assert np.isfinite(twin.results[0].final_error_m)
+        assert not on_joint_states
+        subs = dict(g.probe.get_subscriber_names_and_types_by_node("twin", "/"))
+        pubs = dict(g.probe.get_publisher_names_and_types_by_node("twin", "/"))
+        assert "/joint_ctrl_single" in subs and "/joint_states_single" in pubs and "/clock" in pubs
+        assert "/joint_states" not in subs and "/joint_states" not in pubs
+    finally:
+        g.close()
+
+
+# ------------------------------------------------------------------------------------------------ t3dp up
+def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
+    from t3dp.cli import main as cli
+
+    rrd = tmp_path / "up.rrd"
+    code = cli(["up", "--twin", "reach", "--bundle", str(bundles["global"]), "--duration", "7",
+                "--instruction", REACH, "--rrd", str(rrd)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "bridge enabled (twin)" in out
+    assert "episode 1:" in out and "final error" in out
+    policy_line = next(line for line in out.splitlines() if line.startswith("policy:"))
+    assert " 0 chunks" not in policy_line and "inference p50" in policy_line
+    bridge_line = next(line for line in out.splitlines() if line.startswith("bridge:"))
+    assert " 0 commands" not in bridge_line
+    assert rrd.is_file() and rrd.stat().st_size > 1000
+
+
+# ------------------------------------------------------------------------------------------------ config + ament
+def _node_params() -> dict[str, tuple]:
+    from t3dp_nodes import bridge_node, language_node, perception_node, policy_node, twin_node, viz_node
+
+    return {m.NODE_NAME: m.PARAMS for m in (perception_node, language_node, policy_node, bridge_node, twin_node, viz_node)}
+
+
+def test_params_file_covers_every_node_parameter_with_the_right_types():
+    data = yaml.safe_load((REPO / "config" / "params.yaml").read_text())
+    machine_dependent = {"calibration_file"}  # documented in the file's header
+    for node, specs in _node_params().items():
+        section = data[f"/**/{node}"]["ros__parameters"]
+        names = {s.name for s in specs}
+        assert set(section) <= names, f"{node}: unknown keys {set(section) - names}"
+        for spec in specs:
+            if spec.name in machine_dependent:
+                continue
+            assert spec.name in section, f"{node}.{spec.name} missing from config/params.yaml"
+            assert type(section[spec.name]) is type(spec.default), f"{node}.{spec.name}"
+            if spec.check is not None and spec.name != "bundle":  # bundle: empty until the user names one
+                spec.check(section[spec.name])
+    assert data["/**/bridge"]["ros__parameters"]["command_topic"] != "/joint_states"
+
+
+PKG = REPO / "ros2_ws" / "src" / "t3dp_ros"
+
+
+def _console_scripts() -> dict[str, str]:
+    tree = ast.parse((PKG / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.keyword) and node.arg == "entry_points":
+            entry = ast.literal_eval(node.value)
+            return dict(s.replace(" ", "").split("=", 1) for s in entry["console_scripts"])
+    raise AssertionError("setup.py has no entry_points")
+
+
+def test_ament_package_is_consistent():
+    import importlib
+
+    root = ET.parse(PKG / "package.xml").getroot()
+    assert root.tag == "package" and root.get("format") == "3"
+    assert root.findtext("name") == "t3dp_ros"
+    assert root.find("export").findtext("build_type") == "ament_python"
+    deps = {e.text for e in root if e.tag in ("exec_depend", "depend")}
+    assert {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "trajectory_msgs", "rosgraph_msgs", "launch", "launch_ros"} <= deps
+    assert (PKG / "resource" / "t3dp_ros").is_file() and (PKG / "t3dp_ros" / "__init__.py").is_file()
+    cfg = configparser.ConfigParser()
+    cfg.read(PKG / "setup.cfg")
+    assert cfg["develop"]["script_dir"] == "$base/lib/t3dp_ros" and cfg["install"]["install_scripts"] == "$base/lib/t3dp_ros"
+    setup_src = (PKG / "setup.py").read_text()
+    for needed in ("resource/t3dp_ros", "package.xml", "launch/t3dp.launch.py", "config/params.yaml"):
+        assert needed in setup_src
+    scripts = _console_scripts()
+    assert set(scripts) == {"perception", "language", "policy", "bridge", "twin", "viz"}
+    for name, target in scripts.items():
+        module, func = target.split(":")
+        assert module.startswith("t3dp_nodes.") and func == "main"
+        assert callable(getattr(importlib.import_module(module), func)), target
+    params = PKG / "config" / "params.yaml"
+    assert params.is_file() and params.read_text() == (REPO / "config" / "params.yaml").read_text()
+    # the launch file only starts those scripts with the params file
+    launch = ast.parse((PKG / "launch" / "t3dp.launch.py").read_text())
+    executables, strings = [], []
+    for node in ast.walk(launch):
+        if isinstance(node, ast.keyword) and node.arg == "executable":
+            executables.append(ast.literal_eval(node.value))
+        if isinstance(node, ast.keyword) and node.arg == "package":
+            assert ast.literal_eval(node.value) == "t3dp_ros"
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            strings.append(node.value)
+    assert executables and set(executables) <= set(scripts)
+    files = [s for s in strings if s.endswith((".yaml", ".yml", ".py", ".xml", ".json"))]
+    assert files == ["params.yaml"], files
