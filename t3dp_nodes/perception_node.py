@@ -46,13 +46,15 @@ itself unless ``autostart`` is false).
 from __future__ import annotations
 
 import sys
+import threading
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
@@ -182,6 +184,8 @@ class PerceptionLogic:
         self.history_ns = int(history_s * 1e9)
         self.seed = int(seed)
         self._states: deque[tuple[int, np.ndarray]] = deque()
+        # Joint states (200 Hz) arrive in their own callback group, concurrently with a cloud being processed.
+        self._lock = threading.Lock()
 
     def on_joint_state(self, positions: np.ndarray, stamp_ns: int) -> None:
         """A measured state (7,) in JOINT_NAMES order [rad x6, m] with its header stamp [ns]."""
@@ -189,11 +193,12 @@ class PerceptionLogic:
         if q.size != STATE_DIM or not np.all(np.isfinite(q)):
             raise ValueError(f"joint state must be {STATE_DIM} finite values")
         stamp_ns = int(stamp_ns)
-        if self._states and stamp_ns < self._states[-1][0]:
-            self._states.clear()  # time went backwards (bag loop, twin reset): start over
-        self._states.append((stamp_ns, q))
-        while self._states and stamp_ns - self._states[0][0] > self.history_ns:
-            self._states.popleft()
+        with self._lock:
+            if self._states and stamp_ns < self._states[-1][0]:
+                self._states.clear()  # time went backwards (bag loop, twin reset): start over
+            self._states.append((stamp_ns, q))
+            while self._states and stamp_ns - self._states[0][0] > self.history_ns:
+                self._states.popleft()
 
     @property
     def num_states(self) -> int:
@@ -202,12 +207,14 @@ class PerceptionLogic:
 
     def pair(self, stamp_ns: int) -> tuple[int, np.ndarray]:
         """(stamp, state) of the newest joint state within ``max_state_age_ms`` of ``stamp_ns``."""
-        if not self._states:
+        with self._lock:
+            states = list(self._states)
+        if not states:
             raise StaleStateError("no joint state received yet")
-        for t, q in reversed(self._states):
+        for t, q in reversed(states):
             if abs(t - stamp_ns) <= self.max_state_age_ns:
                 return t, q
-        nearest = min(self._states, key=lambda s: abs(s[0] - stamp_ns))[0]
+        nearest = min(states, key=lambda s: abs(s[0] - stamp_ns))[0]
         dt_ms = (nearest - stamp_ns) / NS_PER_MS
         side = "after" if dt_ms > 0 else "before"
         raise StaleStateError(
@@ -293,9 +300,12 @@ class PerceptionNode(Node):
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        # Separate groups: a 200 Hz joint-state stream must not wait behind a cloud being preprocessed.
         self._subs = [
-            self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA),
-            self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES),
+            self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA,
+                                     callback_group=MutuallyExclusiveCallbackGroup()),
+            self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES,
+                                     callback_group=MutuallyExclusiveCallbackGroup()),
         ]
         return super().on_activate(state)
 
@@ -359,7 +369,7 @@ def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
     rclpy.init(args=args)
     node = PerceptionNode()
-    executor = SingleThreadedExecutor()
+    executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     code = 0
     try:
