@@ -72,6 +72,8 @@ class GraphOptions:
     episodes: int | None = None
     rrd: str | Path | None = None
     bag: str | Path | None = None
+    #: Topics the bag records (None: all of bag_tools.GRAPH_TOPICS, the raw 640x480 cloud included: ~60 MB/s).
+    bag_topics: tuple[str, ...] | None = None
     enable_bridge: bool | None = None
     num_threads: int = 6
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -235,7 +237,8 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
         helper.create_subscription(JointState, bridge.get_parameter("command_topic").value,
                                    lambda m: commands.__setitem__(0, commands[0] + 1), qos.JOINT_COMMAND)
         if options.bag is not None:
-            recorder = BagRecorder(helper, options.bag, topics=list(GRAPH_TOPICS), discovery_timeout_s=0.0)
+            topics = list(options.bag_topics) if options.bag_topics is not None else list(GRAPH_TOPICS)
+            recorder = BagRecorder(helper, options.bag, topics=topics, discovery_timeout_s=0.0)
 
         for node in nodes:
             executor.add_node(node)

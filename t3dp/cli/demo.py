@@ -1,11 +1,13 @@
-"""``t3dp demo``: what the stack can show on a machine with no robot (``make demo`` runs it).
+"""``t3dp demo``: what the stack does, on a machine with no robot (``make demo`` runs it).
 
-Today: the twin's D435i geometry renders an analytic tabletop scene as a realsense-ros cloud
-(640x480 points, point_step 20), the deployed preprocessing turns it into the policy's 512 points in
-base_link, a small demonstration dataset of those observations is written and read back, and everything is
-recorded to a Rerun file. Each step prints what it did; any failure exits non-zero with the reason.
+1. Preprocessing: the twin camera's 640x480 realsense-layout cloud -> the policy's 512 points in base_link
+   (the function the perception node and the dataset builder share), with its latency.
+2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_fine``) drives the MuJoCo twin through the
+   full ROS 2 graph (twin node -> perception -> policy <- language; policy -> bridge -> twin) on held-out
+   instructions it never saw in training. Per episode it prints the final error and success, and the graph
+   latency; it records an MCAP bag (the graph's topics without the raw cloud) and a Rerun ``.rrd``.
 
-    t3dp demo [--out outputs/demo]
+    t3dp demo [--out outputs/demo] [--episodes 2]
     rerun outputs/demo/demo.rrd
 """
 
@@ -13,69 +15,78 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[2]
+SHIPPED_BUNDLE = REPO / "bundles" / "move_pill_bottle_fine"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the embedded demo (no robot needed)")
-    p.add_argument("--out", default="outputs/demo", help="output folder")
+    p.add_argument("--out", default="outputs/demo", help="output folder (replaced)")
+    p.add_argument("--episodes", type=int, default=2, help="held-out instructions run closed loop")
+    p.add_argument("--bundle", default=str(SHIPPED_BUNDLE), help="bundle to run (default: the shipped one)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from t3dp.cli import CommandError
+
+    out = Path(args.out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    _preprocessing(out)
+    bundle = Path(args.bundle)
+    if not (bundle / "bundle.json").is_file():
+        raise CommandError(f"no bundle at {bundle}: the closed-loop part of the demo needs one (t3dp experiment run)")
+    _closed_loop(out, bundle, episodes=args.episodes)
+    return 0
+
+
+def _preprocessing(out: Path) -> None:
     from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_calibration
     from t3dp_core.pointcloud import CloudPreprocessor, xyz_view
     from t3dp_core.pointcloud.bench import ARM_PROXY, bench_preprocess
     from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, scene_cloud
     from t3dp_core.viz import RerunRecorder
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     calib = twin_calibration()
-    print(f"[1/4] calibration {TWIN_CALIBRATION_FILE.name}: camera at {np.round(calib.translation, 3).tolist()} m in base_link")
-
     cloud = scene_cloud(calib, objects=DEFAULT_OBJECTS + ARM_PROXY)
-    pre = CloudPreprocessor(calibration=calib)
-    obs = pre(cloud, seed=0)
-    print(f"[2/4] realsense-layout cloud: {cloud.num_points} points -> {obs.num_cropped} in the workspace -> {obs.points.shape[0]} policy points (padded={obs.padded})")
-
-    dataset = _write_dataset(out / "observations.zarr", pre, calib)
-    print(f"[3/4] dataset {dataset.path}: {len(dataset)} episode, {dataset.num_frames} frames; inspect with: t3dp data info {dataset.path}")
-
-    rrd = out / "demo.rrd"
-    with RerunRecorder("t3dp_demo", rrd_path=rrd) as rec:
+    obs = CloudPreprocessor(calibration=calib)(cloud, seed=0)
+    print(f"[preprocessing] {TWIN_CALIBRATION_FILE.name}: {cloud.num_points} realsense points -> {obs.num_cropped} in the "
+          f"workspace -> {obs.points.shape[0]} policy points in base_link")
+    with RerunRecorder("t3dp_demo_preprocessing", rrd_path=out / "preprocessing.rrd") as rec:
         rec.workspace(calib.workspace.min, calib.workspace.max)
         rec.raw_cloud(np.asarray(xyz_view(cloud)), calib.T_base_camera, stamp_ns=0)
         rec.policy_points(obs.points, stamp_ns=0)
-    print(f"[4/4] rerun recording: {rrd} (open with: rerun {rrd})")
-
-    result = bench_preprocess(calibration=calib, iters=100, baseline_iters=5)
-    print("preprocess benchmark (this machine, unpinned):", json.dumps({k: result[k] for k in ("p50_ms", "p99_ms", "baseline_p50_ms")}))
-    print("Not in the demo yet: the MuJoCo twin, trained models and the ROS 2 graph (see README, 'Status').")
-    return 0
+    r = bench_preprocess(calibration=calib, iters=100, baseline_iters=5)
+    print("[preprocessing] latency (unpinned):", json.dumps({k: r[k] for k in ("p50_ms", "p99_ms", "baseline_p50_ms")}))
 
 
-def _write_dataset(path: Path, pre, calib):
-    """One short episode of preprocessed observations of the analytic scene as the bottle slides in +x."""
-    from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
-    from t3dp_core.pointcloud.bench import ARM_PROXY
-    from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, Cylinder, scene_cloud
-    from t3dp_core.robot import STATE_DIM
+def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_core.tasks import get_task
+    from t3dp_nodes.bag_tools import GRAPH_TOPICS
+    from t3dp_nodes.graph import GraphOptions, run_graph
 
-    frames = []
-    for k in range(4):
-        bottle = Cylinder(x=0.26 + 0.02 * k, y=0.08, radius=0.02, height=0.08)
-        frames.append(pre(scene_cloud(calib, objects=(bottle,) + DEFAULT_OBJECTS[1:] + ARM_PROXY), seed=k).points)
-    T = len(frames)
-    episode = Episode(
-        point_cloud=np.stack(frames),
-        state=np.zeros((T, STATE_DIM), np.float32),
-        action=np.zeros((T, STATE_DIM), np.float32),
-        reward=np.zeros(T, np.float32),
-        meta=EpisodeMeta(task="demo_scene", spec=(0.32, 0.08), instruction="(analytic scene, no robot motion)", source="synthetic"),
-    )
-    with DemoWriter(path, overwrite=True) as w:
-        w.add(episode)
-    return DemoDataset(path)
+    info = PolicyBundle.load(bundle).info()
+    task = get_task(info["task"])
+    print(f"[closed loop] bundle {bundle.name}: task {task.name}, variant {info['variant']}, fingerprint {info['fingerprint']}")
+    topics = tuple(t for t in GRAPH_TOPICS if t != "/camera/camera/depth/color/points")
+    results = []
+    for k, spec in enumerate(task.splits()["heldout"][:episodes]):
+        instruction = task.format_instruction(spec)
+        print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}")
+        res = run_graph(GraphOptions(bundle=bundle, twin=task.name, instruction=instruction, episodes=1,
+                                     rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
+                                     bag_topics=topics), log=lambda s: None)
+        for line in res.summary_lines():
+            print("   ", line)
+        results.append(res.to_dict())
+    ok = sum(ep["success"] for r in results for ep in r["episodes"] if ep["complete"])
+    print(f"[closed loop] {ok}/{len(results)} held-out episodes succeeded; bags in {out}/bag_*, Rerun: rerun {out}/demo.rrd")
+    (out / "demo.json").write_text(json.dumps(results, indent=2, default=float))
