@@ -31,8 +31,6 @@ import threading
 from typing import Any
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
@@ -41,6 +39,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.bridge import (
     WATCHDOG_REASONS,
     ActionChunk,
@@ -292,26 +291,7 @@ class BridgeNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false; it stays disabled) until Ctrl-C."""
-    rclpy.init(args=args)
-    node = BridgeNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    code = 0
-    try:
-        if node.get_parameter("autostart").value:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-        if code == 0:
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(BridgeNode, name="bridge", args=args, threads=1, lifecycle=True)
 
 
 __all__ = ["BridgeNode", "chunk_from_msg", "config_from_values", "main"]

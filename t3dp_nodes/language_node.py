@@ -28,13 +28,12 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
 from std_msgs.msg import Float32MultiArray, String
 
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
@@ -267,26 +266,7 @@ class LanguageNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
-    rclpy.init(args=args)
-    node = LanguageNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    code = 0
-    try:
-        if node.get_parameter("autostart").value:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-        if code == 0:
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(LanguageNode, name="language", args=args, threads=1, lifecycle=True)
 
 
 __all__ = [

@@ -52,9 +52,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
@@ -65,6 +63,7 @@ from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
 from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
 from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
 from t3dp_nodes.params import (
@@ -367,26 +366,7 @@ class PerceptionNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
-    rclpy.init(args=args)
-    node = PerceptionNode()
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    code = 0
-    try:
-        if node.get_parameter("autostart").value:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-        if code == 0:
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(PerceptionNode, name="perception", args=args, threads=2, lifecycle=True)
 
 
 __all__ = [

@@ -60,16 +60,15 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Duration
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
 from std_msgs.msg import Float32, Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.conversions import ns_to_stamp
 from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
 from t3dp_nodes.params import (
@@ -616,26 +615,7 @@ class PolicyNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false) under a MultiThreadedExecutor."""
-    rclpy.init(args=args)
-    node = PolicyNode()
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
-    code = 0
-    try:
-        if node.get_parameter("autostart").value:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                code = 1
-        if code == 0:
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(PolicyNode, name="policy", args=args, threads=3, lifecycle=True)
 
 
 __all__ = [

@@ -52,9 +52,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -68,6 +66,7 @@ from t3dp_core.pointcloud import CloudBuffer
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.conversions import JointStateError, joint_positions_from_msg, joint_state_msg, ns_to_stamp
 from t3dp_nodes.params import (
     ParameterValidationError,
@@ -415,24 +414,7 @@ class TwinNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the twin alone (the rest of the graph elsewhere) until Ctrl-C; exit 1 on invalid parameters."""
-    rclpy.init(args=args)
-    try:
-        node = TwinNode()
-    except (ParameterValidationError, TwinNodeError, ValueError) as exc:
-        print(f"twin: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False, startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
 
 
 __all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "cloud_to_msg", "main", "parse_spec", "resolve_spec"]

@@ -25,8 +25,6 @@ import threading
 from typing import Any
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
@@ -38,6 +36,7 @@ from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, decode_xyz
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_nodes import qos
+from t3dp_nodes.runner import run_node
 from t3dp_nodes.conversions import cloud_from_msg, stamp_to_ns
 from t3dp_nodes.params import ParamSpec, as_bool, as_int, check_values, declare_parameters, existing_file
 
@@ -157,24 +156,7 @@ class VizNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the viz node until Ctrl-C; exit 1 when no output is configured."""
-    rclpy.init(args=args)
-    try:
-        node = VizNode()
-    except (VizNodeError, ValueError, OSError) as exc:
-        print(f"viz: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(VizNode, name="viz", args=args, threads=1, lifecycle=False, startup_errors=(VizNodeError, ValueError, OSError))
 
 
 __all__ = ["VizNode", "VizNodeError", "main"]

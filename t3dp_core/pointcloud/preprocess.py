@@ -28,7 +28,7 @@ import numpy as np
 from t3dp_core.calibration import Calibration
 from t3dp_core.pointcloud.errors import FrameMismatchError, NoValidPointsError, TooFewPointsError
 from t3dp_core.pointcloud.layout import CloudBuffer, xyz_view
-from t3dp_core.pointcloud.sampling import FpsBackend, VoxelGrid, farthest_point_indices
+from t3dp_core.pointcloud.sampling import VoxelGrid, farthest_point_indices
 
 
 @dataclass
