@@ -349,6 +349,8 @@ class TwinNode(Node):
                     elif late < 0:
                         self._stop.wait(-late)
         except Exception as exc:  # noqa: BLE001 - keep the node alive, say why the twin stopped
+            if not self.context.ok():
+                return  # the process is shutting down (Ctrl-C / SIGTERM): nothing to report to
             self._error = exc
             self.status.error(f"twin stopped: {type(exc).__name__}: {exc}", key="twin:crash")
         finally:

@@ -22,6 +22,16 @@ TASK_CHOICES = ("move_pill_bottle", "move_stapler", "reach")
 SPLIT_CHOICES = ("train", "heldout")
 
 
+def _node(args: argparse.Namespace) -> int:
+    from t3dp_nodes.twin_node import main
+
+    ros = ["--ros-args", "-p", f"task:={args.task}"]
+    if args.instruction:
+        ros += ["-p", f"instruction:={args.instruction}"]
+    extra = [a for a in args.ros_args if a != "--ros-args"]
+    return main(ros + extra)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="MuJoCo twin: demos, eval, targets, expert")
     ssub = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
@@ -76,6 +86,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     x.add_argument("--seed", type=int, default=None, help="start-configuration and episode seed (default per split)")
     x.add_argument("--json", action="store_true", help="print one JSON object")
     x.set_defaults(func=_expert)
+
+    n = ssub.add_parser("node", help="the twin as a ROS 2 node: realsense clouds, /joint_states_single, /clock; "
+                        "obeys /joint_ctrl_single like the AgileX driver")
+    n.add_argument("--task", required=True, choices=("move_pill_bottle", "move_stapler", "reach"))
+    n.add_argument("--instruction", default="", help="the episode's target as an instruction (success reporting)")
+    n.add_argument("ros_args", nargs=argparse.REMAINDER, help="extra arguments after --ros-args (e.g. -p camera_noise:=true)")
+    n.set_defaults(func=_node)
 
 
 def _demos(args: argparse.Namespace) -> int:
