@@ -31,7 +31,7 @@ import threading
 from typing import Any
 
 import numpy as np
-from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool
@@ -39,7 +39,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_nodes import qos
-from t3dp_nodes.runner import run_node
+from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.bridge import (
     WATCHDOG_REASONS,
     ActionChunk,
@@ -122,7 +122,7 @@ def config_from_values(values: dict[str, Any]) -> BridgeConfig:
     )
 
 
-class BridgeNode(Node):
+class BridgeNode(ReleasingNode):
     """Lifecycle node; everything is made in on_configure and freed in on_cleanup, commands flow only while
     active *and* enabled."""
 
@@ -184,14 +184,6 @@ class BridgeNode(Node):
             if self.logic is not None:
                 self.logic.reset()
         return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_shutdown(state)
 
     def _release(self) -> None:
         with self._lock:

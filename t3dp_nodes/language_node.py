@@ -28,12 +28,12 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32MultiArray, String
 
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
-from t3dp_nodes.runner import run_node
+from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
@@ -167,7 +167,7 @@ PARAMS: tuple[ParamSpec, ...] = (
 )
 
 
-class LanguageNode(Node):
+class LanguageNode(ReleasingNode):
     """Lifecycle node; the encoder and publishers are made in on_configure, the subscription in on_activate.
 
     ``embedder_factory`` (default :func:`build_embedder`) maps the ``text_encoder`` parameter to an
@@ -219,14 +219,6 @@ class LanguageNode(Node):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._destroy_subscription()
         return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_shutdown(state)
 
     def _destroy_subscription(self) -> None:
         if self._sub is not None:

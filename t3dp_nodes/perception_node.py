@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
@@ -63,7 +63,7 @@ from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
 from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
 from t3dp_nodes import qos
-from t3dp_nodes.runner import run_node
+from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
 from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
 from t3dp_nodes.params import (
@@ -266,7 +266,7 @@ def build_logic(values: dict[str, Any]) -> tuple[PerceptionLogic, Calibration]:
     return PerceptionLogic(pre, max_state_age_ms=values["max_state_age_ms"], seed=values["fps_seed"]), calibration
 
 
-class PerceptionNode(Node):
+class PerceptionNode(ReleasingNode):
     """Lifecycle node; publishers made in on_configure, subscriptions in on_activate (see the module doc)."""
 
     def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
@@ -311,14 +311,6 @@ class PerceptionNode(Node):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._destroy_subscriptions()
         return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_shutdown(state)
 
     def _destroy_subscriptions(self) -> None:
         for sub in self._subs:

@@ -62,13 +62,13 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 from builtin_interfaces.msg import Duration
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.lifecycle import LifecycleState, Node, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32, Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
-from t3dp_nodes.runner import run_node
+from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.conversions import ns_to_stamp
 from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
 from t3dp_nodes.params import (
@@ -425,7 +425,7 @@ def load_bundle(path: Path) -> Any:
 
 
 # ------------------------------------------------------------------------------------------------ node
-class PolicyNode(Node):
+class PolicyNode(ReleasingNode):
     """Lifecycle node; the bundle is loaded in on_configure, subscriptions made in on_activate.
 
     ``bundle_loader`` maps the ``bundle`` path to a loaded bundle (default :func:`load_bundle`).
@@ -502,14 +502,6 @@ class PolicyNode(Node):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._destroy_inputs()
         return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release()
-        return super().on_shutdown(state)
 
     def _destroy_inputs(self) -> None:
         for sub in self._subs:

@@ -1,5 +1,10 @@
-"""``main()`` of every node: init, build, (configure + activate a lifecycle node unless ``autostart`` is
-false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when the node cannot start."""
+"""What every t3dp node shares.
+
+- :class:`ReleasingNode`: a lifecycle node whose ``on_cleanup`` and ``on_shutdown`` both free what
+  ``on_configure`` made, through one ``_release()`` (ros2/demos style).
+- :func:`run_node`: ``main()`` of every node: init, build, (configure + activate a lifecycle node unless
+  ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +13,24 @@ from typing import Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
-from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.node import Node
+
+
+class ReleasingNode(LifecycleNode):
+    """Lifecycle node whose cleanup and shutdown transitions both call ``self._release()``."""
+
+    def _release(self) -> None:
+        raise NotImplementedError
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return super().on_shutdown(state)
 
 
 def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None = None, threads: int = 1,
