@@ -159,7 +159,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         if runs.get(variant):
             probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
     probe = same_state_probe(probe_states, probe_targets, probe_conditions)
+    probe_unseen = same_state_probe(probe_states, probe_targets, probe_conditions, spec_folds=4)
     summary = summarise(task=task, runs=runs, probe=probe, budget=budget, seeds=seeds, cfg=cfg, wall_s=time.time() - t_start)
+    summary["action_probe_mae_unseen_specs"] = probe_unseen
     _save_json(out / "results.json", summary)
     (out / "results.md").write_text(markdown_table(summary))
     plot_results(summary, out, task=task)
@@ -194,7 +196,7 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
         "variants": variants,
         "action_probe_mae": probe,
         "machine": f"{platform.node()} {platform.machine()} ({platform.processor() or 'cpu'})",
-        "wall_seconds": round(wall_s, 1),
+        "wall_seconds_this_call": round(wall_s, 1),
     }
 
 
@@ -211,10 +213,17 @@ def markdown_table(summary: dict) -> str:
         lines.append(f"| {names[v]} | {fmt(e['heldout']['success_rate'], 100)} % | {fmt(e['heldout']['final_error_cm'])} | "
                      f"{fmt(e['train']['success_rate'], 100) + ' %' if 'train' in e else '-'} | "
                      f"{fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
-    lines += ["", "Same-state action probe, MAE (lower is better):", "", "| condition | MAE |", "|---|---|"]
+    lines += ["", "Same-state action probe, MAE of the 8-step action displacement (lower is better); folds over source",
+              "trajectories (the paper's protocol), and over sources AND specifications (conditions unseen by the probe):", "",
+              "| condition | MAE, disjoint sources | MAE, disjoint sources and specifications |", "|---|---|---|"]
+    unseen = summary.get("action_probe_mae_unseen_specs", {})
+
+    def cell(r: dict | None) -> str:
+        return f"{r['mae']:.4f} ± {r['mae_std']:.4f}" if r else "-"
+
     for name, r in summary["action_probe_mae"].items():
-        lines.append(f"| {name} | {r['mae']:.4f} ± {r['mae_std']:.4f} |")
-    lines += ["", f"Machine: {summary['machine']}; wall time {summary['wall_seconds']} s."]
+        lines.append(f"| {name} | {cell(r)} | {cell(unseen.get(name))} |")
+    lines += ["", f"Machine: {summary['machine']}; training seconds per variant and seed: " + ", ".join(f"{v} {e['train_seconds']['mean']:.0f}" for v, e in summary["variants"].items()) + "."]
     return "\n".join(lines) + "\n"
 
 

@@ -40,3 +40,14 @@ def test_probe_state_only_collapses_and_an_informative_condition_helps(rng):
     res = same_state_probe(states, targets, {"state_only": None, "informative": spec, "noise": rng.normal(size=(K, 2))}, steps=600)
     assert res["informative"]["mae"] < 0.75 * res["state_only"]["mae"]
     assert res["noise"]["mae"] > res["informative"]["mae"]
+
+
+def test_probe_on_unseen_specifications_rewards_a_smooth_condition(rng):
+    S, K = 4, 16
+    spec = rng.uniform(-1, 1, (K, 2))
+    states = np.repeat(rng.normal(size=(S, 1, 7)), K, axis=1)
+    targets = np.concatenate([np.repeat(spec[None], S, axis=0), np.zeros((S, K, 1))], axis=2)
+    res = same_state_probe(states, targets, {"state_only": None, "smooth": spec, "lookup": rng.normal(size=(K, 8))}, steps=600, spec_folds=4)
+    assert res["smooth"]["folds"] == S * 4
+    assert res["smooth"]["mae"] < 0.7 * res["lookup"]["mae"]  # a lookup-table condition cannot generalise to new specs
+    assert res["smooth"]["mae"] < 0.7 * res["state_only"]["mae"]

@@ -36,8 +36,14 @@ def _fit_predict(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, *, seed: 
 
 
 def same_state_probe(states: np.ndarray, targets: np.ndarray, conditions: dict[str, np.ndarray | None], *, seed: int = 0,
-                     steps: int = 1500, hidden: int = 64) -> dict[str, dict[str, float]]:
-    """MAE per condition; ``states``/``targets`` (S, K, ·), each condition (K, D) or None (state only)."""
+                     steps: int = 1500, hidden: int = 64, spec_folds: int = 1) -> dict[str, dict[str, float]]:
+    """MAE per condition; ``states``/``targets`` (S, K, ·), each condition (K, D) or None (state only).
+
+    ``spec_folds`` = 1: folds over source trajectories only (the paper's protocol; every specification's
+    condition is seen in training). ``spec_folds`` > 1: the specifications are split into that many folds too and
+    each fold is evaluated on a held-out source AND specifications absent from the probe's training, so the
+    condition must generalise across specifications rather than be looked up.
+    """
     states, targets = np.asarray(states, float), np.asarray(targets, float)
     S, K = states.shape[:2]
     if S < 2:
@@ -46,10 +52,14 @@ def same_state_probe(states: np.ndarray, targets: np.ndarray, conditions: dict[s
     for name, cond in conditions.items():
         feats = states if cond is None else np.concatenate([states, np.broadcast_to(np.asarray(cond, float)[None], (S, K, cond.shape[1]))], axis=2)
         fold_mae = []
+        spec_groups = np.array_split(np.random.default_rng(seed).permutation(K), spec_folds) if spec_folds > 1 else [np.arange(K)]
         for s in range(S):
             tr = [i for i in range(S) if i != s]
-            pred = _fit_predict(feats[tr].reshape(-1, feats.shape[2]), targets[tr].reshape(-1, targets.shape[2]), feats[s],
-                                seed=seed + s, steps=steps, hidden=hidden)
-            fold_mae.append(float(np.abs(pred - targets[s]).mean()))
-        out[name] = {"mae": float(np.mean(fold_mae)), "mae_std": float(np.std(fold_mae)), "folds": S}
+            for group in spec_groups:
+                train_specs = np.setdiff1d(np.arange(K), group) if spec_folds > 1 else np.arange(K)
+                x_tr = feats[tr][:, train_specs].reshape(-1, feats.shape[2])
+                y_tr = targets[tr][:, train_specs].reshape(-1, targets.shape[2])
+                pred = _fit_predict(x_tr, y_tr, feats[s][group], seed=seed + s, steps=steps, hidden=hidden)
+                fold_mae.append(float(np.abs(pred - targets[s][group]).mean()))
+        out[name] = {"mae": float(np.mean(fold_mae)), "mae_std": float(np.std(fold_mae)), "folds": len(fold_mae)}
     return out
