@@ -40,6 +40,7 @@
     max_observation_age_ms: 500.0  # older observations (node clock - stamp) are refused [ms]; 0 = off
     obs_spacing_ms: -1.0         # observation history spacing [ms]; -1 = bundle control period, 0 = consecutive
     first_point: current         # chunk point 0 = the current step's action (DP3 execution) | sequence
+    replan_every: -1             # new chunk every N control periods; -1 = bundle n_action_steps (8), 1 = every observation
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
     status_period_s: 2.0

@@ -189,6 +189,9 @@ class PolicyLogic:
         obs_spacing_s: wanted spacing of the observation history [s]; 0 = consecutive observations.
         seed: DDIM noise seed of every chunk; None = fresh noise.
         first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
+        replan_every: plan a new chunk only for an observation at least this many control periods after the last
+            planned one (DP3's protocol: execute ``n_action_steps`` = 8, then replan; the bridge executes 8 points
+            of each chunk). -1 = the bundle's ``n_action_steps``; 1 = every observation.
     """
 
     def __init__(
@@ -200,6 +203,7 @@ class PolicyLogic:
         obs_spacing_s: float = 0.1,
         seed: int | None = 0,
         first_point: str = "current",
+        replan_every: int = -1,
     ) -> None:
         if not control_period_s > 0:
             raise ValueError(f"control_period_s must be > 0 [s], got {control_period_s}")
@@ -215,6 +219,10 @@ class PolicyLogic:
         self.spacing_ns = int(round(obs_spacing_s * NS_PER_S))
         self.seed = seed
         self.first_point = first_point
+        steps = int(cfg.n_action_steps) if replan_every < 0 else max(1, int(replan_every))
+        # Half a period of slack: camera stamps jitter around the control grid.
+        self.replan_ns = int(round((steps - 0.5) * control_period_s * NS_PER_S)) if steps > 1 else 0
+        self._last_planned_ns: int | None = None
         self.stats = PolicyStats()
         self._lock = threading.Lock()
         self._history: deque[Observation] = deque()
@@ -272,12 +280,15 @@ class PolicyLogic:
         with self._lock:
             if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
                 self._history.clear()  # time went backwards (bag loop, restarted camera): start over
+                self._last_planned_ns = None
             self._history.append(obs)
             keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
             while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
                 self._history.popleft()
             while len(self._history) > 64:
                 self._history.popleft()
+            if self._last_planned_ns is not None and obs.stamp_ns - self._last_planned_ns < self.replan_ns:
+                return  # the current chunk is still being executed: history only
             if self._pending is not None:
                 self.stats.skipped += 1
             self._pending = obs
@@ -351,6 +362,7 @@ class PolicyLogic:
             positions = seq
         with self._lock:
             self.stats.inference_ms.append(inference_ms)
+            self._last_planned_ns = int(obs.stamp_ns)  # the next chunk waits until this one is executed
         return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
                            history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
 
@@ -409,6 +421,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "0 = consecutive observations", check=as_float(lo=-1.0, hi=10_000.0)),
     ParamSpec("first_point", "current", "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
               "or 'sequence' (the raw predicted sequence)", check=one_of(("current", "sequence"))),
+    ParamSpec("replan_every", -1, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
+              "execute-8-then-replan; 1 = every observation)", check=as_int(lo=-1, hi=64)),
     ParamSpec("seed", 0, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
@@ -464,6 +478,7 @@ class PolicyNode(ReleasingNode):
                 obs_spacing_s=spacing_s,
                 seed=None if seed < 0 else seed,
                 first_point=self.values["first_point"],
+                replan_every=self.values["replan_every"],
             )
         except (ParameterValidationError, OSError, ValueError, KeyError, RuntimeError) as exc:
             self.get_logger().error(f"configure failed: {exc}")

@@ -172,7 +172,7 @@ def now_ns(node) -> int:
 def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag, tmp_path):
     # generous time limits: on 2 busy cores, processing a cloud can lag its stamp by a few hundred ms
     perception = PerceptionNode(context=ctx, parameter_overrides=[Parameter("max_state_age_ms", value=300.0)])
-    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=3000.0)
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=3000.0, replan_every=1)
     bridge = BridgeNode(context=ctx)
     configure_activate(perception, policy, bridge)
     g = Graph(ctx, perception, policy, bridge)
@@ -380,9 +380,14 @@ def test_twin_closed_loop_with_the_bridge(ctx):
         assert "final error" in line.reason and twin.results and twin.results[0].commands > 0
         assert np.isfinite(twin.results[0].final_error_m)
         assert not on_joint_states
-        subs = dict(g.probe.get_subscriber_names_and_types_by_node("twin", "/"))
-        pubs = dict(g.probe.get_publisher_names_and_types_by_node("twin", "/"))
-        assert "/joint_ctrl_single" in subs and "/joint_states_single" in pubs and "/clock" in pubs
+        def graph() -> tuple[dict, dict]:
+            return (dict(g.probe.get_subscriber_names_and_types_by_node("twin", "/")),
+                    dict(g.probe.get_publisher_names_and_types_by_node("twin", "/")))
+
+        # Graph discovery is asynchronous: wait for the twin's endpoints before checking what is absent.
+        wait_until(lambda: "/joint_ctrl_single" in graph()[0] and {"/joint_states_single", "/clock"} <= set(graph()[1]),
+                   timeout=10.0, what="the twin's endpoints in the graph")
+        subs, pubs = graph()
         assert "/joint_states" not in subs and "/joint_states" not in pubs
     finally:
         g.close()
@@ -479,3 +484,30 @@ def test_ament_package_is_consistent():
     assert executables and set(executables) <= set(scripts)
     files = [s for s in strings if s.endswith((".yaml", ".yml", ".py", ".xml", ".json"))]
     assert files == ["params.yaml"], files
+
+
+def test_policy_replans_every_n_action_steps_like_dp3(bundles):
+    """Observations every control period; a chunk only every 8 (the bridge executes 8 points of each)."""
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.policy_node import PolicyLogic
+
+    def obs(stamp_ns: int, seed: int = 0):
+        return observation_from_msg(observation(stamp_ns, seed=seed))
+
+    bundle = PolicyBundle.load(bundles["none"])
+    period_ns = int(bundle.control_period_s * 1e9)
+    logic = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=0.0)
+    planned = []
+    for k in range(24):
+        ob = obs(k * period_ns + 1_000_000 * (k % 3), seed=k)  # a little stamp jitter
+        logic.on_observation(ob, now_ns=ob.stamp_ns)
+        item = logic.take_pending()
+        if item is not None:
+            planned.append(logic.infer(*item, now_ns=ob.stamp_ns).stamp_ns // period_ns)
+    assert planned == [0, 8, 16]
+    every = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=0.0, replan_every=1)
+    every.on_observation(obs(0), now_ns=0)
+    every.infer(*every.take_pending(), now_ns=0)
+    every.on_observation(obs(period_ns, seed=1), now_ns=period_ns)
+    assert every.take_pending() is not None

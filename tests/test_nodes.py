@@ -489,8 +489,14 @@ def test_bridge_executes_chunks_within_limits_and_never_on_joint_states(bridge):
         prev = q
     np.testing.assert_allclose(np.array(rig.cmds[0].position)[[0, 2, 3, 4, 5, 6]], targets[0, [0, 2, 3, 4, 5, 6]])
     assert not rig.on_joint_states
-    topics = dict(rig.h.node.get_publisher_names_and_types_by_node("bridge", "/"))
-    assert "/joint_states" not in topics and "/joint_ctrl_single" in topics
+
+    def bridge_publishes(topic: str) -> bool:
+        return any(i.node_name == "bridge" for i in rig.h.node.get_publishers_info_by_topic(topic))
+
+    # Graph discovery is asynchronous: wait until the bridge's command publisher is visible, then check the rest.
+    # (By topic, not by node name: other tests' nodes called "bridge" may still linger in the graph.)
+    rig.h.spin_until(lambda: bridge_publishes("/joint_ctrl_single"), timeout=10.0, what="the bridge's publisher in the graph")
+    assert not bridge_publishes("/joint_states")
 
 
 def test_bridge_estop_stops_commands_and_latches(bridge):
