@@ -22,6 +22,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_BUNDLE = REPO / "bundles" / "move_pill_bottle_fine"
+#: The twin's demonstrations move joints up to 0.25 rad per 0.1 s step: the bridge's robot default (0.1 rad) would
+#: slow the arm below what the policy learned. Half real time leaves the 2-core machine room for the graph's
+#: latency (the policy saw no latency in training).
+TWIN_OVERRIDES = {"bridge": {"max_step_rad": 0.3, "max_step_gripper_m": 0.02}, "twin": {"real_time_factor": 0.5}}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -83,7 +87,7 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
         print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}")
         res = run_graph(GraphOptions(bundle=bundle, twin=task.name, instruction=instruction, episodes=1,
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
-                                     bag_topics=topics), log=lambda s: None)
+                                     bag_topics=topics, overrides=TWIN_OVERRIDES), log=lambda s: None)
         for line in res.summary_lines():
             print("   ", line)
         results.append(res.to_dict())
