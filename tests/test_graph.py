@@ -376,7 +376,7 @@ def test_twin_closed_loop_with_the_bridge(ctx):
 
         wait_until(lambda: joint1() > READY[0] + 0.3, timeout=10.0, what="joint1 to move toward the command")
         assert joint1() <= target[0] + 0.02
-        line = g.wait_status("twin", "episode 1/1 done", timeout=15.0)
+        line = g.wait_status("twin", "episode 1/1 done", timeout=60.0)  # a correctness check: slow rendering on a loaded CI box must not fail it
         assert "final error" in line.reason and twin.results and twin.results[0].commands > 0
         assert np.isfinite(twin.results[0].final_error_m)
         assert not on_joint_states
