@@ -30,3 +30,26 @@ GRIPPER_MAX_OPENING = 0.07
 #: Frame names shared by calibration, perception and the twin.
 BASE_FRAME = "base_link"
 CAMERA_FRAME = "camera_depth_optical_frame"
+
+
+class JointStateError(ValueError):
+    """A joint state lacks a joint t3dp needs, has too few positions, or holds a non-finite position."""
+
+
+def joint_vector(names, positions, *, wanted: tuple[str, ...] = JOINT_NAMES, optional: tuple[str, ...] = ()) -> np.ndarray:
+    """Positions of ``wanted`` matched by name (never by index) from a JointState's ``name`` / ``position``.
+
+    Works on rclpy and rosbags messages alike. Joints in ``optional`` read as 0 when absent.
+    """
+    index = {str(n): i for i, n in enumerate(names)}
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1)
+    if pos.size < len(index):
+        raise JointStateError(f"joint state has {len(index)} names but {pos.size} positions")
+    missing = [n for n in wanted if n not in index and n not in optional]
+    if missing:
+        raise JointStateError(f"joint state lacks {', '.join(missing)} (has {', '.join(map(str, names)) or 'no names'})")
+    q = np.array([pos[index[n]] if n in index else 0.0 for n in wanted], dtype=np.float64)
+    if not np.all(np.isfinite(q)):
+        bad = [n for n, v in zip(wanted, q) if not np.isfinite(v)]
+        raise JointStateError(f"joint state has non-finite positions for {', '.join(bad)}")
+    return q

@@ -13,12 +13,8 @@ from sensor_msgs.msg import JointState, PointCloud2
 from sensor_msgs.msg import PointField as PointFieldMsg
 from std_msgs.msg import Header
 
-from t3dp_core.pointcloud import CloudBuffer, PointField
-from t3dp_core.robot import BASE_FRAME, JOINT_NAMES
-
-
-class JointStateError(ValueError):
-    """A JointState lacks a joint t3dp needs or holds a non-finite position."""
+from t3dp_core.pointcloud import CloudBuffer, cloud_from_message
+from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, JointStateError, joint_vector
 
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -31,20 +27,7 @@ def ns_to_stamp(ns: int) -> Time:
 
 def cloud_from_msg(msg: PointCloud2) -> CloudBuffer:
     """A :class:`CloudBuffer` over ``msg.data`` (decoding and validation happen in t3dp_core)."""
-    data = msg.data
-    if not isinstance(data, (bytes, bytearray, memoryview, np.ndarray)):
-        data = bytes(data)
-    return CloudBuffer(
-        data=data,
-        width=int(msg.width),
-        height=int(msg.height),
-        point_step=int(msg.point_step),
-        row_step=int(msg.row_step),
-        fields=tuple(PointField(f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields),
-        is_bigendian=bool(msg.is_bigendian),
-        frame_id=msg.header.frame_id,
-        stamp_ns=stamp_to_ns(msg.header.stamp),
-    )
+    return cloud_from_message(msg)
 
 
 def points_to_msg(points: np.ndarray, *, stamp_ns: int, frame_id: str = BASE_FRAME) -> PointCloud2:
@@ -65,17 +48,7 @@ def points_to_msg(points: np.ndarray, *, stamp_ns: int, frame_id: str = BASE_FRA
 
 def joint_positions_from_msg(msg: JointState, names: tuple[str, ...] = JOINT_NAMES) -> np.ndarray:
     """Positions of ``names`` from ``msg``, matched by name (never by index): (len(names),) float64."""
-    index = {n: i for i, n in enumerate(msg.name)}
-    missing = [n for n in names if n not in index]
-    if missing:
-        raise JointStateError(f"joint state lacks {', '.join(missing)} (has {', '.join(msg.name) or 'no names'})")
-    if len(msg.position) < len(msg.name):
-        raise JointStateError(f"joint state has {len(msg.name)} names but {len(msg.position)} positions")
-    q = np.array([msg.position[index[n]] for n in names], dtype=np.float64)
-    if not np.all(np.isfinite(q)):
-        bad = [n for n, v in zip(names, q) if not np.isfinite(v)]
-        raise JointStateError(f"joint state has non-finite positions for {', '.join(bad)}")
-    return q
+    return joint_vector(msg.name, msg.position, wanted=names)
 
 
 def joint_state_msg(positions: np.ndarray, *, stamp_ns: int, names: tuple[str, ...] = JOINT_NAMES) -> JointState:
@@ -90,3 +63,7 @@ def joint_state_msg(positions: np.ndarray, *, stamp_ns: int, names: tuple[str, .
     msg.name = list(names)
     msg.position = [float(v) for v in q]
     return msg
+
+
+__all__ = ["JointStateError", "cloud_from_msg", "joint_positions_from_msg", "joint_state_msg", "ns_to_stamp", "points_to_msg",
+           "stamp_to_ns"]

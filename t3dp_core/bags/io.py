@@ -20,7 +20,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from t3dp_core.bags.topics import CLOUD, JOINT_COMMANDS, JOINT_STATES, REWARD, TOPICS
-from t3dp_core.pointcloud import CloudBuffer, PointField
+from t3dp_core.pointcloud import CloudBuffer
 from t3dp_core.robot import JOINT_NAMES
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -132,24 +132,4 @@ def bag_info(path: str | os.PathLike) -> dict[str, Any]:
     return {"path": str(path), "topics": topics, "start_ns": start, "end_ns": end, "duration_s": round((end - start) / 1e9, 3)}
 
 
-def cloud_from_rosbags(msg: Any) -> CloudBuffer:
-    """A rosbags PointCloud2 as a t3dp CloudBuffer (the core decodes and validates it)."""
-    return CloudBuffer(
-        data=np.asarray(msg.data, np.uint8),
-        width=int(msg.width), height=int(msg.height), point_step=int(msg.point_step), row_step=int(msg.row_step),
-        fields=tuple(PointField(f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields),
-        is_bigendian=bool(msg.is_bigendian), frame_id=msg.header.frame_id,
-        stamp_ns=int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec),
-    )
-
-
-def joint_vector(msg: Any, names: tuple[str, ...] = JOINT_NAMES) -> np.ndarray:
-    """Positions of ``names`` matched by name from a rosbags JointState."""
-    index = {n: i for i, n in enumerate(msg.name)}
-    missing = [n for n in names if n not in index]
-    if missing:
-        raise BagError(f"joint state lacks {', '.join(missing)}")
-    return np.array([msg.position[index[n]] for n in names], np.float64)
-
-
-__all__ = ["BagError", "BagWriter", "bag_info", "read_messages", "cloud_from_rosbags", "joint_vector", "JOINT_STATES", "JOINT_COMMANDS"]
+__all__ = ["BagError", "BagWriter", "bag_info", "read_messages", "JOINT_STATES", "JOINT_COMMANDS"]

@@ -25,10 +25,11 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from t3dp_core.bags.io import BagError, cloud_from_rosbags, joint_vector, read_messages
+from t3dp_core.bags.io import BagError, read_messages
 from t3dp_core.bags.topics import CLOUD, EPISODE, INSTRUCTION, JOINT_COMMANDS, JOINT_STATES, REWARD
 from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
-from t3dp_core.pointcloud import CloudPreprocessor
+from t3dp_core.pointcloud import CloudPreprocessor, cloud_from_message
+from t3dp_core.robot import joint_vector
 from t3dp_core.tasks import get_task
 
 RewardSource = Literal["topic", "tool_distance"]
@@ -47,9 +48,9 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
         if topic == CLOUD:
             clouds.append(msg)
         elif topic == JOINT_STATES:
-            states.append((_stamp(msg), joint_vector(msg)))
+            states.append((_stamp(msg), joint_vector(msg.name, msg.position)))
         elif topic == JOINT_COMMANDS:
-            commands.append((_stamp(msg), joint_vector(msg)))
+            commands.append((_stamp(msg), joint_vector(msg.name, msg.position)))
         elif topic == REWARD:
             rewards.append((t, float(msg.data)))
         elif topic == INSTRUCTION and instruction is None:
@@ -77,7 +78,7 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
         j = bisect_left(c_t, t0)
         if j >= len(c_t) or (t1 is not None and c_t[j] >= t1):
             raise BagError(f"{path}: no command between cloud {k} and the next one")
-        points.append(preprocessor(cloud_from_rosbags(cloud), seed=k).points)
+        points.append(preprocessor(cloud_from_message(cloud), seed=k).points)
         st.append(states[i][1])
         act.append(commands[j][1])
         if reward == "topic":

@@ -36,8 +36,9 @@ import yaml
 from t3dp_core.calibration.file import Calibration, CalibrationError
 from t3dp_core.calibration.sphere import SphereFit, SphereNotFoundError, fit_sphere
 from t3dp_core.pointcloud.errors import CloudError
-from t3dp_core.pointcloud.layout import CloudBuffer, PointField, xyz_view
-from t3dp_core.robot import JOINT_NAMES
+from t3dp_core import robot
+from t3dp_core.pointcloud.layout import CloudBuffer, cloud_from_message, xyz_view
+from t3dp_core.robot import JOINT_NAMES, joint_vector
 
 __all__ = [
     "CLOUD_TOPIC",
@@ -51,7 +52,6 @@ __all__ = [
     "PosePair",
     "SkippedPose",
     "StillnessOptions",
-    "cloud_from_ros_message",
     "collect_from_bag",
     "collect_from_stream",
     "joint_positions_by_name",
@@ -66,7 +66,7 @@ DEFAULT_RADIUS_M = 0.025
 DEFAULT_OFFSET_M = (0.0, 0.0, 0.040)
 
 
-class JointStateError(CalibrationError):
+class JointStateError(CalibrationError, robot.JointStateError):
     """A joint state lacks a joint t3dp needs or holds a non-finite position."""
 
 
@@ -190,18 +190,10 @@ def joint_positions_by_name(names: Sequence[str], positions: Sequence[float], *,
     A missing ``gripper`` reads as 0 (closed; it does not move the tool point). Raises :class:`JointStateError`
     for a missing arm joint, too few positions or a non-finite value.
     """
-    index = {str(n): i for i, n in enumerate(names)}
-    pos = np.asarray(positions, dtype=np.float64).reshape(-1)
-    if pos.size < len(index):
-        raise JointStateError(f"joint state has {len(index)} names but {pos.size} positions")
-    missing = [n for n in wanted if n not in index and n != "gripper"]
-    if missing:
-        raise JointStateError(f"joint state lacks {', '.join(missing)} (has {', '.join(map(str, names)) or 'no names'})")
-    q = np.array([pos[index[n]] if n in index else 0.0 for n in wanted], dtype=np.float64)
-    if not np.all(np.isfinite(q)):
-        bad = [n for n, v in zip(wanted, q) if not np.isfinite(v)]
-        raise JointStateError(f"joint state has non-finite positions for {', '.join(bad)}")
-    return q
+    try:
+        return joint_vector(names, positions, wanted=wanted, optional=("gripper",))
+    except robot.JointStateError as exc:
+        raise JointStateError(str(exc)) from None
 
 
 def _stamp_ns(msg: Any, fallback_ns: int) -> int:
@@ -210,25 +202,6 @@ def _stamp_ns(msg: Any, fallback_ns: int) -> int:
         return int(fallback_ns)
     ns = int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", 0))
     return ns if ns > 0 else int(fallback_ns)
-
-
-def cloud_from_ros_message(msg: Any, *, fallback_stamp_ns: int = 0) -> CloudBuffer:
-    """A :class:`CloudBuffer` over a ``sensor_msgs/PointCloud2`` from rosbags or rclpy (duck-typed; no copy
-    where the data is already a buffer). A zero header stamp falls back to ``fallback_stamp_ns`` [ns]."""
-    data = msg.data
-    if not isinstance(data, (bytes, bytearray, memoryview, np.ndarray)):
-        data = bytes(data)
-    return CloudBuffer(
-        data=data,
-        width=int(msg.width),
-        height=int(msg.height),
-        point_step=int(msg.point_step),
-        row_step=int(msg.row_step),
-        fields=tuple(PointField(str(f.name), int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields),
-        is_bigendian=bool(msg.is_bigendian),
-        frame_id=str(msg.header.frame_id),
-        stamp_ns=_stamp_ns(msg, fallback_stamp_ns),
-    )
 
 
 @dataclass
@@ -481,7 +454,7 @@ def collect_from_bag(
                 collector.add_joint_state(stamp, q)
             cconns = [c for c in reader.connections if c.topic == cloud_topic]
             for conn, t_ns, raw in reader.messages(connections=cconns):
-                collector.add_cloud(cloud_from_ros_message(reader.deserialize(raw, conn.msgtype), fallback_stamp_ns=t_ns))
+                collector.add_cloud(cloud_from_message(reader.deserialize(raw, conn.msgtype), fallback_stamp_ns=t_ns))
     except CalibrationError:
         raise
     except Exception as exc:  # rosbags raises its own hierarchy (ReaderError, ...) for unreadable bags

@@ -10,7 +10,14 @@ from t3dp_core.pointcloud.errors import (
     NoValidPointsError,
     TooFewPointsError,
 )
-from t3dp_core.pointcloud.layout import CloudBuffer, PointField, decode_xyz, encode_realsense_cloud, xyz_view
+from t3dp_core.pointcloud.layout import (
+    CloudBuffer,
+    PointField,
+    cloud_from_message,
+    decode_xyz,
+    encode_realsense_cloud,
+    xyz_view,
+)
 from t3dp_core.pointcloud.preprocess import CloudPreprocessor, PreprocessConfig, ProcessedCloud
 
 __all__ = [
@@ -24,6 +31,7 @@ __all__ = [
     "MissingFieldError",
     "NoValidPointsError",
     "PointField",
+    "cloud_from_message",
     "PreprocessConfig",
     "ProcessedCloud",
     "TooFewPointsError",

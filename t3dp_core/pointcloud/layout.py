@@ -149,6 +149,27 @@ def decode_xyz(cloud: CloudBuffer) -> np.ndarray:
     return np.ascontiguousarray(xyz_view(cloud), dtype=np.float32)
 
 
+def cloud_from_message(msg, *, fallback_stamp_ns: int = 0) -> CloudBuffer:
+    """A :class:`CloudBuffer` over a ``sensor_msgs/PointCloud2`` of an rclpy or a rosbags message (duck-typed; no copy where
+    the data already is a buffer). A zero header stamp reads as ``fallback_stamp_ns`` [ns]."""
+    data = msg.data
+    if not isinstance(data, (bytes, bytearray, memoryview, np.ndarray)):
+        data = bytes(data)
+    stamp = msg.header.stamp
+    stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return CloudBuffer(
+        data=data,
+        width=int(msg.width),
+        height=int(msg.height),
+        point_step=int(msg.point_step),
+        row_step=int(msg.row_step),
+        fields=tuple(PointField(str(f.name), int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields),
+        is_bigendian=bool(msg.is_bigendian),
+        frame_id=str(msg.header.frame_id),
+        stamp_ns=stamp_ns if stamp_ns > 0 else int(fallback_stamp_ns),
+    )
+
+
 def encode_realsense_cloud(
     xyz: np.ndarray,
     *,
