@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from safetensors.torch import load_file, save_file
 
 from t3dp_core.config import config_to_dict, load_config
@@ -139,7 +138,3 @@ def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None
     if v.trains_text:
         enc.add_lora()
     return TextConditioner(v, enc)
-
-
-def torch_condition(vectors: list[np.ndarray], device: str = "cpu") -> torch.Tensor | None:
-    return torch.from_numpy(np.stack(vectors)).to(device) if vectors and vectors[0].size else None
