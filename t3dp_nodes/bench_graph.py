@@ -9,39 +9,43 @@ What runs
       header stamp shifted onto the system clock (stamp = the wall time the message is published).
     * Perception runs in its own process (``python -m t3dp_nodes.perception_node``, as ``ros2 launch`` runs
       it; ``--in-process``: in this process, as ``t3dp up`` does) and the policy in this process under a
-      MultiThreadedExecutor, all with the Fast DDS profile ``config/fastdds_shm.xml`` (64 MiB shared-memory
-      segment) unless ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set.
+      SingleThreadedExecutor (its chunks in its worker thread), all with the Fast DDS profile
+      ``config/fastdds_shm.xml`` (64 MiB shared-memory segment) unless ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set.
       The policy uses ``torch_threads`` = 1. A conditioned bundle gets its embedding from this process (the
       bundle's own text side, published latched), so the language node is not part of the timed path.
     * Without ``--bundle`` an **untrained** DP3 bundle of the ``cpu`` preset (down_dims 32/64/128, cond_dim
       256 with the ``global`` variant's MiniLM text side, 10 DDIM steps) is written with
       :func:`make_untrained_bundle`: latency does not depend on the weights. Without ``--bag`` a bag of
       ``frames`` twin frames (640x480 realsense-layout clouds + joint states) is written with
-      :func:`write_twin_bag` with one joint state per cloud (same stamp). With the driver's 200 Hz joint states
-      the perception node falls behind on a loaded 2-core machine: it takes one joint state per executor wait
-      while it spends tens of ms per cloud in the same callback group, so its newest state lags the cloud by
-      more than ``max_state_age_ms`` and clouds are rejected (a perception-node limit, not a policy one).
+      :func:`write_twin_bag` with ``joint_states_per_frame`` (8) joint states per 32 ms cloud: 250 Hz, above
+      the PiPer driver's 200 Hz feedback.
 
 Reported (one JSON object)
     ``p50_ms`` / ``p99_ms`` / ``mean_ms`` / ``max_ms``: chunk receipt (system clock, in this process) - the
     chunk's header stamp (= the cloud's shifted stamp = when the player published the cloud) [ms], i.e. cloud
     out of the driver -> chunk out of the policy, DDS transfer both ways included.
-    ``chunks_per_s``: chunks received / time between the first and the last. ``clouds_played``: clouds the
-    player published; ``dropped_clouds``: clouds that produced no chunk (DDS depth-1 overwrites at perception,
-    policy skips when busy, stale refusals); ``policy_skipped``: the policy's own skip counter.
-    ``latency_trend_ms``: median latency of the second half minus the first (a growing queue shows as a large
-    positive trend; ``queue_growing`` is true above 20 ms). ``cpu_percent_graph``: CPU time of this process
+    ``chunks_per_s``: chunks received / time between the first and the last; the policy plans for one
+    observation per ``replan_every`` control periods (deployed: the bundle's ``n_action_steps`` = 8, i.e. one
+    chunk per 0.8 s at 10 Hz, as the bridge executes 8 points of each). ``clouds_played``: clouds the player
+    published; ``dropped_clouds``: played clouds perception never processed (DDS depth-1 overwrites, or
+    replaced in perception's newest-wins slot while it was busy); ``policy_skipped``: observations the policy
+    replaced while busy (its newest-wins counter). ``perception_p50_ms`` / ``perception_p99_ms``: observation
+    receipt here - cloud stamp [ms] (the perception stage with both DDS hops).
+    ``latency_trend_ms`` / ``perception_trend_ms``: median latency of the second half minus the first, for
+    chunks / observations (a growing queue shows as a large positive trend; ``queue_growing`` is true when
+    either is above 20 ms). ``cpu_percent_graph``: CPU time of this process
     (perception + policy + executor) / wall time x 100 (``resource.getrusage``; 100 = one core);
     ``cpu_percent_player`` / ``cpu_percent_perception``: the same for the player and (with
     ``perception_process``) the perception process (psutil when installed, else null).
     ``perception_clouds``: clouds perception processed (``/t3dp/points`` messages); ``observations``: of those,
-    the ones paired with a joint state within ``max_state_age_ms`` (``/t3dp/observation``); ``load_average_1min``: the machine's load when the bench ended (other
-    processes compete for the same cores).
+    the ones paired with a joint state within ``max_state_age_ms`` (``/t3dp/observation``);
+    ``load_average_1min``: the machine's load when the bench ended (other processes compete for the cores).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
 import subprocess
@@ -177,13 +181,20 @@ def _cloud_period_s(bag: Path) -> float:
     return float(np.median(np.diff(times))) / 1e9
 
 
+def _trend(lat: np.ndarray) -> float:
+    """Median of the second half minus the first [ms] (a queue that grows shows as a large positive value)."""
+    half = len(lat) // 2
+    return float(np.median(lat[half:]) - np.median(lat[:half])) if half >= 2 else 0.0
+
+
 def _cpu_s() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
 
 
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
-                frames: int = 90, loops: int = 2, torch_threads: int = 1, max_state_age_ms: float = 100.0,
+                frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
+                max_state_age_ms: float = 100.0, replan_every: int = -1, joint_states_per_frame: int = 8,
                 perception_process: bool = True, workdir: str | os.PathLike | None = None,
                 progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
@@ -192,7 +203,12 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         bag: bag to replay (needs clouds + joint states); default: ``frames`` twin frames recorded here.
         bundle: bundle folder; default: an untrained ``cpu``-preset bundle written here.
         rate_hz: cloud rate of the replay [Hz].
-        loops: times the bag is played.
+        duration_s: replay length [s]: the bag is looped to last about this long (DP3 replans every 8 control
+            periods, 0.8 s, so 60 s gives ~75 chunks).
+        loops: times the bag is played (overrides ``duration_s``).
+        joint_states_per_frame: joint states per cloud in the recorded bag (8: 250 Hz at 32 ms frames).
+        replan_every: the policy's ``replan_every`` (-1: the bundle's ``n_action_steps``, as deployed; 1: a
+            chunk for every observation, a stress test of the policy's newest-wins hand-off).
         torch_threads: the policy's intra-op threads.
         perception_process: run perception in its own process (as ``ros2 launch`` does: one process per node,
             no GIL shared with the policy); False: perception and policy in this process (as ``t3dp up``).
@@ -206,18 +222,23 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
     work.mkdir(parents=True, exist_ok=True)
     try:
         t_setup = time.perf_counter()
-        # one joint state per cloud: rclpy's executor takes one message per subscription per wait, so the
-        # perception node (clouds and joint states in one callback group) cannot drain 125-200 Hz joint states
-        # while it processes 30 Hz clouds on a loaded 2-core machine (see the report / module doc)
         bag_path = Path(bag) if bag is not None else write_twin_bag(work / "twin_bag", frames=frames,
-                                                                    joint_states_per_frame=1)
+                                                                    joint_states_per_frame=joint_states_per_frame)
         bundle_path = Path(bundle) if bundle is not None else make_untrained_bundle(work / "bundle")
         setup_s = time.perf_counter() - t_setup
         if progress:
             print(f"bench graph: bag {bag_path}, bundle {bundle_path} ({setup_s:.1f} s set-up)", file=sys.stderr)
         period = _cloud_period_s(bag_path)
         play_rate = 1.0 / (period * rate_hz)
+        if loops is None:
+            from t3dp_core.bags import read_messages
+
+            clouds = sum(1 for _ in read_messages(bag_path, topics=(CLOUD_TOPIC,)))
+            loops = max(1, math.ceil(duration_s * rate_hz / clouds))
+        if loops < 1:
+            raise BenchGraphError(f"loops must be >= 1, got {loops}")
         result = _run(bag_path, bundle_path, play_rate=play_rate, loops=loops, torch_threads=torch_threads,
+                      replan_every=replan_every,
                       max_state_age_ms=max_state_age_ms, perception_process=perception_process, progress=progress)
         result.update({
             "bag": str(bag_path) if bag is not None else f"twin reach, {frames} frames (recorded by the bench)",
@@ -236,10 +257,9 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             own_tmp.cleanup()
 
 
-def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_threads: int, max_state_age_ms: float,
-         perception_process: bool, progress: bool) -> dict[str, Any]:
+def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_threads: int, replan_every: int,
+         max_state_age_ms: float, perception_process: bool, progress: bool) -> dict[str, Any]:
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import PointCloud2
@@ -249,15 +269,16 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     from t3dp_nodes import qos
     from t3dp_nodes.conversions import stamp_to_ns
     from t3dp_nodes.embedding_msg import embedding_to_msg
-    from t3dp_nodes.perception_node import PerceptionNode
+    from t3dp_nodes.perception_node import PerceptionNode, observation_from_msg
     from t3dp_nodes.policy_node import PolicyNode
+    from t3dp_nodes.runner import make_executor
 
     SUCCESS = TransitionCallbackReturn.SUCCESS
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     nodes: list = []
     perception_proc: subprocess.Popen | None = None
-    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+    executor = make_executor(1, context=ctx)
     spin_thread = None
     try:
         perception = None
@@ -271,7 +292,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
                 Parameter("max_state_age_ms", value=float(max_state_age_ms))])
         policy = PolicyNode(context=ctx, parameter_overrides=[
             Parameter("bundle", value=str(bundle_path)), Parameter("torch_threads", value=torch_threads),
-            Parameter("max_observation_age_ms", value=1000.0)])
+            Parameter("max_observation_age_ms", value=1000.0), Parameter("replan_every", value=int(replan_every))])
         probe = rclpy.create_node("bench_graph_probe", context=ctx)
         nodes = [n for n in (perception, policy, probe) if n is not None]
         for node in nodes[:-1]:
@@ -294,9 +315,17 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
                     counts[key] += 1
             return cb
 
+        obs_lat: list[float] = []  # observation receipt - cloud stamp [ms]: the perception stage
+
+        def on_observation(msg: Float32MultiArray) -> None:
+            now = time.time_ns()
+            stamp = observation_from_msg(msg).stamp_ns
+            with lock:
+                counts["observations"] += 1
+                obs_lat.append((now - stamp) / 1e6)
+
         probe.create_subscription(PointCloud2, "/t3dp/points", count("points"), qos.SENSOR_DATA, raw=True)
-        probe.create_subscription(Float32MultiArray, "/t3dp/observation", count("observations"), qos.OBSERVATION,
-                                  raw=True)
+        probe.create_subscription(Float32MultiArray, "/t3dp/observation", on_observation, qos.OBSERVATION)
         status_lines: list[str] = []
         probe.create_subscription(String, "/t3dp/status", lambda m: status_lines.append(m.data), qos.STATUS)
         if policy.logic.needs_condition:
@@ -363,7 +392,10 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             raise BenchGraphError("no chunk arrived; status: " + " | ".join(status_lines[-5:]))
         lat = np.array([(r - s) / 1e6 for r, s in data])
         half = len(lat) // 2
-        trend = float(np.median(lat[half:]) - np.median(lat[:half])) if half >= 2 else 0.0
+        trend = _trend(lat)
+        with lock:
+            olat = np.asarray(obs_lat)
+        obs_trend = _trend(olat)
         span_s = (data[-1][0] - data[0][0]) / 1e9
         clouds = int(play["published"].get(CLOUD_TOPIC, 0))
         return {
@@ -373,16 +405,21 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             "max_ms": round(float(lat.max()), 2),
             "chunks": len(lat),
             "chunks_per_s": round(len(lat) / span_s, 2) if span_s > 0 else None,
+            "chunk_spacing_p50_ms": round(float(np.median(np.diff([st for _, st in data]))) / 1e6, 1) if len(data) > 1 else None,
             "clouds_played": clouds,
-            "dropped_clouds": max(0, clouds - len(lat)),
+            "dropped_clouds": max(0, clouds - counts["points"]),
             "perception_clouds": counts["points"],
             "observations": counts["observations"],
+            "perception_p50_ms": round(float(np.percentile(olat, 50)), 2) if olat.size else None,
+            "perception_p99_ms": round(float(np.percentile(olat, 99)), 2) if olat.size else None,
+            "replan_every": int(replan_every) if replan_every > 0 else int(policy.bundle.config.n_action_steps),
             "policy_skipped": stats.get("skipped"),
             "policy_stale": stats.get("stale"),
             "policy_inference_p50_ms": stats.get("inference_p50_ms"),
             "policy_inference_p99_ms": stats.get("inference_p99_ms"),
             "latency_trend_ms": round(trend, 2),
-            "queue_growing": bool(trend > 20.0),
+            "perception_trend_ms": round(obs_trend, 2),
+            "queue_growing": bool(trend > 20.0 or obs_trend > 20.0),
             "cpu_percent_graph": round(100.0 * cpu_graph / wall, 1),
             "cpu_percent_player": None if player_cpu is None else round(player_cpu, 1),
             "cpu_percent_perception": None if perc_cpu is None else round(100.0 * perc_cpu / wall, 1),

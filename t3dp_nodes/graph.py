@@ -4,7 +4,8 @@
                                     duration_s=10.0))
     print(result.summary_lines())
 
-Nodes (one rclpy context, one MultiThreadedExecutor): ``perception``, ``language`` (skipped for a ``none``-variant
+Nodes (one rclpy context, one executor, single-threaded unless ``num_threads`` > 1:
+:func:`t3dp_nodes.runner.make_executor`): ``perception``, ``language`` (skipped for a ``none``-variant
 bundle), ``policy``, ``bridge``, and optionally ``twin`` (:mod:`t3dp_nodes.twin_node`) and ``viz``
 (:mod:`t3dp_nodes.viz_node`). Parameters come from the params file (``config/params.yaml``: one
 ``/**/<node>:`` section per node) with these overrides, which win over the file:
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from t3dp_nodes.bench_graph import REPO, use_shm_profile
+from t3dp_nodes.runner import make_executor
 
 DEFAULT_PARAMS_FILE = REPO / "config" / "params.yaml"
 
@@ -60,7 +62,7 @@ class GraphOptions:
     rrd: Rerun recording file (starts the viz node).
     bag: record the graph's topics into this new bag.
     enable_bridge: enable the bridge after activation; None = only with the twin.
-    num_threads: executor threads.
+    num_threads: executor threads (1: SingleThreadedExecutor; the nodes' long work runs in their worker threads).
     overrides: extra per-node parameter overrides ``{node: {name: value}}`` (win over everything above).
     """
 
@@ -75,7 +77,7 @@ class GraphOptions:
     #: Topics the bag records (None: all of bag_tools.GRAPH_TOPICS, the raw 640x480 cloud included: ~60 MB/s).
     bag_topics: tuple[str, ...] | None = None
     enable_bridge: bool | None = None
-    num_threads: int = 6
+    num_threads: int = 1
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
@@ -138,7 +140,7 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
     """Bring the graph up, run it, take it down (see the module doc). ``stop`` ends the run when set."""
     use_shm_profile()
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
@@ -172,7 +174,7 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(config)] if config is not None else None)
     nodes: list = []
-    executor = MultiThreadedExecutor(num_threads=options.num_threads, context=ctx)
+    executor = make_executor(options.num_threads, context=ctx)
     spin_thread: threading.Thread | None = None
     recorder = None
     twin = viz = None

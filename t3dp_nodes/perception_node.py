@@ -11,7 +11,9 @@ Processing
     training data - with the calibration in ``calibration_file`` (camera -> ``base_link``, workspace crop,
     voxel pre-filter, farthest point sampling to ``num_points`` = 512). The joint state paired with a cloud is
     the *newest* one whose header stamp lies within ``max_state_age_ms`` of the cloud's header stamp (either
-    side); the last 2 s of joint states are kept for this.
+    side); the last 2 s of joint states are kept for this. A cloud arriving while one is being processed waits
+    in a one-place slot; a newer one replaces it (the newest wins, nothing queues up; counted in
+    ``replaced_clouds``).
 
 Outputs
     ``/t3dp/points``: sensor_msgs/PointCloud2, the 512 points in ``base_link`` [m] (x, y, z float32), stamp =
@@ -52,7 +54,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
@@ -63,6 +64,7 @@ from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
 from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
 from t3dp_nodes import qos
+from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
 from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
@@ -183,7 +185,8 @@ class PerceptionLogic:
         self.history_ns = int(history_s * 1e9)
         self.seed = int(seed)
         self._states: deque[tuple[int, np.ndarray]] = deque()
-        # Joint states (200 Hz) arrive in their own callback group, concurrently with a cloud being processed.
+        # Joint states (200 Hz) arrive in the executor thread, concurrently with a cloud being processed in the
+        # node's worker thread.
         self._lock = threading.Lock()
 
     def on_joint_state(self, positions: np.ndarray, stamp_ns: int) -> None:
@@ -279,6 +282,7 @@ class PerceptionNode(ReleasingNode):
         self._points_pub = None
         self._obs_pub = None
         self._subs: list = []
+        self._clouds: LatestWorker[PointCloud2] | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -299,12 +303,12 @@ class PerceptionNode(ReleasingNode):
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        # Separate groups: a 200 Hz joint-state stream must not wait behind a cloud being preprocessed.
+        # The cloud is preprocessed in a worker thread (t3dp_nodes.coalesce): the executor keeps taking the
+        # 200 Hz joint states meanwhile, and a cloud that arrives while one is processed replaces the waiting one.
+        self._clouds = LatestWorker(self._process_cloud, name="t3dp-perception")
         self._subs = [
-            self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA,
-                                     callback_group=MutuallyExclusiveCallbackGroup()),
-            self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES,
-                                     callback_group=MutuallyExclusiveCallbackGroup()),
+            self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA),
+            self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES),
         ]
         return super().on_activate(state)
 
@@ -316,6 +320,9 @@ class PerceptionNode(ReleasingNode):
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
+        if self._clouds is not None:
+            self._clouds.stop()  # a cloud being processed finishes first
+            self._clouds = None
 
     def _release(self) -> None:
         self._destroy_subscriptions()
@@ -339,7 +346,18 @@ class PerceptionNode(ReleasingNode):
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")
 
     def _on_cloud(self, msg: PointCloud2) -> None:
-        if self.logic is None or self.status is None:
+        clouds = self._clouds
+        if clouds is not None:
+            clouds.offer(msg)
+
+    @property
+    def replaced_clouds(self) -> int:
+        """Clouds overwritten by a newer one before they were processed (the newest wins), since activation."""
+        clouds = self._clouds
+        return clouds.replaced if clouds is not None else 0
+
+    def _process_cloud(self, msg: PointCloud2) -> None:
+        if self.logic is None or self.status is None or self._points_pub is None:
             return
         try:
             result = self.logic.on_cloud(cloud_from_msg(msg))
@@ -358,7 +376,7 @@ class PerceptionNode(ReleasingNode):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node (configure + activate unless ``autostart`` is false) until Ctrl-C or shutdown."""
-    return run_node(PerceptionNode, name="perception", args=args, threads=2, lifecycle=True)
+    return run_node(PerceptionNode, name="perception", args=args, threads=1, lifecycle=True)
 
 
 __all__ = [

@@ -21,12 +21,14 @@ Embedding checks
     bundle of variant ``none`` (``cond_dim`` 0) needs no embedding and ignores the topic. A conditioned bundle
     publishes nothing until an accepted embedding arrived (status ``waiting for an instruction embedding``).
 
-Threading (run under a MultiThreadedExecutor)
-    The subscriptions live in one MutuallyExclusiveCallbackGroup, the inference in another (a guard condition
-    triggered by every new observation). While a chunk is being computed the subscriptions keep flowing; an
-    observation arriving meanwhile replaces the pending one (the newest wins, nothing queues up) and the
-    replaced one is counted in ``skipped``. ``torch_threads`` (default 1) bounds the intra-op threads of the
-    policy so that perception keeps a core.
+Threading
+    The subscriptions run in the executor's thread (a SingleThreadedExecutor when the node runs alone); the
+    chunk is computed in the node's worker thread (:class:`t3dp_nodes.coalesce.LatestWorker`, made in
+    on_activate), so that observations and embeddings keep flowing while a chunk is computed (a
+    MultiThreadedExecutor with a callback group per role busy-waits in Jazzy; see that module). An observation
+    arriving meanwhile replaces the pending one (the newest wins, nothing queues up) and the replaced one is
+    counted in ``skipped``. ``torch_threads`` (default 1) bounds the intra-op threads of the policy so that
+    perception keeps a core.
 
 Outputs
     ``/t3dp/action_chunk`` (trajectory_msgs/JointTrajectory, reliable depth 1): ``horizon`` (16) points, joint
@@ -61,13 +63,13 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Duration
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32, Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
+from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_nodes.conversions import ns_to_stamp
 from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
@@ -223,6 +225,7 @@ class PolicyLogic:
         # Half a period of slack: camera stamps jitter around the control grid.
         self.replan_ns = int(round((steps - 0.5) * control_period_s * NS_PER_S)) if steps > 1 else 0
         self._last_planned_ns: int | None = None
+        self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
         self.stats = PolicyStats()
         self._lock = threading.Lock()
         self._history: deque[Observation] = deque()
@@ -281,6 +284,7 @@ class PolicyLogic:
             if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
                 self._history.clear()  # time went backwards (bag loop, restarted camera): start over
                 self._last_planned_ns = None
+                self._planning = None
             self._history.append(obs)
             keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
             while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
@@ -293,14 +297,33 @@ class PolicyLogic:
                 self.stats.skipped += 1
             self._pending = obs
 
+    @property
+    def has_pending(self) -> bool:
+        """Whether an observation waits to be planned for."""
+        with self._lock:
+            return self._pending is not None
+
     def take_pending(self) -> tuple[Observation, list[Observation], InstructionEmbedding | None] | None:
-        """(newest observation, history for predict, embedding) and clear the pending slot; None if empty."""
+        """(newest observation, history for predict, embedding) and clear the pending slot; None if empty.
+
+        The observation counts as planned from here on (observations arriving while its chunk is computed
+        are kept in the history only); :meth:`infer` withdraws that when it publishes no chunk.
+        """
         with self._lock:
             obs = self._pending
             self._pending = None
             if obs is None:
                 return None
+            self._planning = (obs.stamp_ns, self._last_planned_ns)
+            self._last_planned_ns = int(obs.stamp_ns)
             return obs, self._select_history(obs), self._embedding
+
+    def _withdraw_plan(self, obs: Observation) -> None:
+        """No chunk for ``obs``: the next observation may be planned for at once."""
+        with self._lock:
+            if self._planning is not None and self._planning[0] == obs.stamp_ns and self._last_planned_ns == obs.stamp_ns:
+                self._last_planned_ns = self._planning[1]
+            self._planning = None
 
     def _select_history(self, newest: Observation) -> list[Observation]:
         older = [o for o in self._history if o.stamp_ns < newest.stamp_ns]
@@ -320,6 +343,19 @@ class PolicyLogic:
     def infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
               now_ns: int) -> ChunkResult:
         """One chunk for ``obs`` (see the module doc); raises a :class:`PolicyNodeError` subclass."""
+        try:
+            result = self._infer(obs, history, embedding, now_ns)
+        except Exception:
+            self._withdraw_plan(obs)
+            raise
+        with self._lock:  # the next chunk waits until this one is executed (unless time went backwards since)
+            if not self._history or self._history[-1].stamp_ns >= obs.stamp_ns:
+                self._last_planned_ns = int(obs.stamp_ns)
+            self._planning = None
+        return result
+
+    def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
+               now_ns: int) -> ChunkResult:
         try:
             self.check_fresh(obs, now_ns)
         except StaleObservationError:
@@ -362,7 +398,6 @@ class PolicyLogic:
             positions = seq
         with self._lock:
             self.stats.inference_ms.append(inference_ms)
-            self._last_planned_ns = int(obs.stamp_ns)  # the next chunk waits until this one is executed
         return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
                            history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
 
@@ -454,13 +489,10 @@ class PolicyNode(ReleasingNode):
         self.bundle: Any = None
         self.logic: PolicyLogic | None = None
         self.status: StatusReporter | None = None
-        self._io_group = MutuallyExclusiveCallbackGroup()
-        self._infer_group = MutuallyExclusiveCallbackGroup()
         self._pubs: dict[str, Any] = {}
         self._status_pub = None
         self._subs: list = []
-        self._wake = None
-        self._infer_lock = threading.Lock()
+        self._worker: LatestWorker[None] | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -505,12 +537,12 @@ class PolicyNode(ReleasingNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         ret = super().on_activate(state)
-        self._wake = self.create_guard_condition(self._on_wake, callback_group=self._infer_group)
+        self._worker = LatestWorker(lambda _: self._infer_pending(), name="t3dp-policy", on_error=self._on_worker_error)
         self._subs = [
             self.create_subscription(Float32MultiArray, self.values["observation_topic"], self._on_observation,
-                                     qos.OBSERVATION, callback_group=self._io_group),
+                                     qos.OBSERVATION),
             self.create_subscription(Float32MultiArray, self.values["embedding_topic"], self._on_embedding,
-                                     qos.LATCHED, callback_group=self._io_group),
+                                     qos.LATCHED),
         ]
         return ret
 
@@ -522,22 +554,21 @@ class PolicyNode(ReleasingNode):
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
-        if self._wake is not None:
-            self.destroy_guard_condition(self._wake)
-            self._wake = None
+        if self._worker is not None:
+            self._worker.stop()  # a chunk being computed is finished (and published) first
+            self._worker = None
 
     def _release(self) -> None:
-        self._destroy_inputs()
-        with self._infer_lock:  # wait for a running inference to finish
-            for pub in self._pubs.values():
-                self.destroy_lifecycle_publisher(pub)
-            self._pubs = {}
-            if self._status_pub is not None:
-                self.destroy_publisher(self._status_pub)
-            self._status_pub = None
-            self.logic = None
-            self.bundle = None
-            self.status = None
+        self._destroy_inputs()  # stops the worker: no inference runs after this
+        for pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs = {}
+        if self._status_pub is not None:
+            self.destroy_publisher(self._status_pub)
+        self._status_pub = None
+        self.logic = None
+        self.bundle = None
+        self.status = None
 
     # API -----------------------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
@@ -582,47 +613,57 @@ class PolicyNode(ReleasingNode):
         except ValueError as exc:  # ObservationMessageError and the observation's own shape / NaN checks
             status.warn(f"observation ignored: {exc}", key="obs:malformed")
             return
-        wake = self._wake
-        if wake is not None:
-            wake.trigger()
+        worker = self._worker
+        if worker is not None and logic.has_pending:
+            worker.offer(None)
 
-    def _on_wake(self) -> None:
-        with self._infer_lock:
-            logic, status = self.logic, self.status
-            if logic is None or status is None or not self._pubs:
-                return
-            item = logic.take_pending()
-            if item is None:
-                return
-            obs, history, embedding = item
-            try:
-                result = logic.infer(obs, history, embedding, self._now_ns())
-            except StaleObservationError as exc:
-                status.warn(str(exc), key="obs:stale")
-                return
-            except NoConditionError as exc:
-                status.warn(str(exc), key="obs:no_condition")
-                return
-            except NonFiniteActionError as exc:
-                status.error(str(exc), key="chunk:nonfinite")
-                return
-            except InferenceError as exc:
-                status.error(str(exc), key="chunk:error")
-                return
-            msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
-            self._pubs["chunk"].publish(msg)
-            graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS
-            logic.record_published(graph_ms)
-            self._pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
-            self._pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
-            if logic.stats.chunks == 1:
-                status.info(f"first chunk published ({result.inference_ms:.1f} ms inference, {graph_ms:.1f} ms "
-                            "from the camera stamp)", key="chunk:first")
+    def idle(self, timeout_s: float | None = None) -> bool:
+        """Wait until no chunk is pending or being computed (tests, benches); False on timeout."""
+        worker = self._worker
+        return worker.idle(timeout_s) if worker is not None else True
+
+    def _on_worker_error(self, exc: BaseException) -> None:
+        status = self.status
+        if status is not None:
+            status.error(f"inference failed ({type(exc).__name__}): {exc}", key="chunk:internal")
+
+    def _infer_pending(self) -> None:
+        """One chunk for the pending observation (in the worker thread)."""
+        logic, status = self.logic, self.status
+        if logic is None or status is None or not self._pubs:
+            return
+        item = logic.take_pending()
+        if item is None:
+            return
+        obs, history, embedding = item
+        try:
+            result = logic.infer(obs, history, embedding, self._now_ns())
+        except StaleObservationError as exc:
+            status.warn(str(exc), key="obs:stale")
+            return
+        except NoConditionError as exc:
+            status.warn(str(exc), key="obs:no_condition")
+            return
+        except NonFiniteActionError as exc:
+            status.error(str(exc), key="chunk:nonfinite")
+            return
+        except InferenceError as exc:
+            status.error(str(exc), key="chunk:error")
+            return
+        msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
+        self._pubs["chunk"].publish(msg)
+        graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS
+        logic.record_published(graph_ms)
+        self._pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
+        self._pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
+        if logic.stats.chunks == 1:
+            status.info(f"first chunk published ({result.inference_ms:.1f} ms inference, {graph_ms:.1f} ms "
+                        "from the camera stamp)", key="chunk:first")
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the node (configure + activate unless ``autostart`` is false) under a MultiThreadedExecutor."""
-    return run_node(PolicyNode, name="policy", args=args, threads=3, lifecycle=True)
+    """Run the node (configure + activate unless ``autostart`` is false); inference in its worker thread."""
+    return run_node(PolicyNode, name="policy", args=args, threads=1, lifecycle=True)
 
 
 __all__ = [

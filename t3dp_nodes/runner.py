@@ -2,6 +2,7 @@
 
 - :class:`ReleasingNode`: a lifecycle node whose ``on_cleanup`` and ``on_shutdown`` both free what
   ``on_configure`` made, through one ``_release()`` (ros2/demos style).
+- :func:`make_executor`: the executor the nodes run under (single-threaded unless asked).
 - :func:`run_node`: ``main()`` of every node: init, build, (configure + activate a lifecycle node unless
   ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
 """
@@ -33,9 +34,20 @@ class ReleasingNode(LifecycleNode):
         return super().on_shutdown(state)
 
 
+def make_executor(threads: int = 1, *, context=None):
+    """A SingleThreadedExecutor (``threads`` 1, what every t3dp node uses) or a MultiThreadedExecutor.
+
+    The nodes do their long work in worker threads (:mod:`t3dp_nodes.coalesce`) and keep every callback
+    short, so one executor thread serves them; Jazzy's MultiThreadedExecutor busy-waits (see that module).
+    """
+    if threads < 1:
+        raise ValueError(f"executor threads must be >= 1, got {threads}")
+    return MultiThreadedExecutor(num_threads=threads, context=context) if threads > 1 else SingleThreadedExecutor(context=context)
+
+
 def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None = None, threads: int = 1,
              lifecycle: bool = True, startup_errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> int:
-    """Run one node; ``threads`` > 1 uses a MultiThreadedExecutor (for nodes with several callback groups)."""
+    """Run one node under :func:`make_executor` (``threads``)."""
     rclpy.init(args=args)
     try:
         node = make_node()
@@ -43,7 +55,7 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         print(f"{name}: error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
-    executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+    executor = make_executor(threads)
     executor.add_node(node)
     code = 0
     try:

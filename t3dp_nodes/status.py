@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import enum
 import re
+import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -101,6 +102,8 @@ class StatusThrottle:
 
     period_s: float = 2.0
     _keys: dict[str, _KeyState] = field(default_factory=dict, repr=False)
+    # reports come from the executor thread and a node's worker thread (t3dp_nodes.coalesce)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.period_s >= 0.0:
@@ -108,20 +111,22 @@ class StatusThrottle:
 
     def allow(self, key: str, now_s: float) -> tuple[bool, int]:
         """(report now?, number of reports of ``key`` suppressed since its last report)."""
-        st = self._keys.get(key)
-        if st is None or now_s - st.last_emit_s >= self.period_s:
-            suppressed = 0 if st is None else st.suppressed
-            self._keys[key] = _KeyState(last_emit_s=now_s)
-            return True, suppressed
-        st.suppressed += 1
-        return False, st.suppressed
+        with self._lock:
+            st = self._keys.get(key)
+            if st is None or now_s - st.last_emit_s >= self.period_s:
+                suppressed = 0 if st is None else st.suppressed
+                self._keys[key] = _KeyState(last_emit_s=now_s)
+                return True, suppressed
+            st.suppressed += 1
+            return False, st.suppressed
 
     def reset(self, key: str | None = None) -> None:
         """Forget ``key`` (or every key): its next report goes out at once."""
-        if key is None:
-            self._keys.clear()
-        else:
-            self._keys.pop(key, None)
+        with self._lock:
+            if key is None:
+                self._keys.clear()
+            else:
+                self._keys.pop(key, None)
 
 
 class StatusReporter:

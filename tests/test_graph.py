@@ -1,7 +1,7 @@
 """The deployment graph: policy and twin nodes, bag replay / recording, ``t3dp up``, the ament package.
 
 In-process rclpy on a random localhost domain (tests/conftest.py). One rclpy context per module; each test
-builds its nodes, spins a MultiThreadedExecutor in a background thread and tears everything down. Bundles are
+builds its nodes, spins a SingleThreadedExecutor (what the nodes run under) in a background thread and tears everything down. Bundles are
 untrained (``t3dp_nodes.bench_graph.make_untrained_bundle``): the graph's plumbing does not depend on weights.
 """
 
@@ -25,7 +25,6 @@ os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "f
 
 import rclpy  # noqa: E402
 from builtin_interfaces.msg import Duration  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
@@ -39,6 +38,7 @@ from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa:
 from t3dp_nodes import qos  # noqa: E402
 from t3dp_nodes.bag_tools import BagPlayer, BagRecorder, cdr_stamp_ns, restamp_cdr  # noqa: E402
 from t3dp_nodes.bench_graph import make_untrained_bundle, write_twin_bag  # noqa: E402
+from t3dp_nodes.runner import make_executor  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
 from t3dp_nodes.conversions import ns_to_stamp, stamp_to_ns  # noqa: E402
 from t3dp_nodes.embedding_msg import embedding_to_msg  # noqa: E402
@@ -80,13 +80,13 @@ def twin_bag(tmp_path_factory):
 
 
 class Graph:
-    """Nodes under test + a probe node, spun by a MultiThreadedExecutor in a background thread."""
+    """Nodes under test + a probe node, spun by one SingleThreadedExecutor in a background thread."""
 
     def __init__(self, ctx, *nodes) -> None:
         self.ctx = ctx
         self.probe = rclpy.create_node(f"probe_{os.getpid()}_{time.monotonic_ns()}", context=ctx)
         self.nodes = list(nodes)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+        self.executor = make_executor(1, context=ctx)
         for n in (self.probe, *self.nodes):
             self.executor.add_node(n)
         self.lock = threading.Lock()
@@ -511,3 +511,33 @@ def test_policy_replans_every_n_action_steps_like_dp3(bundles):
     every.infer(*every.take_pending(), now_ns=0)
     every.on_observation(obs(period_ns, seed=1), now_ns=period_ns)
     assert every.take_pending() is not None
+
+
+def test_policy_plans_once_for_observations_arriving_during_a_chunk(bundles):
+    """Observations that arrive while a chunk is computed do not start a second chunk right after it; an
+    inference that publishes nothing (stale) lets the next observation be planned at once."""
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.policy_node import PolicyLogic, StaleObservationError
+
+    bundle = PolicyBundle.load(bundles["none"])
+    period_ns = int(bundle.control_period_s * 1e9)
+    logic = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=500.0)
+    first = observation_from_msg(observation(period_ns))
+    logic.on_observation(first, now_ns=first.stamp_ns)
+    item = logic.take_pending()
+    assert item is not None
+    during = observation_from_msg(observation(2 * period_ns, seed=1))  # arrives while the chunk is computed
+    logic.on_observation(during, now_ns=during.stamp_ns)
+    logic.infer(*item, now_ns=first.stamp_ns)
+    assert not logic.has_pending and logic.take_pending() is None
+    # a chunk refused as stale withdraws its plan: the next observation is planned for
+    late = observation_from_msg(observation(9 * period_ns, seed=2))
+    logic.on_observation(late, now_ns=late.stamp_ns)
+    item = logic.take_pending()
+    assert item is not None
+    with pytest.raises(StaleObservationError):
+        logic.infer(*item, now_ns=late.stamp_ns + 10 * period_ns)
+    nxt = observation_from_msg(observation(10 * period_ns, seed=3))
+    logic.on_observation(nxt, now_ns=nxt.stamp_ns)
+    assert logic.has_pending

@@ -96,7 +96,11 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", default=None, help="bundle (default: an untrained cpu-preset bundle)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="cloud rate of the replay [Hz]")
     p.add_argument("--frames", type=int, default=90, help="twin frames recorded when no --bag is given")
-    p.add_argument("--loops", type=int, default=2, help="times the bag is played")
+    p.add_argument("--joint-states-per-frame", type=int, default=8, help="joint states per recorded 32 ms twin frame (8: 250 Hz)")
+    p.add_argument("--duration-s", type=float, default=60.0, help="replay length [s] (the bag is looped)")
+    p.add_argument("--loops", type=int, default=None, help="times the bag is played (overrides --duration-s)")
+    p.add_argument("--replan-every", type=int, default=-1,
+                   help="the policy's replan_every (-1: the bundle's n_action_steps, as deployed; 1: every observation)")
     p.add_argument("--threads", type=int, default=1, help="the policy's torch threads")
     p.add_argument("--max-state-age-ms", type=float, default=100.0, help="perception's joint-state pairing window [ms]")
     p.add_argument("--in-process", action="store_true", help="perception in the policy's process (as t3dp up)")
@@ -106,9 +110,15 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
 def _graph(args: argparse.Namespace) -> dict:
     from t3dp_nodes.bench_graph import bench_graph
 
-    if args.rate_hz <= 0 or args.frames < 3 or args.loops < 1:
-        raise CommandError("--rate-hz must be > 0, --frames >= 3 and --loops >= 1")
+    if args.rate_hz <= 0 or args.frames < 3 or (args.loops is not None and args.loops < 1) or args.duration_s <= 0:
+        raise CommandError("--rate-hz and --duration-s must be > 0, --frames >= 3 and --loops >= 1")
+    if args.joint_states_per_frame < 1:
+        raise CommandError("--joint-states-per-frame must be >= 1")
+    if args.replan_every == 0 or args.replan_every < -1:
+        raise CommandError("--replan-every must be -1 (the bundle's) or >= 1")
     return bench_graph(bag=args.bag, bundle=args.bundle, rate_hz=args.rate_hz, frames=args.frames, loops=args.loops,
+                       duration_s=args.duration_s, replan_every=args.replan_every,
+                       joint_states_per_frame=args.joint_states_per_frame,
                        torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
                        perception_process=not args.in_process, progress=not args.json)
 

@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rrd", default=None, help="record to this Rerun .rrd file (starts the viz node)")
     p.add_argument("--bag", default=None, help="record the graph's topics into this new bag folder")
     p.add_argument("--enable-bridge", action="store_true", help="enable the bridge at start-up also without --twin")
-    p.add_argument("--threads", type=int, default=6, help="executor threads")
+    p.add_argument("--threads", type=int, default=1, help="executor threads (1: SingleThreadedExecutor, the default)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_up)
 
