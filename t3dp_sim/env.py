@@ -259,11 +259,14 @@ class TwinEnv:
             self.camera.reseed(int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]))
         return self._observe()
 
-    def step(self, action) -> tuple[Observation, float, bool, dict[str, Any]]:
+    def step(self, action, *, observe: bool = True) -> tuple[Observation, float, bool, dict[str, Any]]:
         """Apply one joint-target action for one control period.
 
         Args:
             action: (7,) joint1..joint6 targets [rad] and the gripper opening target [m].
+            observe: render the camera for this step's observation (``False``: ``cloud`` and ``points`` are
+                ``None``, for steps whose observation nobody reads). Later frames do not change (frame k's
+                sampling seed is k) unless the camera has a noise model, whose generator then draws less.
 
         Returns:
             ``(observation, reward, done, info)``; ``done`` when the episode reached ``max_steps``. ``info``:
@@ -293,7 +296,7 @@ class TwinEnv:
             d.ctrl[self._act] = ctrl
             mujoco.mj_step(m, d)
         self._steps += 1
-        obs = self._observe()
+        obs = self._observe(render=observe)
         success = self.success()
         info: dict[str, Any] = {
             "tool_position": self.tool_position(),
@@ -314,10 +317,10 @@ class TwinEnv:
         """(7,) measured joint1..joint6 [rad] and the measured gripper opening [m] (finger separation)."""
         return np.r_[self.data.qpos[self._arm_qadr], self.data.ten_length[self._tendon]].astype(np.float64)
 
-    def _observe(self) -> Observation:
+    def _observe(self, *, render: bool = True) -> Observation:
         stamp = int(round(self.data.time * 1e9))
         cloud = points = None
-        if self.camera is not None:
+        if self.camera is not None and render:
             cloud = self.camera.capture(stamp_ns=stamp)
             # frame k of an episode (k = control steps taken) samples its 512 points with seed k: the convention
             # of t3dp_core.bags.to_dataset, so a dataset rebuilt from the twin's bags is bit-identical

@@ -11,6 +11,9 @@ Protocol, per specification i of the split (20 each):
 * the last ``n_obs_steps`` (2) observations are kept; every ``n_action_steps`` (8) control steps the bundle
   predicts a chunk from them and the instruction's condition (computed once per episode), with a
   deterministic sampling seed per (seed, i, chunk), and its first ``n_action_steps`` actions are executed;
+  the camera renders only the steps whose observations the next chunk reads (the last ``n_obs_steps`` of
+  each executed chunk; every step with ``render_every_step`` or a noisy camera): the results are the same,
+  since frame k's point sampling uses seed k and the noise-free camera draws nothing;
 * the episode ends when the task has been successful for :data:`SETTLE_STEPS` consecutive control steps
   (success-and-settled: a placement's success already requires the object released and at rest) or at the
   env's step limit (``max_steps``, :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` unless given);
@@ -65,7 +68,7 @@ def _chunk_seed(seed: int, spec_id: int, chunk: int) -> int:
 def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, split: str = "heldout",
                     episodes: int | None = None, seed: int = 0, record: str | os.PathLike | None = None,
                     progress: bool = True, max_steps: int | None = None, settle_steps: int = SETTLE_STEPS,
-                    check_task: bool = True) -> dict[str, Any]:
+                    check_task: bool = True, render_every_step: bool = False) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -80,6 +83,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         max_steps: episode step limit [control steps] (default the env's, :data:`DEFAULT_MAX_STEPS`).
         settle_steps: consecutive successful steps that end an episode early.
         check_task: refuse a bundle trained on another task.
+        render_every_step: render every control step, also those whose observation is never read (slower; the
+            same results, see the module docstring).
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "success_rate", "mean_final_error_cm",
@@ -117,6 +122,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
     try:
         with TwinEnv(task, control_period_s=bundle.control_period_s, seed=seed, max_steps=max_steps) as env:
             period_ns = int(round(env.control_period_s * 1e9))
+            skip_unread = not render_every_step and env.camera is not None and env.camera.noise is None
             offset_ns = 0
             bar = tqdm(jobs, desc=f"eval {task}/{split}", unit="ep", disable=not progress)
             for job in bar:
@@ -147,13 +153,16 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                         recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)
                         recorder.latency("policy_ms", latency_ms, stamp_ns=t)
                     chunk_index += 1
-                    for action in bundle.executable(chunk):
+                    actions = bundle.executable(chunk)
+                    for j, action in enumerate(actions):
+                        read = not skip_unread or j >= len(actions) - n_obs  # the next chunk's history
                         try:
-                            obs, _, done, info = env.step(action)
+                            obs, _, done, info = env.step(action, observe=read)
                         except ActionError as exc:
                             error = f"action: {exc}"
                             break
-                        history.append(_policy_obs(obs))
+                        if read:
+                            history.append(_policy_obs(obs))
                         streak = streak + 1 if info["success"] else 0
                         if done or streak >= settle_steps:
                             break

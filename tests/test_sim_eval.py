@@ -79,6 +79,17 @@ def test_report_has_the_shape_and_finite_values(bundle_path, tmp_path):
     assert [e["final_error_cm"] for e in again["per_spec"]] == [e["final_error_cm"] for e in report["per_spec"]]
 
 
+def test_rendering_only_the_observations_a_chunk_reads_changes_nothing(bundle_path):
+    """The evaluation renders 2 of every 8 control steps (the next chunk's history); rendering every step
+    must give the same closed loop, bit for bit."""
+    kw = dict(task="reach", split="heldout", episodes=2, max_steps=20, progress=False, settle_steps=100)
+    fast = evaluate_bundle(bundle_path, **kw)
+    full = evaluate_bundle(bundle_path, render_every_step=True, **kw)
+    assert fast["policy_calls"] == full["policy_calls"] >= 4
+    for a, b in zip(fast["per_spec"], full["per_spec"]):
+        assert (a["final_error_cm"], a["length"], a["success"]) == (b["final_error_cm"], b["length"], b["success"])
+
+
 def test_refused_policy_output_is_a_failed_episode_not_a_crash(bundle_path, monkeypatch):
     bundle = PolicyBundle.load(bundle_path)
     horizon = bundle.config.horizon
