@@ -4,7 +4,7 @@
 
 1. Demonstrations: the expert's 20 training demos (one per training specification, start i) — made once,
    reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
-   probe (their instructions never reach training).
+   probe (their instructions never reach training; ``OUT/data/<task>_probe.npz``, made once).
 2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
    encoder, demos, splits and optimisation budget (``BUDGETS``).
 3. Closed-loop evaluation of every bundle on the 20 held-out specifications (and the 20 training ones).
@@ -103,7 +103,20 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
-                   budget: str = "cpu", episodes: int | None = None, eval_train: bool = True, progress: bool = True) -> dict:
+                   budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
+                   progress: bool = True) -> dict:
+    """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
+
+    Args:
+        task: task family; out: output folder (demos, stage I, ``runs/seed<k>/<variant>``, results).
+        seeds: seeds of stages II-III and the evaluation; variants: those to compare.
+        budget: a name of :data:`BUDGETS` or a :class:`PipelineConfig` (reported as ``custom``).
+        episodes: evaluate only the first N specifications of each split (default all 20).
+        eval_train: also evaluate on the training specifications (added to runs evaluated without it).
+
+    Finished runs (``result.json``) and finished training (``trained.json``) are reused, so an interrupted
+    call resumes, and a call with more seeds only runs the new ones.
+    """
     from t3dp_core.analysis.geometry import specification_geometry
     from t3dp_core.analysis.probe import same_state_probe
     from t3dp_core.models.condition import TextConditioner
@@ -113,7 +126,12 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     from t3dp_sim.evaluate import evaluate_bundle
 
     out = Path(out)
-    cfg = BUDGETS[budget]
+    if isinstance(budget, PipelineConfig):
+        cfg, budget = budget, "custom"
+    elif budget in BUDGETS:
+        cfg = BUDGETS[budget]
+    else:
+        raise ValueError(f"unknown budget {budget!r}; choose from {', '.join(BUDGETS)} or pass a PipelineConfig")
     t_start = time.time()
     dataset = demonstrations(task, out, progress=progress)
     behavior = out / "behavior"
@@ -121,14 +139,26 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         train_behavior(dataset=dataset, out=behavior, config=replace(cfg.behavior, seed=0), progress=progress)
     heldout = get_task(task).splits()["heldout"]
     instructions = [get_task(task).format_instruction(s) for s in heldout]
-    probe_states, probe_targets = probe_data(task)
+    probe_path = out / "data" / f"{task}_probe.npz"  # expert runs, deterministic: made once
+    if probe_path.is_file():
+        with np.load(probe_path) as z:
+            probe_states, probe_targets = z["states"], z["targets"]
+    else:
+        probe_states, probe_targets = probe_data(task)
+        probe_path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(probe_path, states=probe_states, targets=probe_targets)
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     for seed in seeds:
         for variant in variants:
             run = out / "runs" / f"seed{seed}" / variant
             result_path = run / "result.json"
             if result_path.is_file():
-                runs[variant].append(json.loads(result_path.read_text()))
+                record = json.loads(result_path.read_text())
+                if eval_train and "train" not in record["eval"]:  # an earlier call ran with --no-train-eval
+                    record["eval"]["train"] = evaluate_bundle(record["bundle"], task=task, split="train", episodes=episodes,
+                                                              seed=seed, progress=progress)
+                    _save_json(result_path, record)
+                runs[variant].append(record)
                 continue
             t0 = time.time()
             trained = run / "trained.json"

@@ -1,0 +1,39 @@
+"""The experiment driver end to end at a toy budget: every variant trained, evaluated and analysed; results reused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from t3dp_sim.experiment import VARIANT_ORDER, run_experiment
+from test_train_pipeline import tiny_pipeline
+from toy_data import write_toy_dataset
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
+    out = tmp_path / "exp"
+    write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos
+    summary = run_experiment(task="move_pill_bottle", out=out, budget=tiny_pipeline(), episodes=1, eval_train=False,
+                             progress=False)
+    assert summary["budget"] == "custom" and summary["seeds"] == [0]
+    assert list(summary["variants"]) == list(VARIANT_ORDER)
+    for v, entry in summary["variants"].items():
+        assert 0.0 <= entry["heldout"]["success_rate"]["mean"] <= 1.0 and "train" not in entry
+        assert ("geometry" in entry) == (v != "none")
+    assert set(summary["action_probe_mae"]) == {"state_only", "raw", "global", "fine"}
+    assert json.loads((out / "results.json").read_text())["variants"].keys() == summary["variants"].keys()
+    table = (out / "results.md").read_text()
+    assert "fine (T3DP)" in table and "DP3 (none)" in table
+    assert (out / "success.png").stat().st_size > 0 and (out / "target_map.png").stat().st_size > 0
+    trained = {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER}
+    # a second call adds the training-split evaluation to the finished runs without training again
+    again = run_experiment(task="move_pill_bottle", out=out, budget=tiny_pipeline(), episodes=1, eval_train=True,
+                           progress=False)
+    assert all("train" in e for e in again["variants"].values())
+    assert {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER} == trained
+    assert again["variants"]["fine"]["heldout"] == summary["variants"]["fine"]["heldout"]
+    with pytest.raises(ValueError, match="unknown budget"):
+        run_experiment(task="move_pill_bottle", out=out, budget="huge", progress=False)
