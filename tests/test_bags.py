@@ -83,6 +83,40 @@ def test_real_recording_without_metadata_or_reward(tmp_path):
     assert ds.episode(0).meta.spec == SPEC and np.all(ds.episode(0).reward <= 0)
 
 
+def test_a_30hz_camera_with_200hz_commands_becomes_frames_one_control_period_apart(tmp_path):
+    """Real recordings: clouds at 30 Hz, teleoperation commands and joint states at 200 Hz. With
+    control_period_s=0.1 the frames are every third cloud and each action is the last command before the next
+    frame (the target in force one control period later)."""
+    calib = twin_calibration()
+    cloud_ns, cmd_ns, duration_ns = 33_333_333, 5_000_000, 1_000_000_000
+    q = lambda t: np.full(7, 0.2 * t / 1e9)  # noqa: E731 - a slow ramp [rad], gripper [m]
+    with BagWriter(tmp_path / "real") as bag:
+        bag.string(INSTRUCTION, TASK.format_instruction(SPEC), stamp_ns=0)
+        for t in range(cmd_ns, duration_ns, cmd_ns):
+            bag.joint_state(q(t), stamp_ns=t)
+            bag.command(q(t) + 0.01, stamp_ns=t)
+        for k in range(1, 30):
+            bag.cloud(scene_cloud(calib, stamp_ns=k * cloud_ns))
+    pre = CloudPreprocessor(calibration=calib)
+    ds = bags_to_dataset([tmp_path / "real"], tmp_path / "real.zarr", preprocessor=pre, task=TASK.name,
+                         reward="tool_distance", control_period_s=0.1, progress=False)
+    ep = ds.episode(0)
+    np.testing.assert_allclose(np.diff(ep.timestamp), 0.1, atol=1e-6)  # clouds 1, 4, 7, ... of 29
+    assert len(ep) == 10
+    frame_ns = [k * cloud_ns for k in range(1, 30, 3)]
+    last_cmd = [min(((t + 100_000_000 if i + 1 == len(frame_ns) else frame_ns[i + 1]) - 1) // cmd_ns * cmd_ns,
+                    duration_ns - cmd_ns) for i, t in enumerate(frame_ns)]  # the bag's commands end at 995 ms
+    np.testing.assert_allclose(ep.action, [q(t) + 0.01 for t in last_cmd], atol=1e-6)
+    np.testing.assert_allclose(ep.state, [q(t // cmd_ns * cmd_ns) for t in frame_ns], atol=1e-6)
+    # without the period every cloud is a frame: 29 frames 33 ms apart
+    every = bags_to_dataset([tmp_path / "real"], tmp_path / "every.zarr", preprocessor=pre, task=TASK.name,
+                            reward="tool_distance", progress=False)
+    assert len(every.episode(0)) == 29
+    with pytest.raises(BagError, match="control_period_s"):
+        bags_to_dataset([tmp_path / "real"], tmp_path / "bad.zarr", preprocessor=pre, task=TASK.name,
+                        reward="tool_distance", control_period_s=0.0, progress=False)
+
+
 def test_bag_cli_info_and_errors(tmp_path, capsys):
     write_episode_bag(tmp_path / "ep")
     assert cli(["bag", "info", str(tmp_path / "ep"), "--json"]) == 0

@@ -2,6 +2,7 @@
 
     t3dp bag info bags/pill_000
     t3dp bag to-dataset bags/pill_* --out demos.zarr [--calibration FILE] [--task T] [--reward topic|tool_distance]
+        [--control-period-s 0.1]
     t3dp bag play bags/pill_000 [--rate R] [--loop | --loops N] [--clock] [--restamp] [--topics T ...]
     t3dp bag record OUT --topics T ... [--duration S]
 
@@ -29,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv.add_argument("--task", default=None, help="task whose template parses the instruction (bags without /t3dp/episode)")
     conv.add_argument("--split", choices=("train", "heldout"), default=None)
     conv.add_argument("--reward", choices=("topic", "tool_distance"), default="topic")
+    conv.add_argument("--control-period-s", type=float, default=None,
+                      help="keep the clouds one control period apart (real recordings: e.g. 0.1 for a 30 Hz camera "
+                           "and a 10 Hz policy); default: every cloud is a frame (twin bags)")
     conv.add_argument("--overwrite", action="store_true")
     conv.set_defaults(func=_to_dataset)
     play = bsub.add_parser("play", help="publish a bag's messages at the recorded timing (rclpy)")
@@ -73,7 +77,7 @@ def _to_dataset(args: argparse.Namespace) -> int:
 
     calib = load_calibration(args.calibration) if args.calibration else twin_calibration()
     ds = bags_to_dataset(args.bags, args.out, preprocessor=CloudPreprocessor(calibration=calib), task=args.task, split=args.split,
-                         reward=args.reward, overwrite=args.overwrite)
+                         reward=args.reward, control_period_s=args.control_period_s, overwrite=args.overwrite)
     print(json.dumps(ds.summary()))
     return 0
 

@@ -2,11 +2,16 @@
 
     t3dp bag to-dataset bags/pill_000 bags/pill_001 --out demos.zarr [--calibration calibration/twin_d435i.yaml] [--task move_pill_bottle]
 
-Per bag one episode. Frame k is the k-th cloud on ``/camera/camera/depth/color/points`` (header stamp t_k):
+Per bag one episode. Frame k is the k-th cloud on ``/camera/camera/depth/color/points`` (header stamp t_k);
+with ``control_period_s`` (real recordings: a 30 Hz camera, a 200 Hz teleoperation command stream) only the
+clouds at the control rate are frames: the first cloud, then each first cloud at least 0.9 periods after the
+previous frame, so frames are one control period apart as the policy is trained and run.
 - points: ``CloudPreprocessor(cloud, seed=k)`` with the calibration file (the twin's recorder uses the same seeds,
   so its dataset and the one rebuilt from its bags are identical);
 - state: the newest ``/joint_states_single`` with stamp <= t_k, joints matched by name;
-- action: the first ``/joint_ctrl_single`` command with stamp in [t_k, t_{k+1}) (the last frame: [t_k, inf));
+- action: the last ``/joint_ctrl_single`` command with stamp in [t_k, t_{k+1}), i.e. the target in force when
+  the next frame is taken (the last frame: [t_k, t_k + control_period_s), or the first command at or after t_k
+  without a period). The twin commands once per frame, so first and last are the same command there;
 - reward: the ``/t3dp/reward`` message in the same interval (twin recordings). Real recordings have no reward
   topic: pass ``reward="tool_distance"`` to use minus the horizontal distance of the FK tool point to the
   specified target [m] (a proxy; document it with your data).
@@ -39,8 +44,22 @@ def _stamp(msg) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
+def select_frames(stamps: list[int], control_period_s: float | None) -> list[int]:
+    """Indices of the clouds used as frames (all without a period; see the module docstring)."""
+    if control_period_s is None:
+        return list(range(len(stamps)))
+    if not control_period_s > 0:
+        raise BagError(f"control_period_s must be > 0 [s], got {control_period_s}")
+    min_gap = int(0.9 * control_period_s * 1e9)
+    keep: list[int] = []
+    for k, t in enumerate(stamps):
+        if not keep or t - stamps[keep[-1]] >= min_gap:
+            keep.append(k)
+    return keep
+
+
 def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor, task: str | None = None, split: str | None = None,
-                     reward: RewardSource = "topic") -> Episode:
+                     reward: RewardSource = "topic", control_period_s: float | None = None) -> Episode:
     path = Path(path)
     clouds, states, commands, rewards = [], [], [], []
     instruction, meta_json = None, None
@@ -67,17 +86,23 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
     commands.sort(key=lambda c: c[0])
     rewards.sort(key=lambda r: r[0])
     s_t, c_t, r_t = [s[0] for s in states], [c[0] for c in commands], [r[0] for r in rewards]
+    clouds.sort(key=_stamp)
+    frames = select_frames([_stamp(c) for c in clouds], control_period_s)
+    clouds = [clouds[f] for f in frames]
     stamps = [_stamp(c) for c in clouds]
+    period_ns = None if control_period_s is None else int(round(control_period_s * 1e9))
     points, st, act, rew = [], [], [], []
     for k, cloud in enumerate(clouds):
         t0 = stamps[k]
-        t1 = stamps[k + 1] if k + 1 < len(clouds) else None
+        t1 = stamps[k + 1] if k + 1 < len(clouds) else (None if period_ns is None else t0 + period_ns)
         i = bisect_right(s_t, t0) - 1
         if i < 0:
-            raise BagError(f"{path}: no joint state at or before cloud {k} (t={t0} ns)")
+            raise BagError(f"{path}: no joint state at or before frame {k} (t={t0} ns)")
         j = bisect_left(c_t, t0)
         if j >= len(c_t) or (t1 is not None and c_t[j] >= t1):
-            raise BagError(f"{path}: no command between cloud {k} and the next one")
+            raise BagError(f"{path}: no command between frame {k} and the next one")
+        if t1 is not None:
+            j = bisect_left(c_t, t1) - 1  # the last command before the next frame
         points.append(preprocessor(cloud_from_message(cloud), seed=k).points)
         st.append(states[i][1])
         act.append(commands[j][1])
@@ -108,10 +133,12 @@ def _meta(path: Path, instruction: str, meta_json: dict | None, *, task: str | N
 
 
 def bags_to_dataset(bags: list[str | os.PathLike], out: str | os.PathLike, *, preprocessor: CloudPreprocessor, task: str | None = None,
-                    split: str | None = None, reward: RewardSource = "topic", overwrite: bool = False, progress: bool = True) -> DemoDataset:
+                    split: str | None = None, reward: RewardSource = "topic", control_period_s: float | None = None,
+                    overwrite: bool = False, progress: bool = True) -> DemoDataset:
     if not bags:
         raise BagError("no bags given")
     with DemoWriter(out, overwrite=overwrite) as writer:
         for bag in tqdm(sorted(str(b) for b in bags), desc="bags -> dataset", disable=not progress):
-            writer.add(episode_from_bag(bag, preprocessor=preprocessor, task=task, split=split, reward=reward))
+            writer.add(episode_from_bag(bag, preprocessor=preprocessor, task=task, split=split, reward=reward,
+                                        control_period_s=control_period_s))
     return DemoDataset(out)
