@@ -27,8 +27,8 @@ Reported (one JSON object)
     ``chunks_per_s``: chunks received / time between the first and the last; the policy plans for one
     observation per ``replan_every`` control periods (deployed: the bundle's ``n_action_steps`` = 8, i.e. one
     chunk per 0.8 s at 10 Hz, as the bridge executes 8 points of each). ``clouds_played``: clouds the player
-    published; ``dropped_clouds``: played clouds perception never processed (DDS depth-1 overwrites, or
-    replaced in perception's newest-wins slot while it was busy); ``policy_skipped``: observations the policy
+    published; ``dropped_clouds``: played clouds that gave no ``/t3dp/points`` (DDS depth-1 overwrites,
+    replaced in perception's newest-wins slot while it was busy, or rejected); ``policy_skipped``: observations the policy
     replaced while busy (its newest-wins counter). ``perception_p50_ms`` / ``perception_p99_ms``: observation
     receipt here - cloud stamp [ms] (the perception stage with both DDS hops).
     ``latency_trend_ms`` / ``perception_trend_ms``: median latency of the second half minus the first, for

@@ -55,6 +55,11 @@ class LatestWorker(Generic[T]):
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`stop` was called: a running ``process`` should publish nothing more."""
+        return self._stopping
+
     def offer(self, item: T) -> None:
         """Hand ``item`` to the worker (replacing one it has not taken yet); never blocks on the work."""
         with self._cond:
@@ -66,24 +71,30 @@ class LatestWorker(Generic[T]):
             self._cond.notify()
 
     def idle(self, timeout_s: float | None = None) -> bool:
-        """Wait until nothing is waiting or running; False on timeout."""
+        """Wait until nothing is waiting or running (or the worker ended); False on timeout."""
         with self._cond:
-            return self._cond.wait_for(lambda: not self._has_item and not self._busy, timeout_s)
+            return self._cond.wait_for(lambda: self._stopping or (not self._has_item and not self._busy), timeout_s)
 
-    def stop(self, timeout_s: float | None = 30.0) -> None:
-        """Drop a waiting item, let a running ``process`` finish and end the thread (idempotent)."""
+    def stop(self, timeout_s: float | None = None) -> bool:
+        """Drop a waiting item, let a running ``process`` finish and end the thread (idempotent).
+
+        Returns False when the thread is still running after ``timeout_s`` (default: wait as long as it takes;
+        a node's work item takes milliseconds to a second).
+        """
         with self._cond:
             self._stopping = True
             self._item, self._has_item = None, False
             self._cond.notify_all()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
+        return not self._thread.is_alive()
 
     def _run(self) -> None:
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._has_item or self._stopping)
                 if self._stopping:
+                    self._cond.notify_all()
                     return
                 item, self._item, self._has_item = self._item, None, False
                 self._busy = True
@@ -91,7 +102,10 @@ class LatestWorker(Generic[T]):
                 self._process(item)  # type: ignore[arg-type]
             except Exception as exc:  # noqa: BLE001 - one bad item must not end the worker
                 if self._on_error is not None:
-                    self._on_error(exc)
+                    try:
+                        self._on_error(exc)
+                    except Exception:  # noqa: BLE001, S110 - reporting failed (e.g. during teardown): go on
+                        pass
             finally:
                 with self._cond:
                     self._busy = False

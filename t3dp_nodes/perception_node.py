@@ -303,14 +303,18 @@ class PerceptionNode(ReleasingNode):
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)  # publishers on first, then the inputs
+        if ret != TransitionCallbackReturn.SUCCESS:
+            return ret
         # The cloud is preprocessed in a worker thread (t3dp_nodes.coalesce): the executor keeps taking the
         # 200 Hz joint states meanwhile, and a cloud that arrives while one is processed replaces the waiting one.
+        self._stop_workers()
         self._clouds = LatestWorker(self._process_cloud, name="t3dp-perception")
         self._subs = [
             self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA),
             self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES),
         ]
-        return super().on_activate(state)
+        return ret
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._destroy_subscriptions()
@@ -320,8 +324,11 @@ class PerceptionNode(ReleasingNode):
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
+        self._stop_workers()
+
+    def _stop_workers(self) -> None:
         if self._clouds is not None:
-            self._clouds.stop()  # a cloud being processed finishes first
+            self._clouds.stop()  # a cloud being processed finishes first (and publishes nothing more)
             self._clouds = None
 
     def _release(self) -> None:
@@ -357,21 +364,25 @@ class PerceptionNode(ReleasingNode):
         return clouds.replaced if clouds is not None else 0
 
     def _process_cloud(self, msg: PointCloud2) -> None:
-        if self.logic is None or self.status is None or self._points_pub is None:
+        logic, status, points_pub, obs_pub = self.logic, self.status, self._points_pub, self._obs_pub
+        if logic is None or status is None or points_pub is None or obs_pub is None:
             return
         try:
-            result = self.logic.on_cloud(cloud_from_msg(msg))
+            result = logic.on_cloud(cloud_from_msg(msg))
         except CloudError as exc:
-            self.status.warn(f"cloud rejected: {exc}", key=f"cloud:{type(exc).__name__}")
+            status.warn(f"cloud rejected: {exc}", key=f"cloud:{type(exc).__name__}")
             return
         except Exception as exc:  # noqa: BLE001 - a sensor callback must not kill the node
-            self.status.error(f"cloud processing failed ({type(exc).__name__}): {exc}", key="cloud:internal")
+            status.error(f"cloud processing failed ({type(exc).__name__}): {exc}", key="cloud:internal")
             return
-        self._points_pub.publish(points_to_msg(result.cloud.points, stamp_ns=result.stamp_ns))
+        clouds = self._clouds
+        if clouds is None or clouds.stopping:  # deactivating: nothing more goes out
+            return
+        points_pub.publish(points_to_msg(result.cloud.points, stamp_ns=result.stamp_ns))
         if result.observation is None:
-            self.status.warn(f"no observation: {result.state_problem}", key="state:stale")
+            status.warn(f"no observation: {result.state_problem}", key="state:stale")
             return
-        self._obs_pub.publish(observation_to_msg(result.observation))
+        obs_pub.publish(observation_to_msg(result.observation))
 
 
 def main(args: list[str] | None = None) -> int:

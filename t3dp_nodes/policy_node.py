@@ -537,6 +537,9 @@ class PolicyNode(ReleasingNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         ret = super().on_activate(state)
+        if ret != TransitionCallbackReturn.SUCCESS:
+            return ret
+        self._stop_workers()
         self._worker = LatestWorker(lambda _: self._infer_pending(), name="t3dp-policy", on_error=self._on_worker_error)
         self._subs = [
             self.create_subscription(Float32MultiArray, self.values["observation_topic"], self._on_observation,
@@ -554,8 +557,11 @@ class PolicyNode(ReleasingNode):
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
+        self._stop_workers()
+
+    def _stop_workers(self) -> None:
         if self._worker is not None:
-            self._worker.stop()  # a chunk being computed is finished (and published) first
+            self._worker.stop()  # a chunk being computed finishes first and is NOT published
             self._worker = None
 
     def _release(self) -> None:
@@ -617,11 +623,6 @@ class PolicyNode(ReleasingNode):
         if worker is not None and logic.has_pending:
             worker.offer(None)
 
-    def idle(self, timeout_s: float | None = None) -> bool:
-        """Wait until no chunk is pending or being computed (tests, benches); False on timeout."""
-        worker = self._worker
-        return worker.idle(timeout_s) if worker is not None else True
-
     def _on_worker_error(self, exc: BaseException) -> None:
         status = self.status
         if status is not None:
@@ -629,8 +630,8 @@ class PolicyNode(ReleasingNode):
 
     def _infer_pending(self) -> None:
         """One chunk for the pending observation (in the worker thread)."""
-        logic, status = self.logic, self.status
-        if logic is None or status is None or not self._pubs:
+        logic, status, pubs = self.logic, self.status, dict(self._pubs)
+        if logic is None or status is None or not pubs:
             return
         item = logic.take_pending()
         if item is None:
@@ -650,12 +651,15 @@ class PolicyNode(ReleasingNode):
         except InferenceError as exc:
             status.error(str(exc), key="chunk:error")
             return
+        worker = self._worker
+        if worker is None or worker.stopping:  # deactivated while computing: the chunk is not sent
+            return
         msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
-        self._pubs["chunk"].publish(msg)
+        pubs["chunk"].publish(msg)
         graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS
         logic.record_published(graph_ms)
-        self._pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
-        self._pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
+        pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
+        pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
         if logic.stats.chunks == 1:
             status.info(f"first chunk published ({result.inference_ms:.1f} ms inference, {graph_ms:.1f} ms "
                         "from the camera stamp)", key="chunk:first")

@@ -20,10 +20,22 @@ from rclpy.node import Node
 
 
 class ReleasingNode(LifecycleNode):
-    """Lifecycle node whose cleanup and shutdown transitions both call ``self._release()``."""
+    """Lifecycle node whose cleanup and shutdown transitions both call ``self._release()``.
+
+    ``destroy_node`` first calls ``self._stop_workers()`` (default: nothing), so that a node's worker thread
+    (:mod:`t3dp_nodes.coalesce`) has finished before its publishers go away, also when a process is torn
+    down without the lifecycle transitions (Ctrl-C, the end of ``t3dp up``).
+    """
 
     def _release(self) -> None:
         raise NotImplementedError
+
+    def _stop_workers(self) -> None:
+        """Stop the node's worker threads (subclasses with workers override)."""
+
+    def destroy_node(self) -> None:
+        self._stop_workers()
+        super().destroy_node()
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._release()

@@ -57,7 +57,8 @@ class EvaluationError(ValueError):
 
 
 def _policy_obs(obs: TwinObservation) -> PolicyObservation:
-    assert obs.points is not None
+    if obs.points is None:
+        raise RuntimeError("internal: the policy was given an observation that was not rendered")
     return PolicyObservation(points=obs.points, state=obs.state, stamp_ns=obs.stamp_ns)
 
 
@@ -147,7 +148,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     latencies.append(latency_ms)
                     if recorder is not None:
                         t = offset_ns + obs.stamp_ns
-                        assert obs.cloud is not None and obs.points is not None
+                        if obs.cloud is None or obs.points is None:
+                            raise RuntimeError("internal: recording an observation that was not rendered")
                         recorder.raw_cloud(decode_xyz(obs.cloud), env.calibration.T_base_camera, stamp_ns=t)
                         recorder.policy_points(obs.points, stamp_ns=t)
                         recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)

@@ -128,7 +128,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     out = Path(out)
     if isinstance(budget, PipelineConfig):
         cfg, budget = budget, "custom"
-    elif budget in BUDGETS:
+    elif isinstance(budget, str) and budget in BUDGETS:
         cfg = BUDGETS[budget]
     else:
         raise ValueError(f"unknown budget {budget!r}; choose from {', '.join(BUDGETS)} or pass a PipelineConfig")
@@ -146,7 +146,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     else:
         probe_states, probe_targets = probe_data(task)
         probe_path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(probe_path, states=probe_states, targets=probe_targets)
+        tmp = probe_path.with_name(probe_path.stem + ".partial.npz")
+        np.savez(tmp, states=probe_states, targets=probe_targets)
+        tmp.replace(probe_path)  # never a half-written cache
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     for seed in seeds:
         for variant in variants:
@@ -154,6 +156,10 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             result_path = run / "result.json"
             if result_path.is_file():
                 record = json.loads(result_path.read_text())
+                made = (record.get("budget", "cpu"), record.get("episodes"))  # runs before these keys: cpu, all 20
+                if made != (budget, episodes):
+                    raise ValueError(f"{result_path} was made with budget {made[0]!r} and episodes {made[1]}, not "
+                                     f"{budget!r} and {episodes}: use another --out")
                 if eval_train and "train" not in record["eval"]:  # an earlier call ran with --no-train-eval
                     record["eval"]["train"] = evaluate_bundle(record["bundle"], task=task, split="train", episodes=episodes,
                                                               seed=seed, progress=progress)
@@ -175,7 +181,8 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             ev = {"heldout": evaluate_bundle(pol["bundle"], task=task, split="heldout", episodes=episodes, seed=seed, progress=progress)}
             if eval_train:
                 ev["train"] = evaluate_bundle(pol["bundle"], task=task, split="train", episodes=episodes, seed=seed, progress=progress)
-            record: dict[str, Any] = {"seed": seed, "variant": variant, "train_seconds": round(train_s, 1), "eval": ev,
+            record: dict[str, Any] = {"seed": seed, "variant": variant, "budget": budget, "episodes": episodes,
+                                      "train_seconds": round(train_s, 1), "eval": ev,
                                       "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"]}
             if variant != "none":
                 cond = TextConditioner.load(run / "align" / "best")

@@ -90,13 +90,18 @@ def test_a_30hz_camera_with_200hz_commands_becomes_frames_one_control_period_apa
     calib = twin_calibration()
     cloud_ns, cmd_ns, duration_ns = 33_333_333, 5_000_000, 1_000_000_000
     q = lambda t: np.full(7, 0.2 * t / 1e9)  # noqa: E731 - a slow ramp [rad], gripper [m]
-    with BagWriter(tmp_path / "real") as bag:
-        bag.string(INSTRUCTION, TASK.format_instruction(SPEC), stamp_ns=0)
-        for t in range(cmd_ns, duration_ns, cmd_ns):
-            bag.joint_state(q(t), stamp_ns=t)
-            bag.command(q(t) + 0.01, stamp_ns=t)
-        for k in range(1, 30):
-            bag.cloud(scene_cloud(calib, stamp_ns=k * cloud_ns))
+
+    def record(path, cloud_stamps):
+        with BagWriter(path) as bag:
+            bag.string(INSTRUCTION, TASK.format_instruction(SPEC), stamp_ns=0)
+            for t in range(cmd_ns, duration_ns, cmd_ns):
+                bag.joint_state(q(t), stamp_ns=t)
+                bag.command(q(t) + 0.01, stamp_ns=t)
+            for t in cloud_stamps:
+                bag.cloud(scene_cloud(calib, stamp_ns=t))
+
+    # 29 clouds at 30 Hz, then 3 after the commands stopped (the camera kept recording): those are dropped
+    record(tmp_path / "real", [k * cloud_ns for k in range(1, 30)] + [1_100_000_000, 1_133_333_333, 1_166_666_666])
     pre = CloudPreprocessor(calibration=calib)
     ds = bags_to_dataset([tmp_path / "real"], tmp_path / "real.zarr", preprocessor=pre, task=TASK.name,
                          reward="tool_distance", control_period_s=0.1, progress=False)
@@ -112,6 +117,11 @@ def test_a_30hz_camera_with_200hz_commands_becomes_frames_one_control_period_apa
     every = bags_to_dataset([tmp_path / "real"], tmp_path / "every.zarr", preprocessor=pre, task=TASK.name,
                             reward="tool_distance", progress=False)
     assert len(every.episode(0)) == 29
+    # a 15 Hz camera cannot give frames 0.1 s apart: refused with the reason
+    record(tmp_path / "slow", [k * 2 * cloud_ns for k in range(1, 14)])
+    with pytest.raises(BagError, match="multiple of the control rate"):
+        bags_to_dataset([tmp_path / "slow"], tmp_path / "slow.zarr", preprocessor=pre, task=TASK.name,
+                        reward="tool_distance", control_period_s=0.1, progress=False)
     with pytest.raises(BagError, match="control_period_s"):
         bags_to_dataset([tmp_path / "real"], tmp_path / "bad.zarr", preprocessor=pre, task=TASK.name,
                         reward="tool_distance", control_period_s=0.0, progress=False)

@@ -338,6 +338,37 @@ def test_policy_skips_when_busy_and_the_newest_observation_wins(ctx, bundles):
         g.close()
 
 
+def test_deactivating_the_policy_mid_chunk_sends_nothing_and_ends_its_worker(ctx, bundles):
+    """Deactivation is how an operator stops the policy: a chunk still being computed is not published, and
+    the inference thread is gone when the transition returns (also destroy_node without a transition)."""
+    import threading
+
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
+    configure_activate(policy)
+    real, started = policy.bundle.predict, threading.Event()
+
+    def slow(history, condition, *, seed=None):
+        started.set()
+        time.sleep(0.5)
+        return real(history, condition, seed=seed)
+
+    policy.bundle.predict = slow
+    g = Graph(ctx, policy)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        obs_pub.publish(observation(10**9))
+        assert started.wait(5.0)
+        assert policy.trigger_deactivate() == SUCCESS
+        assert not [t for t in threading.enumerate() if t.name == "t3dp-policy"]
+        time.sleep(0.3)
+        assert chunks == [] and policy.stats()["chunks"] == 0
+        assert policy.trigger_activate() == SUCCESS  # a new worker; destroy_node (in close) stops it
+    finally:
+        g.close()
+    assert not [t for t in threading.enumerate() if t.name == "t3dp-policy"]
+
+
 # ------------------------------------------------------------------------------------------------ twin
 def test_twin_closed_loop_with_the_bridge(ctx):
     from t3dp_nodes.twin_node import TwinNode

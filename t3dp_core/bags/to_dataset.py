@@ -4,8 +4,11 @@
 
 Per bag one episode. Frame k is the k-th cloud on ``/camera/camera/depth/color/points`` (header stamp t_k);
 with ``control_period_s`` (real recordings: a 30 Hz camera, a 200 Hz teleoperation command stream) only the
-clouds at the control rate are frames: the first cloud, then each first cloud at least 0.9 periods after the
-previous frame, so frames are one control period apart as the policy is trained and run.
+clouds at the control rate are frames: for each time t_0 + n * period of a grid starting at the first cloud,
+the cloud nearest to it if it lies within 20 % of a period (a period without one, a dropped camera frame, is
+skipped; more than 20 % of them means the camera rate is not a multiple of the control rate - 30 or 60 Hz for
+10 Hz - and the bag is refused), so frames are one control period apart as the policy is trained and run. Frames after the last command (the recording went on after the teleoperation stopped)
+are dropped.
 - points: ``CloudPreprocessor(cloud, seed=k)`` with the calibration file (the twin's recorder uses the same seeds,
   so its dataset and the one rebuilt from its bags are identical);
 - state: the newest ``/joint_states_single`` with stamp <= t_k, joints matched by name;
@@ -45,17 +48,26 @@ def _stamp(msg) -> int:
 
 
 def select_frames(stamps: list[int], control_period_s: float | None) -> list[int]:
-    """Indices of the clouds used as frames (all without a period; see the module docstring)."""
+    """Indices of the (sorted) clouds used as frames: all without a period, else one per control period (see
+    the module docstring); raises :class:`BagError` when the camera rate does not fit the period."""
     if control_period_s is None:
         return list(range(len(stamps)))
     if not control_period_s > 0:
         raise BagError(f"control_period_s must be > 0 [s], got {control_period_s}")
-    min_gap = int(0.9 * control_period_s * 1e9)
-    keep: list[int] = []
-    for k, t in enumerate(stamps):
-        if not keep or t - stamps[keep[-1]] >= min_gap:
-            keep.append(k)
-    return keep
+    period = control_period_s * 1e9
+    t = np.asarray(stamps, np.int64)
+    n = int((t[-1] - t[0]) // period) + 1
+    grid = t[0] + np.round(np.arange(n) * period).astype(np.int64)
+    idx = np.clip(np.searchsorted(t, grid), 1, len(t) - 1) if len(t) > 1 else np.zeros(n, np.int64)
+    if len(t) > 1:
+        idx = np.where(np.abs(t[idx - 1] - grid) <= np.abs(t[idx] - grid), idx - 1, idx)
+    near = np.abs(t[idx] - grid) <= 0.2 * period
+    if near.mean() < 0.8:
+        spacing_ms = float(np.median(np.diff(t))) / 1e6 if len(t) > 1 else float("nan")
+        raise BagError(f"{(~near).sum()} of {n} control periods have no cloud within 20 % of a period (clouds every "
+                       f"{spacing_ms:.1f} ms, period {control_period_s * 1e3:g} ms): record the camera at a multiple "
+                       "of the control rate")
+    return sorted(set(int(i) for i in idx[near]))  # a period without a cloud (a dropped frame) is skipped
 
 
 def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor, task: str | None = None, split: str | None = None,
@@ -88,7 +100,9 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
     s_t, c_t, r_t = [s[0] for s in states], [c[0] for c in commands], [r[0] for r in rewards]
     clouds.sort(key=_stamp)
     frames = select_frames([_stamp(c) for c in clouds], control_period_s)
-    clouds = [clouds[f] for f in frames]
+    clouds = [clouds[f] for f in frames if _stamp(clouds[f]) <= c_t[-1]]  # no command after: no action
+    if not clouds:
+        raise BagError(f"{path}: every cloud comes after the last command on {JOINT_COMMANDS}")
     stamps = [_stamp(c) for c in clouds]
     period_ns = None if control_period_s is None else int(round(control_period_s * 1e9))
     points, st, act, rew = [], [], [], []
