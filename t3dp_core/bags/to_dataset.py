@@ -15,7 +15,7 @@ are dropped.
 - action: the last ``/joint_ctrl_single`` command with stamp in [t_k, t_{k+1}), i.e. the target in force when
   the next frame is taken (the last frame: [t_k, t_k + control_period_s), or the first command at or after t_k
   without a period). The twin commands once per frame, so first and last are the same command there;
-- reward: the ``/t3dp/reward`` message in the same interval (twin recordings). Real recordings have no reward
+- reward: the last ``/t3dp/reward`` message in the same interval (twin recordings). Real recordings have no reward
   topic: pass ``reward="tool_distance"`` to use minus the horizontal distance of the FK tool point to the
   specified target [m] (a proxy; document it with your data).
 Episode metadata comes from ``/t3dp/episode`` (JSON, twin recordings) or from the instruction parsed with the
@@ -124,6 +124,8 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
             m = bisect_left(r_t, t0)
             if m >= len(r_t) or (t1 is not None and r_t[m] >= t1):
                 raise BagError(f"{path}: no {REWARD} for cloud {k}; a real recording needs reward='tool_distance'")
+            if t1 is not None:
+                m = bisect_left(r_t, t1) - 1  # the last one before the next frame, as the action
             rew.append(rewards[m][1])
         else:
             from t3dp_core.kinematics.piper import tool_position
