@@ -65,7 +65,7 @@ from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, Pre
 from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
-from t3dp_nodes.runner import ReleasingNode, run_node
+from t3dp_nodes.runner import WorkerNode, run_node
 from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
 from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
 from t3dp_nodes.params import (
@@ -269,7 +269,7 @@ def build_logic(values: dict[str, Any]) -> tuple[PerceptionLogic, Calibration]:
     return PerceptionLogic(pre, max_state_age_ms=values["max_state_age_ms"], seed=values["fps_seed"]), calibration
 
 
-class PerceptionNode(ReleasingNode):
+class PerceptionNode(WorkerNode):
     """Lifecycle node; publishers made in on_configure, subscriptions in on_activate (see the module doc)."""
 
     def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
@@ -281,8 +281,6 @@ class PerceptionNode(ReleasingNode):
         self._status_pub = None
         self._points_pub = None
         self._obs_pub = None
-        self._subs: list = []
-        self._clouds: LatestWorker[PointCloud2] | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -302,37 +300,19 @@ class PerceptionNode(ReleasingNode):
         )
         return super().on_configure(state)
 
-    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        ret = super().on_activate(state)  # publishers on first, then the inputs
-        if ret != TransitionCallbackReturn.SUCCESS:
-            return ret
-        # The cloud is preprocessed in a worker thread (t3dp_nodes.coalesce): the executor keeps taking the
-        # 200 Hz joint states meanwhile, and a cloud that arrives while one is processed replaces the waiting one.
-        self._stop_workers()
-        self._clouds = LatestWorker(self._process_cloud, name="t3dp-perception")
-        self._subs = [
+    # The cloud is preprocessed in the worker thread (t3dp_nodes.coalesce): the executor keeps taking the 200 Hz
+    # joint states meanwhile, and a cloud that arrives while one is processed replaces the waiting one.
+    def _make_worker(self) -> LatestWorker:
+        return LatestWorker(self._process_cloud, name="t3dp-perception")
+
+    def _make_subscriptions(self) -> list:
+        return [
             self.create_subscription(PointCloud2, self.values["cloud_topic"], self._on_cloud, qos.SENSOR_DATA),
             self.create_subscription(JointState, self.values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES),
         ]
-        return ret
-
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._destroy_subscriptions()
-        return super().on_deactivate(state)
-
-    def _destroy_subscriptions(self) -> None:
-        for sub in self._subs:
-            self.destroy_subscription(sub)
-        self._subs = []
-        self._stop_workers()
-
-    def _stop_workers(self) -> None:
-        if self._clouds is not None:
-            self._clouds.stop()  # a cloud being processed finishes first (and publishes nothing more)
-            self._clouds = None
 
     def _release(self) -> None:
-        self._destroy_subscriptions()
+        self._destroy_inputs()
         for pub in (self._points_pub, self._obs_pub):
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
@@ -353,15 +333,15 @@ class PerceptionNode(ReleasingNode):
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")
 
     def _on_cloud(self, msg: PointCloud2) -> None:
-        clouds = self._clouds
-        if clouds is not None:
-            clouds.offer(msg)
+        worker = self._worker
+        if worker is not None:
+            worker.offer(msg)
 
     @property
     def replaced_clouds(self) -> int:
         """Clouds overwritten by a newer one before they were processed (the newest wins), since activation."""
-        clouds = self._clouds
-        return clouds.replaced if clouds is not None else 0
+        worker = self._worker
+        return worker.replaced if worker is not None else 0
 
     def _process_cloud(self, msg: PointCloud2) -> None:
         logic, status, points_pub, obs_pub = self.logic, self.status, self._points_pub, self._obs_pub
@@ -375,8 +355,7 @@ class PerceptionNode(ReleasingNode):
         except Exception as exc:  # noqa: BLE001 - a sensor callback must not kill the node
             status.error(f"cloud processing failed ({type(exc).__name__}): {exc}", key="cloud:internal")
             return
-        clouds = self._clouds
-        if clouds is None or clouds.stopping:  # deactivating: nothing more goes out
+        if self._stopping:  # deactivating: nothing more goes out
             return
         points_pub.publish(points_to_msg(result.cloud.points, stamp_ns=result.stamp_ns))
         if result.observation is None:

@@ -70,7 +70,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
-from t3dp_nodes.runner import ReleasingNode, run_node
+from t3dp_nodes.runner import WorkerNode, run_node
 from t3dp_nodes.conversions import ns_to_stamp
 from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
 from t3dp_nodes.params import (
@@ -474,7 +474,7 @@ def load_bundle(path: Path) -> Any:
 
 
 # ------------------------------------------------------------------------------------------------ node
-class PolicyNode(ReleasingNode):
+class PolicyNode(WorkerNode):
     """Lifecycle node; the bundle is loaded in on_configure, subscriptions made in on_activate.
 
     ``bundle_loader`` maps the ``bundle`` path to a loaded bundle (default :func:`load_bundle`).
@@ -491,8 +491,6 @@ class PolicyNode(ReleasingNode):
         self.status: StatusReporter | None = None
         self._pubs: dict[str, Any] = {}
         self._status_pub = None
-        self._subs: list = []
-        self._worker: LatestWorker[None] | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -535,34 +533,17 @@ class PolicyNode(ReleasingNode):
         )
         return super().on_configure(state)
 
-    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        ret = super().on_activate(state)
-        if ret != TransitionCallbackReturn.SUCCESS:
-            return ret
-        self._stop_workers()
-        self._worker = LatestWorker(lambda _: self._infer_pending(), name="t3dp-policy", on_error=self._on_worker_error)
-        self._subs = [
+    def _make_worker(self) -> LatestWorker:
+        # a chunk being computed when the node deactivates finishes and is NOT published (WorkerNode)
+        return LatestWorker(lambda _: self._infer_pending(), name="t3dp-policy", on_error=self._on_worker_error)
+
+    def _make_subscriptions(self) -> list:
+        return [
             self.create_subscription(Float32MultiArray, self.values["observation_topic"], self._on_observation,
                                      qos.OBSERVATION),
             self.create_subscription(Float32MultiArray, self.values["embedding_topic"], self._on_embedding,
                                      qos.LATCHED),
         ]
-        return ret
-
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._destroy_inputs()
-        return super().on_deactivate(state)
-
-    def _destroy_inputs(self) -> None:
-        for sub in self._subs:
-            self.destroy_subscription(sub)
-        self._subs = []
-        self._stop_workers()
-
-    def _stop_workers(self) -> None:
-        if self._worker is not None:
-            self._worker.stop()  # a chunk being computed finishes first and is NOT published
-            self._worker = None
 
     def _release(self) -> None:
         self._destroy_inputs()  # stops the worker: no inference runs after this
@@ -651,8 +632,7 @@ class PolicyNode(ReleasingNode):
         except InferenceError as exc:
             status.error(str(exc), key="chunk:error")
             return
-        worker = self._worker
-        if worker is None or worker.stopping:  # deactivated while computing: the chunk is not sent
+        if self._stopping:  # deactivated while computing: the chunk is not sent
             return
         msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
         pubs["chunk"].publish(msg)

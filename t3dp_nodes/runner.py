@@ -2,6 +2,8 @@
 
 - :class:`ReleasingNode`: a lifecycle node whose ``on_cleanup`` and ``on_shutdown`` both free what
   ``on_configure`` made, through one ``_release()`` (ros2/demos style).
+- :class:`WorkerNode`: a :class:`ReleasingNode` whose inputs (subscriptions + one newest-wins worker thread)
+  live from activate to deactivate: perception and the policy.
 - :func:`make_executor`: the executor the nodes run under (single-threaded unless asked).
 - :func:`run_node`: ``main()`` of every node: init, build, (configure + activate a lifecycle node unless
   ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
@@ -10,13 +12,15 @@
 from __future__ import annotations
 
 import sys
-from typing import Callable
+from typing import Any, Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.node import Node
+
+from t3dp_nodes.coalesce import LatestWorker
 
 
 class ReleasingNode(LifecycleNode):
@@ -44,6 +48,57 @@ class ReleasingNode(LifecycleNode):
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._release()
         return super().on_shutdown(state)
+
+
+class WorkerNode(ReleasingNode):
+    """A :class:`ReleasingNode` whose long work runs in one :class:`LatestWorker` fed by its subscriptions.
+
+    on_activate turns the publishers on, then makes the worker (:meth:`_make_worker`) and then the
+    subscriptions (:meth:`_make_subscriptions`); on_deactivate, cleanup, shutdown and ``destroy_node`` destroy
+    the subscriptions and stop the worker, which finishes an item it is processing. ``process`` checks
+    :attr:`_stopping` before it publishes, so nothing computed for an item goes out once deactivation began.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._subs: list = []
+        self._worker: LatestWorker | None = None
+
+    def _make_worker(self) -> LatestWorker:
+        raise NotImplementedError
+
+    def _make_subscriptions(self) -> list:
+        raise NotImplementedError
+
+    @property
+    def _stopping(self) -> bool:
+        """True when no worker runs or it is being stopped: publish nothing more."""
+        worker = self._worker
+        return worker is None or worker.stopping
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)  # publishers on first, then the inputs
+        if ret != TransitionCallbackReturn.SUCCESS:
+            return ret
+        self._destroy_inputs()
+        self._worker = self._make_worker()
+        self._subs = self._make_subscriptions()
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._destroy_inputs()
+        return super().on_deactivate(state)
+
+    def _destroy_inputs(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        self._stop_workers()
+
+    def _stop_workers(self) -> None:
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
 
 
 def make_executor(threads: int = 1, *, context=None):
