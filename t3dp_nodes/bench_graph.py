@@ -172,13 +172,14 @@ def write_twin_bag(path: str | os.PathLike, *, task: str = "reach", frames: int 
 
 
 # ------------------------------------------------------------------------------------------------ bench
-def _cloud_period_s(bag: Path) -> float:
+def _cloud_times(bag: Path) -> tuple[float, int]:
+    """(median period between the bag's clouds [s], number of clouds)."""
     from t3dp_core.bags import read_messages
 
     times = [t for topic, t, _ in read_messages(bag, topics=(CLOUD_TOPIC,))]
     if len(times) < 3:
         raise BenchGraphError(f"{bag}: needs at least 3 clouds on {CLOUD_TOPIC}, has {len(times)}")
-    return float(np.median(np.diff(times))) / 1e9
+    return float(np.median(np.diff(times))) / 1e9, len(times)
 
 
 def _trend(lat: np.ndarray) -> float:
@@ -228,12 +229,9 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         setup_s = time.perf_counter() - t_setup
         if progress:
             print(f"bench graph: bag {bag_path}, bundle {bundle_path} ({setup_s:.1f} s set-up)", file=sys.stderr)
-        period = _cloud_period_s(bag_path)
+        period, clouds = _cloud_times(bag_path)
         play_rate = 1.0 / (period * rate_hz)
         if loops is None:
-            from t3dp_core.bags import read_messages
-
-            clouds = sum(1 for _ in read_messages(bag_path, topics=(CLOUD_TOPIC,)))
             loops = max(1, math.ceil(duration_s * rate_hz / clouds))
         if loops < 1:
             raise BenchGraphError(f"loops must be >= 1, got {loops}")

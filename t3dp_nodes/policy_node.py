@@ -267,6 +267,15 @@ class PolicyLogic:
                 f"observation stale: {age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
             )
 
+    def _require_fresh(self, obs: Observation, now_ns: int) -> None:
+        """:meth:`check_fresh` that also counts a refusal in ``stats.stale``."""
+        try:
+            self.check_fresh(obs, now_ns)
+        except StaleObservationError:
+            with self._lock:
+                self.stats.stale += 1
+            raise
+
     def on_observation(self, obs: Observation, now_ns: int) -> None:
         """Keep ``obs`` in the history and make it the pending one (a pending one not yet taken is skipped).
 
@@ -274,12 +283,7 @@ class PolicyLogic:
         """
         with self._lock:
             self.stats.received += 1
-        try:
-            self.check_fresh(obs, now_ns)
-        except StaleObservationError:
-            with self._lock:
-                self.stats.stale += 1
-            raise
+        self._require_fresh(obs, now_ns)
         with self._lock:
             if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
                 self._history.clear()  # time went backwards (bag loop, restarted camera): start over
@@ -356,12 +360,7 @@ class PolicyLogic:
 
     def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
                now_ns: int) -> ChunkResult:
-        try:
-            self.check_fresh(obs, now_ns)
-        except StaleObservationError:
-            with self._lock:
-                self.stats.stale += 1
-            raise
+        self._require_fresh(obs, now_ns)
         condition = None
         if self.needs_condition:
             if embedding is None:

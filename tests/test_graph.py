@@ -56,14 +56,6 @@ REACH = "Move the gripper to x 30 cm, y 0 cm, z 6 cm."
 
 
 @pytest.fixture(scope="module")
-def ctx():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.shutdown(context=context)
-
-
-@pytest.fixture(scope="module")
 def bundles(tmp_path_factory):
     """Untrained tiny bundles: ``none`` (no language) and ``global`` (MiniLM + untrained LoRA, 32-d)."""
     root = tmp_path_factory.mktemp("bundles")
@@ -309,16 +301,23 @@ def test_policy_never_publishes_a_nan_chunk(ctx, bundles):
         g.close()
 
 
-def test_policy_skips_when_busy_and_the_newest_observation_wins(ctx, bundles):
-    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
-    configure_activate(policy)
-    real = policy.bundle.predict
+def slow_down(policy: PolicyNode, delay_s: float) -> threading.Event:
+    """Make every chunk of ``policy`` take ``delay_s`` longer; the event is set when the first one starts."""
+    real, started = policy.bundle.predict, threading.Event()
 
     def slow(history, condition, *, seed=None):
-        time.sleep(0.25)
+        started.set()
+        time.sleep(delay_s)
         return real(history, condition, seed=seed)
 
     policy.bundle.predict = slow
+    return started
+
+
+def test_policy_skips_when_busy_and_the_newest_observation_wins(ctx, bundles):
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
+    configure_activate(policy)
+    slow_down(policy, 0.25)
     g = Graph(ctx, policy)
     try:
         chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
@@ -341,18 +340,9 @@ def test_policy_skips_when_busy_and_the_newest_observation_wins(ctx, bundles):
 def test_deactivating_the_policy_mid_chunk_sends_nothing_and_ends_its_worker(ctx, bundles):
     """Deactivation is how an operator stops the policy: a chunk still being computed is not published, and
     the inference thread is gone when the transition returns (also destroy_node without a transition)."""
-    import threading
-
     policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
     configure_activate(policy)
-    real, started = policy.bundle.predict, threading.Event()
-
-    def slow(history, condition, *, seed=None):
-        started.set()
-        time.sleep(0.5)
-        return real(history, condition, seed=seed)
-
-    policy.bundle.predict = slow
+    started = slow_down(policy, 0.5)
     g = Graph(ctx, policy)
     try:
         chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)

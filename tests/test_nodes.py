@@ -53,14 +53,6 @@ HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
 T_CLOUD = 1_000 * 10**9 + 123_456  # an arbitrary sensor stamp [ns]
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.shutdown(context=context)
-
-
 class Harness:
     """A plain test node plus an executor spinning it and the node(s) under test."""
 
