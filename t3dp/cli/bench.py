@@ -11,6 +11,7 @@ import platform
 from typing import Callable
 
 from t3dp.cli import CommandError
+from t3dp_core.tasks import TASKS
 
 #: bench target -> (help, add_arguments, run). Other issues add their targets here.
 BENCHES: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], dict]]] = {}
@@ -78,7 +79,7 @@ def _policy(args: argparse.Namespace) -> dict:
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=30, help="depth frames timed (after 2 warm-up frames)")
-    p.add_argument("--task", default="move_pill_bottle", choices=("move_pill_bottle", "move_stapler", "reach"))
+    p.add_argument("--task", default="move_pill_bottle", choices=tuple(TASKS))
     p.add_argument("--physics-steps", type=int, default=5000, help="mj_step calls timed")
 
 

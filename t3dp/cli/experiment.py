@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import argparse
 
+from t3dp_core.tasks import TASKS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="DP3 vs raw vs global vs fine on held-out specifications in the twin")
     esub = p.add_subparsers(dest="experiment_command", metavar="SUBCOMMAND")
     esub.required = True
     run = esub.add_parser("run", help="make/reuse demos, train all variants, evaluate, analyse, write results/")
-    run.add_argument("--task", required=True, choices=("move_pill_bottle", "move_stapler", "reach"))
+    run.add_argument("--task", required=True, choices=tuple(TASKS))
     run.add_argument("--seeds", type=int, nargs="+", default=[0])
     run.add_argument("--variants", nargs="+", default=["none", "raw", "global", "fine"], choices=["none", "raw", "global", "fine"])
     run.add_argument("--budget", default="cpu", choices=("cpu", "paper"))

@@ -17,8 +17,9 @@ import json
 import sys
 
 from t3dp.cli import CommandError
+from t3dp_core.tasks import TASKS
 
-TASK_CHOICES = ("move_pill_bottle", "move_stapler", "reach")
+TASK_CHOICES = tuple(TASKS)
 SPLIT_CHOICES = ("train", "heldout")
 
 
@@ -89,7 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     n = ssub.add_parser("node", help="the twin as a ROS 2 node: realsense clouds, /joint_states_single, /clock; "
                         "obeys /joint_ctrl_single like the AgileX driver")
-    n.add_argument("--task", required=True, choices=("move_pill_bottle", "move_stapler", "reach"))
+    n.add_argument("--task", required=True, choices=TASK_CHOICES)
     n.add_argument("--instruction", default="", help="the episode's target as an instruction (success reporting)")
     n.add_argument("ros_args", nargs=argparse.REMAINDER, help="extra arguments after --ros-args (e.g. -p camera_noise:=true)")
     n.set_defaults(func=_node)
