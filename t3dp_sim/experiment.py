@@ -11,7 +11,8 @@
 4. Representation geometry (Spearman, kNN@3) of the held-out instructions for raw / global / fine, and the
    same-state action probe (state only / global / fine).
 5. ``OUT/results.json``, ``OUT/results.md`` (mean +- std per variant), ``OUT/success.png`` and
-   ``OUT/target_map.png`` (held-out targets coloured by final error, per variant).
+   ``OUT/target_map.png`` (held-out targets coloured by the final error averaged over the seeds, per variant;
+   a red ring marks a target reached in at least one seed, grey crosses are the training targets).
 Nothing is tuned on held-out specifications: budgets and hyper-parameters are fixed in ``BUDGETS`` before.
 """
 
@@ -281,17 +282,23 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     fig.tight_layout()
     fig.savefig(out / "success.png")
     plt.close(fig)
-    specs = get_task(task).splits()["heldout"]
-    fig, axes = plt.subplots(1, len(vs), figsize=(3.2 * len(vs), 3.2), dpi=120, squeeze=False)
+    splits = get_task(task).splits()
+    specs = splits["heldout"]
+    fig, axes = plt.subplots(1, len(vs), figsize=(2.6 * len(vs) + 1.0, 3.0), dpi=120, squeeze=False, layout="constrained")
     for ax, v in zip(axes[0], vs):
-        per = summary["variants"][v]["heldout"]["per_spec"][0]
-        err = [p["final_error_cm"] for p in per]
-        sc = ax.scatter(specs[: len(err), 1] * 100, specs[: len(err), 0] * 100, c=err, cmap="viridis_r", vmin=0, vmax=15, s=40)
-        ax.set_title(v)
+        per_seed = summary["variants"][v]["heldout"]["per_spec"]
+        n = min(len(p) for p in per_seed)
+        err = np.mean([[p["final_error_cm"] for p in per[:n]] for per in per_seed], axis=0)
+        wins = np.mean([[p["success"] for p in per[:n]] for per in per_seed], axis=0)
+        ax.scatter(splits["train"][:, 1] * 100, splits["train"][:, 0] * 100, marker="+", c="0.7", s=25, label="train")
+        sc = ax.scatter(specs[:n, 1] * 100, specs[:n, 0] * 100, c=err, cmap="viridis_r", vmin=0, vmax=15, s=45,
+                        edgecolors=["tab:red" if w > 0 else "none" for w in wins], linewidths=1.5)
+        ax.set_title(f"{v}: {100 * wins.mean():.0f} %")
         ax.invert_xaxis()
         ax.set_xlabel("y [cm]")
         ax.set_aspect("equal")
     axes[0][0].set_ylabel("x [cm]")
-    fig.colorbar(sc, ax=axes[0].tolist(), label="final error [cm] (seed 0)")
+    fig.colorbar(sc, ax=axes[0].tolist(), shrink=0.8,
+                 label=f"final error [cm], mean of {len(summary['seeds'])} seed(s)\nred ring: success in >= 1 seed")
     fig.savefig(out / "target_map.png")
     plt.close(fig)
