@@ -272,14 +272,23 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     import matplotlib.pyplot as plt
 
     vs = [v for v in VARIANT_ORDER if v in summary["variants"]]
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    means = [summary["variants"][v]["heldout"]["success_rate"]["mean"] * 100 for v in vs]
-    stds = [summary["variants"][v]["heldout"]["success_rate"]["std"] * 100 for v in vs]
-    ax.bar(vs, means, yerr=stds, color=["0.6", "tab:gray", "tab:blue", "tab:orange"][: len(vs)], capsize=4)
-    ax.set_ylabel("held-out success [%]")
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120, layout="constrained")
+    x = np.arange(len(vs))
+    splits = [("heldout", "held-out", 0.0, None), ("train", "train (reference)", 0.4, "//")]
+    shown = [sp for sp in splits if all(sp[0] in summary["variants"][v] for v in vs)]
+    width = 0.8 / len(shown)
+    colours = ["0.6", "tab:gray", "tab:blue", "tab:orange"][: len(vs)]
+    for k, (split, label, alpha_drop, hatch) in enumerate(shown):
+        means = [summary["variants"][v][split]["success_rate"]["mean"] * 100 for v in vs]
+        stds = [summary["variants"][v][split]["success_rate"]["std"] * 100 for v in vs]
+        ax.bar(x + (k - (len(shown) - 1) / 2) * width, means, width, yerr=stds, color=colours, alpha=1.0 - alpha_drop,
+               hatch=hatch, edgecolor="k" if hatch else None, capsize=3, label=label)
+    ax.set_xticks(x, vs)
+    ax.set_ylabel("success [%]")
     ax.set_ylim(0, 100)
-    ax.set_title(task)
-    fig.tight_layout()
+    ax.set_title(f"{task} ({len(summary['seeds'])} seed(s), mean ± std)")
+    if len(shown) > 1:
+        ax.legend(fontsize=8)
     fig.savefig(out / "success.png")
     plt.close(fig)
     splits = get_task(task).splits()
