@@ -18,6 +18,7 @@ Nothing is tuned on held-out specifications: budgets and hyper-parameters are fi
 
 from __future__ import annotations
 
+import csv
 import json
 import platform
 import time
@@ -64,6 +65,24 @@ def _save_json(path: Path, data: Any) -> None:
 def mean_std(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, float)
     return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
+
+
+def stage2_losses(run: Path) -> dict[str, list[float]] | None:
+    """First and last logged stage II training losses of a run (``{"global": [first, last], "local": [...]}``).
+
+    None for the variants without stage II (``none``, ``raw``); ``local`` only for ``fine``.
+    """
+    path = run / "align" / "loss.csv"
+    if not path.is_file():
+        return None
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    losses = {}
+    for name, column in (("global", "train_global"), ("local", "train_local")):
+        values = [float(r[column]) for r in rows if r.get(column)]
+        if values:
+            losses[name] = [values[0], values[-1]]
+    return losses or None
 
 
 def demonstrations(task: str, out: Path, *, progress: bool = True) -> DemoDataset:
@@ -165,6 +184,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                     record["eval"]["train"] = evaluate_bundle(record["bundle"], task=task, split="train", episodes=episodes,
                                                               seed=seed, progress=progress)
                     _save_json(result_path, record)
+                if "stage2_loss" not in record:  # runs made before this key
+                    record["stage2_loss"] = stage2_losses(run)
+                    _save_json(result_path, record)
                 runs[variant].append(record)
                 continue
             t0 = time.time()
@@ -184,7 +206,8 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                 ev["train"] = evaluate_bundle(pol["bundle"], task=task, split="train", episodes=episodes, seed=seed, progress=progress)
             record: dict[str, Any] = {"seed": seed, "variant": variant, "budget": budget, "episodes": episodes,
                                       "train_seconds": round(train_s, 1), "eval": ev,
-                                      "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"]}
+                                      "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"],
+                                      "stage2_loss": stage2_losses(run)}
             if variant != "none":
                 cond = TextConditioner.load(run / "align" / "best")
                 emb = np.stack([cond.embed(i) for i in instructions])
@@ -224,6 +247,10 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
         geo = [r["geometry"] for r in records if "geometry" in r]
         if geo:
             entry["geometry"] = {"spearman": mean_std([g["spearman"] for g in geo]), "knn@3": mean_std([g["knn@3"] for g in geo])}
+        s2 = [r["stage2_loss"] for r in records if r.get("stage2_loss")]
+        if s2:
+            entry["stage2_loss"] = {k: {"first": mean_std([x[k][0] for x in s2]), "last": mean_std([x[k][1] for x in s2])}
+                                    for k in s2[0]}
         entry["train_seconds"] = mean_std([r["train_seconds"] for r in records])
         variants[variant] = entry
     return {
@@ -261,6 +288,10 @@ def markdown_table(summary: dict) -> str:
 
     for name, r in summary["action_probe_mae"].items():
         lines.append(f"| {name} | {cell(r)} | {cell(unseen.get(name))} |")
+    stage2 = [f"{v}: " + ", ".join(f"{k} {d['first']['mean']:.2f} -> {d['last']['mean']:.2f}" for k, d in e["stage2_loss"].items())
+              for v, e in summary["variants"].items() if "stage2_loss" in e]
+    if stage2:
+        lines += ["", "Stage II training loss, first -> last logged (mean over seeds): " + "; ".join(stage2) + "."]
     lines += ["", f"Machine: {summary['machine']}; training seconds per variant and seed: " + ", ".join(f"{v} {e['train_seconds']['mean']:.0f}" for v, e in summary["variants"].items()) + "."]
     return "\n".join(lines) + "\n"
 

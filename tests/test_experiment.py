@@ -23,10 +23,15 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     for v, entry in summary["variants"].items():
         assert 0.0 <= entry["heldout"]["success_rate"]["mean"] <= 1.0 and "train" not in entry
         assert ("geometry" in entry) == (v != "none")
+    # the stage II losses say how far each alignment got: global for both aligned variants, local for fine only
+    assert "stage2_loss" not in summary["variants"]["none"] and "stage2_loss" not in summary["variants"]["raw"]
+    assert set(summary["variants"]["global"]["stage2_loss"]) == {"global"}
+    fine_losses = summary["variants"]["fine"]["stage2_loss"]
+    assert set(fine_losses) == {"global", "local"} and all(d["last"]["mean"] > 0 for d in fine_losses.values())
     assert set(summary["action_probe_mae"]) == {"state_only", "raw", "global", "fine"}
     assert json.loads((out / "results.json").read_text())["variants"].keys() == summary["variants"].keys()
     table = (out / "results.md").read_text()
-    assert "fine (T3DP)" in table and "DP3 (none)" in table
+    assert "fine (T3DP)" in table and "DP3 (none)" in table and "Stage II training loss" in table
     assert (out / "success.png").stat().st_size > 0 and (out / "target_map.png").stat().st_size > 0
     trained = {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER}
     # a second call adds the training-split evaluation to the finished runs without training again
