@@ -49,6 +49,14 @@ BUDGETS: dict[str, PipelineConfig] = {
         align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
         policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
     ),
+    # ``cpu`` with stage I 4x longer (its validation loss was still falling at 400 steps: 0.0097 -> 0.0016 at 1600);
+    # stages II-III unchanged, so ``none`` and ``raw`` (which never read stage I) are the ``cpu`` runs.
+    "cpu_long_stage1": PipelineConfig(
+        behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=1600, lr=3e-4, eval_every=200, val_windows=128,
+                                     encoder=BehaviorEncoderConfig()),
+        align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
+        policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
+    ),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),

@@ -42,3 +42,21 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     assert again["variants"]["fine"]["heldout"] == summary["variants"]["fine"]["heldout"]
     with pytest.raises(ValueError, match="unknown budget"):
         run_experiment(task="move_pill_bottle", out=out, budget="huge", progress=False)
+
+
+
+def _subparser(parser, *names):
+    for name in names:
+        parser = next(a for a in parser._actions if a.dest.endswith("command")).choices[name]
+    return parser
+
+
+def test_cli_offers_every_budget_and_task():
+    from t3dp.cli import build_parser
+    from t3dp_core.tasks import TASKS
+    from t3dp_sim.experiment import BUDGETS
+
+    args = build_parser().parse_args(["experiment", "run", "--task", "reach", "--budget", "cpu_long_stage1"])
+    assert (args.task, args.budget, args.seeds) == ("reach", "cpu_long_stage1", [0])
+    choices = {a.dest: a.choices for a in _subparser(build_parser(), "experiment", "run")._actions}
+    assert set(choices["budget"]) == set(BUDGETS) and set(choices["task"]) == set(TASKS)
