@@ -94,11 +94,12 @@ class GraphResult:
     bridge_enabled: bool
     bag_counts: dict[str, int] | None = None
 
-    def summary_lines(self) -> list[str]:
+    def summary_lines(self, *, first_episode: int = 1) -> list[str]:
+        """Printable summary; episodes are numbered from ``first_episode`` (a caller running several graphs)."""
         lines = []
         for ep in self.episodes:
             tag = "" if ep["complete"] else " (stopped early)"
-            lines.append(f"episode {ep['index'] + 1}: {'success' if ep['success'] else 'failure'}, final error "
+            lines.append(f"episode {ep['index'] + first_episode}: {'success' if ep['success'] else 'failure'}, final error "
                          f"{ep['final_error_m']:.4f} m, target {ep['spec']} m, {ep['duration_s']:g} s sim{tag}")
         p = self.policy
 

@@ -18,7 +18,6 @@ Nothing is tuned on held-out specifications: budgets and hyper-parameters are fi
 
 from __future__ import annotations
 
-import csv
 import json
 import platform
 import time
@@ -35,28 +34,26 @@ from t3dp_core.models.dp3 import PolicyTrainConfig
 from t3dp_core.tasks import get_task
 from t3dp_core.training.align import AlignTrainConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.common import LossLog
 from t3dp_core.training.pipeline import PipelineConfig
 from t3dp_core.training.policy import PolicyStageConfig
 
 VARIANT_ORDER = ("none", "raw", "global", "fine")
 
+_CPU = PipelineConfig(  # fits this 2-core machine
+    behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=400, lr=3e-4, eval_every=100, val_windows=128,
+                                 encoder=BehaviorEncoderConfig()),
+    align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
+    policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
+)
+
 #: Optimisation budgets, identical for every variant. ``cpu`` fits this 2-core machine; ``paper`` is the
 #: paper's (500 / 375 / 300 epochs at batch 128 / 128 / 512) for a GPU.
 BUDGETS: dict[str, PipelineConfig] = {
-    "cpu": PipelineConfig(
-        behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=400, lr=3e-4, eval_every=100, val_windows=128,
-                                     encoder=BehaviorEncoderConfig()),
-        align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
-        policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
-    ),
+    "cpu": _CPU,
     # ``cpu`` with stage I 4x longer (its validation loss was still falling at 400 steps: 0.0097 -> 0.0016 at 1600);
     # stages II-III unchanged, so ``none`` and ``raw`` (which never read stage I) are the ``cpu`` runs.
-    "cpu_long_stage1": PipelineConfig(
-        behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=1600, lr=3e-4, eval_every=200, val_windows=128,
-                                     encoder=BehaviorEncoderConfig()),
-        align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
-        policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
-    ),
+    "cpu_long_stage1": replace(_CPU, behavior=replace(_CPU.behavior, steps=1600, eval_every=200)),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
@@ -80,16 +77,11 @@ def stage2_losses(run: Path) -> dict[str, list[float]] | None:
 
     None for the variants without stage II (``none``, ``raw``); ``local`` only for ``fine``.
     """
-    path = run / "align" / "loss.csv"
-    if not path.is_file():
+    if not (run / "align" / "loss.csv").is_file():
         return None
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    losses = {}
-    for name, column in (("global", "train_global"), ("local", "train_local")):
-        values = [float(r[column]) for r in rows if r.get(column)]
-        if values:
-            losses[name] = [values[0], values[-1]]
+    series = LossLog(run / "align", columns=("train_global", "train_local"), resume=True).read()  # resume: read only
+    losses = {name: [values[0][1], values[-1][1]] for name, values in
+              (("global", series["train_global"]), ("local", series["train_local"])) if values}
     return losses or None
 
 
@@ -188,12 +180,15 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                 if made != (budget, episodes):
                     raise ValueError(f"{result_path} was made with budget {made[0]!r} and episodes {made[1]}, not "
                                      f"{budget!r} and {episodes}: use another --out")
+                added = False
                 if eval_train and "train" not in record["eval"]:  # an earlier call ran with --no-train-eval
                     record["eval"]["train"] = evaluate_bundle(record["bundle"], task=task, split="train", episodes=episodes,
                                                               seed=seed, progress=progress)
-                    _save_json(result_path, record)
+                    added = True
                 if "stage2_loss" not in record:  # runs made before this key
                     record["stage2_loss"] = stage2_losses(run)
+                    added = True
+                if added:
                     _save_json(result_path, record)
                 runs[variant].append(record)
                 continue
@@ -313,8 +308,8 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     vs = [v for v in VARIANT_ORDER if v in summary["variants"]]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120, layout="constrained")
     x = np.arange(len(vs))
-    splits = [("heldout", "held-out", 0.0, None), ("train", "train (reference)", 0.4, "//")]
-    shown = [sp for sp in splits if all(sp[0] in summary["variants"][v] for v in vs)]
+    bar_groups = [("heldout", "held-out", 0.0, None), ("train", "train (reference)", 0.4, "//")]
+    shown = [g for g in bar_groups if all(g[0] in summary["variants"][v] for v in vs)]
     width = 0.8 / len(shown)
     colours = ["0.6", "tab:gray", "tab:blue", "tab:orange"][: len(vs)]
     for k, (split, label, alpha_drop, hatch) in enumerate(shown):

@@ -44,7 +44,6 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
         run_experiment(task="move_pill_bottle", out=out, budget="huge", progress=False)
 
 
-
 def _subparser(parser, *names):
     for name in names:
         parser = next(a for a in parser._actions if a.dest.endswith("command")).choices[name]

@@ -88,8 +88,8 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
         res = run_graph(GraphOptions(bundle=bundle, twin=task.name, instruction=instruction, episodes=1,
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
                                      bag_topics=topics, overrides=TWIN_OVERRIDES), log=lambda s: None)
-        for line in res.summary_lines():  # each run_graph call has one twin episode: number it as the demo's
-            print("   ", f"episode {k + 1}:" + line[len("episode 1:"):] if line.startswith("episode 1:") else line)
+        for line in res.summary_lines(first_episode=k + 1):  # one twin episode per run_graph call
+            print("   ", line)
         results.append(res.to_dict())
     ok = sum(ep["success"] for r in results for ep in r["episodes"] if ep["complete"])
     print(f"[closed loop] {ok}/{len(results)} held-out episodes succeeded; bags in {out}/bag_*, Rerun: rerun {out}/demo.rrd")
