@@ -1,6 +1,6 @@
 """The unseen-specification experiment on the twin: DP3 (none) vs raw vs global (T2DA) vs fine (T3DP).
 
-    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu|paper] [--out results/move_pill_bottle]
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu|cpu_long_stage1|cpu_all_demos|paper] [--out results/move_pill_bottle]
 
 1. Demonstrations: the expert's 20 training demos (one per training specification, start i) — made once,
    reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
@@ -54,6 +54,10 @@ BUDGETS: dict[str, PipelineConfig] = {
     # ``cpu`` with stage I 4x longer (its validation loss was still falling at 400 steps: 0.0097 -> 0.0016 at 1600);
     # stages II-III unchanged, so ``none`` and ``raw`` (which never read stage I) are the ``cpu`` runs.
     "cpu_long_stage1": replace(_CPU, behavior=replace(_CPU.behavior, steps=1600, eval_every=200)),
+    # ``cpu`` with stages II-III on all 20 training demos (``cpu`` holds 3 back for validation, so the text
+    # encoder and the policy see 17 specifications): their checkpoint is chosen on the training loss instead.
+    # Stage I is unchanged (the ``cpu`` encoder can be copied into OUT/behavior).
+    "cpu_all_demos": replace(_CPU, align=replace(_CPU.align, val_fraction=0.0), policy=replace(_CPU.policy, val_fraction=0.0)),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
@@ -281,8 +285,9 @@ def markdown_table(summary: dict) -> str:
         lines.append(f"| {names[v]} | {fmt(e['heldout']['success_rate'], 100)} % | {fmt(e['heldout']['final_error_cm'])} | "
                      f"{fmt(e['train']['success_rate'], 100) + ' %' if 'train' in e else '-'} | "
                      f"{fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
-    lines += ["", "Same-state action probe, MAE of the 8-step action displacement (lower is better); folds over source",
-              "trajectories (the paper's protocol), and over sources AND specifications (conditions unseen by the probe):", "",
+    lines += ["", f"Same-state action probe on seed {summary['seeds'][0]}'s encoders, MAE of the 8-step action displacement (lower is",
+              "better); folds over source trajectories (the paper's protocol), and over sources AND specifications",
+              "(conditions unseen by the probe):", "",
               "| condition | MAE, disjoint sources | MAE, disjoint sources and specifications |", "|---|---|---|"]
     unseen = summary.get("action_probe_mae_unseen_specs", {})
 

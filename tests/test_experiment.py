@@ -32,6 +32,7 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     assert json.loads((out / "results.json").read_text())["variants"].keys() == summary["variants"].keys()
     table = (out / "results.md").read_text()
     assert "fine (T3DP)" in table and "DP3 (none)" in table and "Stage II training loss" in table
+    assert "action probe on seed 0's encoders" in table  # the probe reads one seed's conditions: say which
     assert (out / "success.png").stat().st_size > 0 and (out / "target_map.png").stat().st_size > 0
     trained = {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER}
     # a second call adds the training-split evaluation to the finished runs without training again

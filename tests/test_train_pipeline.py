@@ -141,3 +141,20 @@ def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
     r = train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=dataclasses.replace(p_cfg, steps=60), resume=True, progress=False)
     assert [int(l.split(",")[0]) for l in (tmp_path / "p" / "loss.csv").read_text().splitlines()[1:]] == [20, 40, 60]
     assert PolicyBundle.load(r["bundle"]).meta["extra"]["step"] in (20, 40, 60)
+
+
+def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fine_run, toy, tmp_path):
+    """The ``cpu_all_demos`` budget: nothing held back, the checkpoint is chosen on the training loss."""
+    from t3dp_core.training.align import train_align
+    from t3dp_core.training.policy import train_policy
+
+    out, _ = fine_run
+    cfg = tiny_pipeline()
+    a = train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a",
+                    config=dataclasses.replace(cfg.align, steps=16, val_fraction=0.0), progress=False)
+    rows = [l.split(",") for l in (tmp_path / "a" / "loss.csv").read_text().splitlines()]
+    assert rows[0][-1] == "val" and all(r[-1] == "" for r in rows[1:])  # no validation loss
+    assert a["best_score"] == pytest.approx(min(float(r[1]) for r in rows[1:]), rel=1e-5)  # best = lowest training loss
+    p = train_policy(dataset=toy, text=a["best"], out=tmp_path / "p",
+                     config=dataclasses.replace(cfg.policy, variant="fine", steps=20, val_fraction=0.0), progress=False)
+    assert PolicyBundle.load(p["bundle"]).meta["extra"]["train_episodes"] == len(toy.episode_indices(split="train"))

@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--task", required=True, choices=tuple(TASKS))
     run.add_argument("--seeds", type=int, nargs="+", default=[0])
     run.add_argument("--variants", nargs="+", default=["none", "raw", "global", "fine"], choices=["none", "raw", "global", "fine"])
-    run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "paper"),
+    run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "cpu_all_demos", "paper"),
                      help="optimisation budget of every stage (t3dp_sim.experiment.BUDGETS)")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="evaluate on held-out specifications only")
