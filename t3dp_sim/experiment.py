@@ -34,7 +34,7 @@ from t3dp_core.models.dp3 import PolicyTrainConfig
 from t3dp_core.tasks import get_task
 from t3dp_core.training.align import AlignTrainConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
-from t3dp_core.training.common import LossLog
+from t3dp_core.training.common import read_loss_csv
 from t3dp_core.training.pipeline import PipelineConfig
 from t3dp_core.training.policy import PolicyStageConfig
 
@@ -81,9 +81,10 @@ def stage2_losses(run: Path) -> dict[str, list[float]] | None:
 
     None for the variants without stage II (``none``, ``raw``); ``local`` only for ``fine``.
     """
-    if not (run / "align" / "loss.csv").is_file():
+    path = run / "align" / "loss.csv"
+    if not path.is_file():
         return None
-    series = LossLog(run / "align", columns=("train_global", "train_local"), resume=True).read()  # resume: read only
+    series = read_loss_csv(path, columns=("train_global", "train_local"))
     losses = {name: [values[0][1], values[-1][1]] for name, values in
               (("global", series["train_global"]), ("local", series["train_local"])) if values}
     return losses or None

@@ -39,6 +39,17 @@ def split_validation(episodes: list[int], *, fraction: float, seed: int) -> tupl
     return train, val
 
 
+def read_loss_csv(path: str | os.PathLike, *, columns: tuple[str, ...]) -> dict[str, list[tuple[int, float]]]:
+    """``(step, value)`` per column of a :class:`LossLog` csv, skipping empty cells; reads only, never creates."""
+    series: dict[str, list[tuple[int, float]]] = {c: [] for c in columns}
+    with Path(path).open() as f:
+        for row in csv.DictReader(f):
+            for c in series:
+                if row.get(c):
+                    series[c].append((int(row["step"]), float(row[c])))
+    return series
+
+
 class LossLog:
     """Appends rows to ``loss.csv`` and redraws ``loss.png`` (one line per column other than step)."""
 
@@ -57,13 +68,7 @@ class LossLog:
             csv.writer(f).writerow([step] + ["" if values.get(c) is None else f"{values[c]:.6g}" for c in self.columns[1:]])
 
     def read(self) -> dict[str, list[tuple[int, float]]]:
-        series: dict[str, list[tuple[int, float]]] = {c: [] for c in self.columns[1:]}
-        with self.csv_path.open() as f:
-            for row in csv.DictReader(f):
-                for c in series:
-                    if row.get(c):
-                        series[c].append((int(row["step"]), float(row[c])))
-        return series
+        return read_loss_csv(self.csv_path, columns=self.columns[1:])
 
     def plot(self, title: str = "") -> Path:
         import matplotlib
