@@ -25,6 +25,7 @@ import numpy as np
 
 NUM_TRAIN = 20
 NUM_HELDOUT = 20
+NUM_DEV = 10
 
 
 class InstructionError(ValueError):
@@ -106,7 +107,12 @@ class TaskSpec:
         return grid[np.hypot(grid[:, 0], grid[:, 1]) <= self.max_radius + 1e-9]
 
     def splits(self) -> dict[str, np.ndarray]:
-        """20 training and 20 disjoint held-out specifications covering the feasible region evenly.
+        """20 training, 20 held-out and 10 dev specifications, pairwise disjoint, covering the region evenly.
+
+        ``dev`` is for every method choice (budgets, widths, new variants); ``heldout`` only for final numbers
+        (``docs/results.md`` states the rule). Adding ``dev`` left ``train`` and ``heldout`` unchanged: they
+        are made first, exactly as before; dev continues the farthest-point order from those 40 sites over the
+        same grid, so each dev target sits in one of the largest gaps between them.
 
         Deterministic: 40 centroidal-Voronoi sites of the feasible 1 cm grid (k-means from a farthest-point
         start, so no bias toward the boundary), snapped to distinct grid points, then split alternately in a
@@ -130,7 +136,14 @@ class TaskSpec:
             first, second = sorted((a, b), key=lambda j: tuple(grid[chosen[j]]))
             (train if i % 2 == 0 else heldout).append(chosen[first])
             (heldout if i % 2 == 0 else train).append(chosen[second])
-        return {"train": grid[train].copy(), "heldout": grid[heldout].copy()}
+        # dev: farthest-point order continued from the 40 sites, so each dev target lies in one of the largest
+        # gaps between training and held-out targets (as far from a training target as held-out ones are).
+        dist = np.min(np.linalg.norm(scaled[:, None] - scaled[train + heldout][None], axis=-1), axis=1)
+        dev: list[int] = []
+        for _ in range(NUM_DEV):
+            dev.append(int(np.argmax(dist)))
+            dist = np.minimum(dist, np.linalg.norm(scaled - scaled[dev[-1]], axis=1))
+        return {"train": grid[train].copy(), "heldout": grid[heldout].copy(), "dev": grid[dev].copy()}
 
     def start_configurations(self, n: int = NUM_TRAIN, *, seed: int = 0) -> np.ndarray:
         """``n`` reproducible object starts (x, y, yaw) [m, m, rad] around the nominal start."""

@@ -67,7 +67,7 @@ __all__ = [
 ]
 
 #: Seed of ``task.start_configurations(20, seed=...)`` per split: specification i runs from start i.
-START_SEEDS: dict[str, int] = {"train": 0, "heldout": 1}
+START_SEEDS: dict[str, int] = {"train": 0, "heldout": 1, "dev": 3}  # 2: the experiment's probe starts
 #: The measured joint state is stamped this long before the cloud it goes with [ns] (1 ms).
 STATE_LEAD_NS = 1_000_000
 #: Depth stream profiles: name -> intrinsics [px] of the rendered cloud (see the module docstring).
@@ -90,16 +90,31 @@ class Job:
     spec_id: int
     spec: np.ndarray
     start: np.ndarray | None
+    #: Which start configuration of this specification (0: the split's own, as the demonstrations use).
+    repeat: int = 0
 
 
-def split_jobs(task_name: str, split: str) -> list[Job]:
-    """Specification i of ``split`` paired with start configuration i (:data:`START_SEEDS`)."""
+#: Start seed offset of repeat r: start configuration i of repeat r is start i of
+#: ``task.start_configurations(n, seed=START_SEEDS[split] + REPEAT_SEED_STRIDE * r)``.
+REPEAT_SEED_STRIDE = 1000
+
+
+def split_jobs(task_name: str, split: str, *, starts: int = 1) -> list[Job]:
+    """Specification i of ``split`` paired with start configuration i (:data:`START_SEEDS`), and with
+    ``starts - 1`` further starts drawn with the seeds of :data:`REPEAT_SEED_STRIDE`; specification-major order.
+
+    Reach has no object, so its repeats differ only by their episode and sampling seeds.
+    """
     if split not in START_SEEDS:
         raise DemoError(f"split must be one of {', '.join(START_SEEDS)}, got {split!r}")
+    if starts < 1:
+        raise DemoError(f"starts must be >= 1, got {starts}")
     task = get_task(task_name)
     specs = task.splits()[split]
-    starts = task.start_configurations(len(specs), seed=START_SEEDS[split]) if task.object_name else None
-    return [Job(i, spec.copy(), None if starts is None else starts[i].copy()) for i, spec in enumerate(specs)]
+    per_repeat = [task.start_configurations(len(specs), seed=START_SEEDS[split] + REPEAT_SEED_STRIDE * r) if task.object_name else None
+                  for r in range(starts)]
+    return [Job(i, spec.copy(), None if per_repeat[r] is None else per_repeat[r][i].copy(), r)
+            for i, spec in enumerate(specs) for r in range(starts)]
 
 
 def make_env(task_name: str, *, profile: str = "640x480", noise: DepthNoise | None = None, seed: int = 0,

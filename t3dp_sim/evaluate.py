@@ -1,13 +1,13 @@
 """Closed-loop evaluation of a policy bundle in the twin, in process (no ROS graph).
 
     report = evaluate_bundle("runs/reach/policy_fine/bundle", task="reach", split="heldout")
-    t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--json] [--rrd run.rrd]
+    t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--starts 3] [--workers 2] [--json] [--rrd run.rrd]
 
-Protocol, per specification i of the split (20 each):
+Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and start r < ``starts``:
 
 * the env is reset to specification i with start configuration i of
-  ``task.start_configurations(20, seed=START_SEEDS[split])`` (train: seed 0, held-out: seed 1, see
-  :data:`t3dp_sim.demos.START_SEEDS`; reach has no starts) and episode seed ``seed + i``;
+  ``task.start_configurations(n, seed=START_SEEDS[split] + 1000 r)`` (train: seed 0, held-out: seed 1, dev: 3,
+  see :data:`t3dp_sim.demos.START_SEEDS`; reach has no starts) and episode seed ``seed + i + 1000 r``;
 * the last ``n_obs_steps`` (2) observations are kept; every ``n_action_steps`` (8) control steps the bundle
   predicts a chunk from them and the instruction's condition (computed once per episode), with a
   deterministic sampling seed per (seed, i, chunk), and its first ``n_action_steps`` actions are executed;
@@ -42,7 +42,7 @@ from t3dp_core.bundle import Observation as PolicyObservation
 from t3dp_core.bundle import PolicyBundle
 from t3dp_core.pointcloud import decode_xyz
 from t3dp_core.tasks import get_task
-from t3dp_sim.demos import START_SEEDS, split_jobs
+from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
 from t3dp_sim.env import ActionError, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
@@ -62,24 +62,114 @@ def _policy_obs(obs: TwinObservation) -> PolicyObservation:
     return PolicyObservation(points=obs.points, state=obs.state, stamp_ns=obs.stamp_ns)
 
 
-def _chunk_seed(seed: int, spec_id: int, chunk: int) -> int:
-    return int(np.random.SeedSequence([seed, spec_id, chunk]).generate_state(1)[0])
+def _chunk_seed(seed: int, spec_id: int, chunk: int, repeat: int = 0) -> int:
+    key = [seed, spec_id, chunk] if repeat == 0 else [seed, spec_id, chunk, repeat]  # repeat 0: as before repeats
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
+
+
+def _episode_seed(seed: int, job: Job) -> int:
+    return seed + job.spec_id + REPEAT_SEED_STRIDE * job.repeat
+
+
+def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
+                 skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0) -> dict[str, Any]:
+    """One closed-loop episode (the module docstring's protocol); appends each chunk's latency [ms]."""
+    cfg = bundle.config
+    n_act, n_obs = int(cfg.n_action_steps), int(cfg.n_obs_steps)
+    instruction = task_spec.format_instruction(job.spec)
+    condition = bundle.condition(instruction)
+    obs = env.reset(spec=job.spec, start=job.start, seed=_episode_seed(seed, job))
+    history: deque[PolicyObservation] = deque([_policy_obs(obs)], maxlen=n_obs)
+    if recorder is not None:
+        recorder.instruction(instruction, stamp_ns=offset_ns)
+        target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
+        recorder.target(target, stamp_ns=offset_ns, label=instruction)
+    streak, chunk_index, error = 0, 0, None
+    while env.steps < env.max_steps and streak < settle_steps and error is None:
+        t0 = time.perf_counter()
+        try:
+            chunk = bundle.predict(list(history), condition, seed=_chunk_seed(seed, job.spec_id, chunk_index, job.repeat))
+        except RuntimeError as exc:
+            error = f"policy: {exc}"
+            break
+        latency_ms = (time.perf_counter() - t0) * 1e3
+        latencies.append(latency_ms)
+        if recorder is not None:
+            t = offset_ns + obs.stamp_ns
+            if obs.cloud is None or obs.points is None:
+                raise RuntimeError("internal: recording an observation that was not rendered")
+            recorder.raw_cloud(decode_xyz(obs.cloud), env.calibration.T_base_camera, stamp_ns=t)
+            recorder.policy_points(obs.points, stamp_ns=t)
+            recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)
+            recorder.latency("policy_ms", latency_ms, stamp_ns=t)
+        chunk_index += 1
+        actions = bundle.executable(chunk)
+        for j, action in enumerate(actions):
+            read = not skip_unread or j >= len(actions) - n_obs  # the next chunk's history
+            try:
+                obs, _, done, info = env.step(action, observe=read)
+            except ActionError as exc:
+                error = f"action: {exc}"
+                break
+            if read:
+                history.append(_policy_obs(obs))
+            streak = streak + 1 if info["success"] else 0
+            if done or streak >= settle_steps:
+                break
+    entry: dict[str, Any] = {
+        "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
+        "success": bool(env.success()) and error is None, "final_error_cm": env.final_error() * 100.0,
+        "length": env.steps,
+    }
+    if error is not None:
+        entry["error"] = error
+    return entry
+
+
+def _open_env(bundle: PolicyBundle, task: str, *, seed: int, max_steps: int | None, render_every_step: bool) -> tuple[TwinEnv, bool]:
+    env = TwinEnv(task, control_period_s=bundle.control_period_s, seed=seed, max_steps=max_steps)
+    skip_unread = not render_every_step and env.camera is not None and env.camera.noise is None
+    return env, skip_unread
+
+
+# One bundle and one env per worker process, made by the pool's initializer and used by every job it runs.
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(bundle_path: str, task: str, kw: dict[str, Any]) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker: workers share the machine's cores
+    bundle = PolicyBundle.load(bundle_path)
+    env, skip_unread = _open_env(bundle, task, seed=kw["seed"], max_steps=kw["max_steps"], render_every_step=kw["render_every_step"])
+    _WORKER.update(bundle=bundle, env=env, skip_unread=skip_unread, task_spec=get_task(task), kw=kw)
+
+
+def _worker_episode(job: Job) -> tuple[dict[str, Any], list[float], int]:
+    w, latencies = _WORKER, []
+    entry = _run_episode(w["bundle"], w["env"], w["task_spec"], job, seed=w["kw"]["seed"], settle_steps=w["kw"]["settle_steps"],
+                         skip_unread=w["skip_unread"], latencies=latencies)
+    return entry, latencies, w["env"].max_steps
 
 
 def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, split: str = "heldout",
-                    episodes: int | None = None, seed: int = 0, record: str | os.PathLike | None = None,
-                    progress: bool = True, max_steps: int | None = None, settle_steps: int = SETTLE_STEPS,
-                    check_task: bool = True, render_every_step: bool = False) -> dict[str, Any]:
+                    episodes: int | None = None, starts: int = 1, seed: int = 0, workers: int = 1,
+                    record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
+                    settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
         bundle: a loaded :class:`PolicyBundle` or its folder.
-        task: the task family; split: ``heldout`` (default) or ``train``.
-        episodes: only the first N specifications of the split (default all 20).
+        task: the task family; split: ``heldout`` (default), ``train`` or ``dev``.
+        episodes: only the first N specifications of the split (default all).
+        starts: start configurations per specification (:func:`t3dp_sim.demos.split_jobs`; 1 = the split's own).
         seed: base seed (episode seeds, chunk sampling seeds).
-        record: write a Rerun recording there (.rrd): per chunk the raw cloud (decimated, camera frame), the
-            policy points, the chunk (joint curves and FK tool path) and the policy latency; per episode the
-            instruction and the target; episodes follow each other on the ``stamp`` timeline.
+        workers: episodes run in this many processes at once, one thread each (1: in this process). Each
+            episode's outcome depends only on its job and seeds, not on the worker that ran it.
+        record: write a Rerun recording there (.rrd; needs ``workers == 1``): per chunk the raw cloud
+            (decimated, camera frame), the policy points, the chunk (joint curves and FK tool path) and the
+            policy latency; per episode the instruction and the target; episodes follow each other on the
+            ``stamp`` timeline.
         progress: show a progress bar.
         max_steps: episode step limit [control steps] (default the env's, :data:`DEFAULT_MAX_STEPS`).
         settle_steps: consecutive successful steps that end an episode early.
@@ -88,16 +178,20 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             same results, see the module docstring).
 
     Returns:
-        JSON-serialisable ``{"task", "split", "variant", "episodes", "success_rate", "mean_final_error_cm",
-        "mean_episode_length", "per_spec": [{"spec_id", "spec", "instruction", "success", "final_error_cm",
-        "length", "error"?}], "policy_ms_p50", "policy_ms_p90", "policy_calls", "errors", "start_seed",
-        "max_steps", "bundle", "fingerprint"}``; final errors in cm, lengths in control steps, latency in ms
-        (``bundle.predict`` wall time on this machine).
+        JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
+        "mean_final_error_cm", "mean_episode_length", "per_spec": [{"spec_id", "repeat", "spec", "instruction",
+        "success", "final_error_cm", "length", "error"?}], "policy_ms_p50", "policy_ms_p90", "policy_calls",
+        "errors", "start_seed", "max_steps", "bundle", "fingerprint"}``; final errors in cm, lengths in control
+        steps, latency in ms (``bundle.predict`` wall time on this machine); ``success_ci95`` is the
+        specification-bootstrap interval of :func:`t3dp_core.analysis.stats.success_interval`.
 
     Raises:
-        EvaluationError: a bundle for another task (with ``check_task``), ``episodes`` < 1, bad step limits.
+        EvaluationError: a bundle for another task (with ``check_task``), ``episodes``/``starts``/``workers``
+            < 1, a recording with several workers, bad step limits.
         ValueError: the bundle does not take the twin's observations (propagated from ``predict``).
     """
+    from t3dp_core.analysis.stats import success_interval
+
     if not isinstance(bundle, PolicyBundle):
         bundle = PolicyBundle.load(bundle)
     task_spec = get_task(task)
@@ -106,13 +200,15 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                               "(pass check_task=False to evaluate it anyway)")
     if settle_steps < 1:
         raise EvaluationError(f"settle_steps must be >= 1, got {settle_steps}")
-    jobs = split_jobs(task, split)
+    if starts < 1 or workers < 1:
+        raise EvaluationError(f"starts and workers must be >= 1, got {starts} and {workers}")
+    if record is not None and workers > 1:
+        raise EvaluationError("a Rerun recording needs workers=1 (episodes follow each other on one timeline)")
+    jobs = split_jobs(task, split, starts=starts)
     if episodes is not None:
         if episodes < 1:
             raise EvaluationError(f"episodes must be >= 1, got {episodes}")
-        jobs = jobs[:episodes]
-    cfg = bundle.config
-    n_act, n_obs = int(cfg.n_action_steps), int(cfg.n_obs_steps)
+        jobs = [j for j in jobs if j.spec_id < episodes]
     recorder = None
     if record is not None:
         from t3dp_core.viz.recorder import RerunRecorder
@@ -120,66 +216,36 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         recorder = RerunRecorder("t3dp-sim-eval", rrd_path=Path(record))
     per_spec: list[dict[str, Any]] = []
     latencies: list[float] = []
+    bar = tqdm(total=len(jobs), desc=f"eval {task}/{split}", unit="ep", disable=not progress)
+
+    def done(entry: dict[str, Any]) -> None:
+        per_spec.append(entry)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(e['success'] for e in per_spec)}/{len(per_spec)}")
+
     try:
-        with TwinEnv(task, control_period_s=bundle.control_period_s, seed=seed, max_steps=max_steps) as env:
-            period_ns = int(round(env.control_period_s * 1e9))
-            skip_unread = not render_every_step and env.camera is not None and env.camera.noise is None
-            offset_ns = 0
-            bar = tqdm(jobs, desc=f"eval {task}/{split}", unit="ep", disable=not progress)
-            for job in bar:
-                instruction = task_spec.format_instruction(job.spec)
-                condition = bundle.condition(instruction)
-                obs = env.reset(spec=job.spec, start=job.start, seed=seed + job.spec_id)
-                history: deque[PolicyObservation] = deque([_policy_obs(obs)], maxlen=n_obs)
-                if recorder is not None:
-                    recorder.instruction(instruction, stamp_ns=offset_ns)
-                    target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
-                    recorder.target(target, stamp_ns=offset_ns, label=instruction)
-                streak, chunk_index, error = 0, 0, None
-                while env.steps < env.max_steps and streak < settle_steps and error is None:
-                    t0 = time.perf_counter()
-                    try:
-                        chunk = bundle.predict(list(history), condition,
-                                               seed=_chunk_seed(seed, job.spec_id, chunk_index))
-                    except RuntimeError as exc:
-                        error = f"policy: {exc}"
-                        break
-                    latency_ms = (time.perf_counter() - t0) * 1e3
-                    latencies.append(latency_ms)
-                    if recorder is not None:
-                        t = offset_ns + obs.stamp_ns
-                        if obs.cloud is None or obs.points is None:
-                            raise RuntimeError("internal: recording an observation that was not rendered")
-                        recorder.raw_cloud(decode_xyz(obs.cloud), env.calibration.T_base_camera, stamp_ns=t)
-                        recorder.policy_points(obs.points, stamp_ns=t)
-                        recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)
-                        recorder.latency("policy_ms", latency_ms, stamp_ns=t)
-                    chunk_index += 1
-                    actions = bundle.executable(chunk)
-                    for j, action in enumerate(actions):
-                        read = not skip_unread or j >= len(actions) - n_obs  # the next chunk's history
-                        try:
-                            obs, _, done, info = env.step(action, observe=read)
-                        except ActionError as exc:
-                            error = f"action: {exc}"
-                            break
-                        if read:
-                            history.append(_policy_obs(obs))
-                        streak = streak + 1 if info["success"] else 0
-                        if done or streak >= settle_steps:
-                            break
-                entry: dict[str, Any] = {
-                    "spec_id": job.spec_id, "spec": [float(v) for v in job.spec], "instruction": instruction,
-                    "success": bool(env.success()) and error is None, "final_error_cm": env.final_error() * 100.0,
-                    "length": env.steps,
-                }
-                if error is not None:
-                    entry["error"] = error
-                per_spec.append(entry)
-                offset_ns += (env.max_steps + 10) * period_ns
-                bar.set_postfix(success=f"{sum(e['success'] for e in per_spec)}/{len(per_spec)}")
-            used_max_steps = env.max_steps
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step}
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
+                for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):
+                    latencies.extend(lat)
+                    done(entry)
+        else:
+            env, skip_unread = _open_env(bundle, task, seed=seed, max_steps=max_steps, render_every_step=render_every_step)
+            with env:
+                period_ns = int(round(env.control_period_s * 1e9))
+                offset_ns = 0
+                for job in jobs:
+                    done(_run_episode(bundle, env, task_spec, job, seed=seed, settle_steps=settle_steps, skip_unread=skip_unread,
+                                      latencies=latencies, recorder=recorder, offset_ns=offset_ns))
+                    offset_ns += (env.max_steps + 10) * period_ns
+                used_max_steps = env.max_steps
     finally:
+        bar.close()
         if recorder is not None:
             recorder.close()
     lat = np.asarray(latencies, dtype=np.float64)
@@ -189,7 +255,9 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "split": split,
         "variant": bundle.meta.get("variant"),
         "episodes": len(per_spec),
+        "starts": starts,
         "success_rate": float(np.mean([e["success"] for e in per_spec])),
+        "success_ci95": success_interval(per_spec),
         "mean_final_error_cm": float(errs.mean()),
         "mean_episode_length": float(np.mean([e["length"] for e in per_spec])),
         "per_spec": per_spec,
@@ -207,12 +275,15 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
 def format_report(report: dict[str, Any]) -> str:
     """A human-readable table of :func:`evaluate_bundle`'s report."""
     lines = [f"{report['task']} / {report['split']} (variant {report['variant']}): "
-             f"success {report['success_rate'] * 100:.0f}% over {report['episodes']} episodes, "
+             f"success {report['success_rate'] * 100:.0f}% over {report['episodes']} episodes"
+             + (f" (95 % interval over specifications {report['success_ci95']['low'] * 100:.0f}-{report['success_ci95']['high'] * 100:.0f} %)"
+                if "success_ci95" in report else "") + ", "
              f"mean final error {report['mean_final_error_cm']:.2f} cm, mean length {report['mean_episode_length']:.1f} "
              f"steps, policy p50 {report['policy_ms_p50']:.1f} ms"]
     for e in report["per_spec"]:
         spec = ", ".join(f"{v * 100:.0f}" for v in e["spec"])
         note = f"  [{e['error']}]" if "error" in e else ""
-        lines.append(f"  {e['spec_id']:2d} ({spec}) cm  {'ok  ' if e['success'] else 'FAIL'}  "
+        start = f" start {e['repeat']}" if report.get("starts", 1) > 1 else ""
+        lines.append(f"  {e['spec_id']:2d}{start} ({spec}) cm  {'ok  ' if e['success'] else 'FAIL'}  "
                      f"{e['final_error_cm']:6.2f} cm  {e['length']:4d} steps{note}")
     return "\n".join(lines)

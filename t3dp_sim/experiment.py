@@ -38,7 +38,13 @@ from t3dp_core.training.common import read_loss_csv
 from t3dp_core.training.pipeline import PipelineConfig
 from t3dp_core.training.policy import PolicyStageConfig
 
-VARIANT_ORDER = ("none", "raw", "global", "fine")
+VARIANT_ORDER = ("none", "raw", "global", "fine", "spec")
+VARIANT_NAMES = {"none": "DP3 (none)", "raw": "raw language", "global": "global (T2DA)", "fine": "fine (T3DP)",
+                 "spec": "oracle (spec)"}
+#: Paired held-out differences every table reports (a - b per specification, pooled over seeds).
+PAIRED = (("fine", "global"), ("fine", "raw"), ("global", "raw"), ("spec", "fine"))
+#: Evaluation seed of training seed k: EVAL_SEED_OFFSET + k, so no evaluation seed is a training seed.
+EVAL_SEED_OFFSET = 1000
 
 _CPU = PipelineConfig(  # fits this 2-core machine
     behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=400, lr=3e-4, eval_every=100, val_windows=128,
@@ -129,15 +135,20 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
                    budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
-                   progress: bool = True) -> dict:
+                   starts: int = 1, workers: int = 1, progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
 
     Args:
         task: task family; out: output folder (demos, stage I, ``runs/seed<k>/<variant>``, results).
         seeds: seeds of stages II-III and the evaluation; variants: those to compare.
         budget: a name of :data:`BUDGETS` or a :class:`PipelineConfig` (reported as ``custom``).
-        episodes: evaluate only the first N specifications of each split (default all 20).
+        episodes: evaluate only the first N specifications of each split (default all).
         eval_train: also evaluate on the training specifications (added to runs evaluated without it).
+        starts: start configurations per specification in every evaluation (3 for the powered tables).
+        workers: evaluation episodes run in this many processes at once (2 uses both cores here).
+
+    Every run is evaluated on the held-out, dev and (``eval_train``) training splits with evaluation seed
+    ``EVAL_SEED_OFFSET + seed``; choices are made on dev, held-out is reported.
 
     Finished runs (``result.json``) and finished training (``trained.json``) are reused, so an interrupted
     call resumes, and a call with more seeds only runs the new ones.
@@ -176,20 +187,28 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         tmp.replace(probe_path)  # never a half-written cache
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     for seed in seeds:
+        eval_seed = EVAL_SEED_OFFSET + seed
+
+        def evaluate(bundle_path: str, split: str) -> dict:
+            return evaluate_bundle(bundle_path, task=task, split=split, episodes=episodes, starts=starts, seed=eval_seed,
+                                   workers=workers, progress=progress)
+
         for variant in variants:
             run = out / "runs" / f"seed{seed}" / variant
             result_path = run / "result.json"
             if result_path.is_file():
                 record = json.loads(result_path.read_text())
-                made = (record.get("budget", "cpu"), record.get("episodes"))  # runs before these keys: cpu, all 20
-                if made != (budget, episodes):
-                    raise ValueError(f"{result_path} was made with budget {made[0]!r} and episodes {made[1]}, not "
-                                     f"{budget!r} and {episodes}: use another --out")
+                # runs before these keys: cpu, all specifications, one start, evaluated with the training seed
+                made = (record.get("budget", "cpu"), record.get("episodes"), record.get("starts", 1), record.get("eval_seed", seed))
+                wanted = (budget, episodes, starts, eval_seed)
+                if made != wanted:
+                    raise ValueError(f"{result_path} was made with (budget, episodes, starts, eval seed) {made}, not {wanted}: "
+                                     "use another --out")
                 added = False
-                if eval_train and "train" not in record["eval"]:  # an earlier call ran with --no-train-eval
-                    record["eval"]["train"] = evaluate_bundle(record["bundle"], task=task, split="train", episodes=episodes,
-                                                              seed=seed, progress=progress)
-                    added = True
+                for split in ("dev",) + (("train",) if eval_train else ()):
+                    if split not in record["eval"]:  # an earlier call ran without it
+                        record["eval"][split] = evaluate(record["bundle"], split)
+                        added = True
                 if "stage2_loss" not in record:  # runs made before this key
                     record["stage2_loss"] = stage2_losses(run)
                     added = True
@@ -209,10 +228,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                 pol["train_seconds"] = round(time.time() - t0, 1)
                 _save_json(trained, pol)
             train_s = pol["train_seconds"]
-            ev = {"heldout": evaluate_bundle(pol["bundle"], task=task, split="heldout", episodes=episodes, seed=seed, progress=progress)}
-            if eval_train:
-                ev["train"] = evaluate_bundle(pol["bundle"], task=task, split="train", episodes=episodes, seed=seed, progress=progress)
+            ev = {split: evaluate(pol["bundle"], split) for split in ("heldout", "dev") + (("train",) if eval_train else ())}
             record: dict[str, Any] = {"seed": seed, "variant": variant, "budget": budget, "episodes": episodes,
+                                      "starts": starts, "eval_seed": eval_seed,
                                       "train_seconds": round(train_s, 1), "eval": ev,
                                       "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"],
                                       "stage2_loss": stage2_losses(run)}
@@ -224,12 +242,13 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             _save_json(result_path, record)
             runs[variant].append(record)
     probe_conditions: dict[str, np.ndarray | None] = {"state_only": None}
-    for variant in ("raw", "global", "fine"):
+    for variant in ("raw", "global", "fine", "spec"):
         if runs.get(variant):
             probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
     probe = same_state_probe(probe_states, probe_targets, probe_conditions)
     probe_unseen = same_state_probe(probe_states, probe_targets, probe_conditions, spec_folds=4)
     summary = summarise(task=task, runs=runs, probe=probe, budget=budget, seeds=seeds, cfg=cfg, wall_s=time.time() - t_start)
+    summary["starts"] = starts
     summary["action_probe_mae_unseen_specs"] = probe_unseen
     _save_json(out / "results.json", summary)
     (out / "results.md").write_text(markdown_table(summary))
@@ -238,16 +257,20 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
 
 
 def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: str, seeds, cfg: PipelineConfig, wall_s: float) -> dict:
+    from t3dp_core.analysis.stats import paired_difference, success_interval
+
     variants: dict[str, Any] = {}
     for variant, records in runs.items():
         if not records:
             continue
         entry: dict[str, Any] = {}
-        for split in ("heldout", "train"):
+        for split in ("heldout", "dev", "train"):
             evs = [r["eval"][split] for r in records if split in r["eval"]]
             if evs:
                 entry[split] = {
                     "success_rate": mean_std([e["success_rate"] for e in evs]),
+                    # every episode of every seed, resampled by specification (t3dp_core.analysis.stats)
+                    "success_ci95": success_interval([ep for e in evs for ep in e["per_spec"]]),
                     "final_error_cm": mean_std([e["mean_final_error_cm"] for e in evs]),
                     "episode_length": mean_std([e["mean_episode_length"] for e in evs]),
                     "per_spec": [e["per_spec"] for e in evs],
@@ -261,12 +284,20 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
                                     for k in s2[0]}
         entry["train_seconds"] = mean_std([r["train_seconds"] for r in records])
         variants[variant] = entry
+    paired: dict[str, dict] = {}
+    for split in ("heldout", "dev"):
+        for a, b in PAIRED:
+            if split in variants.get(a, {}) and split in variants.get(b, {}):
+                pa = [ep for per in variants[a][split]["per_spec"] for ep in per]
+                pb = [ep for per in variants[b][split]["per_spec"] for ep in per]
+                paired.setdefault(split, {})[f"{a}-{b}"] = paired_difference(pa, pb)
     return {
         "task": task,
         "budget": budget,
         "budget_config": config_to_dict(cfg),
         "seeds": list(seeds),
         "variants": variants,
+        "paired_differences": paired,
         "action_probe_mae": probe,
         "machine": f"{platform.node()} {platform.machine()} ({platform.processor() or 'cpu'})",
         "wall_seconds_this_call": round(wall_s, 1),
@@ -274,18 +305,41 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
 
 
 def markdown_table(summary: dict) -> str:
-    lines = [f"# {summary['task']}: held-out specification success (budget {summary['budget']}, seeds {summary['seeds']})", "",
-             "| variant | held-out success | held-out error [cm] | train success | Spearman | kNN@3 |", "|---|---|---|---|---|---|"]
-    names = {"none": "DP3 (none)", "raw": "raw language", "global": "global (T2DA)", "fine": "fine (T3DP)"}
+    lines = [f"# {summary['task']}: held-out specification success (budget {summary['budget']}, seeds {summary['seeds']}, "
+             f"{summary.get('starts', 1)} start(s) per specification)", "",
+             "Success: mean ± std over seeds, then [95 % interval] over specifications (all seeds' episodes pooled, bootstrap "
+             "by specification). The oracle reads the numbers from the instruction: its row is the ceiling the policy "
+             "reaches when the condition is exact and smooth.", "",
+             "| variant | held-out success | held-out error [cm] | dev success | train success | Spearman | kNN@3 |",
+             "|---|---|---|---|---|---|---|"]
+
+    def fmt(m, scale=1.0, d=1):
+        return f"{m['mean'] * scale:.{d}f} ± {m['std'] * scale:.{d}f}"
+
+    def rate(e: dict, split: str) -> str:
+        if split not in e:
+            return "-"
+        ci = e[split].get("success_ci95")
+        return fmt(e[split]["success_rate"], 100) + " %" + (f" [{ci['low'] * 100:.0f}, {ci['high'] * 100:.0f}]" if ci else "")
+
     for v in VARIANT_ORDER:
         e = summary["variants"].get(v)
         if e is None:
             continue
-        fmt = lambda m, scale=1.0, d=1: f"{m['mean'] * scale:.{d}f} ± {m['std'] * scale:.{d}f}"  # noqa: E731
         geo = e.get("geometry")
-        lines.append(f"| {names[v]} | {fmt(e['heldout']['success_rate'], 100)} % | {fmt(e['heldout']['final_error_cm'])} | "
-                     f"{fmt(e['train']['success_rate'], 100) + ' %' if 'train' in e else '-'} | "
-                     f"{fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
+        lines.append(f"| {VARIANT_NAMES[v]} | {rate(e, 'heldout')} | {fmt(e['heldout']['final_error_cm'])} | {rate(e, 'dev')} | "
+                     f"{rate(e, 'train')} | {fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
+    paired = summary.get("paired_differences", {})
+    if paired:
+        lines += ["", "Paired differences in success, a - b per specification (percentage points, [95 % interval]; "
+                  "* = the interval excludes 0):", "", "| a - b | held-out | dev |", "|---|---|---|"]
+        for key in dict.fromkeys(k for split in paired.values() for k in split):
+            cells = []
+            for split in ("heldout", "dev"):
+                d = paired.get(split, {}).get(key)
+                cells.append(f"{d['diff'] * 100:+.1f} [{d['low'] * 100:+.1f}, {d['high'] * 100:+.1f}]{' *' if d['significant'] else ''}"
+                             if d else "-")
+            lines.append(f"| {key} | {cells[0]} | {cells[1]} |")
     lines += ["", f"Same-state action probe on seed {summary['seeds'][0]}'s encoders, MAE of the 8-step action displacement (lower is",
               "better); folds over source trajectories (the paper's protocol), and over sources AND specifications",
               "(conditions unseen by the probe):", "",
@@ -317,7 +371,8 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     bar_groups = [("heldout", "held-out", 0.0, None), ("train", "train (reference)", 0.4, "//")]
     shown = [g for g in bar_groups if all(g[0] in summary["variants"][v] for v in vs)]
     width = 0.8 / len(shown)
-    colours = ["0.6", "tab:gray", "tab:blue", "tab:orange"][: len(vs)]
+    palette = {"none": "0.6", "raw": "tab:gray", "global": "tab:blue", "fine": "tab:orange", "spec": "tab:green"}
+    colours = [palette[v] for v in vs]
     for k, (split, label, alpha_drop, hatch) in enumerate(shown):
         means = [summary["variants"][v][split]["success_rate"]["mean"] * 100 for v in vs]
         stds = [summary["variants"][v][split]["success_rate"]["std"] * 100 for v in vs]

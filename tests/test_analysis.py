@@ -51,3 +51,33 @@ def test_probe_on_unseen_specifications_rewards_a_smooth_condition(rng):
     assert res["smooth"]["folds"] == S * 4
     assert res["smooth"]["mae"] < 0.7 * res["lookup"]["mae"]  # a lookup-table condition cannot generalise to new specs
     assert res["smooth"]["mae"] < 0.7 * res["state_only"]["mae"]
+
+
+def _episodes(successes: dict[int, list[bool]]) -> list[dict]:
+    return [{"spec_id": k, "success": w} for k, ws in successes.items() for w in ws]
+
+
+def test_success_interval_resamples_specifications_and_covers_the_rate():
+    from t3dp_core.analysis.stats import success_interval
+
+    eps = _episodes({k: [k % 2 == 0, k % 3 == 0, True] for k in range(20)})
+    r = success_interval(eps)
+    assert r["specs"] == 20 and r["episodes"] == 60
+    assert r["low"] < r["rate"] < r["high"] and r["high"] - r["low"] < 0.4
+    # the same per-specification rates over 5x the specifications: a narrower interval
+    wide = success_interval(_episodes({k: [k % 2 == 0, k % 3 == 0, True] for k in range(100)}))
+    assert wide["high"] - wide["low"] < r["high"] - r["low"]
+    assert success_interval(_episodes({0: [True], 1: [True]})) == {"rate": 1.0, "low": 1.0, "high": 1.0, "specs": 2, "episodes": 2}
+
+
+def test_paired_difference_pairs_by_specification():
+    from t3dp_core.analysis.stats import paired_difference
+
+    hard_easy = {k: [k < 10] * 3 for k in range(20)}  # half the specifications hard for both
+    better = {k: [k < 10 or k % 2 == 0] * 3 for k in range(20)}  # a wins 5 of the hard ones, loses none
+    d = paired_difference(_episodes(better), _episodes(hard_easy))
+    assert d["diff"] == pytest.approx(0.25) and d["significant"] and d["low"] > 0
+    same = paired_difference(_episodes(hard_easy), _episodes(hard_easy))
+    assert same["diff"] == 0 and not same["significant"]
+    with pytest.raises(ValueError, match="different specifications"):
+        paired_difference(_episodes({0: [True]}), _episodes({1: [True]}))

@@ -146,6 +146,29 @@ def test_normalizer_round_trip_numpy_and_torch(tmp_path, rng):
         loaded.normalize("state", x)
 
 
+def test_normalizer_margin_keeps_the_training_edges_inside_the_clip(rng):
+    x = rng.uniform(-2.0, 3.0, size=(200, 7)).astype(np.float32)
+    norm = MinMaxNormalizer.fit({"action": x}, margins={"action": 0.1})
+    y = norm.normalize("action", x)
+    np.testing.assert_allclose(y.max(0), 1 / 1.2, atol=1e-5)  # the training range maps to [-1/1.2, 1/1.2]
+    np.testing.assert_allclose(y.min(0), -1 / 1.2, atol=1e-5)
+    beyond = x.max(0) + 0.05 * (x.max(0) - x.min(0))  # 5 % past the training range: still reachable under clip(-1, 1)
+    assert np.all(norm.normalize("action", beyond) < 1.0)
+    np.testing.assert_allclose(norm.unnormalize("action", y), x, atol=1e-5)
+    with pytest.raises(NormalizerError, match="margins for keys that are not fitted"):
+        MinMaxNormalizer.fit({"action": x}, margins={"state": 0.1})
+    with pytest.raises(NormalizerError, match="must be a finite value >= 0"):
+        MinMaxNormalizer.fit({"action": x}, margins={"action": -0.1})
+
+
+def test_vectorised_batch_indices_equal_the_per_sequence_ones():
+    sampler = SequenceSampler(np.array([5, 20, 23, 40]), horizon=16, n_obs_steps=2, n_action_steps=8)
+    which = np.arange(len(sampler))
+    idx, eps = sampler.batch_indices(which)
+    np.testing.assert_array_equal(idx, np.stack([sampler.indices(i) for i in which]))
+    np.testing.assert_array_equal(eps, [sampler.episode_of(i) for i in which])
+
+
 def test_normalizer_fits_training_split_only(dataset):
     norm = MinMaxNormalizer.fit_dataset(dataset, keys=("state",), split="train")
     lo, hi = norm.stats["state"]

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from t3dp_sim.experiment import VARIANT_ORDER, run_experiment
+from t3dp_sim.experiment import EVAL_SEED_OFFSET, VARIANT_ORDER, run_experiment
 from test_train_pipeline import tiny_pipeline
 from toy_data import write_toy_dataset
 
@@ -28,10 +28,16 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     assert set(summary["variants"]["global"]["stage2_loss"]) == {"global"}
     fine_losses = summary["variants"]["fine"]["stage2_loss"]
     assert set(fine_losses) == {"global", "local"} and all(d["last"]["mean"] > 0 for d in fine_losses.values())
-    assert set(summary["action_probe_mae"]) == {"state_only", "raw", "global", "fine"}
+    assert set(summary["action_probe_mae"]) == {"state_only", "raw", "global", "fine", "spec"}
+    # every run is evaluated on held-out and dev, with an evaluation seed that no training run uses
+    assert all("dev" in e and "success_ci95" in e["heldout"] for e in summary["variants"].values())
+    record = json.loads((out / "runs" / "seed0" / "fine" / "result.json").read_text())
+    assert record["eval_seed"] == EVAL_SEED_OFFSET and record["eval"]["dev"]["split"] == "dev"
+    assert set(summary["paired_differences"]["heldout"]) == {"fine-global", "fine-raw", "global-raw", "spec-fine"}
     assert json.loads((out / "results.json").read_text())["variants"].keys() == summary["variants"].keys()
     table = (out / "results.md").read_text()
-    assert "fine (T3DP)" in table and "DP3 (none)" in table and "Stage II training loss" in table
+    assert "fine (T3DP)" in table and "DP3 (none)" in table and "oracle (spec)" in table and "Stage II training loss" in table
+    assert "| fine-global |" in table
     assert "action probe on seed 0's encoders" in table  # the probe reads one seed's conditions: say which
     assert (out / "success.png").stat().st_size > 0 and (out / "target_map.png").stat().st_size > 0
     trained = {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER}
@@ -60,3 +66,4 @@ def test_cli_offers_every_budget_and_task():
     assert (args.task, args.budget, args.seeds) == ("reach", "cpu_long_stage1", [0])
     choices = {a.dest: a.choices for a in _subparser(build_parser(), "experiment", "run")._actions}
     assert set(choices["budget"]) == set(BUDGETS) and set(choices["task"]) == set(TASKS)
+    assert list(choices["variants"]) == list(VARIANT_ORDER)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -308,3 +309,41 @@ def test_dataclass_fields_are_yaml_friendly() -> None:
     for cls in (DP3Config, PolicyTrainConfig):
         for f in dataclasses.fields(cls):
             assert isinstance(getattr(cls(), f.name), allowed), f.name
+
+
+def test_spec_condition_is_linear_in_the_target_and_round_trips(tmp_path) -> None:
+    from t3dp_core.models.condition import SPEC_TILE, ConditionError, TextConditioner, build_conditioner
+    from t3dp_core.tasks import InstructionError, get_task
+
+    task = get_task("move_pill_bottle")
+    cond = build_conditioner("spec", task=task.name)
+    assert cond.cond_dim == SPEC_TILE * 2
+    lo, hi = task.format_instruction(task.spec_low), task.format_instruction((0.34, 0.16))
+    np.testing.assert_allclose(cond.embed(lo), -1.0)
+    np.testing.assert_allclose(cond.embed(hi), 1.0)
+    mid = cond.embed(task.format_instruction((0.27, 0.05)))  # the box's centre
+    np.testing.assert_allclose(mid, 0.0, atol=1e-6)
+    a, b = cond.embed(task.format_instruction((0.22, 0.0))), cond.embed(task.format_instruction((0.26, 0.0)))
+    np.testing.assert_allclose(cond.embed(task.format_instruction((0.24, 0.0))), (a + b) / 2, atol=1e-6)  # linear
+    loaded = TextConditioner.load(cond.save(tmp_path / "text"))
+    assert loaded.fingerprint == cond.fingerprint and loaded.task.name == task.name
+    np.testing.assert_array_equal(loaded.embed(lo), cond.embed(lo))
+    assert build_conditioner("spec", task="reach").fingerprint != cond.fingerprint
+    with pytest.raises(InstructionError, match="does not follow the template"):
+        cond.embed("go somewhere")
+    with pytest.raises(ConditionError, match="needs the task"):
+        build_conditioner("spec")
+
+
+def test_precision_auto_picks_bf16_only_where_the_cpu_computes_it() -> None:
+    from t3dp_core.precision import autocast, cpu_bf16_native, resolve_precision
+
+    assert resolve_precision("auto") == ("bf16" if cpu_bf16_native() else "fp32")
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("fp16")
+    x = torch.ones(4, 4)
+    with autocast("bf16"):
+        assert (x @ x).dtype == torch.bfloat16
+    with autocast("fp32"):
+        assert (x @ x).dtype == torch.float32

@@ -90,6 +90,21 @@ def test_rendering_only_the_observations_a_chunk_reads_changes_nothing(bundle_pa
         assert (a["final_error_cm"], a["length"], a["success"]) == (b["final_error_cm"], b["length"], b["success"])
 
 
+def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_path):
+    """Powered evaluation: 2 starts per specification, run by 2 worker processes, must be the same episodes
+    (same jobs, same seeds) as one process runs; a repeat is another episode, not a copy of the first."""
+    kw = dict(task="reach", split="dev", episodes=2, starts=2, max_steps=10, progress=False, settle_steps=100)
+    serial = evaluate_bundle(bundle_path, **kw)
+    parallel = evaluate_bundle(bundle_path, workers=2, **kw)
+    assert serial["episodes"] == 4 and [(e["spec_id"], e["repeat"]) for e in serial["per_spec"]] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert [(e["final_error_cm"], e["length"]) for e in parallel["per_spec"]] == [(e["final_error_cm"], e["length"]) for e in serial["per_spec"]]
+    assert serial["per_spec"][0]["final_error_cm"] != serial["per_spec"][1]["final_error_cm"]  # other sampling seeds
+    ci = serial["success_ci95"]
+    assert ci["specs"] == 2 and ci["episodes"] == 4 and ci["low"] <= ci["rate"] <= ci["high"]
+    with pytest.raises(EvaluationError, match="needs workers=1"):
+        evaluate_bundle(bundle_path, task="reach", workers=2, record="x.rrd", progress=False)
+
+
 def test_refused_policy_output_is_a_failed_episode_not_a_crash(bundle_path, monkeypatch):
     bundle = PolicyBundle.load(bundle_path)
     horizon = bundle.config.horizon

@@ -24,6 +24,27 @@ def test_splits_are_disjoint_feasible_and_cover_the_region_evenly(name):
 
 
 @pytest.mark.parametrize("name", list(TASKS))
+def test_dev_split_is_disjoint_feasible_and_as_far_from_training_as_held_out(name):
+    task = get_task(name)
+    s = task.splits()
+    assert s["dev"].shape == (10, task.dim)
+    sets = {k: {tuple(x) for x in v} for k, v in s.items()}
+    assert len(sets["dev"]) == 10 and not (sets["dev"] & sets["train"]) and not (sets["dev"] & sets["heldout"])
+    assert all(task.feasible(x) for x in s["dev"])
+    nearest = {k: np.linalg.norm(s[k][:, None] - s["train"][None], axis=-1).min(1).mean() for k in ("dev", "heldout")}
+    assert nearest["dev"] >= 0.8 * nearest["heldout"]  # dev is not an easier, nearer-to-training set
+
+
+def test_adding_the_dev_split_left_train_and_heldout_as_the_recorded_results_used_them():
+    import json
+    from pathlib import Path
+
+    results = json.loads((Path(__file__).parents[1] / "results" / "move_pill_bottle" / "results.json").read_text())
+    recorded = [e["spec"] for e in results["variants"]["fine"]["heldout"]["per_spec"][0]]
+    np.testing.assert_allclose(get_task("move_pill_bottle").splits()["heldout"], recorded)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
 def test_instruction_round_trip(name):
     task = get_task(name)
     for spec in task.splits()["heldout"]:

@@ -77,6 +77,30 @@ def _policy(args: argparse.Namespace) -> dict:
     return {**bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim), "cpu": cpu, "target_p50_ms": 30.0}
 
 
+def _train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cpu", help="DP3 size preset: cpu or paper")
+    p.add_argument("--batch-size", type=int, default=32, help="batch of the optimised path (the baseline's is 32)")
+    p.add_argument("--steps", type=int, default=10, help="timed steps per path and round")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds (median reported)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"), help="the optimised path's precision")
+
+
+@bench("train", "stage III training throughput [samples/s]: the optimised step against the plain one", _train_args)
+def _train(args: argparse.Namespace) -> dict:
+    from t3dp_core.models.dp3 import PRESETS
+    from t3dp_core.pointcloud.bench import pin_to_one_core
+    from t3dp_core.training.bench import bench_train
+
+    if args.preset not in PRESETS:
+        raise CommandError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    if min(args.batch_size, args.steps, args.rounds, args.threads) < 1:
+        raise CommandError("--batch-size, --steps, --rounds and --threads must be >= 1")
+    cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
+    return {**bench_train(preset=args.preset, batch_size=args.batch_size, steps=args.steps, rounds=args.rounds,
+                          threads=args.threads, precision=args.precision), "cpu": cpu}
+
+
 def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=30, help="depth frames timed (after 2 warm-up frames)")
     p.add_argument("--task", default="move_pill_bottle", choices=tuple(TASKS))

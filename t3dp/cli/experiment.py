@@ -1,6 +1,6 @@
 """``t3dp experiment run --task T``: the unseen-specification experiment on the twin (see t3dp_sim.experiment).
 
-    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu] [--episodes 20] [--out results/move_pill_bottle]
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu] [--episodes 20] [--starts 3 --workers 2] [--out results/move_pill_bottle]
 """
 
 from __future__ import annotations
@@ -17,11 +17,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     run = esub.add_parser("run", help="make/reuse demos, train all variants, evaluate, analyse, write results/")
     run.add_argument("--task", required=True, choices=tuple(TASKS))
     run.add_argument("--seeds", type=int, nargs="+", default=[0])
-    run.add_argument("--variants", nargs="+", default=["none", "raw", "global", "fine"], choices=["none", "raw", "global", "fine"])
+    # literals (importing t3dp_sim.experiment would load torch at start-up); a test keeps them equal to VARIANT_ORDER
+    variants = ["none", "raw", "global", "fine", "spec"]
+    run.add_argument("--variants", nargs="+", default=variants, choices=variants,
+                     help="spec is the oracle ceiling (the parsed numbers, not language)")
     run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "cpu_all_demos", "paper"),
                      help="optimisation budget of every stage (t3dp_sim.experiment.BUDGETS)")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
-    run.add_argument("--no-train-eval", action="store_true", help="evaluate on held-out specifications only")
+    run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
+    run.add_argument("--starts", type=int, default=1, help="start configurations per specification (3: the powered tables)")
+    run.add_argument("--workers", type=int, default=1, help="evaluation episodes in this many processes at once (2: both cores)")
     run.add_argument("--out", default=None, help="default results/<task>")
     run.set_defaults(func=_run)
 
@@ -30,6 +35,7 @@ def _run(args: argparse.Namespace) -> int:
     from t3dp_sim.experiment import markdown_table, run_experiment
 
     summary = run_experiment(task=args.task, out=args.out or f"results/{args.task}", seeds=tuple(args.seeds), variants=tuple(args.variants),
-                             budget=args.budget, episodes=args.episodes, eval_train=not args.no_train_eval)
+                             budget=args.budget, episodes=args.episodes, eval_train=not args.no_train_eval,
+                             starts=args.starts, workers=args.workers)
     print(markdown_table(summary))
     return 0

@@ -1,7 +1,7 @@
 """``t3dp sim ...``: the MuJoCo twin: expert demonstrations (dataset + bags), closed-loop evaluation, splits.
 
     t3dp sim demos --task reach --split train --out demos/ [--bags] [--noise] [--seed 0] [--camera 424x240]
-    t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--json] [--rrd run.rrd]
+    t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--starts 3] [--workers 2] [--json] [--rrd run.rrd]
     t3dp sim targets --task move_pill_bottle --out splits.png
     t3dp sim expert --task move_stapler [--split heldout] [--json]
 
@@ -20,7 +20,7 @@ from t3dp.cli import CommandError
 from t3dp_core.tasks import TASKS
 
 TASK_CHOICES = tuple(TASKS)
-SPLIT_CHOICES = ("train", "heldout")
+SPLIT_CHOICES = ("train", "heldout", "dev")
 
 
 def _node(args: argparse.Namespace) -> int:
@@ -67,6 +67,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--task", required=True, choices=TASK_CHOICES)
     e.add_argument("--split", default="heldout", choices=SPLIT_CHOICES)
     e.add_argument("--episodes", type=int, default=None, help="only the first N specifications (default all 20)")
+    e.add_argument("--starts", type=int, default=1, help="start configurations per specification (default 1: the split's own)")
+    e.add_argument("--workers", type=int, default=1, help="episodes run in this many processes at once (one core each)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--max-steps", type=int, default=None, help="episode step limit [control steps] (default the task's)")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
@@ -124,7 +126,8 @@ def _eval(args: argparse.Namespace) -> int:
 
     try:
         report = evaluate_bundle(args.bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
-                                 record=args.rrd, progress=not args.json, max_steps=args.max_steps)
+                                 starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
+                                 max_steps=args.max_steps)
     except EvaluationError as exc:
         raise CommandError(str(exc)) from None
     if args.json:

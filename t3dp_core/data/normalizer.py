@@ -5,6 +5,9 @@
     norm.save("ckpt/normalizer.safetensors")
 
 Dimensions whose training range is below ``eps`` (constant) map to 0 and unnormalise to their constant.
+``margins`` widen a key's range by a fraction of it on each side, so that values at the edge of the training
+range map inside [-1, 1] (a policy whose output is clipped to [-1, 1] can still reach a target just past the
+training range): with margin m, the training range maps to [-1/(1+2m), 1/(1+2m)].
 Works on numpy arrays and torch tensors (last axis = feature axis).
 """
 
@@ -32,19 +35,29 @@ class MinMaxNormalizer:
                 raise NormalizerError(f"invalid range for {k!r}")
 
     @classmethod
-    def fit(cls, data: dict[str, np.ndarray], *, eps: float = 1e-6) -> MinMaxNormalizer:
-        """Per-feature min and max over all leading axes of each array (fit on training data only)."""
+    def fit(cls, data: dict[str, np.ndarray], *, eps: float = 1e-6, margins: dict[str, float] | None = None) -> MinMaxNormalizer:
+        """Per-feature min and max over all leading axes of each array (fit on training data only), each key's
+        range widened by ``margins[key]`` times itself on both sides (default 0)."""
+        margins = dict(margins or {})
+        unknown = sorted(set(margins) - set(data))
+        if unknown:
+            raise NormalizerError(f"margins for keys that are not fitted: {unknown} (fitted: {sorted(data)})")
         stats = {}
         for k, v in data.items():
             v = np.asarray(v, np.float32)
             flat = v.reshape(-1, v.shape[-1]) if v.ndim > 1 else v.reshape(-1, 1)
             if flat.shape[0] == 0:
                 raise NormalizerError(f"cannot fit {k!r} on zero samples")
-            stats[k] = (flat.min(axis=0), flat.max(axis=0))
+            m = float(margins.get(k, 0.0))
+            if not (np.isfinite(m) and m >= 0):
+                raise NormalizerError(f"margin for {k!r} must be a finite value >= 0, got {m}")
+            lo, hi = flat.min(axis=0), flat.max(axis=0)
+            stats[k] = (lo - m * (hi - lo), hi + m * (hi - lo))
         return cls(stats, eps=eps)
 
     @classmethod
-    def fit_dataset(cls, dataset: Any, *, keys: tuple[str, ...] = ("state", "action"), split: str = "train", episodes: list[int] | None = None) -> MinMaxNormalizer:
+    def fit_dataset(cls, dataset: Any, *, keys: tuple[str, ...] = ("state", "action"), split: str = "train", episodes: list[int] | None = None,
+                    margins: dict[str, float] | None = None) -> MinMaxNormalizer:
         """Fit on the frames of ``dataset``'s ``split`` episodes (or the given episode indices) only."""
         chosen = dataset.episode_indices(split=split) if episodes is None else list(episodes)
         if not chosen:
@@ -52,7 +65,7 @@ class MinMaxNormalizer:
         starts, ends = dataset.episode_starts, dataset.episode_ends
         frames = np.concatenate([np.arange(starts[i], ends[i]) for i in chosen])
         data = {k: dataset.array(k)[frames] for k in keys}
-        return cls.fit({k: (v[:, None] if v.ndim == 1 else v) for k, v in data.items()})
+        return cls.fit({k: (v[:, None] if v.ndim == 1 else v) for k, v in data.items()}, margins=margins)
 
     def keys(self) -> list[str]:
         return list(self.stats)

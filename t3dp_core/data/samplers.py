@@ -64,6 +64,13 @@ class SequenceSampler:
     def episode_of(self, i: int) -> int:
         return int(self._rows[i, 0])
 
+    def batch_indices(self, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :meth:`indices` and :meth:`episode_of` for many sequences: ((B, horizon), (B,)) int64."""
+        rows = self._rows[np.asarray(which, np.int64)]
+        e, start, end, s = rows.T
+        idx = np.clip(s[:, None] + np.arange(self.horizon)[None], 0, (end - start - 1)[:, None]) + start[:, None]
+        return idx, e
+
     def obs_indices(self, i: int) -> np.ndarray:
         """(n_obs_steps,) frame indices of the observations that condition sequence ``i``."""
         return self.indices(i)[: self.n_obs_steps]

@@ -8,6 +8,13 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``raw``    | pretrained            | nothing                           | masked-mean pooled tokens (D_enc, 384 for MiniLM) |
 | ``global`` | pretrained + LoRA     | LoRA + projection, L_global       | projected pooled tokens (256) |
 | ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
+| ``spec``   | - (the task's parser) | nothing                           | the parsed specification, normalised to [-1, 1] over the task's feasible box, tiled :data:`SPEC_TILE` times |
+
+``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
+parser (:meth:`t3dp_core.tasks.TaskSpec.parse_instruction`) and hands the policy a condition that varies
+linearly, hence smoothly, with the target. Every results table reports it beside the language variants so that
+execution failures (the oracle fails too) and representation failures (only language fails) are told apart.
+The tiling only gives the few numbers the weight of a wide condition in the FiLM layers.
 
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
 variants, ``text.safetensors`` (LoRA + projection tensors).
@@ -25,6 +32,7 @@ from safetensors.torch import load_file, save_file
 
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
+from t3dp_core.tasks import TaskSpec, get_task
 
 
 @dataclass(frozen=True)
@@ -34,6 +42,8 @@ class Variant:
     trains_text: bool
     local_loss: bool
     projected: bool
+    #: The condition is the parsed specification (the oracle), not text.
+    reads_spec: bool = False
 
 
 VARIANTS: dict[str, Variant] = {
@@ -41,7 +51,11 @@ VARIANTS: dict[str, Variant] = {
     "raw": Variant("raw", uses_text=True, trains_text=False, local_loss=False, projected=False),
     "global": Variant("global", uses_text=True, trains_text=True, local_loss=False, projected=True),
     "fine": Variant("fine", uses_text=True, trains_text=True, local_loss=True, projected=True),
+    "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
+
+#: Copies of each normalised specification value in the ``spec`` condition (cond_dim = SPEC_TILE * task dim).
+SPEC_TILE = 16
 
 TEXT_META = "text.json"
 TEXT_WEIGHTS = "text.safetensors"
@@ -60,15 +74,20 @@ def get_variant(name: str) -> Variant:
 class TextConditioner:
     """Instruction -> condition vector for one variant (frozen; inference only)."""
 
-    def __init__(self, variant: Variant, encoder: TextEncoder | None) -> None:
+    def __init__(self, variant: Variant, encoder: TextEncoder | None, *, task: str | None = None) -> None:
         if variant.uses_text and encoder is None:
             raise ConditionError(f"variant {variant.name!r} needs a text encoder")
+        if variant.reads_spec and task is None:
+            raise ConditionError(f"variant {variant.name!r} needs the task whose instructions it parses")
         self.variant = variant
         self.encoder = encoder
+        self.task: TaskSpec | None = get_task(task) if variant.reads_spec and task is not None else None
         self._cache: dict[str, np.ndarray] = {}
 
     @property
     def cond_dim(self) -> int:
+        if self.task is not None:
+            return SPEC_TILE * self.task.dim
         if self.encoder is None:
             return 0
         return self.encoder.config.proj_dim if self.variant.projected else self.encoder.hidden_size
@@ -79,10 +98,23 @@ class TextConditioner:
         import hashlib
 
         encoder = self.encoder.fingerprint() if self.encoder is not None else ""
+        if self.task is not None:
+            encoder = f"{self.task.name}:{self.task.spec_low}:{self.task.spec_high}:{SPEC_TILE}"
         return hashlib.sha256(f"{self.variant.name}:{encoder}".encode()).hexdigest()[:16]
 
     def embed(self, instruction: str) -> np.ndarray:
-        """(cond_dim,) float32 condition for one instruction (cached)."""
+        """(cond_dim,) float32 condition for one instruction (cached).
+
+        ``spec``: raises :class:`t3dp_core.tasks.InstructionError` for an instruction its task cannot parse
+        (feasibility is the language node's check, not the condition's).
+        """
+        if self.task is not None:
+            if instruction not in self._cache:
+                spec = self.task.parse_instruction(instruction, check_feasible=False)
+                low, high = np.asarray(self.task.spec_low), np.asarray(self.task.spec_high)
+                unit = 2.0 * (spec - low) / (high - low) - 1.0
+                self._cache[instruction] = np.tile(unit, SPEC_TILE).astype(np.float32)
+            return self._cache[instruction]
         if self.encoder is None:
             return np.zeros(0, np.float32)
         if instruction not in self._cache:
@@ -94,6 +126,8 @@ class TextConditioner:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         meta = {"variant": self.variant.name, "fingerprint": self.fingerprint, "cond_dim": self.cond_dim}
+        if self.task is not None:
+            meta["task"] = self.task.name
         if self.encoder is not None:
             meta["text_encoder"] = config_to_dict(self.encoder.config)
             meta["has_lora"] = bool(self.encoder.has_lora)
@@ -110,6 +144,8 @@ class TextConditioner:
             raise ConditionError(f"{directory}: missing {TEXT_META}")
         meta = json.loads(meta_path.read_text())
         variant = get_variant(meta["variant"])
+        if variant.reads_spec and "task" not in meta:
+            raise ConditionError(f"{directory}: variant {variant.name!r} needs 'task' in {TEXT_META}")
         encoder = None
         if variant.uses_text:
             encoder = TextEncoder.from_config(load_config(TextEncoderConfig, meta["text_encoder"]))
@@ -120,7 +156,7 @@ class TextConditioner:
                 encoder.load_text_state_dict(load_file(str(weights)))
             if merge_lora:
                 encoder.merge_lora()
-        out = cls(variant, encoder)
+        out = cls(variant, encoder, task=meta.get("task") if variant.reads_spec else None)
         if out.fingerprint != meta["fingerprint"]:
             raise ConditionError(
                 f"{directory}: the loaded text encoder has fingerprint {out.fingerprint} but the checkpoint was saved "
@@ -129,11 +165,11 @@ class TextConditioner:
         return out
 
 
-def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None) -> TextConditioner:
-    """A fresh (untrained) conditioner: pretrained encoder, LoRA added for trainable variants."""
+def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None, *, task: str | None = None) -> TextConditioner:
+    """A fresh (untrained) conditioner: pretrained encoder, LoRA added for trainable variants; ``task`` for ``spec``."""
     v = get_variant(variant)
     if not v.uses_text:
-        return TextConditioner(v, None)
+        return TextConditioner(v, None, task=task)
     enc = TextEncoder.from_config(text_config or TextEncoderConfig())
     if v.trains_text:
         enc.add_lora()

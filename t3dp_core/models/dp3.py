@@ -450,4 +450,5 @@ def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig
         use_ema_warmup=True,
         inv_gamma=cfg.ema_inv_gamma,
         power=cfg.ema_power,
+        foreach=True,  # one fused update over all tensors instead of a Python loop per parameter
     )

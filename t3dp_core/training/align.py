@@ -118,7 +118,8 @@ def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, 
     save_config(config, out / "config.yaml")
     seed_everything(config.seed)
     variant = get_variant(config.variant)
-    conditioner = build_conditioner(variant.name, config.text)
+    conditioner = build_conditioner(variant.name, config.text, task=dataset.episodes[dataset.episode_indices(split="train")[0]].task
+                                    if variant.reads_spec else None)
     if not variant.trains_text:
         conditioner.save(out / "best")
         return {"variant": variant.name, "steps": 0, "best": str(out / "best"), "fingerprint": conditioner.fingerprint}

@@ -28,6 +28,8 @@ from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, SequenceSampler
 from t3dp_core.models.condition import TextConditioner, get_variant
 from t3dp_core.models.dp3 import DP3Config, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
+from t3dp_core.precision import autocast, resolve_precision
+from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
 from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
@@ -47,30 +49,79 @@ class PolicyStageConfig:
     seed: int = 0
     device: str = "cpu"
     control_period_s: float = 0.1
+    #: Arithmetic of the forward/backward pass: ``auto`` = bf16 autocast where the device computes bf16
+    #: natively (AMX / AVX512-BF16 CPUs, bf16 GPUs), fp32 elsewhere (t3dp_core.precision).
+    precision: str = "auto"
+    #: The action normaliser's range is widened by this fraction of itself on each side, so targets at the
+    #: edge of the training range stay reachable under the sampler's [-1, 1] clip (0: the bare min-max).
+    action_margin: float = 0.1
+    #: Also write the EMA policy as a bundle at these steps (``OUT/snapshots/step<k>/bundle``): the
+    #: success-against-training-length curve from one run.
+    snapshot_steps: tuple[int, ...] = ()
     optim: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
+
+    def __post_init__(self) -> None:
+        from t3dp_core.precision import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"PolicyStageConfig.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if not (0.0 <= self.action_margin <= 1.0):
+            raise ValueError(f"PolicyStageConfig.action_margin must be in [0, 1], got {self.action_margin}")
+        if any(not 1 <= k <= self.steps for k in self.snapshot_steps):
+            raise ValueError(f"PolicyStageConfig.snapshot_steps must lie in 1..steps={self.steps}, got {self.snapshot_steps}")
 
 
 class SequenceBatches:
-    def __init__(self, dataset: DemoDataset, episodes: list[int], *, sampler_kw: dict, normalizer: MinMaxNormalizer,
-                 conditions: dict[int, np.ndarray]) -> None:
-        self.sampler = SequenceSampler(dataset.episode_ends, episodes=episodes, **sampler_kw)
+    """Normalised training batches of whole sequences, gathered with one vectorised index per array.
+
+    ``cloud`` (F, N, 3) [m], ``state`` (F, 7) and ``action`` (F, 7) already normalised, over all F frames;
+    ``conditions``: episode -> (cond_dim,) condition (episodes without one are never sampled).
+    """
+
+    def __init__(self, *, episode_ends: np.ndarray, episodes: list[int], cloud: torch.Tensor, state: torch.Tensor, action: torch.Tensor,
+                 conditions: dict[int, np.ndarray], sampler_kw: dict) -> None:
+        self.sampler = SequenceSampler(episode_ends, episodes=episodes, **sampler_kw)
         self.n_obs = self.sampler.n_obs_steps
-        self.cloud = torch.from_numpy(dataset.array("point_cloud"))
-        self.state = torch.from_numpy(normalizer.normalize("state", dataset.array("state")))
-        self.action = torch.from_numpy(normalizer.normalize("action", dataset.array("action")))
-        self.conditions = conditions
+        self.cloud, self.state, self.action = cloud, state, action
+        width = next(iter(conditions.values())).size if conditions else 0
+        self._cond = torch.zeros(len(episode_ends), width)
+        for e, c in conditions.items():
+            self._cond[e] = torch.from_numpy(np.asarray(c, np.float32))
+
+    @classmethod
+    def from_dataset(cls, dataset: DemoDataset, episodes: list[int], *, sampler_kw: dict, normalizer: MinMaxNormalizer,
+                     conditions: dict[int, np.ndarray]) -> SequenceBatches:
+        return cls(episode_ends=dataset.episode_ends, episodes=episodes, cloud=torch.from_numpy(dataset.array("point_cloud")),
+                   state=torch.from_numpy(normalizer.normalize("state", dataset.array("state"))),
+                   action=torch.from_numpy(normalizer.normalize("action", dataset.array("action"))),
+                   conditions=conditions, sampler_kw=sampler_kw)
 
     def batch(self, which: np.ndarray, device: str) -> dict[str, torch.Tensor | None]:
-        idx = torch.from_numpy(np.stack([self.sampler.indices(int(i)) for i in which]))
+        idx, eps = self.sampler.batch_indices(which)
+        idx, eps = torch.from_numpy(idx), torch.from_numpy(eps)
         obs = idx[:, : self.n_obs]
-        eps = [self.sampler.episode_of(int(i)) for i in which]
-        cond = np.stack([self.conditions[e] for e in eps]) if self.conditions[eps[0]].size else None
         return {
             "point_cloud": self.cloud[obs].to(device),
             "state": self.state[obs].to(device),
             "action": self.action[idx].to(device),
-            "cond": torch.from_numpy(cond).to(device) if cond is not None else None,
+            "cond": self._cond[eps].to(device) if self._cond.shape[1] else None,
         }
+
+
+def train_step(module: torch.nn.Module, batch: dict[str, torch.Tensor | None], *, optimizer: torch.optim.Optimizer, scheduler, ema,
+               parameters: list[torch.nn.Parameter], precision: str, device: str) -> float:
+    """One optimiser step of stage III: loss under ``precision`` autocast, backward, AdamW, schedule, EMA.
+
+    ``module`` maps a batch to the loss (the policy's ``compute_loss``, possibly DDP-wrapped); returns the loss.
+    """
+    with autocast(precision, device=device):
+        loss = module(batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    scheduler.step()
+    ema.step(parameters)
+    return float(loss.item())
 
 
 class _LossModule(torch.nn.Module):
@@ -104,11 +155,12 @@ def _load_last(directory: Path, *, policy: DP3Policy, ema, optimizer, scheduler)
 def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Path, config: PolicyStageConfig, resume: bool = False,
                  progress: bool = True) -> dict:
     out = Path(out)
+    tune_allocator()  # reusable heap blocks for the step's large activations (t3dp_core.runtime)
     ctx = distributed.setup(config.device)
     variant = get_variant(config.variant)
-    if variant.uses_text and text is None:
+    if (variant.uses_text or variant.reads_spec) and text is None:
         raise ValueError(f"variant {variant.name!r} needs --text (a stage II checkpoint)")
-    conditioner = TextConditioner.load(text) if variant.uses_text else TextConditioner(variant, None)
+    conditioner = TextConditioner.load(text) if text is not None else TextConditioner(variant, None)
     if conditioner.variant.name != variant.name:
         raise ValueError(f"text checkpoint {text} is variant {conditioner.variant.name!r}, not {variant.name!r}")
     if ctx.is_main:
@@ -117,18 +169,20 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     seed_everything(config.seed)
 
     train_eps, val_eps = split_validation(dataset.episode_indices(split="train"), fraction=config.val_fraction, seed=config.seed)
-    normalizer = MinMaxNormalizer.fit_dataset(dataset, keys=("state", "action"), episodes=train_eps)
+    normalizer = MinMaxNormalizer.fit_dataset(dataset, keys=("state", "action"), episodes=train_eps,
+                                              margins={"action": config.action_margin})
     conditions = {e: conditioner.embed(dataset.episodes[e].instruction) for e in train_eps + val_eps}
     overrides = {"cond_dim": conditioner.cond_dim}
     if config.down_dims:
         overrides["down_dims"] = tuple(config.down_dims)
     cfg = make_config(config.preset, **overrides)
     sampler_kw = {"horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps}
-    train = SequenceBatches(dataset, train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
-    val = SequenceBatches(dataset, val_eps or train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
+    train = SequenceBatches.from_dataset(dataset, train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
+    val = SequenceBatches.from_dataset(dataset, val_eps or train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
     val_rng = np.random.default_rng(config.seed + 1)
     val_batch = val.batch(val_rng.choice(len(val.sampler), size=min(256, len(val.sampler)), replace=False), config.device)
 
+    precision = resolve_precision(config.precision, device=config.device)
     policy = DP3Policy(cfg).to(config.device)
     optimizer = build_optimizer(policy, config.optim)
     scheduler = build_lr_scheduler(optimizer, config.optim, total_steps=config.steps)
@@ -146,13 +200,14 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
                disable=not (progress and ctx.is_main))
     for step in bar:
         policy.train()
-        loss = ddp(train.batch(rng.integers(len(train.sampler), size=per_rank), config.device))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        ema.step(policy.parameters())
-        running.append(loss.item())
+        running.append(train_step(ddp, train.batch(rng.integers(len(train.sampler), size=per_rank), config.device), optimizer=optimizer,
+                                  scheduler=scheduler, ema=ema, parameters=list(policy.parameters()), precision=precision,
+                                  device=config.device))
+        if step in config.snapshot_steps and ctx.is_main:
+            ema.copy_to(ema_policy.parameters())
+            write_bundle(out / "snapshots" / f"step{step}" / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
+                         task=dataset.episodes[train_eps[0]].task, control_period_s=config.control_period_s,
+                         extra={"step": step, "train_episodes": len(train_eps), "seed": config.seed, "snapshot": True})
         if step % config.eval_every == 0 or step == config.steps:
             ema.copy_to(ema_policy.parameters())
             with torch.no_grad():
@@ -185,4 +240,6 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
         "bundle": str(out / "bundle"),
         "fingerprint": conditioner.fingerprint,
         "params": sum(p.numel() for p in policy.parameters()),
+        "precision": precision,
+        "snapshots": [str(out / "snapshots" / f"step{k}" / "bundle") for k in sorted(config.snapshot_steps)],
     }

@@ -1,0 +1,127 @@
+"""Stage III training throughput: today's optimised step against the plain one, in the same run.
+
+    t3dp bench train --json          # {"samples_per_s", "baseline_samples_per_s", "speedup", "precision", ...}
+
+Both paths train the same network (preset widths, cond_dim 256) on the same synthetic sequences (random
+clouds of ``num_points`` points, 20 episodes of 150 frames; the speed does not depend on the values):
+
+* **baseline** - the step as it was: fp32 eager, batch 32, the batch gathered sample by sample in Python,
+  the EMA updated parameter by parameter;
+* **optimised** - :func:`t3dp_core.training.policy.train_step` as ``train_policy`` runs it: the precision
+  ``auto`` resolves to (bf16 autocast only where the CPU computes bf16 natively, see
+  :mod:`t3dp_core.precision`), one vectorised gather per batch, the fused (``foreach``) EMA, at ``batch_size``.
+
+* and the optimised path's process runs with :func:`t3dp_core.runtime.tune_allocator`.
+
+The two alternate in rounds (baseline block, optimised block, ...), each block in a fresh process, so that drift
+in the machine's speed hits both; each figure is the median over rounds of samples per second. Threads: ``torch.set_num_threads(threads)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from t3dp_core.models.dp3 import DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
+from t3dp_core.precision import cpu_bf16_native, resolve_precision
+from t3dp_core.runtime import tune_allocator
+from t3dp_core.training.policy import SequenceBatches, train_step
+
+__all__ = ["bench_train"]
+
+BASELINE_BATCH = 32
+
+
+def _synthetic(cfg, *, episodes: int = 20, frames: int = 150, seed: int = 0) -> SequenceBatches:
+    g = torch.Generator().manual_seed(seed)
+    n = episodes * frames
+    return SequenceBatches(
+        episode_ends=np.arange(1, episodes + 1) * frames, episodes=list(range(episodes)),
+        cloud=torch.rand(n, cfg.num_points, 3, generator=g) * 0.4, state=torch.rand(n, cfg.state_dim, generator=g) * 2 - 1,
+        action=torch.rand(n, cfg.action_dim, generator=g) * 2 - 1,
+        conditions={e: np.random.default_rng(e).standard_normal(cfg.cond_dim).astype(np.float32) for e in range(episodes)},
+        sampler_kw={"horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps})
+
+
+def _loop_batch(data: SequenceBatches, which: np.ndarray) -> dict[str, torch.Tensor]:
+    """The gather as stage III did it before: one sampler call per sample."""
+    idx = torch.from_numpy(np.stack([data.sampler.indices(int(i)) for i in which]))
+    eps = [data.sampler.episode_of(int(i)) for i in which]
+    obs = idx[:, : data.n_obs]
+    return {"point_cloud": data.cloud[obs], "state": data.state[obs], "action": data.action[idx],
+            "cond": torch.stack([data._cond[e] for e in eps])}
+
+
+def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int, threads: int, precision: str, seed: int) -> float:
+    """Samples per second of one path in this process (run in a fresh child per block by :func:`bench_train`)."""
+    if path == "optimised":
+        tune_allocator()
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    cfg = make_config(preset, cond_dim=256)
+    data = _synthetic(cfg)
+    rng = np.random.default_rng(seed)
+    optim_cfg = PolicyTrainConfig()
+    policy = DP3Policy(cfg).train()
+    optimizer = build_optimizer(policy, optim_cfg)
+    scheduler = build_lr_scheduler(optimizer, optim_cfg, total_steps=10**6)
+    ema = build_ema(policy, optim_cfg)
+    ema.foreach = path == "optimised"
+    batch, prec = (BASELINE_BATCH, "fp32") if path == "baseline" else (batch_size, resolve_precision(precision))
+    gather = (lambda w: _loop_batch(data, w)) if path == "baseline" else (lambda w: data.batch(w, "cpu"))
+    params = list(policy.parameters())
+    for i in range(warmup + steps):
+        if i == warmup:
+            t0 = time.perf_counter()
+        train_step(policy.compute_loss, gather(rng.integers(len(data.sampler), size=batch)), optimizer=optimizer,
+                   scheduler=scheduler, ema=ema, parameters=params, precision=prec, device="cpu")
+    return steps * batch / (time.perf_counter() - t0)
+
+
+def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, rounds: int = 3, warmup: int = 2,
+                threads: int = 1, precision: str = "auto") -> dict[str, Any]:
+    """Samples per second of the baseline and optimised stage III steps (see the module docstring).
+
+    Each block runs in a fresh Python process, so the baseline sees the default allocator and the optimised
+    path its :func:`t3dp_core.runtime.tune_allocator` settings.
+    """
+    if steps < 1 or rounds < 1 or warmup < 0 or threads < 1 or batch_size < 1:
+        raise ValueError("bench_train: steps, rounds, threads and batch_size must be >= 1 and warmup >= 0")
+    resolved = resolve_precision(precision)
+    rates: dict[str, list[float]] = {"baseline": [], "optimised": []}
+    for r in range(rounds):
+        for path in rates:
+            kw = {"path": path, "preset": preset, "batch_size": batch_size, "steps": steps, "warmup": warmup,
+                  "threads": threads, "precision": precision, "seed": r}
+            out = subprocess.run([sys.executable, "-m", "t3dp_core.training.bench", json.dumps(kw)], check=True,
+                                 capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+            rates[path].append(float(out.stdout.strip().splitlines()[-1]))
+    base, opt = float(np.median(rates["baseline"])), float(np.median(rates["optimised"]))
+    cfg = make_config(preset, cond_dim=256)
+    return {
+        "preset": preset,
+        "params": int(sum(p.numel() for p in DP3Policy(cfg).parameters())),
+        "baseline_samples_per_s": round(base, 1),
+        "baseline": {"precision": "fp32", "batch_size": BASELINE_BATCH, "gather": "per-sample loop", "ema": "per-parameter",
+                     "allocator": "glibc defaults"},
+        "samples_per_s": round(opt, 1),
+        "optimised": {"precision": resolved, "batch_size": batch_size, "gather": "vectorised", "ema": "foreach",
+                      "allocator": "tune_allocator"},
+        "speedup": round(opt / base, 3),
+        "bf16_native": cpu_bf16_native(),
+        "threads": threads,
+        "steps_per_block": steps,
+        "rounds": rounds,
+        "rates": {k: [round(v, 1) for v in vs] for k, vs in rates.items()},
+    }
+
+
+if __name__ == "__main__":  # one timed block (see bench_train)
+    print(_measure(**json.loads(sys.argv[1])))
