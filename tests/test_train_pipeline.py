@@ -158,3 +158,29 @@ def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fin
     p = train_policy(dataset=toy, text=a["best"], out=tmp_path / "p",
                      config=dataclasses.replace(cfg.policy, variant="fine", steps=20, val_fraction=0.0), progress=False)
     assert PolicyBundle.load(p["bundle"]).meta["extra"]["train_episodes"] == len(toy.episode_indices(split="train"))
+
+
+def test_oracle_variant_trains_without_text_and_snapshots_feed_the_curve(toy, tmp_path):
+    """spec: stage II only writes the parser condition; stage III snapshots its EMA policy at the asked steps,
+    each a loadable bundle with the oracle's condition, and the training curve lists them in step order."""
+    from t3dp_core.training.align import train_align
+    from t3dp_core.training.policy import train_policy
+    from t3dp_sim.curve import CurveError, snapshot_bundles, training_curve
+
+    cfg = tiny_pipeline()
+    a = train_align(dataset=toy, behavior=tmp_path / "unused", out=tmp_path / "a", config=dataclasses.replace(cfg.align, variant="spec"),
+                    progress=False)
+    p = train_policy(dataset=toy, text=a["best"], out=tmp_path / "p", progress=False,
+                     config=dataclasses.replace(cfg.policy, variant="spec", steps=30, snapshot_steps=(10, 30)))
+    snaps = snapshot_bundles(tmp_path / "p")
+    assert list(snaps) == [10, 30] and p["snapshots"] == [str(snaps[10]), str(snaps[30])]
+    b = PolicyBundle.load(snaps[10])
+    assert b.meta["variant"] == "spec" and b.meta["extra"]["step"] == 10 and b.config.cond_dim == 32
+    task = toy.episodes[0]
+    np.testing.assert_array_equal(b.condition(task.instruction), PolicyBundle.load(p["bundle"]).condition(task.instruction))
+    with pytest.raises(CurveError, match="never on held-out"):
+        training_curve(tmp_path / "p", task="move_pill_bottle", splits=("train", "heldout"))
+    with pytest.raises(CurveError, match="no snapshots"):
+        snapshot_bundles(tmp_path / "a")
+    with pytest.raises(ValueError, match="snapshot_steps must lie in"):
+        dataclasses.replace(cfg.policy, steps=30, snapshot_steps=(40,))

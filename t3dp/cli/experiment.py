@@ -29,6 +29,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--workers", type=int, default=1, help="evaluation episodes in this many processes at once (2: both cores)")
     run.add_argument("--out", default=None, help="default results/<task>")
     run.set_defaults(func=_run)
+    curve = esub.add_parser("curve", help="success against training length: every snapshot of a stage III run on train/dev",
+                            description="Evaluates RUN/snapshots/step<k>/bundle (PolicyStageConfig.snapshot_steps) on the "
+                                        "chosen splits (train, dev; never heldout) and writes RUN/curve.json and curve.png.")
+    curve.add_argument("--run", required=True, help="stage III output folder (holds snapshots/)")
+    curve.add_argument("--task", required=True, choices=tuple(TASKS))
+    curve.add_argument("--splits", nargs="+", default=["train", "dev"], choices=["train", "dev"])
+    curve.add_argument("--starts", type=int, default=1)
+    curve.add_argument("--workers", type=int, default=1)
+    curve.add_argument("--seed", type=int, default=1000, help="evaluation seed (default 1000: no training seed)")
+    curve.set_defaults(func=_curve)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -38,4 +48,20 @@ def _run(args: argparse.Namespace) -> int:
                              budget=args.budget, episodes=args.episodes, eval_train=not args.no_train_eval,
                              starts=args.starts, workers=args.workers)
     print(markdown_table(summary))
+    return 0
+
+
+def _curve(args: argparse.Namespace) -> int:
+    from t3dp.cli import CommandError
+    from t3dp_sim.curve import CurveError, training_curve
+
+    try:
+        curve = training_curve(args.run, task=args.task, splits=tuple(args.splits), starts=args.starts, seed=args.seed,
+                               workers=args.workers)
+    except CurveError as exc:
+        raise CommandError(str(exc)) from None
+    for p in curve["points"]:
+        cells = ", ".join(f"{s} {p[s]['success_rate'] * 100:.0f} % [{p[s]['success_ci95']['low'] * 100:.0f}, "
+                          f"{p[s]['success_ci95']['high'] * 100:.0f}]" for s in curve["splits"])
+        print(f"step {p['step']:6d}: {cells}")
     return 0
