@@ -86,6 +86,14 @@ def test_record_episode_matches_run_expert_and_splits_pair_starts():
         np.testing.assert_array_equal(np.stack([j.start for j in jobs]), pill.start_configurations(20, seed=seed))
         np.testing.assert_array_equal(np.stack([j.spec for j in jobs]), pill.splits()[split])
     assert all(j.start is None for j in split_jobs("reach", "heldout"))
+    # powered evaluation: repeat 0 is the split's own start, the further repeats are other starts of the same spec
+    jobs = split_jobs("move_pill_bottle", "heldout", starts=3)
+    assert len(jobs) == 60 and [(j.spec_id, j.repeat) for j in jobs[:4]] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    np.testing.assert_array_equal(np.stack([j.start for j in jobs if j.repeat == 0]), pill.start_configurations(20, seed=1))
+    assert len({tuple(j.start) for j in jobs}) == 60 and all(np.array_equal(j.spec, jobs[3 * j.spec_id].spec) for j in jobs)
+    assert len(split_jobs("move_pill_bottle", "dev")) == 10
+    with pytest.raises(DemoError, match="starts must be"):
+        split_jobs("reach", "dev", starts=0)
     with pytest.raises(DemoError, match="split must be"):
         split_jobs("reach", "test")
 

@@ -69,7 +69,7 @@ def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
     assert a1.shape == (16, 7) and np.all(np.isfinite(a1))
     np.testing.assert_array_equal(a1, a2)
     lo, hi = b.normalizer.stats["action"]
-    assert np.all(a1 >= lo - 1e-4) and np.all(a1 <= hi + 1e-4)  # clip_sample keeps it in the demonstrated range
+    assert np.all(a1 >= lo - 1e-4) and np.all(a1 <= hi + 1e-4)  # clip_sample keeps it in the normaliser's range (the demonstrated one + its margin)
     with pytest.raises(ValueError, match="condition must be 32"):
         b.predict(obs, np.zeros(5), seed=0)
     with pytest.raises(ValueError, match="NaN"):

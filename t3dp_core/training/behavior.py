@@ -23,6 +23,7 @@ from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
 from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, WindowSampler
 from t3dp_core.models.behavior import BehaviorEncoderConfig, BehaviorModel, RewardDecoderConfig
+from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
 from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
@@ -77,6 +78,7 @@ def fit_normalizer(dataset: DemoDataset, episodes: list[int]) -> MinMaxNormalize
 def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTrainConfig, resume: bool = False, progress: bool = True) -> dict:
     """Run stage I; returns {"best_val_loss", "final_train_loss", "steps", "best": path}."""
     out = Path(out)
+    tune_allocator()  # the windows' point-cloud activations are large too (t3dp_core.runtime)
     ctx = distributed.setup(config.device)
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
