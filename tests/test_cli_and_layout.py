@@ -49,3 +49,10 @@ def test_bench_preprocess_prints_one_json_object():
 def test_bench_rejects_too_few_iterations(capsys):
     assert cli(["bench", "preprocess", "--iters", "10"]) == 1
     assert "--iters must be >= 100" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("target", ["policy", "train"])
+def test_bench_unknown_preset_is_a_one_line_error(target, capsys):
+    assert cli(["bench", target, "--preset", "gpu"]) == 1
+    err = capsys.readouterr().err
+    assert "unknown preset 'gpu'; choose from paper, cpu" in err and "Traceback" not in err

@@ -70,8 +70,11 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
 @bench("policy", "one 10-step DDIM action chunk of the DP3 policy", _policy_args)
 def _policy(args: argparse.Namespace) -> dict:
     from t3dp_core.bench_policy import bench_policy
+    from t3dp_core.models.dp3 import PRESETS
     from t3dp_core.pointcloud.bench import pin_to_one_core
 
+    if args.preset not in PRESETS:
+        raise CommandError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
     cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
     iters = args.iters if args.preset != "paper" else min(args.iters, 10)
     return {**bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim), "cpu": cpu, "target_p50_ms": 30.0}
