@@ -237,7 +237,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             if variant != "none":
                 cond = TextConditioner.load(run / "align" / "best")
                 emb = np.stack([cond.embed(i) for i in instructions])
-                record["geometry"] = specification_geometry(heldout, emb)
+                train_specs = get_task(task).splits()["train"]
+                train_emb = np.stack([cond.embed(get_task(task).format_instruction(s)) for s in train_specs])
+                record["geometry"] = specification_geometry(heldout, emb, train_specs=train_specs, train_embeddings=train_emb)
                 record["probe_condition"] = emb.tolist()
             _save_json(result_path, record)
             runs[variant].append(record)
@@ -278,6 +280,8 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
         geo = [r["geometry"] for r in records if "geometry" in r]
         if geo:
             entry["geometry"] = {"spearman": mean_std([g["spearman"] for g in geo]), "knn@3": mean_std([g["knn@3"] for g in geo])}
+            if all("readout_cm" in g for g in geo):
+                entry["geometry"]["readout_cm"] = mean_std([g["readout_cm"] for g in geo])
         s2 = [r["stage2_loss"] for r in records if r.get("stage2_loss")]
         if s2:
             entry["stage2_loss"] = {k: {"first": mean_std([x[k][0] for x in s2]), "last": mean_std([x[k][1] for x in s2])}
@@ -309,9 +313,10 @@ def markdown_table(summary: dict) -> str:
              f"{summary.get('starts', 1)} start(s) per specification)", "",
              "Success: mean ± std over seeds, then [95 % interval] over specifications (all seeds' episodes pooled, bootstrap "
              "by specification). The oracle reads the numbers from the instruction: its row is the ceiling the policy "
-             "reaches when the condition is exact and smooth.", "",
-             "| variant | held-out success | held-out error [cm] | dev success | train success | Spearman | kNN@3 |",
-             "|---|---|---|---|---|---|---|"]
+             "reaches when the condition is exact and smooth. Read-out: the held-out target read back from the condition "
+             "by a ridge fit on the training instructions (t3dp_core.analysis.geometry), mean error.", "",
+             "| variant | held-out success | held-out error [cm] | dev success | train success | Spearman | kNN@3 | read-out [cm] |",
+             "|---|---|---|---|---|---|---|---|"]
 
     def fmt(m, scale=1.0, d=1):
         return f"{m['mean'] * scale:.{d}f} ± {m['std'] * scale:.{d}f}"
@@ -328,7 +333,8 @@ def markdown_table(summary: dict) -> str:
             continue
         geo = e.get("geometry")
         lines.append(f"| {VARIANT_NAMES[v]} | {rate(e, 'heldout')} | {fmt(e['heldout']['final_error_cm'])} | {rate(e, 'dev')} | "
-                     f"{rate(e, 'train')} | {fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} |")
+                     f"{rate(e, 'train')} | {fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} | "
+                     f"{fmt(geo['readout_cm'], d=2) if geo and 'readout_cm' in geo else '-'} |")
     paired = summary.get("paired_differences", {})
     if paired:
         lines += ["", "Paired differences in success, a - b per specification (percentage points, [95 % interval]; "

@@ -81,3 +81,16 @@ def test_paired_difference_pairs_by_specification():
     assert same["diff"] == 0 and not same["significant"]
     with pytest.raises(ValueError, match="different specifications"):
         paired_difference(_episodes({0: [True]}), _episodes({1: [True]}))
+
+
+def test_readout_error_rewards_a_smooth_condition_and_punishes_a_lookup(rng):
+    from t3dp_core.analysis.geometry import specification_geometry
+
+    train, held = rng.uniform(0.2, 0.34, (20, 2)), rng.uniform(0.2, 0.34, (20, 2))
+    lift = rng.normal(size=(2, 16))
+    smooth = specification_geometry(held, held @ lift, train_specs=train, train_embeddings=train @ lift)
+    assert smooth["readout_cm"] < 0.01  # linear in the target: read back exactly
+    fourier = lambda s: np.concatenate([np.sin(60 * s @ lift), np.cos(60 * s @ lift)], axis=1)  # noqa: E731
+    lookup = specification_geometry(held, fourier(held), train_specs=train, train_embeddings=fourier(train))
+    assert lookup["readout_cm"] > 2.0  # exact but not smooth: no interpolation between training targets
+    assert "readout_cm" not in specification_geometry(held, held @ lift)

@@ -5,7 +5,13 @@
 - kNN@3: for each specification, the fraction of its 3 nearest specifications that are also among the 3
   nearest in embedding space, averaged.
 
-    report = specification_geometry(specs (K, d), embeddings (K, D))
+- read-out error: a ridge regression from condition to specification, fitted on the TRAINING instructions
+  (regularisation chosen by leave-one-out on them, ``sklearn.linear_model.RidgeCV``) and scored on the held-out
+  ones: the mean Euclidean error [cm] of the specification read back. It asks what placement needs - does the
+  condition vary smoothly enough with the target to interpolate between training targets? - where Spearman and
+  kNN only ask whether distances are ordered alike.
+
+    report = specification_geometry(specs (K, d), embeddings (K, D), train_specs=(N, d), train_embeddings=(N, D))
 """
 
 from __future__ import annotations
@@ -32,10 +38,26 @@ def knn_preservation(specs: np.ndarray, embeddings: np.ndarray, *, k: int = 3) -
     return float(np.mean(hits))
 
 
-def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int = 3) -> dict[str, float]:
+def specification_readout_cm(train_specs: np.ndarray, train_embeddings: np.ndarray, specs: np.ndarray, embeddings: np.ndarray) -> float:
+    """Mean error [cm] of the specification [m] read back from held-out conditions by a ridge fit on training ones."""
+    from sklearn.linear_model import RidgeCV
+
+    train_specs, train_embeddings = np.asarray(train_specs, float), np.asarray(train_embeddings, float)
+    if train_specs.shape[0] != train_embeddings.shape[0] or train_specs.shape[0] < 3:
+        raise ValueError(f"the read-out needs >= 3 training pairs, got {train_specs.shape[0]} specifications and "
+                         f"{train_embeddings.shape[0]} embeddings")
+    model = RidgeCV(alphas=np.logspace(-4, 3, 15)).fit(train_embeddings, train_specs)
+    return float(np.linalg.norm(model.predict(np.asarray(embeddings, float)) - np.asarray(specs, float), axis=1).mean() * 100.0)
+
+
+def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int = 3, train_specs: np.ndarray | None = None,
+                           train_embeddings: np.ndarray | None = None) -> dict[str, float]:
     specs, embeddings = np.asarray(specs, float), np.asarray(embeddings, float)
     if specs.shape[0] != embeddings.shape[0]:
         raise ValueError(f"{specs.shape[0]} specifications but {embeddings.shape[0]} embeddings")
     iu = np.triu_indices(specs.shape[0], 1)
     rho = spearmanr(_pairwise(specs, "euclidean")[iu], _pairwise(embeddings, "cosine")[iu]).statistic
-    return {"spearman": float(rho), f"knn@{k}": knn_preservation(specs, embeddings, k=k), "specifications": int(specs.shape[0])}
+    out = {"spearman": float(rho), f"knn@{k}": knn_preservation(specs, embeddings, k=k), "specifications": int(specs.shape[0])}
+    if train_specs is not None and train_embeddings is not None:
+        out["readout_cm"] = specification_readout_cm(train_specs, train_embeddings, specs, embeddings)
+    return out
