@@ -82,6 +82,8 @@ READY_OPENING = 0.07
 DEFAULT_MAX_STEPS = {"move_pill_bottle": 200, "move_stapler": 200, "reach": 80}
 #: Physics time run at reset, arm held at the ready pose, so the object settles on the table [s].
 SETTLE_TIME_S = 0.2
+#: What an episode can come to (:meth:`TwinEnv.outcome`); ``refused`` is the evaluator's (a refused chunk or action).
+OUTCOMES = ("success", "never_lifted", "toppled", "not_released", "placed_off", "unsettled", "off_target", "refused")
 #: Resting / upright thresholds of the success test.
 REST_SPEED = 0.02  # [m/s]
 MAX_TILT = math.radians(15.0)
@@ -384,6 +386,28 @@ class TwinEnv:
         speed = float(np.linalg.norm(d.qvel[dof:dof + 3]))
         on_table = abs(self.object_pose()[2] - self.object.rest_height) < 0.005
         return bool(on_table and speed < REST_SPEED and self._tilt() < MAX_TILT and not self._object_touches_robot())
+
+    def outcome(self, *, lifted: bool) -> str:
+        """What the episode came to, for telling execution failures apart (one of :data:`OUTCOMES`).
+
+        ``lifted``: whether the object was lifted at any step (the caller tracks :meth:`is_lifted`). Placement:
+        ``success``; ``never_lifted`` (no grasp that lifted it); ``toppled`` (lying or tilted past 15 deg);
+        ``not_released`` (still touched by the arm); ``placed_off`` (resting upright, but beyond the threshold);
+        ``unsettled`` (anything else: still moving, off the table). Reach: ``success`` or ``off_target``.
+        """
+        if self.success():
+            return "success"
+        if self.object is None:
+            return "off_target"
+        if not lifted:
+            return "never_lifted"
+        if self._tilt() >= MAX_TILT:
+            return "toppled"
+        if self._object_touches_robot():
+            return "not_released"
+        if self.is_resting():
+            return "placed_off"
+        return "unsettled"
 
     def final_error(self) -> float:
         """Placement: table-plane distance of the object centre to the target [m]; reach: tool-to-target [m]."""

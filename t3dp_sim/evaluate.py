@@ -17,7 +17,9 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
 * the episode ends when the task has been successful for :data:`SETTLE_STEPS` consecutive control steps
   (success-and-settled: a placement's success already requires the object released and at rest) or at the
   env's step limit (``max_steps``, :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` unless given);
-* success and final error [m -> cm] are the env's at the episode's end, length is the control steps taken.
+* success and final error [m -> cm] are the env's at the episode's end, length is the control steps taken;
+  ``outcome`` says what a failure came to (never lifted, toppled, not released, placed off, unsettled: see
+  :meth:`t3dp_sim.env.TwinEnv.outcome`), so execution failures are told apart from wrong targets.
 
 Failure policy: when the bundle refuses its own output (``PolicyBundle.predict`` raises ``RuntimeError`` for a
 NaN / inf or misshapen chunk) or the env refuses an action (:class:`t3dp_sim.env.ActionError`), that episode
@@ -43,7 +45,7 @@ from t3dp_core.bundle import PolicyBundle
 from t3dp_core.pointcloud import decode_xyz
 from t3dp_core.tasks import get_task
 from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
-from t3dp_sim.env import ActionError, TwinEnv
+from t3dp_sim.env import OUTCOMES, ActionError, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
 __all__ = ["SETTLE_STEPS", "EvaluationError", "evaluate_bundle", "format_report"]
@@ -84,7 +86,7 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         recorder.instruction(instruction, stamp_ns=offset_ns)
         target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
         recorder.target(target, stamp_ns=offset_ns, label=instruction)
-    streak, chunk_index, error = 0, 0, None
+    streak, chunk_index, error, lifted = 0, 0, None, False
     while env.steps < env.max_steps and streak < settle_steps and error is None:
         t0 = time.perf_counter()
         try:
@@ -113,13 +115,14 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
                 break
             if read:
                 history.append(_policy_obs(obs))
+            lifted = lifted or env.is_lifted()
             streak = streak + 1 if info["success"] else 0
             if done or streak >= settle_steps:
                 break
     entry: dict[str, Any] = {
         "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
         "success": bool(env.success()) and error is None, "final_error_cm": env.final_error() * 100.0,
-        "length": env.steps,
+        "length": env.steps, "outcome": "refused" if error is not None else env.outcome(lifted=lifted),
     }
     if error is not None:
         entry["error"] = error
@@ -265,6 +268,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "policy_ms_p90": float(np.percentile(lat, 90)) if lat.size else math.nan,
         "policy_calls": int(lat.size),
         "errors": sum("error" in e for e in per_spec),
+        "outcomes": {k: n for k in OUTCOMES if (n := sum(e["outcome"] == k for e in per_spec))},
         "start_seed": START_SEEDS[split],
         "max_steps": used_max_steps,
         "bundle": str(bundle.path),
@@ -279,11 +283,12 @@ def format_report(report: dict[str, Any]) -> str:
              + (f" (95 % interval over specifications {report['success_ci95']['low'] * 100:.0f}-{report['success_ci95']['high'] * 100:.0f} %)"
                 if "success_ci95" in report else "") + ", "
              f"mean final error {report['mean_final_error_cm']:.2f} cm, mean length {report['mean_episode_length']:.1f} "
-             f"steps, policy p50 {report['policy_ms_p50']:.1f} ms"]
+             f"steps, policy p50 {report['policy_ms_p50']:.1f} ms"
+             + ("; outcomes " + ", ".join(f"{k} {n}" for k, n in report["outcomes"].items()) if report.get("outcomes") else "")]
     for e in report["per_spec"]:
         spec = ", ".join(f"{v * 100:.0f}" for v in e["spec"])
         note = f"  [{e['error']}]" if "error" in e else ""
         start = f" start {e['repeat']}" if report.get("starts", 1) > 1 else ""
         lines.append(f"  {e['spec_id']:2d}{start} ({spec}) cm  {'ok  ' if e['success'] else 'FAIL'}  "
-                     f"{e['final_error_cm']:6.2f} cm  {e['length']:4d} steps{note}")
+                     f"{e['final_error_cm']:6.2f} cm  {e['length']:4d} steps  {e.get('outcome', '')}{note}")
     return "\n".join(lines)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import platform
+from collections import Counter
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -273,6 +274,8 @@ def summarise(*, task: str, runs: dict[str, list[dict]], probe: dict, budget: st
                     "success_rate": mean_std([e["success_rate"] for e in evs]),
                     # every episode of every seed, resampled by specification (t3dp_core.analysis.stats)
                     "success_ci95": success_interval([ep for e in evs for ep in e["per_spec"]]),
+                    # what the episodes came to (t3dp_sim.env.TwinEnv.outcome), all seeds pooled
+                    "outcomes": dict(Counter(ep.get("outcome", "unknown") for e in evs for ep in e["per_spec"]).most_common()),
                     "final_error_cm": mean_std([e["mean_final_error_cm"] for e in evs]),
                     "episode_length": mean_std([e["mean_episode_length"] for e in evs]),
                     "per_spec": [e["per_spec"] for e in evs],
@@ -335,6 +338,10 @@ def markdown_table(summary: dict) -> str:
         lines.append(f"| {VARIANT_NAMES[v]} | {rate(e, 'heldout')} | {fmt(e['heldout']['final_error_cm'])} | {rate(e, 'dev')} | "
                      f"{rate(e, 'train')} | {fmt(geo['spearman'], d=3) if geo else '-'} | {fmt(geo['knn@3'], d=3) if geo else '-'} | "
                      f"{fmt(geo['readout_cm'], d=2) if geo and 'readout_cm' in geo else '-'} |")
+    modes = [f"{VARIANT_NAMES[v]}: " + ", ".join(f"{k} {n}" for k, n in summary["variants"][v]["heldout"]["outcomes"].items())
+             for v in VARIANT_ORDER if "outcomes" in summary["variants"].get(v, {}).get("heldout", {})]
+    if modes:
+        lines += ["", "What the held-out episodes came to (all seeds; t3dp_sim.env.TwinEnv.outcome): " + "; ".join(modes) + "."]
     paired = summary.get("paired_differences", {})
     if paired:
         lines += ["", "Paired differences in success, a - b per specification (percentage points, [95 % interval]; "

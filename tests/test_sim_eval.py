@@ -99,6 +99,8 @@ def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_
     assert serial["episodes"] == 4 and [(e["spec_id"], e["repeat"]) for e in serial["per_spec"]] == [(0, 0), (0, 1), (1, 0), (1, 1)]
     assert [(e["final_error_cm"], e["length"]) for e in parallel["per_spec"]] == [(e["final_error_cm"], e["length"]) for e in serial["per_spec"]]
     assert serial["per_spec"][0]["final_error_cm"] != serial["per_spec"][1]["final_error_cm"]  # other sampling seeds
+    assert all(e["outcome"] in ("success", "off_target") for e in serial["per_spec"])  # reach has no object
+    assert sum(serial["outcomes"].values()) == 4
     ci = serial["success_ci95"]
     assert ci["specs"] == 2 and ci["episodes"] == 4 and ci["low"] <= ci["rate"] <= ci["high"]
     with pytest.raises(EvaluationError, match="needs workers=1"):

@@ -150,18 +150,25 @@ def test_success_on_a_hand_placed_object(fast_env: TwinEnv) -> None:
     assert not env.success()
     env.place_object(0.31, 0.085, settle_s=0.3)  # 1.1 cm off: within 3 cm
     assert env.success() and env.final_error() == pytest.approx(np.hypot(0.01, 0.005), abs=1e-3)
+    assert env.outcome(lifted=True) == "success"
     env.place_object(0.30, 0.12, settle_s=0.3)  # 4 cm off
     assert not env.success() and env.final_error() == pytest.approx(0.04, abs=1e-3)
+    # what a failed episode came to: placed upright 4 cm off, or never lifted in the first place
+    assert env.outcome(lifted=True) == "placed_off" and env.outcome(lifted=False) == "never_lifted"
     env.place_object(*target)  # at the target but not at rest on the table: lifted 5 cm, falling
     env.data.qpos[object_qpos_address(env.model) + 2] += 0.05
     mujoco.mj_forward(env.model, env.data)
-    assert env.final_error() < 1e-6 and not env.success()
+    assert env.final_error() < 1e-6 and not env.success() and env.outcome(lifted=True) == "unsettled"
+    env.place_object(*target)  # lying on its side
+    env.data.qpos[object_qpos_address(env.model) + 3: object_qpos_address(env.model) + 7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0)
+    mujoco.mj_forward(env.model, env.data)
+    assert env.outcome(lifted=True) == "toppled"
     with TwinEnv("reach", render=False) as reach:
         tool = tool_position(READY_Q)[0]
         reach.reset(spec=tool, check_feasible=False)
         assert reach.success() and reach.final_error() < 5e-3
         reach.reset(spec=tool + (0.0, 0.0, -0.03), check_feasible=False)
-        assert not reach.success()
+        assert not reach.success() and reach.outcome(lifted=False) == "off_target"
 
 
 def test_reset_refuses_bad_options(fast_env: TwinEnv) -> None:
