@@ -136,7 +136,7 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
                    budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
-                   starts: int = 1, workers: int = 1, progress: bool = True) -> dict:
+                   starts: int = 1, workers: int = 1, max_steps: int | None = None, progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
 
     Args:
@@ -147,6 +147,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         eval_train: also evaluate on the training specifications (added to runs evaluated without it).
         starts: start configurations per specification in every evaluation (3 for the powered tables).
         workers: evaluation episodes run in this many processes at once (2 uses both cores here).
+        max_steps: evaluation episode step limit (default the task's, as every table uses).
 
     Every run is evaluated on the held-out, dev and (``eval_train``) training splits with evaluation seed
     ``EVAL_SEED_OFFSET + seed``; choices are made on dev, held-out is reported.
@@ -192,7 +193,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
 
         def evaluate(bundle_path: str, split: str) -> dict:
             return evaluate_bundle(bundle_path, task=task, split=split, episodes=episodes, starts=starts, seed=eval_seed,
-                                   workers=workers, progress=progress)
+                                   workers=workers, max_steps=max_steps, progress=progress)
 
         for variant in variants:
             run = out / "runs" / f"seed{seed}" / variant
@@ -200,10 +201,11 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             if result_path.is_file():
                 record = json.loads(result_path.read_text())
                 # runs before these keys: cpu, all specifications, one start, evaluated with the training seed
-                made = (record.get("budget", "cpu"), record.get("episodes"), record.get("starts", 1), record.get("eval_seed", seed))
-                wanted = (budget, episodes, starts, eval_seed)
+                made = (record.get("budget", "cpu"), record.get("episodes"), record.get("starts", 1), record.get("eval_seed", seed),
+                        record.get("max_steps"))
+                wanted = (budget, episodes, starts, eval_seed, max_steps)
                 if made != wanted:
-                    raise ValueError(f"{result_path} was made with (budget, episodes, starts, eval seed) {made}, not {wanted}: "
+                    raise ValueError(f"{result_path} was made with (budget, episodes, starts, eval seed, max steps) {made}, not {wanted}: "
                                      "use another --out")
                 added = False
                 for split in ("dev",) + (("train",) if eval_train else ()):
@@ -231,7 +233,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             train_s = pol["train_seconds"]
             ev = {split: evaluate(pol["bundle"], split) for split in ("heldout", "dev") + (("train",) if eval_train else ())}
             record: dict[str, Any] = {"seed": seed, "variant": variant, "budget": budget, "episodes": episodes,
-                                      "starts": starts, "eval_seed": eval_seed,
+                                      "starts": starts, "eval_seed": eval_seed, "max_steps": max_steps,
                                       "train_seconds": round(train_s, 1), "eval": ev,
                                       "policy_val_loss": pol["best_val_loss"], "bundle": pol["bundle"],
                                       "stage2_loss": stage2_losses(run)}

@@ -17,7 +17,7 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     out = tmp_path / "exp"
     write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos
     summary = run_experiment(task="move_pill_bottle", out=out, budget=tiny_pipeline(), episodes=1, eval_train=False,
-                             progress=False)
+                             max_steps=40, progress=False)
     assert summary["budget"] == "custom" and summary["seeds"] == [0]
     assert list(summary["variants"]) == list(VARIANT_ORDER)
     for v, entry in summary["variants"].items():
@@ -43,7 +43,7 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     trained = {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER}
     # a second call adds the training-split evaluation to the finished runs without training again
     again = run_experiment(task="move_pill_bottle", out=out, budget=tiny_pipeline(), episodes=1, eval_train=True,
-                           progress=False)
+                           max_steps=40, progress=False)
     assert all("train" in e for e in again["variants"].values())
     assert {v: (out / "runs" / "seed0" / v / "trained.json").stat().st_mtime_ns for v in VARIANT_ORDER} == trained
     assert again["variants"]["fine"]["heldout"] == summary["variants"]["fine"]["heldout"]
