@@ -65,6 +65,10 @@ BUDGETS: dict[str, PipelineConfig] = {
     # encoder and the policy see 17 specifications): their checkpoint is chosen on the training loss instead.
     # Stage I is unchanged (the ``cpu`` encoder can be copied into OUT/behavior).
     "cpu_all_demos": replace(_CPU, align=replace(_CPU.align, val_fraction=0.0), policy=replace(_CPU.policy, val_fraction=0.0)),
+    # ``cpu`` with stage III twice as long (3000 steps, ~32 epochs of move_pill_bottle): the step where the oracle's
+    # and fine's training-specification success peaked on the session-5 curve (1500 / 3000 / 4500 / 6000 steps,
+    # train and dev splits only; docs/results.md). Longer did not help: the oracle's dev success stayed at 40 %.
+    "cpu_long_stage3": replace(_CPU, policy=replace(_CPU.policy, steps=3000, eval_every=500)),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),

@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     variants = ["none", "raw", "global", "fine", "spec"]
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
-    run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "cpu_all_demos", "paper"),
+    run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "cpu_all_demos", "cpu_long_stage3", "paper"),
                      help="optimisation budget of every stage (t3dp_sim.experiment.BUDGETS)")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
