@@ -140,7 +140,8 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
                    budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
-                   starts: int = 1, workers: int = 1, max_steps: int | None = None, progress: bool = True) -> dict:
+                   starts: int = 1, workers: int = 1, max_steps: int | None = None, probe_steps: int = 1500,
+                   progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
 
     Args:
@@ -152,6 +153,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         starts: start configurations per specification in every evaluation (3 for the powered tables).
         workers: evaluation episodes run in this many processes at once (2 uses both cores here).
         max_steps: evaluation episode step limit (default the task's, as every table uses).
+        probe_steps: optimiser steps of each action-probe fit (:func:`t3dp_core.analysis.probe.same_state_probe`).
 
     Every run is evaluated on the held-out, dev and (``eval_train``) training splits with evaluation seed
     ``EVAL_SEED_OFFSET + seed``; choices are made on dev, held-out is reported.
@@ -254,8 +256,8 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     for variant in ("raw", "global", "fine", "spec"):
         if runs.get(variant):
             probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
-    probe = same_state_probe(probe_states, probe_targets, probe_conditions)
-    probe_unseen = same_state_probe(probe_states, probe_targets, probe_conditions, spec_folds=4)
+    probe = same_state_probe(probe_states, probe_targets, probe_conditions, steps=probe_steps)
+    probe_unseen = same_state_probe(probe_states, probe_targets, probe_conditions, spec_folds=4, steps=probe_steps)
     summary = summarise(task=task, runs=runs, probe=probe, budget=budget, seeds=seeds, cfg=cfg, wall_s=time.time() - t_start)
     summary["starts"] = starts
     summary["action_probe_mae_unseen_specs"] = probe_unseen
