@@ -195,13 +195,14 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     log = LossLog(out, columns=("train", "val_ema"), resume=resume) if ctx.is_main else None
     rng = np.random.default_rng([config.seed, ctx.rank, start])
     per_rank = max(1, config.batch_size // ctx.world_size)
+    parameters = list(policy.parameters())  # the EMA's list, made once (not per step)
     running: list[float] = []
     bar = tqdm(range(start + 1, config.steps + 1), desc=f"stage III ({variant.name})", initial=start, total=config.steps,
                disable=not (progress and ctx.is_main))
     for step in bar:
         policy.train()
         running.append(train_step(ddp, train.batch(rng.integers(len(train.sampler), size=per_rank), config.device), optimizer=optimizer,
-                                  scheduler=scheduler, ema=ema, parameters=list(policy.parameters()), precision=precision,
+                                  scheduler=scheduler, ema=ema, parameters=parameters, precision=precision,
                                   device=config.device))
         if step in config.snapshot_steps and ctx.is_main:
             ema.copy_to(ema_policy.parameters())
