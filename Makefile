@@ -1,7 +1,8 @@
 # The two commands (see README.md):
 #   make demo   set everything up when needed, then run the demo
-#   make test   set everything up when needed, then run the test suite
-.PHONY: demo test setup
+#   make test   set everything up when needed, then run the test suite (what CI runs)
+#   make test-fast   the same without the tests marked slow (a few minutes)
+.PHONY: demo test test-fast lint setup
 VENV ?= .venv
 
 setup:
@@ -10,5 +11,13 @@ setup:
 demo: setup
 	@$(VENV)/bin/t3dp demo
 
-test: setup
+# ruff and the import-linter layering contracts (pyproject.toml), then the tests
+lint: setup
+	@$(VENV)/bin/ruff check -q .
+	@$(VENV)/bin/lint-imports --no-cache > /dev/null || $(VENV)/bin/lint-imports --no-cache
+
+test: lint
 	@$(VENV)/bin/python -m pytest -q
+
+test-fast: lint
+	@$(VENV)/bin/python -m pytest -q -m "not slow"

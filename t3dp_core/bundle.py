@@ -126,16 +126,6 @@ class PolicyBundle:
             raise RuntimeError(f"policy produced an invalid chunk of shape {out.shape}")
         return out
 
-    def executable(self, actions: np.ndarray) -> np.ndarray:
-        """The ``n_action_steps`` (8) actions to execute from a predicted horizon: rows n_obs-1 .. n_obs-2+8.
-
-        The horizon starts ``n_obs_steps - 1`` steps in the past (training sequences are padded that way), so row
-        ``n_obs_steps - 1`` is the action for the newest observation, as in DP3.
-        """
-        cfg = self.config
-        start = cfg.n_obs_steps - 1
-        return np.asarray(actions)[start : start + cfg.n_action_steps]
-
     def info(self) -> dict[str, Any]:
         cfg = self.config
         return {

@@ -389,7 +389,6 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         if not data:
             raise BenchGraphError("no chunk arrived; status: " + " | ".join(status_lines[-5:]))
         lat = np.array([(r - s) / 1e6 for r, s in data])
-        half = len(lat) // 2
         trend = _trend(lat)
         with lock:
             olat = np.asarray(obs_lat)

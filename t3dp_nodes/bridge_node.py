@@ -1,6 +1,6 @@
 """Bridge: action chunks -> joint commands for the PiPer driver (lifecycle node ``bridge``).
 
-A thin wrapper around :class:`t3dp_nodes.bridge.BridgeLogic` (every safety rule lives and is tested there):
+A thin wrapper around :class:`t3dp_core.deploy.bridge.BridgeLogic` (every safety rule lives and is tested there):
 
 * ``/t3dp/action_chunk`` (trajectory_msgs/JointTrajectory, reliable depth 1): 16 points, names joint1..joint6 +
   gripper in any order, ``time_from_start`` at the control period, ``header.stamp`` = observation stamp.
@@ -40,7 +40,7 @@ from trajectory_msgs.msg import JointTrajectory
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
-from t3dp_nodes.bridge import (
+from t3dp_core.deploy.bridge import (
     WATCHDOG_REASONS,
     ActionChunk,
     BridgeConfig,

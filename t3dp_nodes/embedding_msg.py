@@ -23,44 +23,22 @@ message of the perception node.
 
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, MultiArrayLayout
 
+from t3dp_core.deploy.embedding import EmbeddingError, InstructionEmbedding
+
 EMBEDDING_LABEL = "embedding"
-_HEX = re.compile(r"^[0-9a-f]+$")
 
 
-class EmbeddingMessageError(ValueError):
-    """A Float32MultiArray does not follow the instruction-embedding encoding."""
+#: Malformed embeddings and messages raise the core's error (one type for both).
+EmbeddingMessageError = EmbeddingError
 
 
 class MetadataError(ValueError):
     """A ``key=value`` layout label is missing or malformed."""
-
-
-@dataclass(frozen=True)
-class InstructionEmbedding:
-    """One embedded instruction: ``vector`` (D,) float32, the encoder ``fingerprint`` (hex) and the text."""
-
-    vector: np.ndarray
-    fingerprint: str
-    instruction: str
-
-    def __post_init__(self) -> None:
-        vec = np.asarray(self.vector, dtype=np.float32)
-        if vec.ndim != 1 or vec.size == 0:
-            raise EmbeddingMessageError(f"embedding must be a non-empty 1-D vector, got shape {vec.shape}")
-        if not np.all(np.isfinite(vec)):
-            raise EmbeddingMessageError("embedding holds NaN/inf values")
-        if not _HEX.match(self.fingerprint or ""):
-            raise EmbeddingMessageError(f"fingerprint must be lowercase hex digits, got {self.fingerprint!r}")
-        if "\n" in self.instruction or "\r" in self.instruction:
-            raise EmbeddingMessageError("instruction must be one line")
-        object.__setattr__(self, "vector", vec)
 
 
 def metadata_dims(items: Mapping[str, object]) -> list[MultiArrayDimension]:

@@ -54,12 +54,9 @@ Run: ``python -m t3dp_nodes.policy_node --ros-args -p bundle:=runs/pill/policy_f
 from __future__ import annotations
 
 import sys
-import threading
-import time
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import fields
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable
 
 import numpy as np
 from builtin_interfaces.msg import Duration
@@ -67,12 +64,22 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32, Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from t3dp_core.robot import ACTION_DIM, BASE_FRAME, JOINT_NAMES
+from t3dp_core.deploy.planner import (
+    FIRST_POINTS,
+    EmbeddingRefusedError,
+    InferenceError,
+    NoConditionError,
+    NonFiniteActionError,
+    PlannerConfig,
+    PolicyLogic,
+    StaleObservationError,
+)
+from t3dp_core.robot import BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
 from t3dp_nodes.conversions import ns_to_stamp
-from t3dp_nodes.embedding_msg import EmbeddingMessageError, InstructionEmbedding, embedding_from_msg
+from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_from_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -84,7 +91,7 @@ from t3dp_nodes.params import (
     read_parameters,
     topic_name,
 )
-from t3dp_nodes.perception_node import Observation, observation_from_msg
+from t3dp_nodes.perception_node import observation_from_msg
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "policy"
@@ -99,311 +106,10 @@ NS_PER_S = 1_000_000_000
 
 
 # ------------------------------------------------------------------------------------------------ errors
-class PolicyNodeError(RuntimeError):
-    """Base of the policy node's refusals."""
-
-
-class EmbeddingRefusedError(PolicyNodeError):
-    """An embedding was computed by another text side (fingerprint) or has the wrong size."""
-
-
-class StaleObservationError(PolicyNodeError):
-    """An observation is older than ``max_observation_age_ms`` on the node clock."""
-
-
-class NoConditionError(PolicyNodeError):
-    """The bundle is conditioned on language but no accepted embedding arrived yet."""
-
-
-class NonFiniteActionError(PolicyNodeError):
-    """The policy returned NaN/inf actions (never published)."""
-
-
-class InferenceError(PolicyNodeError):
-    """``predict`` raised or returned a chunk of the wrong shape."""
-
-
 class BundleParamError(ValueError):
     """The ``bundle`` parameter does not name a bundle folder."""
 
 
-# ------------------------------------------------------------------------------------------------ logic
-class Predictor(Protocol):
-    """What the logic needs of a :class:`t3dp_core.bundle.PolicyBundle` (tests may pass a fake)."""
-
-    fingerprint: str
-
-    def predict(self, obs_history: Sequence[Any], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class ChunkResult:
-    """One computed chunk: ``positions`` (horizon, 7) [rad x6, m] in JOINT_NAMES order, published as is."""
-
-    positions: np.ndarray
-    stamp_ns: int
-    inference_ms: float
-    history_stamps_ns: tuple[int, ...]
-
-
-@dataclass
-class PolicyStats:
-    """Counters and latencies since configure (latencies: the last ``keep`` values) [ms]."""
-
-    received: int = 0
-    chunks: int = 0
-    skipped: int = 0
-    stale: int = 0
-    refused_embeddings: int = 0
-    no_condition: int = 0
-    non_finite: int = 0
-    errors: int = 0
-    inference_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
-    graph_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
-
-    def summary(self) -> dict[str, Any]:
-        def pct(values: deque, q: float) -> float | None:
-            return float(np.percentile(np.asarray(values), q)) if values else None
-
-        return {
-            "received": self.received,
-            "chunks": self.chunks,
-            "skipped": self.skipped,
-            "stale": self.stale,
-            "refused_embeddings": self.refused_embeddings,
-            "no_condition": self.no_condition,
-            "non_finite": self.non_finite,
-            "errors": self.errors,
-            "inference_p50_ms": pct(self.inference_ms, 50),
-            "inference_p99_ms": pct(self.inference_ms, 99),
-            "graph_p50_ms": pct(self.graph_ms, 50),
-            "graph_p99_ms": pct(self.graph_ms, 99),
-        }
-
-
-class PolicyLogic:
-    """Observation history, embedding check and one inference; ROS-free and thread-safe.
-
-    Args:
-        bundle: the loaded bundle (``fingerprint``, ``config``, ``predict``).
-        control_period_s: spacing of the chunk's points [s] (the bundle's).
-        max_observation_age_ms: observations older than this on the caller's clock are refused [ms]; 0 = off.
-        obs_spacing_s: wanted spacing of the observation history [s]; 0 = consecutive observations.
-        seed: DDIM noise seed of every chunk; None = fresh noise.
-        first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
-        replan_every: plan a new chunk only for an observation at least this many control periods after the last
-            planned one (DP3's protocol: execute ``n_action_steps`` = 8, then replan; the bridge executes 8 points
-            of each chunk). -1 = the bundle's ``n_action_steps``; 1 = every observation.
-    """
-
-    def __init__(
-        self,
-        bundle: Any,
-        *,
-        control_period_s: float,
-        max_observation_age_ms: float = 500.0,
-        obs_spacing_s: float = 0.1,
-        seed: int | None = 0,
-        first_point: str = "current",
-        replan_every: int = -1,
-    ) -> None:
-        if not control_period_s > 0:
-            raise ValueError(f"control_period_s must be > 0 [s], got {control_period_s}")
-        if first_point not in ("current", "sequence"):
-            raise ValueError(f"first_point must be 'current' or 'sequence', got {first_point!r}")
-        self.bundle = bundle
-        cfg = bundle.config
-        self.n_obs_steps = int(cfg.n_obs_steps)
-        self.horizon = int(cfg.horizon)
-        self.cond_dim = int(cfg.cond_dim)
-        self.control_period_s = float(control_period_s)
-        self.max_age_ns = int(max_observation_age_ms * NS_PER_MS)
-        self.spacing_ns = int(round(obs_spacing_s * NS_PER_S))
-        self.seed = seed
-        self.first_point = first_point
-        steps = int(cfg.n_action_steps) if replan_every < 0 else max(1, int(replan_every))
-        # Half a period of slack: camera stamps jitter around the control grid.
-        self.replan_ns = int(round((steps - 0.5) * control_period_s * NS_PER_S)) if steps > 1 else 0
-        self._last_planned_ns: int | None = None
-        self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
-        self.stats = PolicyStats()
-        self._lock = threading.Lock()
-        self._history: deque[Observation] = deque()
-        self._pending: Observation | None = None
-        self._embedding: InstructionEmbedding | None = None
-
-    # inputs --------------------------------------------------------------------------------------------
-    @property
-    def needs_condition(self) -> bool:
-        return self.cond_dim > 0
-
-    @property
-    def embedding(self) -> InstructionEmbedding | None:
-        return self._embedding
-
-    def on_embedding(self, emb: InstructionEmbedding) -> None:
-        """Accept ``emb`` or raise :class:`EmbeddingRefusedError` (the previous embedding stays in use)."""
-        if emb.fingerprint != self.bundle.fingerprint:
-            with self._lock:
-                self.stats.refused_embeddings += 1
-            raise EmbeddingRefusedError(
-                f"embedding refused: fingerprint {emb.fingerprint} differs from the bundle's {self.bundle.fingerprint} "
-                f"(computed by another text encoder / variant; instruction {emb.instruction!r})"
-            )
-        if emb.vector.size != self.cond_dim:
-            with self._lock:
-                self.stats.refused_embeddings += 1
-            raise EmbeddingRefusedError(
-                f"embedding refused: {emb.vector.size} values but the policy expects cond_dim {self.cond_dim}"
-            )
-        with self._lock:
-            self._embedding = emb
-
-    def check_fresh(self, obs: Observation, now_ns: int) -> None:
-        """Raise :class:`StaleObservationError` when ``obs`` is older than the limit at ``now_ns``."""
-        age = int(now_ns) - int(obs.stamp_ns)
-        if self.max_age_ns > 0 and age > self.max_age_ns:
-            raise StaleObservationError(
-                f"observation stale: {age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
-            )
-
-    def _require_fresh(self, obs: Observation, now_ns: int) -> None:
-        """:meth:`check_fresh` that also counts a refusal in ``stats.stale``."""
-        try:
-            self.check_fresh(obs, now_ns)
-        except StaleObservationError:
-            with self._lock:
-                self.stats.stale += 1
-            raise
-
-    def on_observation(self, obs: Observation, now_ns: int) -> None:
-        """Keep ``obs`` in the history and make it the pending one (a pending one not yet taken is skipped).
-
-        Raises :class:`StaleObservationError` (the observation is not kept).
-        """
-        with self._lock:
-            self.stats.received += 1
-        self._require_fresh(obs, now_ns)
-        with self._lock:
-            if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
-                self._history.clear()  # time went backwards (bag loop, restarted camera): start over
-                self._last_planned_ns = None
-                self._planning = None
-            self._history.append(obs)
-            keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
-            while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
-                self._history.popleft()
-            while len(self._history) > 64:
-                self._history.popleft()
-            if self._last_planned_ns is not None and obs.stamp_ns - self._last_planned_ns < self.replan_ns:
-                return  # the current chunk is still being executed: history only
-            if self._pending is not None:
-                self.stats.skipped += 1
-            self._pending = obs
-
-    @property
-    def has_pending(self) -> bool:
-        """Whether an observation waits to be planned for."""
-        with self._lock:
-            return self._pending is not None
-
-    def take_pending(self) -> tuple[Observation, list[Observation], InstructionEmbedding | None] | None:
-        """(newest observation, history for predict, embedding) and clear the pending slot; None if empty.
-
-        The observation counts as planned from here on (observations arriving while its chunk is computed
-        are kept in the history only); :meth:`infer` withdraws that when it publishes no chunk.
-        """
-        with self._lock:
-            obs = self._pending
-            self._pending = None
-            if obs is None:
-                return None
-            self._planning = (obs.stamp_ns, self._last_planned_ns)
-            self._last_planned_ns = int(obs.stamp_ns)
-            return obs, self._select_history(obs), self._embedding
-
-    def _withdraw_plan(self, obs: Observation) -> None:
-        """No chunk for ``obs``: the next observation may be planned for at once."""
-        with self._lock:
-            if self._planning is not None and self._planning[0] == obs.stamp_ns and self._last_planned_ns == obs.stamp_ns:
-                self._last_planned_ns = self._planning[1]
-            self._planning = None
-
-    def _select_history(self, newest: Observation) -> list[Observation]:
-        older = [o for o in self._history if o.stamp_ns < newest.stamp_ns]
-        chosen = [newest]
-        for k in range(1, self.n_obs_steps):
-            if self.spacing_ns == 0:
-                pick = older[-k] if len(older) >= k else None
-            else:
-                target = newest.stamp_ns - k * self.spacing_ns
-                pick = min(older, key=lambda o: abs(o.stamp_ns - target), default=None)
-                if pick is not None and abs(pick.stamp_ns - target) > self.spacing_ns // 2:
-                    pick = None
-            chosen.insert(0, pick if pick is not None else chosen[0])
-        return chosen
-
-    # inference ----------------------------------------------------------------------------------------
-    def infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
-              now_ns: int) -> ChunkResult:
-        """One chunk for ``obs`` (see the module doc); raises a :class:`PolicyNodeError` subclass."""
-        try:
-            result = self._infer(obs, history, embedding, now_ns)
-        except Exception:
-            self._withdraw_plan(obs)
-            raise
-        with self._lock:  # the next chunk waits until this one is executed (unless time went backwards since)
-            if not self._history or self._history[-1].stamp_ns >= obs.stamp_ns:
-                self._last_planned_ns = int(obs.stamp_ns)
-            self._planning = None
-        return result
-
-    def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
-               now_ns: int) -> ChunkResult:
-        self._require_fresh(obs, now_ns)
-        condition = None
-        if self.needs_condition:
-            if embedding is None:
-                with self._lock:
-                    self.stats.no_condition += 1
-                raise NoConditionError("no chunk: waiting for an instruction embedding on " + EMBEDDING_TOPIC)
-            condition = embedding.vector
-        t0 = time.perf_counter()
-        try:
-            seq = np.asarray(self.bundle.predict(history, condition, seed=self.seed), dtype=np.float64)
-        except (RuntimeError, ValueError) as exc:
-            with self._lock:
-                self.stats.errors += 1
-            if "invalid chunk" in str(exc):  # the bundle's own NaN/shape guard
-                with self._lock:
-                    self.stats.non_finite += 1
-                raise NonFiniteActionError(f"chunk not published: {exc}") from exc
-            raise InferenceError(f"predict failed ({type(exc).__name__}): {exc}") from exc
-        inference_ms = (time.perf_counter() - t0) * 1e3
-        if seq.shape != (self.horizon, ACTION_DIM):
-            with self._lock:
-                self.stats.errors += 1
-            raise InferenceError(f"predict returned shape {seq.shape}, expected ({self.horizon}, {ACTION_DIM})")
-        if not np.all(np.isfinite(seq)):
-            bad = sorted({JOINT_NAMES[j] for j in np.argwhere(~np.isfinite(seq))[:, 1]})
-            with self._lock:
-                self.stats.non_finite += 1
-            raise NonFiniteActionError(f"chunk not published: the policy returned NaN/inf for {', '.join(bad)}")
-        if self.first_point == "current":
-            start = self.n_obs_steps - 1
-            idx = np.minimum(np.arange(self.horizon) + start, self.horizon - 1)
-            positions = seq[idx]
-        else:
-            positions = seq
-        with self._lock:
-            self.stats.inference_ms.append(inference_ms)
-        return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
-                           history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
-
-    def record_published(self, graph_ms: float) -> None:
-        with self._lock:
-            self.stats.chunks += 1
-            self.stats.graph_ms.append(float(graph_ms))
 
 
 def chunk_to_msg(positions: np.ndarray, *, stamp_ns: int, period_s: float, frame_id: str = BASE_FRAME,
@@ -443,26 +149,33 @@ def existing_bundle() -> Callable[[Any], Path]:
     return check
 
 
+#: The planner's defaults are the node's (one definition: :class:`PlannerConfig`).
+_PLANNER = PlannerConfig()
+
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("bundle", "", "policy bundle folder (text side + DP3 + normaliser + fingerprint)", check=existing_bundle()),
     ParamSpec("observation_topic", OBSERVATION_TOPIC, "observations of the perception node", check=topic_name()),
     ParamSpec("embedding_topic", EMBEDDING_TOPIC, "instruction embeddings of the language node", check=topic_name()),
     ParamSpec("chunk_topic", CHUNK_TOPIC, "action chunks out (JointTrajectory)",
               check=topic_name(forbidden=("/joint_states",))),
-    ParamSpec("max_observation_age_ms", 500.0, "observations older than this on the node clock are refused [ms]; 0 = off",
+    ParamSpec("max_observation_age_ms", _PLANNER.max_observation_age_ms, "observations older than this on the node clock are refused [ms]; 0 = off",
               check=as_float(lo=0.0, hi=60_000.0)),
-    ParamSpec("obs_spacing_ms", -1.0, "spacing of the observation history [ms]; -1 = the bundle's control period, "
+    ParamSpec("obs_spacing_ms", _PLANNER.obs_spacing_ms, "spacing of the observation history [ms]; -1 = the bundle's control period, "
               "0 = consecutive observations", check=as_float(lo=-1.0, hi=10_000.0)),
-    ParamSpec("first_point", "current", "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
-              "or 'sequence' (the raw predicted sequence)", check=one_of(("current", "sequence"))),
-    ParamSpec("replan_every", -1, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
+    ParamSpec("first_point", _PLANNER.first_point, "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
+              "or 'sequence' (the raw predicted sequence)", check=one_of(FIRST_POINTS)),
+    ParamSpec("replan_every", _PLANNER.replan_every, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
               "execute-8-then-replan; 1 = every observation)", check=as_int(lo=-1, hi=64)),
-    ParamSpec("seed", 0, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
+    ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start", check=as_bool()),
 )
+
+
+#: Parameters that are :class:`PlannerConfig` fields.
+PLANNER_PARAMS: tuple[str, ...] = tuple(f.name for f in fields(PlannerConfig))
 
 
 def load_bundle(path: Path) -> Any:
@@ -497,18 +210,7 @@ class PolicyNode(WorkerNode):
             self.values = read_parameters(self, PARAMS)
             bundle = self._loader(self.values["bundle"])
             period = float(bundle.control_period_s)
-            spacing_ms = self.values["obs_spacing_ms"]
-            spacing_s = period if spacing_ms < 0 else spacing_ms / 1e3
-            seed = self.values["seed"]
-            logic = PolicyLogic(
-                bundle,
-                control_period_s=period,
-                max_observation_age_ms=self.values["max_observation_age_ms"],
-                obs_spacing_s=spacing_s,
-                seed=None if seed < 0 else seed,
-                first_point=self.values["first_point"],
-                replan_every=self.values["replan_every"],
-            )
+            logic = PolicyLogic(bundle, config=PlannerConfig(**{k: self.values[k] for k in PLANNER_PARAMS}))
         except (ParameterValidationError, OSError, ValueError, KeyError, RuntimeError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
@@ -649,20 +351,7 @@ def main(args: list[str] | None = None) -> int:
     return run_node(PolicyNode, name="policy", args=args, threads=1, lifecycle=True)
 
 
-__all__ = [
-    "ChunkResult",
-    "EmbeddingRefusedError",
-    "InferenceError",
-    "NoConditionError",
-    "NonFiniteActionError",
-    "PolicyLogic",
-    "PolicyNode",
-    "PolicyStats",
-    "StaleObservationError",
-    "chunk_to_msg",
-    "load_bundle",
-    "main",
-]
+__all__ = ["PARAMS", "PolicyNode", "chunk_to_msg", "load_bundle", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -233,7 +233,7 @@ def record_episode(env: TwinEnv, *, spec, start=None, seed: int = 0, split: str 
 def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bool = False, noise: bool = False,
                  seed: int = 0, episodes: int | None = None, profile: str = "640x480", max_frames: int | None = None,
                  keep_failed: bool = False, overwrite: bool = False, progress: bool = True,
-                 config: ExpertConfig | None = None) -> dict[str, Any]:
+                 config: ExpertConfig | None = None, starts: int = 1) -> dict[str, Any]:
     """Run the expert over a split and write ``out/<task>_<split>.zarr`` (and ``out/bags/<task>_<split>_<i:03d>``).
 
     Args:
@@ -244,6 +244,8 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
             succeeds: combine with ``keep_failed``).
         keep_failed: keep unsuccessful episodes too (default: only successful ones, as the paper's demos).
         overwrite: replace an existing dataset / bags of this task and split.
+        starts: demonstrations per specification, each from another object start (:func:`split_jobs`); repeat r
+            of specification i uses episode seed ``seed + i + REPEAT_SEED_STRIDE * r`` (the evaluator's rule).
 
     Returns:
         ``{"task", "split", "episodes", "successes", "expert_success_rate", "kept", "frames", "dataset",
@@ -252,16 +254,16 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
     Raises:
         DemoError: bad arguments, existing output without ``overwrite``, or no episode to keep.
     """
-    jobs = split_jobs(task_name, split)
+    jobs = split_jobs(task_name, split, starts=starts)
     if episodes is not None:
         if episodes < 1:
             raise DemoError(f"episodes must be >= 1, got {episodes}")
-        jobs = jobs[:episodes]
+        jobs = [j for j in jobs if j.spec_id < episodes]
     out = Path(out)
     name = f"{task_name}_{split}"
     dataset_path = out / f"{name}.zarr"
     bag_dir = out / "bags"
-    existing = [dataset_path] + (sorted(bag_dir.glob(f"{name}_[0-9][0-9][0-9]")) if bags else [])
+    existing = [dataset_path] + (sorted(bag_dir.glob(f"{name}_[0-9][0-9][0-9]*")) if bags else [])
     existing = [p for p in existing if p.exists()]
     if existing and not overwrite:
         raise DemoError(f"{existing[0]} exists; pass overwrite=True (--overwrite) to replace it")
@@ -278,22 +280,25 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
     with make_env(task_name, profile=profile, noise=noise_model, seed=seed) as env:
         bar = tqdm(jobs, desc=f"{name} demos", unit="ep", disable=not progress)
         for job in bar:
-            final = bag_dir / f"{name}_{job.spec_id:03d}"
-            partial = bag_dir / f".partial_{name}_{job.spec_id:03d}"
+            tag = f"{job.spec_id:03d}" + (f"_r{job.repeat}" if job.repeat else "")
+            final = bag_dir / f"{name}_{tag}"
+            partial = bag_dir / f".partial_{name}_{tag}"
             if bags and partial.exists():
                 shutil.rmtree(partial)
             try:
-                rec, episode = record_episode(env, spec=job.spec, start=job.start, seed=seed + job.spec_id, split=split,
+                rec, episode = record_episode(env, spec=job.spec, start=job.start,
+                                              seed=seed + job.spec_id + REPEAT_SEED_STRIDE * job.repeat, split=split,
                                               spec_id=job.spec_id, bag=partial if bags else None, max_frames=max_frames,
                                               config=config)
             except ExpertError as exc:
-                failures.append({"spec_id": job.spec_id, "reason": f"expert: {exc}"})
+                failures.append({"spec_id": job.spec_id, "repeat": job.repeat, "reason": f"expert: {exc}"})
                 if partial.exists():
                     shutil.rmtree(partial)
                 continue
             successes += int(rec.success)
             if not rec.success:
-                failures.append({"spec_id": job.spec_id, "reason": f"final error {rec.final_error * 100:.1f} cm"})
+                failures.append({"spec_id": job.spec_id, "repeat": job.repeat,
+                                 "reason": f"final error {rec.final_error * 100:.1f} cm"})
             if rec.success or keep_failed:
                 kept.append(episode)
                 if bags:
@@ -313,5 +318,5 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
         "task": task_name, "split": split, "episodes": len(jobs), "successes": successes,
         "expert_success_rate": successes / len(jobs), "kept": len(kept), "frames": ds.num_frames,
         "dataset": str(dataset_path), "bags": bag_paths, "failures": failures,
-        "camera": f"{intr.width}x{intr.height}", "noise": noise,
+        "camera": f"{intr.width}x{intr.height}", "noise": noise, "starts": starts,
     }

@@ -79,7 +79,7 @@ __all__ = [
 #: Gripper opening at the ready pose [m] (fully open).
 READY_OPENING = 0.07
 #: Episode length limit per task [control steps] (``done`` turns True when it is reached).
-DEFAULT_MAX_STEPS = {"move_pill_bottle": 200, "move_stapler": 200, "reach": 80}
+DEFAULT_MAX_STEPS = {"move_pill_bottle": 240, "move_stapler": 240, "reach": 80}
 #: Physics time run at reset, arm held at the ready pose, so the object settles on the table [s].
 SETTLE_TIME_S = 0.2
 #: What an episode can come to (:meth:`TwinEnv.outcome`); ``refused`` is the evaluator's (a refused chunk or action).
@@ -254,6 +254,7 @@ class TwinEnv:
         for _ in range(int(round(SETTLE_TIME_S / m.opt.timestep))):
             mujoco.mj_step(m, d)
         d.time = 0.0
+        self._target = np.r_[np.asarray(READY_Q[:6], np.float64), READY_OPENING]
         self._spec, self._start = spec_arr, start_arr
         self._episode_seed = seed
         self._steps = 0
@@ -291,6 +292,7 @@ class TwinEnv:
             raise ActionError(f"action has non-finite entries for {', '.join(bad)}; nothing was applied")
         target = np.clip(a, POSITION_LOWER, POSITION_UPPER)
         clamped = bool(np.any(target != a))
+        self._target = target.copy()
         m, d = self.model, self.data
         ctrl = d.ctrl[self._act].copy()
         for _ in range(self.physics_steps_per_control):
@@ -314,6 +316,16 @@ class TwinEnv:
         return obs, self.reward(), self._steps >= self.max_steps, info
 
     # ------------------------------------------------------------------------------------------ observation
+
+    @property
+    def target(self) -> np.ndarray:
+        """(7,) the joint target the arm servos to: the last applied action, the ready pose after reset [rad x6, m].
+
+        A caller with no new command (a holding bridge) steps with it, as the PiPer driver keeps servoing to the
+        last command it received."""
+        if self._spec is None:
+            raise EnvError("call reset() before reading the target")
+        return self._target.copy()
 
     def measured_state(self) -> np.ndarray:
         """(7,) measured joint1..joint6 [rad] and the measured gripper opening [m] (finger separation)."""

@@ -8,12 +8,17 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
 * the env is reset to specification i with start configuration i of
   ``task.start_configurations(n, seed=START_SEEDS[split] + 1000 r)`` (train: seed 0, held-out: seed 1, dev: 3,
   see :data:`t3dp_sim.demos.START_SEEDS`; reach has no starts) and episode seed ``seed + i + 1000 r``;
-* the last ``n_obs_steps`` (2) observations are kept; every ``n_action_steps`` (8) control steps the bundle
-  predicts a chunk from them and the instruction's condition (computed once per episode), with a
-  deterministic sampling seed per (seed, i, chunk), and its first ``n_action_steps`` actions are executed;
-  the camera renders only the steps whose observations the next chunk reads (the last ``n_obs_steps`` of
-  each executed chunk; every step with ``render_every_step`` or a noisy camera): the results are the same,
-  since frame k's point sampling uses seed k and the noise-free camera draws nothing;
+* every control step runs the robot's execution path, :class:`t3dp_core.deploy.loop.ExecutionLoop`, with the
+  robot's default settings (:class:`~t3dp_core.deploy.planner.PlannerConfig`,
+  :class:`~t3dp_core.deploy.bridge.BridgeConfig` at the bundle's control rate): the planner keeps the
+  observation history and plans a chunk every ``n_action_steps`` (8) steps from the instruction's embedding
+  (computed once per episode; DDIM seed fixed per episode, as the node's ``seed`` parameter fixes it), and the
+  bridge executes its first 8 points through the position limits, the 0.1 rad / 0.01 m max step and the
+  watchdog; a tick that holds steps the env with its current target (the driver servos to the last command);
+  inference takes no sim time;
+* the camera renders only the steps whose observations the planner reads
+  (:meth:`ExecutionLoop.needs_observation`; every step with ``render_every_step`` or a noisy camera): the
+  results are the same, since frame k's point sampling uses seed k and the noise-free camera draws nothing;
 * the episode ends when the task has been successful for :data:`SETTLE_STEPS` consecutive control steps
   (success-and-settled: a placement's success already requires the object released and at rest) or at the
   env's step limit (``max_steps``, :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` unless given);
@@ -21,31 +26,32 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
   ``outcome`` says what a failure came to (never lifted, toppled, not released, placed off, unsettled: see
   :meth:`t3dp_sim.env.TwinEnv.outcome`), so execution failures are told apart from wrong targets.
 
-Failure policy: when the bundle refuses its own output (``PolicyBundle.predict`` raises ``RuntimeError`` for a
-NaN / inf or misshapen chunk) or the env refuses an action (:class:`t3dp_sim.env.ActionError`), that episode
-ends there and counts as a failure, with the message under ``per_spec[i]["error"]`` and in the ``errors``
-count; the evaluation goes on. Wiring errors (a bundle for another task, observation or condition shapes the
-bundle does not take: ``ValueError``) propagate, since every episode would hit them.
+Failure policy: as on the robot, a chunk the planner refuses (the bundle returns NaN / inf) publishes nothing;
+the bridge runs out its chunk and holds, and the next observation is planned at once. Such refusals are counted
+per episode (``refusals``, the first message under ``error``; ``errors`` counts the episodes with any), as are the
+ticks that held (``holds``). A bundle that cannot run on the twin's observations at all (a predict error: wrong
+observation or condition shapes) raises :class:`EvaluationError`, since every episode would hit it.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from t3dp_core.bundle import Observation as PolicyObservation
 from t3dp_core.bundle import PolicyBundle
+from t3dp_core.deploy.embedding import InstructionEmbedding
+from t3dp_core.deploy.loop import ExecutionLoop
+from t3dp_core.deploy.planner import InferenceError, PlannerConfig
+from t3dp_core.observation import Observation as PolicyObservation
 from t3dp_core.pointcloud import decode_xyz
 from t3dp_core.tasks import get_task
 from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
-from t3dp_sim.env import OUTCOMES, ActionError, TwinEnv
+from t3dp_sim.env import OUTCOMES, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
 __all__ = ["SETTLE_STEPS", "EvaluationError", "evaluate_bundle", "format_report"]
@@ -61,12 +67,13 @@ class EvaluationError(ValueError):
 def _policy_obs(obs: TwinObservation) -> PolicyObservation:
     if obs.points is None:
         raise RuntimeError("internal: the policy was given an observation that was not rendered")
-    return PolicyObservation(points=obs.points, state=obs.state, stamp_ns=obs.stamp_ns)
+    return PolicyObservation(points=obs.points, state=obs.state, stamp_ns=obs.stamp_ns, state_stamp_ns=obs.stamp_ns)
 
 
-def _chunk_seed(seed: int, spec_id: int, chunk: int, repeat: int = 0) -> int:
-    key = [seed, spec_id, chunk] if repeat == 0 else [seed, spec_id, chunk, repeat]  # repeat 0: as before repeats
-    return int(np.random.SeedSequence(key).generate_state(1)[0])
+def _planner_seed(seed: int, job: Job) -> int:
+    """The DDIM seed of every chunk of one episode (the policy node's ``seed``), distinct per episode."""
+    key = [seed, job.spec_id] if job.repeat == 0 else [seed, job.spec_id, job.repeat]
+    return int(np.random.SeedSequence(key).generate_state(1)[0] & 0x7FFFFFFF)
 
 
 def _episode_seed(seed: int, job: Job) -> int:
@@ -76,56 +83,55 @@ def _episode_seed(seed: int, job: Job) -> int:
 def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
                  skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0) -> dict[str, Any]:
     """One closed-loop episode (the module docstring's protocol); appends each chunk's latency [ms]."""
-    cfg = bundle.config
-    n_act, n_obs = int(cfg.n_action_steps), int(cfg.n_obs_steps)
     instruction = task_spec.format_instruction(job.spec)
-    condition = bundle.condition(instruction)
+    loop = ExecutionLoop.for_bundle(bundle, planner=PlannerConfig(seed=_planner_seed(seed, job)))
+    embedding = None
+    if bundle.config.cond_dim > 0:
+        embedding = InstructionEmbedding(vector=bundle.condition(instruction), fingerprint=bundle.fingerprint,
+                                         instruction=instruction)
+    loop.start(embedding)
     obs = env.reset(spec=job.spec, start=job.start, seed=_episode_seed(seed, job))
-    history: deque[PolicyObservation] = deque([_policy_obs(obs)], maxlen=n_obs)
     if recorder is not None:
         recorder.instruction(instruction, stamp_ns=offset_ns)
         target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
         recorder.target(target, stamp_ns=offset_ns, label=instruction)
-    streak, chunk_index, error, lifted = 0, 0, None, False
-    while env.steps < env.max_steps and streak < settle_steps and error is None:
-        t0 = time.perf_counter()
-        try:
-            chunk = bundle.predict(list(history), condition, seed=_chunk_seed(seed, job.spec_id, chunk_index, job.repeat))
-        except RuntimeError as exc:
-            error = f"policy: {exc}"
+    period_ns = int(round(env.control_period_s * 1e9))
+    streak, lifted, refusals, holds, first_refusal = 0, False, 0, 0, None
+    while env.steps < env.max_steps and streak < settle_steps:
+        out = loop.step(state=obs.state, now_ns=obs.stamp_ns,
+                        observation=_policy_obs(obs) if obs.points is not None else None)
+        if out.refusal is not None:
+            if isinstance(out.refusal, InferenceError):
+                raise EvaluationError(f"the bundle cannot run on the twin's observations: {out.refusal}") from out.refusal
+            refusals += 1
+            first_refusal = first_refusal or f"policy: {out.refusal}"
+        if out.chunk is not None:
+            latencies.append(out.chunk.inference_ms)
+            if recorder is not None:
+                t = offset_ns + obs.stamp_ns
+                if obs.cloud is None or obs.points is None:
+                    raise RuntimeError("internal: recording an observation that was not rendered")
+                recorder.raw_cloud(decode_xyz(obs.cloud), env.calibration.T_base_camera, stamp_ns=t)
+                recorder.policy_points(obs.points, stamp_ns=t)
+                recorder.chunk(out.chunk.positions, stamp_ns=t, period_s=env.control_period_s,
+                               executed=loop.bridge.config.n_execute)
+                recorder.latency("policy_ms", out.chunk.inference_ms, stamp_ns=t)
+        if out.command is None:
+            holds += 1
+        action = out.command.positions if out.command is not None else env.target
+        read = not skip_unread or loop.needs_observation(obs.stamp_ns + period_ns)
+        obs, _, done, info = env.step(action, observe=read)
+        lifted = lifted or env.is_lifted()
+        streak = streak + 1 if info["success"] else 0
+        if done:
             break
-        latency_ms = (time.perf_counter() - t0) * 1e3
-        latencies.append(latency_ms)
-        if recorder is not None:
-            t = offset_ns + obs.stamp_ns
-            if obs.cloud is None or obs.points is None:
-                raise RuntimeError("internal: recording an observation that was not rendered")
-            recorder.raw_cloud(decode_xyz(obs.cloud), env.calibration.T_base_camera, stamp_ns=t)
-            recorder.policy_points(obs.points, stamp_ns=t)
-            recorder.chunk(chunk, stamp_ns=t, period_s=env.control_period_s, executed=n_act)
-            recorder.latency("policy_ms", latency_ms, stamp_ns=t)
-        chunk_index += 1
-        actions = bundle.executable(chunk)
-        for j, action in enumerate(actions):
-            read = not skip_unread or j >= len(actions) - n_obs  # the next chunk's history
-            try:
-                obs, _, done, info = env.step(action, observe=read)
-            except ActionError as exc:
-                error = f"action: {exc}"
-                break
-            if read:
-                history.append(_policy_obs(obs))
-            lifted = lifted or env.is_lifted()
-            streak = streak + 1 if info["success"] else 0
-            if done or streak >= settle_steps:
-                break
     entry: dict[str, Any] = {
         "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
-        "success": bool(env.success()) and error is None, "final_error_cm": env.final_error() * 100.0,
-        "length": env.steps, "outcome": "refused" if error is not None else env.outcome(lifted=lifted),
+        "success": bool(env.success()), "final_error_cm": env.final_error() * 100.0,
+        "length": env.steps, "outcome": env.outcome(lifted=lifted), "holds": holds, "refusals": refusals,
     }
-    if error is not None:
-        entry["error"] = error
+    if first_refusal is not None:
+        entry["error"] = first_refusal
     return entry
 
 

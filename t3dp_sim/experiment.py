@@ -376,7 +376,8 @@ def markdown_table(summary: dict) -> str:
               for v, e in summary["variants"].items() if "stage2_loss" in e]
     if stage2:
         lines += ["", "Stage II training loss, first -> last logged (mean over seeds): " + "; ".join(stage2) + "."]
-    lines += ["", f"Machine: {summary['machine']}; training seconds per variant and seed: " + ", ".join(f"{v} {e['train_seconds']['mean']:.0f}" for v, e in summary["variants"].items()) + "."]
+    seconds = ", ".join(f"{v} {e['train_seconds']['mean']:.0f}" for v, e in summary["variants"].items())
+    lines += ["", f"Machine: {summary['machine']}; training seconds per variant and seed: {seconds}."]
     return "\n".join(lines) + "\n"
 
 

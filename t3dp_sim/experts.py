@@ -20,7 +20,9 @@ up to ~0.10 m tool height, r <= 0.36 m at 0.10 m): 0.095 m for the pill bottle (
 
 Every segment follows a minimum-jerk profile in Cartesian space at :attr:`ExpertConfig.speed`; a segment whose
 joint path would exceed :attr:`ExpertConfig.max_speed_fraction` of :data:`t3dp_core.robot.VELOCITY_LIMIT` is
-slowed down until it does not. :func:`plan_expert` raises :class:`ExpertError` when a waypoint is unreachable.
+slowed down until it does not, and so is one whose action changes by more than
+:attr:`ExpertConfig.max_step_fraction` of the bridge's max step per control period. :func:`plan_expert` raises
+:class:`ExpertError` when a waypoint is unreachable.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from t3dp_core.data.store import Episode, EpisodeMeta
+from t3dp_core.deploy.bridge import BridgeConfig
 from t3dp_core.kinematics.piper import solve_ik, top_down_rotation
 from t3dp_core.robot import ACTION_DIM, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
 from t3dp_sim.env import TwinEnv
@@ -57,7 +60,10 @@ class ExpertConfig:
 
     Speeds [m/s], times [s], lengths [m]. ``place_clearance``: the object is released this far above its resting
     height. ``max_speed_fraction``: largest joint speed of the plan as a fraction of the velocity limits.
-    ``ik_tolerance``: largest accepted IK position error [m].
+    ``ik_tolerance``: largest accepted IK position error [m]. ``max_step_fraction``: largest change of
+    an action per control period as a fraction of the bridge's default max step
+    (:attr:`t3dp_core.deploy.bridge.BridgeConfig.max_step`: 0.1 rad, 0.01 m), so that the bridge executes the
+    demonstrations unchanged and a policy learns motions the robot's path can follow.
     """
 
     speed: float = 0.10
@@ -70,9 +76,10 @@ class ExpertConfig:
     place_clearance: float = 0.003
     max_speed_fraction: float = 0.5
     ik_tolerance: float = 5e-4
+    max_step_fraction: float = 0.9
 
     def __post_init__(self) -> None:
-        for name in ("speed", "vertical_speed", "min_segment_s", "max_speed_fraction", "ik_tolerance"):
+        for name in ("speed", "vertical_speed", "min_segment_s", "max_speed_fraction", "ik_tolerance", "max_step_fraction"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExpertConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("close_s", "grip_settle_s", "open_s", "hold_s", "place_clearance"):
@@ -80,6 +87,8 @@ class ExpertConfig:
                 raise ValueError(f"ExpertConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.max_speed_fraction > 1.0:
             raise ValueError(f"max_speed_fraction must be <= 1, got {self.max_speed_fraction}")
+        if self.max_step_fraction > 1.0:
+            raise ValueError(f"max_step_fraction must be <= 1, got {self.max_step_fraction}")
 
 
 @dataclass(frozen=True)
@@ -244,6 +253,7 @@ def plan_expert(env: TwinEnv, *, config: ExpertConfig | None = None) -> np.ndarr
     else:
         segments = _reach_segments(env, cfg, yaw0, float(state[6]))
     vmax = cfg.max_speed_fraction * VELOCITY_LIMIT
+    max_step = cfg.max_step_fraction * BridgeConfig(control_rate_hz=1.0 / period).max_step
     p_prev, yaw_prev, open_prev = tool0.copy(), yaw0, float(state[6])
     q_prev = _solve(p_prev, yaw_prev, state, cfg, "start")
     q_prev[6] = open_prev
@@ -262,13 +272,13 @@ def plan_expert(env: TwinEnv, *, config: ExpertConfig | None = None) -> np.ndarr
                 q[6] = open_prev + si * (seg.opening - open_prev)
                 qs.append(q.copy())
             arr = np.asarray(qs)
-            rates = np.abs(np.diff(np.vstack([q_prev, arr]), axis=0)) / period
-            ratio = float(np.max(rates / vmax))
+            steps = np.abs(np.diff(np.vstack([q_prev, arr]), axis=0))
+            ratio = float(max(np.max(steps / period / vmax), np.max(steps / max_step)))
             if ratio <= 1.0:
                 break
             n = int(math.ceil(n * ratio * 1.1))
         else:
-            raise ExpertError(f"segment {seg.name!r} exceeds the joint velocity budget even when slowed down")
+            raise ExpertError(f"segment {seg.name!r} exceeds the joint velocity or step budget even when slowed down")
         actions.extend(arr)
         q_prev = arr[-1].copy()
         p_prev, yaw_prev, open_prev = target, seg.yaw, seg.opening

@@ -32,6 +32,7 @@ def test_knn_hand_computed():
         knn_preservation(specs[:3], emb[:3], k=3)
 
 
+@pytest.mark.slow
 def test_probe_state_only_collapses_and_an_informative_condition_helps(rng):
     S, K = 4, 12
     spec = rng.uniform(-1, 1, (K, 2))
@@ -42,6 +43,7 @@ def test_probe_state_only_collapses_and_an_informative_condition_helps(rng):
     assert res["noise"]["mae"] > res["informative"]["mae"]
 
 
+@pytest.mark.slow
 def test_probe_on_unseen_specifications_rewards_a_smooth_condition(rng):
     S, K = 4, 16
     spec = rng.uniform(-1, 1, (K, 2))

@@ -83,6 +83,7 @@ def test_real_recording_without_metadata_or_reward(tmp_path):
     assert ds.episode(0).meta.spec == SPEC and np.all(ds.episode(0).reward <= 0)
 
 
+@pytest.mark.slow
 def test_a_30hz_camera_with_200hz_commands_becomes_frames_one_control_period_apart(tmp_path):
     """Real recordings: clouds at 30 Hz, teleoperation commands and joint states at 200 Hz. With
     control_period_s=0.1 the frames are every third cloud and each action is the last command before the next

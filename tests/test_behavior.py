@@ -231,6 +231,7 @@ def synthetic_batch(n: int, l: int, *, seed: int) -> dict[str, torch.Tensor]:
     }
 
 
+@pytest.mark.slow
 def test_reward_decoder_overfits_specification() -> None:
     torch.manual_seed(0)
     enc_cfg = small_config(dropout=0.0, out_dim=D)

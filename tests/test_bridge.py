@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER
-from t3dp_nodes.bridge import (
+from t3dp_core.deploy.bridge import (
     ActionChunk,
     BridgeConfig,
     BridgeConfigError,

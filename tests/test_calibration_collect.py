@@ -206,6 +206,7 @@ def stream_events(poses: np.ndarray, rng: np.random.Generator, *, intrinsics: In
     return events
 
 
+@pytest.mark.slow
 def test_twin_extrinsic_recovered_through_sphere_fits(rng):
     poses = workspace_poses()
     result = collect_from_stream(stream_events(poses, rng), target=TARGET, prior=rough_prior(),

@@ -26,6 +26,7 @@ def test_every_subcommand_has_help(capsys):
     assert "bench" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_t3dp_core_never_imports_rclpy():
     modules = [m.name for m in pkgutil.walk_packages(t3dp_core.__path__, "t3dp_core.")]
     code = "import sys, importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules) + "print('rclpy' in sys.modules)"
@@ -35,6 +36,7 @@ def test_t3dp_core_never_imports_rclpy():
     assert offenders == []
 
 
+@pytest.mark.slow
 def test_bench_preprocess_prints_one_json_object():
     # In a subprocess: the benchmark pins its process to one core.
     out = subprocess.run([sys.executable, "-m", "t3dp", "bench", "preprocess", "--json", "--iters", "100"],

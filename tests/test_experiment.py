@@ -16,6 +16,7 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 VARIANTS = ("none", "fine", "spec")
 
 
+@pytest.mark.slow
 def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     out = tmp_path / "exp"
     write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from t3dp_core.data.store import DemoDataset, DemoWriter
+from t3dp_core.deploy.bridge import BridgeConfig, clamp_target
 from t3dp_core.kinematics.piper import tool_pose
 from t3dp_core.robot import POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
 from t3dp_core.tasks import get_task
@@ -17,12 +18,20 @@ from t3dp_sim.experts import ExpertError, plan_expert, run_expert
 SAMPLE = (0, 7, 18)  # three of the 20 training specifications per task, spread over the region
 
 
-def _check_limits(actions: np.ndarray, period: float) -> None:
+def _check_limits(actions: np.ndarray, state0: np.ndarray, period: float) -> None:
+    """Within the joint limits, and every action within the bridge's max step of the one before (the first of the
+    measured start state): the bridge executes the demonstration unchanged."""
     assert np.all(actions >= POSITION_LOWER) and np.all(actions <= POSITION_UPPER)
-    rates = np.abs(np.diff(actions, axis=0)) / period
-    assert np.all(rates <= VELOCITY_LIMIT), rates.max(axis=0)
+    steps = np.abs(np.diff(np.vstack([state0, actions]), axis=0))
+    assert np.all(steps / period <= VELOCITY_LIMIT), steps.max(axis=0)
+    reference = state0
+    for a in actions:
+        out, limited, step_limited = clamp_target(a, reference, max_step=BridgeConfig(control_rate_hz=1 / period).max_step)
+        assert not limited.any() and not step_limited.any(), (a - reference)
+        reference = out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task_name", ["move_pill_bottle", "move_stapler", "reach"])
 def test_expert_succeeds_on_training_specs(task_name: str) -> None:
     task = get_task(task_name)
@@ -34,9 +43,7 @@ def test_expert_succeeds_on_training_specs(task_name: str) -> None:
             rec = run_expert(env, spec=specs[i], start=start, seed=i)
             assert rec.success, f"{task_name} spec {specs[i]} start {start}: final error {rec.final_error:.4f} m"
             assert rec.final_error < 0.5 * task.success_threshold
-            _check_limits(rec.action, env.control_period_s)
-            # the first action continues from the measured ready state
-            assert np.all(np.abs(rec.action[0] - rec.state[0]) / env.control_period_s <= VELOCITY_LIMIT)
+            _check_limits(rec.action, rec.state[0], env.control_period_s)
             assert len(rec) == rec.action.shape[0] == rec.reward.shape[0] <= env.max_steps
             assert rec.points is None and np.all(rec.cloud_stamp_ns == -1)
             assert np.allclose(np.diff(rec.timestamp), env.control_period_s)

@@ -415,6 +415,7 @@ def test_twin_closed_loop_with_the_bridge(ctx):
 
 
 # ------------------------------------------------------------------------------------------------ t3dp up
+@pytest.mark.slow
 def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
     from t3dp.cli import main as cli
 
@@ -511,14 +512,14 @@ def test_policy_replans_every_n_action_steps_like_dp3(bundles):
     """Observations every control period; a chunk only every 8 (the bridge executes 8 points of each)."""
     from t3dp_core.bundle import PolicyBundle
     from t3dp_nodes.perception_node import observation_from_msg
-    from t3dp_nodes.policy_node import PolicyLogic
+    from t3dp_core.deploy.planner import PlannerConfig, PolicyLogic
 
     def obs(stamp_ns: int, seed: int = 0):
         return observation_from_msg(observation(stamp_ns, seed=seed))
 
     bundle = PolicyBundle.load(bundles["none"])
     period_ns = int(bundle.control_period_s * 1e9)
-    logic = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=0.0)
+    logic = PolicyLogic(bundle, config=PlannerConfig(max_observation_age_ms=0.0))
     planned = []
     for k in range(24):
         ob = obs(k * period_ns + 1_000_000 * (k % 3), seed=k)  # a little stamp jitter
@@ -527,7 +528,7 @@ def test_policy_replans_every_n_action_steps_like_dp3(bundles):
         if item is not None:
             planned.append(logic.infer(*item, now_ns=ob.stamp_ns).stamp_ns // period_ns)
     assert planned == [0, 8, 16]
-    every = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=0.0, replan_every=1)
+    every = PolicyLogic(bundle, config=PlannerConfig(max_observation_age_ms=0.0, replan_every=1))
     every.on_observation(obs(0), now_ns=0)
     every.infer(*every.take_pending(), now_ns=0)
     every.on_observation(obs(period_ns, seed=1), now_ns=period_ns)
@@ -539,11 +540,11 @@ def test_policy_plans_once_for_observations_arriving_during_a_chunk(bundles):
     inference that publishes nothing (stale) lets the next observation be planned at once."""
     from t3dp_core.bundle import PolicyBundle
     from t3dp_nodes.perception_node import observation_from_msg
-    from t3dp_nodes.policy_node import PolicyLogic, StaleObservationError
+    from t3dp_core.deploy.planner import PlannerConfig, PolicyLogic, StaleObservationError
 
     bundle = PolicyBundle.load(bundles["none"])
     period_ns = int(bundle.control_period_s * 1e9)
-    logic = PolicyLogic(bundle, control_period_s=bundle.control_period_s, max_observation_age_ms=500.0)
+    logic = PolicyLogic(bundle, config=PlannerConfig(max_observation_age_ms=500.0))
     first = observation_from_msg(observation(period_ns))
     logic.on_observation(first, now_ns=first.stamp_ns)
     item = logic.take_pending()
@@ -562,3 +563,43 @@ def test_policy_plans_once_for_observations_arriving_during_a_chunk(bundles):
     nxt = observation_from_msg(observation(10 * period_ns, seed=3))
     logic.on_observation(nxt, now_ns=nxt.stamp_ns)
     assert logic.has_pending
+
+
+def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundles):
+    """Parity: for the same observations and seed, the node's chunks (positions, stamps) are the ones the twin
+    evaluator's ExecutionLoop plans, so evaluation numbers come from what the robot would be sent."""
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_core.deploy.loop import ExecutionLoop
+    from t3dp_nodes.perception_node import observation_from_msg
+
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
+    configure_activate(policy)
+    g = Graph(ctx, policy)
+    try:
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        period_ns = int(policy.bundle.control_period_s * 1e9)
+        msgs = [observation(k * period_ns, seed=k) for k in range(18)]
+        for k, msg in enumerate(msgs):
+            before = len(chunks)
+            obs_pub.publish(msg)
+            wait_until(lambda: policy.stats()["received"] == k + 1 and not policy.logic.has_pending,
+                       what=f"the policy to take observation {k}")
+            if k % 8 == 0:
+                wait_until(lambda: len(chunks) == before + 1, what=f"the chunk of observation {k}")
+        time.sleep(0.2)
+        with g.lock:
+            published = [(stamp_to_ns(m.header.stamp), np.array([p.positions for p in m.points])) for m in chunks]
+    finally:
+        g.close()
+    loop = ExecutionLoop.for_bundle(PolicyBundle.load(bundles["none"]))
+    loop.start()
+    planned = []
+    for msg in msgs:
+        ob = observation_from_msg(msg)
+        out = loop.step(state=ob.state, now_ns=ob.stamp_ns, observation=ob)
+        if out.chunk is not None:
+            planned.append((out.chunk.stamp_ns, out.chunk.positions))
+    assert [s for s, _ in published] == [s for s, _ in planned] == [0, 8 * period_ns, 16 * period_ns]
+    for (_, a), (_, b) in zip(published, planned):
+        np.testing.assert_allclose(a, b, atol=1e-6)

@@ -106,9 +106,6 @@ def test_sample_shape_range_and_determinism(policy: DP3Policy) -> None:
     assert a.abs().max() <= 1.0
     assert torch.equal(a, b)
     assert not torch.allclose(a, c)
-    chunk = policy.action_chunk(a)
-    assert chunk.shape == (3, 8, 7)
-    assert torch.equal(chunk, a[:, 1:9])
 
 
 def test_cond_changes_output(policy: DP3Policy) -> None:
@@ -199,6 +196,7 @@ def test_point_encoder_permutation_invariant_and_dim() -> None:
 
 
 # -------------------------------------------------------------------------------------- training
+@pytest.mark.slow
 def test_tiny_overfit_on_cond_dependent_actions() -> None:
     torch.manual_seed(0)
     cfg = small_cfg(down_dims=(32, 64), cond_dim=8, num_points=32)

@@ -35,6 +35,7 @@ def _preprocessor() -> CloudPreprocessor:
     return CloudPreprocessor(calibration=twin_calibration())
 
 
+@pytest.mark.slow
 def test_demos_cli_writes_dataset_and_bags_that_rebuild_it(tmp_path, capsys):
     assert cli(["sim", "demos", "--task", "reach", "--split", "train", "--out", str(tmp_path), "--bags",
                 "--episodes", "2", "--json"]) == 0
@@ -69,6 +70,7 @@ def test_demos_cli_writes_dataset_and_bags_that_rebuild_it(tmp_path, capsys):
     assert states == [max(c - STATE_LEAD_NS, 0) for c in clouds] and commands == clouds and rewards == clouds
 
 
+@pytest.mark.slow
 def test_record_episode_matches_run_expert_and_splits_pair_starts():
     job = split_jobs("reach", "train")[5]
     with TwinEnv("reach") as env:
@@ -177,6 +179,7 @@ def test_committed_bags_fit_the_budget():
     assert total <= 20e6, f"bags/ holds {total / 1e6:.1f} MB"
 
 
+@pytest.mark.slow
 def test_sim_targets_expert_and_bench_cli(tmp_path, capsys):
     assert cli(["sim", "targets", "--task", "reach", "--out", str(tmp_path / "t.png")]) == 0
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -56,6 +56,7 @@ def bundle_path(tmp_path_factory):
     return run["bundle"]
 
 
+@pytest.mark.slow
 def test_report_has_the_shape_and_finite_values(bundle_path, tmp_path):
     rrd = tmp_path / "eval.rrd"
     report = evaluate_bundle(bundle_path, task="reach", split="heldout", episodes=2, max_steps=12, progress=False, record=rrd)
@@ -79,6 +80,7 @@ def test_report_has_the_shape_and_finite_values(bundle_path, tmp_path):
     assert [e["final_error_cm"] for e in again["per_spec"]] == [e["final_error_cm"] for e in report["per_spec"]]
 
 
+@pytest.mark.slow
 def test_rendering_only_the_observations_a_chunk_reads_changes_nothing(bundle_path):
     """The evaluation renders 2 of every 8 control steps (the next chunk's history); rendering every step
     must give the same closed loop, bit for bit."""
@@ -90,6 +92,7 @@ def test_rendering_only_the_observations_a_chunk_reads_changes_nothing(bundle_pa
         assert (a["final_error_cm"], a["length"], a["success"]) == (b["final_error_cm"], b["length"], b["success"])
 
 
+@pytest.mark.slow
 def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_path):
     """Powered evaluation: 2 starts per specification, run by 2 worker processes, must be the same episodes
     (same jobs, same seeds) as one process runs; a repeat is another episode, not a copy of the first."""
@@ -107,7 +110,9 @@ def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_
         evaluate_bundle(bundle_path, task="reach", workers=2, record="x.rrd", progress=False)
 
 
-def test_refused_policy_output_is_a_failed_episode_not_a_crash(bundle_path, monkeypatch):
+def test_refused_policy_output_holds_the_arm_and_is_counted_as_on_the_robot(bundle_path, monkeypatch):
+    """NaN chunks are never executed: the bridge holds (the arm stays at the ready pose), every observation is
+    planned again, and the episode runs out as a failure with its refusals counted."""
     bundle = PolicyBundle.load(bundle_path)
     horizon = bundle.config.horizon
 
@@ -118,7 +123,8 @@ def test_refused_policy_output_is_a_failed_episode_not_a_crash(bundle_path, monk
     report = evaluate_bundle(bundle, task="reach", split="train", episodes=1, max_steps=8, progress=False)
     e = report["per_spec"][0]
     assert report["errors"] == 1 and report["success_rate"] == 0.0 and not e["success"]
-    assert e["length"] == 0 and "invalid chunk" in e["error"] and math.isfinite(e["final_error_cm"])
+    assert e["length"] == 8 and e["refusals"] == 8 and e["holds"] == 8
+    assert "invalid chunk" in e["error"] and math.isfinite(e["final_error_cm"])
     assert math.isnan(report["policy_ms_p50"]) and report["policy_calls"] == 0
 
 
@@ -129,6 +135,7 @@ def test_wiring_errors_are_refused(bundle_path):
         evaluate_bundle(bundle_path, task="reach", episodes=0, progress=False)
 
 
+@pytest.mark.slow
 def test_eval_cli_json(bundle_path, capsys):
     assert cli(["sim", "eval", "--bundle", str(bundle_path), "--task", "reach", "--split", "heldout", "--episodes", "1",
                 "--max-steps", "8", "--json"]) == 0

@@ -44,6 +44,7 @@ def tiny_config(**kw) -> BehaviorTrainConfig:
     return BehaviorTrainConfig(**base)
 
 
+@pytest.mark.slow
 def test_stage1_loss_falls_and_best_checkpoint_is_kept(spec_dataset, tmp_path):
     out = tmp_path / "run"
     result = train_behavior(dataset=spec_dataset, out=out, config=tiny_config(), progress=False)
@@ -58,6 +59,7 @@ def test_stage1_loss_falls_and_best_checkpoint_is_kept(spec_dataset, tmp_path):
     assert load_config(BehaviorTrainConfig, out / "config.yaml") == tiny_config()
 
 
+@pytest.mark.slow
 def test_stage1_resume_continues_from_last(spec_dataset, tmp_path):
     out = tmp_path / "run"
     train_behavior(dataset=spec_dataset, out=out, config=tiny_config(steps=50), progress=False)
@@ -67,6 +69,7 @@ def test_stage1_resume_continues_from_last(spec_dataset, tmp_path):
     assert steps == [25, 50, 75]
 
 
+@pytest.mark.slow
 def test_train_behavior_cli_reads_yaml(spec_dataset, tmp_path, capsys):
     from t3dp_core.config import save_config
 

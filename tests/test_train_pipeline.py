@@ -52,12 +52,14 @@ def fine_run(toy, tmp_path_factory):
     return out, train_all(dataset=toy, out=out, config=tiny_pipeline(), variant="fine", progress=False)
 
 
+@pytest.mark.slow
 def test_three_stages_each_loss_falls(fine_run):
     _, r = fine_run
     for stage in ("behavior", "align", "policy"):
         assert r[stage]["final_train_loss"] < r[stage]["first_train_loss"], stage
 
 
+@pytest.mark.slow
 def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
     _, r = fine_run
     b = PolicyBundle.load(r["bundle"])
@@ -76,6 +78,7 @@ def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
         b.predict([Observation(np.full((512, 3), np.nan, np.float32), ep.state[0])], c)
 
 
+@pytest.mark.slow
 def test_bundle_info_cli(fine_run, capsys):
     _, r = fine_run
     assert cli(["bundle", "info", r["bundle"], "--json"]) == 0
@@ -83,6 +86,7 @@ def test_bundle_info_cli(fine_run, capsys):
     assert info["variant"] == "fine" and info["horizon"] == 16 and info["size_mb"] > 0
 
 
+@pytest.mark.slow
 def test_bundle_with_other_shapes_or_text_is_refused(fine_run, tmp_path):
     _, r = fine_run
     bad = tmp_path / "bad"
@@ -101,6 +105,7 @@ def test_bundle_with_other_shapes_or_text_is_refused(fine_run, tmp_path):
         PolicyBundle.load(bad)
 
 
+@pytest.mark.slow
 def test_none_and_raw_variants_share_the_behavior_checkpoint(fine_run, toy):
     out, _ = fine_run
     cfg = tiny_pipeline()
@@ -110,6 +115,7 @@ def test_none_and_raw_variants_share_the_behavior_checkpoint(fine_run, toy):
         assert PolicyBundle.load(r["bundle"]).config.cond_dim == cond_dim
 
 
+@pytest.mark.slow
 def test_policy_training_under_torchrun_two_processes(toy, tmp_path):
     cfg = tiny_pipeline()
     save_config(dataclasses.replace(cfg.behavior, steps=20), tmp_path / "b.yaml")
@@ -126,6 +132,7 @@ def test_policy_training_under_torchrun_two_processes(toy, tmp_path):
     assert len(rows) == 1 + 1  # header + one evaluation at step 20, written once (rank 0 only)
 
 
+@pytest.mark.slow
 def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
     from t3dp_core.training.align import train_align
     from t3dp_core.training.policy import train_policy
@@ -134,7 +141,8 @@ def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
     cfg = tiny_pipeline()
     a_cfg = dataclasses.replace(cfg.align, steps=16)
     train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a", config=a_cfg, progress=False)
-    r = train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a", config=dataclasses.replace(a_cfg, steps=24), resume=True, progress=False)
+    r = train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a", config=dataclasses.replace(a_cfg, steps=24),
+                    resume=True, progress=False)
     assert [int(l.split(",")[0]) for l in (tmp_path / "a" / "loss.csv").read_text().splitlines()[1:]] == [8, 16, 24]
     p_cfg = dataclasses.replace(cfg.policy, variant="fine", steps=40)
     train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=p_cfg, progress=False)
@@ -143,6 +151,7 @@ def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
     assert PolicyBundle.load(r["bundle"]).meta["extra"]["step"] in (20, 40, 60)
 
 
+@pytest.mark.slow
 def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fine_run, toy, tmp_path):
     """The ``cpu_all_demos`` budget: nothing held back, the checkpoint is chosen on the training loss."""
     from t3dp_core.training.align import train_align
@@ -160,6 +169,7 @@ def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fin
     assert PolicyBundle.load(p["bundle"]).meta["extra"]["train_episodes"] == len(toy.episode_indices(split="train"))
 
 
+@pytest.mark.slow
 def test_oracle_variant_trains_without_text_and_snapshots_feed_the_curve(toy, tmp_path):
     """spec: stage II only writes the parser condition; stage III snapshots its EMA policy at the asked steps,
     each a loadable bundle with the oracle's condition, and the training curve lists them in step order."""

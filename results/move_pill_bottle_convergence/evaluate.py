@@ -1,4 +1,5 @@
-import json, time
+import json
+import time
 from pathlib import Path
 from t3dp_sim.curve import training_curve
 from t3dp_sim.evaluate import evaluate_bundle

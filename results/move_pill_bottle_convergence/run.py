@@ -3,7 +3,8 @@
         schedule then followed 6000 steps instead of the 9000 it started with)
     python run.py move_pill_bottle fine 32 3000 OUT/conv_fine32 1500,3000
 then evaluate.py (curves on train/dev, the choice by dev, held-out with 3 starts)."""
-import sys, json
+import sys
+import json
 from dataclasses import replace
 from pathlib import Path
 from t3dp_core.data import DemoDataset

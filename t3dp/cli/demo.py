@@ -22,15 +22,18 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_BUNDLE = REPO / "bundles" / "move_pill_bottle_fine"
-#: The twin's demonstrations move joints up to 0.25 rad per 0.1 s step: the bridge's robot default (0.1 rad) would
-#: slow the arm below what the policy learned. Half real time leaves the 2-core machine room for the graph's
-#: latency (the policy saw no latency in training).
-TWIN_OVERRIDES = {"bridge": {"max_step_rad": 0.3, "max_step_gripper_m": 0.02}, "twin": {"real_time_factor": 0.5}}
+#: The bridge, policy and perception run with the shipped parameters (config/params.yaml), as on the robot. Only
+#: the twin's clock differs: half real time leaves the 2-core machine room for the graph's latency (the policy
+#: saw no latency in training, and the twin evaluation charges none).
+TWIN_OVERRIDES = {"twin": {"real_time_factor": 0.5}}
+#: Written into the output folder the demo creates; a folder without it is never emptied.
+MARKER = ".t3dp-demo"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the embedded demo (no robot needed)")
-    p.add_argument("--out", default="outputs/demo", help="output folder (replaced)")
+    p.add_argument("--out", default="outputs/demo",
+                   help="output folder: created, or replaced if an earlier demo created it (any other non-empty folder is refused)")
     p.add_argument("--episodes", type=int, default=2, help="held-out instructions run closed loop")
     p.add_argument("--bundle", default=str(SHIPPED_BUNDLE), help="bundle to run (default: the shipped one)")
     p.set_defaults(func=run)
@@ -40,15 +43,28 @@ def run(args: argparse.Namespace) -> int:
     from t3dp.cli import CommandError
 
     out = Path(args.out)
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    _prepare_out(out)
     _preprocessing(out)
     bundle = Path(args.bundle)
     if not (bundle / "bundle.json").is_file():
         raise CommandError(f"no bundle at {bundle}: the closed-loop part of the demo needs one (t3dp experiment run)")
     _closed_loop(out, bundle, episodes=args.episodes)
     return 0
+
+
+def _prepare_out(out: Path) -> None:
+    """Create ``out``, or empty it when an earlier demo created it; refuse anything else that holds files."""
+    from t3dp.cli import CommandError
+
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / MARKER).is_file():
+            raise CommandError(f"--out {out} is a non-empty folder the demo did not create; "
+                               "choose another folder or empty it yourself")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("created by t3dp demo; the next demo with this --out replaces this folder\n")
 
 
 def _preprocessing(out: Path) -> None:

@@ -7,8 +7,8 @@ with ``control_period_s`` (real recordings: a 30 Hz camera, a 200 Hz teleoperati
 clouds at the control rate are frames: for each time t_0 + n * period of a grid starting at the first cloud,
 the cloud nearest to it if it lies within 20 % of a period (a period without one, a dropped camera frame, is
 skipped; more than 20 % of them means the camera rate is not a multiple of the control rate - 30 or 60 Hz for
-10 Hz - and the bag is refused), so frames are one control period apart as the policy is trained and run. Frames after the last command (the recording went on after the teleoperation stopped)
-are dropped.
+10 Hz - and the bag is refused), so frames are one control period apart as the policy is trained and run.
+Frames after the last command (the recording went on after the teleoperation stopped) are dropped.
 - points: ``CloudPreprocessor(cloud, seed=k)`` with the calibration file (the twin's recorder uses the same seeds,
   so its dataset and the one rebuilt from its bags are identical);
 - state: the newest ``/joint_states_single`` with stamp <= t_k, joints matched by name;

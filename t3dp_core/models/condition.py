@@ -8,7 +8,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``raw``    | pretrained            | nothing                           | masked-mean pooled tokens (D_enc, 384 for MiniLM) |
 | ``global`` | pretrained + LoRA     | LoRA + projection, L_global       | projected pooled tokens (256) |
 | ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
-| ``spec``   | - (the task's parser) | nothing                           | the parsed specification, normalised to [-1, 1] over the task's feasible box, tiled :data:`SPEC_TILE` times |
+| ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
 parser (:meth:`t3dp_core.tasks.TaskSpec.parse_instruction`) and hands the policy a condition that varies

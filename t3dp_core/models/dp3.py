@@ -394,16 +394,6 @@ class DP3Policy(nn.Module):
             trajectory = scheduler.step(model_output, t, trajectory, generator=generator).prev_sample
         return trajectory
 
-    def action_chunk(self, actions: Tensor) -> Tensor:
-        """The executed part of a sampled sequence: (B, horizon, D) -> (B, n_action_steps, D).
-
-        As in DP3, execution starts at index ``n_obs_steps - 1`` (the current observation step).
-        """
-        if actions.ndim != 3 or actions.shape[1] != self.cfg.horizon:
-            raise ValueError(f"actions must have shape (B, {self.cfg.horizon}, D), got {tuple(actions.shape)}")
-        start = self.cfg.n_obs_steps - 1
-        return actions[:, start : start + self.cfg.n_action_steps]
-
 
 # --------------------------------------------------------------------------------------- optimisation
 def build_optimizer(policy: nn.Module, cfg: PolicyTrainConfig | None = None) -> torch.optim.AdamW:

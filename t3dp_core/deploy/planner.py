@@ -1,0 +1,399 @@
+"""The policy side of deployment, without ROS: observation history, replan gate, embedding check, inference.
+
+:class:`PolicyLogic` is what the policy node (:mod:`t3dp_nodes.policy_node`) and the twin evaluator
+(:mod:`t3dp_sim.evaluate`) run: observations in (``t3dp_core.observation.Observation``: 512 points [m,
+``base_link``] + the 7-value state, stamped [ns]), the instruction embedding in, one action chunk out per plan.
+:func:`chunk_rows` is the one place that decides which rows of a predicted sequence form the published chunk;
+the bridge (:mod:`t3dp_core.deploy.bridge`) executes its first ``n_execute`` points.
+
+Chunk layout
+    ``horizon`` (16) points [rad x6, m] in ``JOINT_NAMES`` order; point k is the target for the observation's
+    stamp + k control periods. With ``first_point="current"`` (DP3's execution) point 0 is the action for the
+    current observation step (index ``n_obs_steps - 1`` of the predicted sequence, whose first rows lie in the
+    past as training pads them) and the tail repeats the last predicted action; ``"sequence"`` publishes the raw
+    predicted sequence.
+
+Replan gate
+    A new chunk is planned only for an observation at least ``replan_every`` control periods (default the
+    bundle's ``n_action_steps``, 8) after the last planned one, less half a period of stamp jitter: DP3's
+    execute-8-then-replan, since the bridge executes 8 points of each chunk. Observations in between only
+    enter the history. A stamp at or before the last one (time went backwards: a bag loop, a restarted twin)
+    clears the history and the gate.
+
+History
+    ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = one
+    control period, 0 = simply the previous observation); when none lies within half a spacing of that time
+    the newest is repeated, as training pads episode starts.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, Sequence
+
+import numpy as np
+
+from t3dp_core.deploy.embedding import InstructionEmbedding
+from t3dp_core.observation import Observation
+from t3dp_core.robot import ACTION_DIM, JOINT_NAMES
+
+NS_PER_MS = 1_000_000
+NS_PER_S = 1_000_000_000
+
+FirstPoint = Literal["current", "sequence"]
+FIRST_POINTS: tuple[str, ...] = ("current", "sequence")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerConfig:
+    """Planner settings (the policy node's parameters of the same names; checked on construction).
+
+    max_observation_age_ms: observations older than this on the caller's clock are refused [ms]; 0 = off.
+    obs_spacing_ms: wanted spacing of the observation history [ms]; -1 = the bundle's control period, 0 =
+        consecutive observations.
+    first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
+    replan_every: plan a new chunk every N control periods; -1 = the bundle's ``n_action_steps``, 1 = every
+        observation.
+    seed: DDIM noise seed of every chunk; -1 = fresh noise for each chunk.
+    """
+
+    max_observation_age_ms: float = 500.0
+    obs_spacing_ms: float = -1.0
+    first_point: FirstPoint = "current"
+    replan_every: int = -1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.max_observation_age_ms <= 60_000.0:
+            raise ValueError(f"max_observation_age_ms must be in 0 .. 60000 ms, got {self.max_observation_age_ms}")
+        if not (self.obs_spacing_ms == -1.0 or 0.0 <= self.obs_spacing_ms <= 10_000.0):
+            raise ValueError(f"obs_spacing_ms must be -1 or in 0 .. 10000 ms, got {self.obs_spacing_ms}")
+        if self.first_point not in FIRST_POINTS:
+            raise ValueError(f"first_point must be one of {FIRST_POINTS}, got {self.first_point!r}")
+        if not (self.replan_every == -1 or 1 <= self.replan_every <= 64):
+            raise ValueError(f"replan_every must be -1 or in 1 .. 64, got {self.replan_every}")
+        if not -1 <= self.seed <= 2**31 - 1:
+            raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
+
+
+def chunk_rows(sequence: np.ndarray, *, n_obs_steps: int, first_point: FirstPoint = "current") -> np.ndarray:
+    """The published chunk (horizon, D) of a predicted sequence (horizon, D) (see the module doc)."""
+    seq = np.asarray(sequence)
+    if first_point == "sequence":
+        return seq
+    horizon = seq.shape[0]
+    idx = np.minimum(np.arange(horizon) + (n_obs_steps - 1), horizon - 1)
+    return seq[idx]
+
+
+class PlannerError(RuntimeError):
+    """Base of the planner's refusals (no chunk for this observation)."""
+
+
+class EmbeddingRefusedError(PlannerError):
+    """An embedding was computed by another text side (fingerprint) or has the wrong size."""
+
+
+class StaleObservationError(PlannerError):
+    """An observation is older than ``max_observation_age_ms`` on the caller's clock."""
+
+
+class NoConditionError(PlannerError):
+    """The bundle is conditioned on language but no accepted embedding arrived yet."""
+
+
+class NonFiniteActionError(PlannerError):
+    """The policy returned NaN/inf actions (never published)."""
+
+
+class InferenceError(PlannerError):
+    """``predict`` raised or returned a chunk of the wrong shape."""
+
+
+class Predictor(Protocol):
+    """What the logic needs of a :class:`t3dp_core.bundle.PolicyBundle` (tests may pass a fake)."""
+
+    fingerprint: str
+
+    def predict(self, obs_history: Sequence[Any], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """One computed chunk: ``positions`` (horizon, 7) [rad x6, m] in JOINT_NAMES order, published as is."""
+
+    positions: np.ndarray
+    stamp_ns: int
+    inference_ms: float
+    history_stamps_ns: tuple[int, ...]
+
+
+@dataclass
+class PolicyStats:
+    """Counters and latencies since configure (latencies: the last ``keep`` values) [ms]."""
+
+    received: int = 0
+    chunks: int = 0
+    skipped: int = 0
+    stale: int = 0
+    refused_embeddings: int = 0
+    no_condition: int = 0
+    non_finite: int = 0
+    errors: int = 0
+    inference_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    graph_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: deque, q: float) -> float | None:
+            return float(np.percentile(np.asarray(values), q)) if values else None
+
+        return {
+            "received": self.received,
+            "chunks": self.chunks,
+            "skipped": self.skipped,
+            "stale": self.stale,
+            "refused_embeddings": self.refused_embeddings,
+            "no_condition": self.no_condition,
+            "non_finite": self.non_finite,
+            "errors": self.errors,
+            "inference_p50_ms": pct(self.inference_ms, 50),
+            "inference_p99_ms": pct(self.inference_ms, 99),
+            "graph_p50_ms": pct(self.graph_ms, 50),
+            "graph_p99_ms": pct(self.graph_ms, 99),
+        }
+
+
+class PolicyLogic:
+    """Observation history, embedding check and one inference; ROS-free and thread-safe.
+
+    Args:
+        bundle: the loaded bundle (``fingerprint``, ``config``, ``predict``, ``control_period_s``).
+        config: the planner settings (:class:`PlannerConfig`; the robot's defaults when omitted).
+        control_period_s: spacing of the chunk's points [s]; default the bundle's.
+    """
+
+    def __init__(self, bundle: Any, *, config: PlannerConfig | None = None, control_period_s: float | None = None) -> None:
+        config = config or PlannerConfig()
+        period = float(bundle.control_period_s if control_period_s is None else control_period_s)
+        if not period > 0:
+            raise ValueError(f"control_period_s must be > 0 [s], got {period}")
+        self.bundle = bundle
+        self.config = config
+        cfg = bundle.config
+        self.n_obs_steps = int(cfg.n_obs_steps)
+        self.horizon = int(cfg.horizon)
+        self.cond_dim = int(cfg.cond_dim)
+        self.control_period_s = period
+        self.max_age_ns = int(config.max_observation_age_ms * NS_PER_MS)
+        spacing_s = period if config.obs_spacing_ms < 0 else config.obs_spacing_ms / 1e3
+        self.spacing_ns = int(round(spacing_s * NS_PER_S))
+        self.seed = None if config.seed < 0 else int(config.seed)
+        self.first_point = config.first_point
+        steps = int(cfg.n_action_steps) if config.replan_every < 0 else max(1, int(config.replan_every))
+        # Half a period of slack: camera stamps jitter around the control grid.
+        self.replan_ns = int(round((steps - 0.5) * period * NS_PER_S)) if steps > 1 else 0
+        self._last_planned_ns: int | None = None
+        self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
+        self.stats = PolicyStats()
+        self._lock = threading.Lock()
+        self._history: deque[Observation] = deque()
+        self._pending: Observation | None = None
+        self._embedding: InstructionEmbedding | None = None
+
+    # inputs --------------------------------------------------------------------------------------------
+    @property
+    def needs_condition(self) -> bool:
+        return self.cond_dim > 0
+
+    @property
+    def embedding(self) -> InstructionEmbedding | None:
+        return self._embedding
+
+    def on_embedding(self, emb: InstructionEmbedding) -> None:
+        """Accept ``emb`` or raise :class:`EmbeddingRefusedError` (the previous embedding stays in use)."""
+        if emb.fingerprint != self.bundle.fingerprint:
+            with self._lock:
+                self.stats.refused_embeddings += 1
+            raise EmbeddingRefusedError(
+                f"embedding refused: fingerprint {emb.fingerprint} differs from the bundle's {self.bundle.fingerprint} "
+                f"(computed by another text encoder / variant; instruction {emb.instruction!r})"
+            )
+        if emb.vector.size != self.cond_dim:
+            with self._lock:
+                self.stats.refused_embeddings += 1
+            raise EmbeddingRefusedError(
+                f"embedding refused: {emb.vector.size} values but the policy expects cond_dim {self.cond_dim}"
+            )
+        with self._lock:
+            self._embedding = emb
+
+    def check_fresh(self, obs: Observation, now_ns: int) -> None:
+        """Raise :class:`StaleObservationError` when ``obs`` is older than the limit at ``now_ns``."""
+        age = int(now_ns) - int(obs.stamp_ns)
+        if self.max_age_ns > 0 and age > self.max_age_ns:
+            raise StaleObservationError(
+                f"observation stale: {age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
+            )
+
+    def _require_fresh(self, obs: Observation, now_ns: int) -> None:
+        """:meth:`check_fresh` that also counts a refusal in ``stats.stale``."""
+        try:
+            self.check_fresh(obs, now_ns)
+        except StaleObservationError:
+            with self._lock:
+                self.stats.stale += 1
+            raise
+
+    def on_observation(self, obs: Observation, now_ns: int) -> None:
+        """Keep ``obs`` in the history and make it the pending one (a pending one not yet taken is skipped).
+
+        Raises :class:`StaleObservationError` (the observation is not kept).
+        """
+        with self._lock:
+            self.stats.received += 1
+        self._require_fresh(obs, now_ns)
+        with self._lock:
+            if self._history and obs.stamp_ns <= self._history[-1].stamp_ns:
+                self._history.clear()  # time went backwards (bag loop, restarted camera): start over
+                self._last_planned_ns = None
+                self._planning = None
+            self._history.append(obs)
+            keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
+            while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
+                self._history.popleft()
+            while len(self._history) > 64:
+                self._history.popleft()
+            if self._last_planned_ns is not None and obs.stamp_ns - self._last_planned_ns < self.replan_ns:
+                return  # the current chunk is still being executed: history only
+            if self._pending is not None:
+                self.stats.skipped += 1
+            self._pending = obs
+
+    def would_plan(self, stamp_ns: int) -> bool:
+        """Whether an observation stamped ``stamp_ns`` would be planned for (the replan gate alone).
+
+        The twin evaluator renders only the observations the planner reads: those it would plan for and the
+        ones its history picks before them.
+        """
+        with self._lock:
+            return self._last_planned_ns is None or int(stamp_ns) - self._last_planned_ns >= self.replan_ns \
+                or int(stamp_ns) <= self._last_planned_ns
+
+    @property
+    def has_pending(self) -> bool:
+        """Whether an observation waits to be planned for."""
+        with self._lock:
+            return self._pending is not None
+
+    def take_pending(self) -> tuple[Observation, list[Observation], InstructionEmbedding | None] | None:
+        """(newest observation, history for predict, embedding) and clear the pending slot; None if empty.
+
+        The observation counts as planned from here on (observations arriving while its chunk is computed
+        are kept in the history only); :meth:`infer` withdraws that when it publishes no chunk.
+        """
+        with self._lock:
+            obs = self._pending
+            self._pending = None
+            if obs is None:
+                return None
+            self._planning = (obs.stamp_ns, self._last_planned_ns)
+            self._last_planned_ns = int(obs.stamp_ns)
+            return obs, self._select_history(obs), self._embedding
+
+    def _withdraw_plan(self, obs: Observation) -> None:
+        """No chunk for ``obs``: the next observation may be planned for at once."""
+        with self._lock:
+            if self._planning is not None and self._planning[0] == obs.stamp_ns and self._last_planned_ns == obs.stamp_ns:
+                self._last_planned_ns = self._planning[1]
+            self._planning = None
+
+    def _select_history(self, newest: Observation) -> list[Observation]:
+        older = [o for o in self._history if o.stamp_ns < newest.stamp_ns]
+        chosen = [newest]
+        for k in range(1, self.n_obs_steps):
+            if self.spacing_ns == 0:
+                pick = older[-k] if len(older) >= k else None
+            else:
+                target = newest.stamp_ns - k * self.spacing_ns
+                pick = min(older, key=lambda o: abs(o.stamp_ns - target), default=None)
+                if pick is not None and abs(pick.stamp_ns - target) > self.spacing_ns // 2:
+                    pick = None
+            chosen.insert(0, pick if pick is not None else chosen[0])
+        return chosen
+
+    # inference ----------------------------------------------------------------------------------------
+    def infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
+              now_ns: int) -> ChunkResult:
+        """One chunk for ``obs`` (see the module doc); raises a :class:`PlannerError` subclass."""
+        try:
+            result = self._infer(obs, history, embedding, now_ns)
+        except Exception:
+            self._withdraw_plan(obs)
+            raise
+        with self._lock:  # the next chunk waits until this one is executed (unless time went backwards since)
+            if not self._history or self._history[-1].stamp_ns >= obs.stamp_ns:
+                self._last_planned_ns = int(obs.stamp_ns)
+            self._planning = None
+        return result
+
+    def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
+               now_ns: int) -> ChunkResult:
+        self._require_fresh(obs, now_ns)
+        condition = None
+        if self.needs_condition:
+            if embedding is None:
+                with self._lock:
+                    self.stats.no_condition += 1
+                raise NoConditionError("no chunk: waiting for an instruction embedding")
+            condition = embedding.vector
+        t0 = time.perf_counter()
+        try:
+            seq = np.asarray(self.bundle.predict(history, condition, seed=self.seed), dtype=np.float64)
+        except (RuntimeError, ValueError) as exc:
+            with self._lock:
+                self.stats.errors += 1
+            if "invalid chunk" in str(exc):  # the bundle's own NaN/shape guard
+                with self._lock:
+                    self.stats.non_finite += 1
+                raise NonFiniteActionError(f"chunk not published: {exc}") from exc
+            raise InferenceError(f"predict failed ({type(exc).__name__}): {exc}") from exc
+        inference_ms = (time.perf_counter() - t0) * 1e3
+        if seq.shape != (self.horizon, ACTION_DIM):
+            with self._lock:
+                self.stats.errors += 1
+            raise InferenceError(f"predict returned shape {seq.shape}, expected ({self.horizon}, {ACTION_DIM})")
+        if not np.all(np.isfinite(seq)):
+            bad = sorted({JOINT_NAMES[j] for j in np.argwhere(~np.isfinite(seq))[:, 1]})
+            with self._lock:
+                self.stats.non_finite += 1
+            raise NonFiniteActionError(f"chunk not published: the policy returned NaN/inf for {', '.join(bad)}")
+        positions = chunk_rows(seq, n_obs_steps=self.n_obs_steps, first_point=self.first_point)
+        with self._lock:
+            self.stats.inference_ms.append(inference_ms)
+        return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
+                           history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
+
+    def record_published(self, graph_ms: float) -> None:
+        with self._lock:
+            self.stats.chunks += 1
+            self.stats.graph_ms.append(float(graph_ms))
+
+
+__all__ = [
+    "ChunkResult",
+    "EmbeddingRefusedError",
+    "FIRST_POINTS",
+    "InferenceError",
+    "NoConditionError",
+    "NonFiniteActionError",
+    "PlannerConfig",
+    "PlannerError",
+    "PolicyLogic",
+    "PolicyStats",
+    "Predictor",
+    "StaleObservationError",
+    "chunk_rows",
+]

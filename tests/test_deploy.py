@@ -1,0 +1,162 @@
+"""The deployment path without ROS: the planner feeding the bridge (ExecutionLoop), as the twin evaluator runs it.
+
+A fake bundle stands in for the policy: its predicted sequence is a ramp from the newest observation's state, so
+every command can be traced to the chunk row it came from.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from t3dp_core.deploy.bridge import BridgeConfig, HoldReason
+from t3dp_core.deploy.embedding import InstructionEmbedding
+from t3dp_core.deploy.loop import ExecutionLoop, LoopConfigError
+from t3dp_core.deploy.planner import NoConditionError, NonFiniteActionError, PlannerConfig, chunk_rows
+from t3dp_core.observation import Observation
+
+PERIOD_NS = 100_000_000
+HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
+STEP = np.array([0.02] * 6 + [0.001])
+
+
+class FakeBundle:
+    """Row k of the predicted sequence = newest state + (k - 1) * step (row 1 is the current step's action)."""
+
+    fingerprint = "0123abcd"
+    control_period_s = 0.1
+
+    def __init__(self, *, cond_dim: int = 0, step: np.ndarray = STEP, nan_calls: tuple[int, ...] = ()) -> None:
+        self.config = SimpleNamespace(n_obs_steps=2, horizon=16, n_action_steps=8, cond_dim=cond_dim)
+        self.step = step
+        self.nan_calls = nan_calls
+        self.calls: list[tuple[tuple[int, ...], int | None]] = []
+
+    def predict(self, history, condition, *, seed=None):
+        self.calls.append((tuple(int(o.stamp_ns) for o in history), seed))
+        if len(self.calls) - 1 in self.nan_calls:
+            return np.full((16, 7), np.nan)
+        newest = history[-1]
+        offset = float(newest.points[0, 0])  # the points matter: a wrong observation gives other actions
+        return newest.state + offset + (np.arange(16)[:, None] - 1) * self.step
+
+
+def obs(k: int, state: np.ndarray, *, seed: int | None = None) -> Observation:
+    rng = np.random.default_rng(k if seed is None else seed)
+    pts = rng.uniform(-0.001, 0.001, (512, 3)).astype(np.float32)
+    return Observation(points=pts, state=state, stamp_ns=k * PERIOD_NS, state_stamp_ns=k * PERIOD_NS)
+
+
+def run(loop: ExecutionLoop, steps: int, *, render=lambda loop, k: True) -> list:
+    """Drive the loop like the evaluator: the arm reaches every command (state = last target)."""
+    q, out = HOME.copy(), []
+    for k in range(steps):
+        ob = obs(k, q) if render(loop, k) else None
+        res = loop.step(state=q, now_ns=k * PERIOD_NS, observation=ob)
+        out.append(res)
+        if res.command is not None:
+            q = res.command.positions.copy()
+    return out
+
+
+def test_chunk_rows_start_at_the_current_step_and_pad_with_the_last():
+    seq = np.arange(16)[:, None] * np.ones((1, 7))
+    rows = chunk_rows(seq, n_obs_steps=2)
+    assert rows[:, 0].tolist() == list(range(1, 16)) + [15]
+    assert np.array_equal(chunk_rows(seq, n_obs_steps=2, first_point="sequence"), seq)
+
+
+def test_loop_executes_eight_rows_per_chunk_and_replans_every_eight_steps():
+    bundle = FakeBundle()
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start()
+    out = run(loop, 24)
+    planned = [k for k, r in enumerate(out) if r.chunk is not None]
+    assert planned == [0, 8, 16]
+    assert all(r.command is not None for r in out)  # no idle tick between chunks
+    # step k executes row (k - planned) + 1 of its chunk: the newest state + (k - planned) * step
+    for p in planned:
+        base = out[p - 1].command.positions if p else HOME
+        for j in range(8):
+            offset = float(obs(p, base).points[0, 0])
+            np.testing.assert_allclose(out[p + j].command.positions, base + offset + j * STEP, atol=1e-9)
+            assert out[p + j].command.index == j
+    # the history pairs the newest observation with the one a control period before it
+    assert [c[0] for c in bundle.calls] == [(0, 0), (7 * PERIOD_NS, 8 * PERIOD_NS), (15 * PERIOD_NS, 16 * PERIOD_NS)]
+
+
+def test_loop_never_steps_further_than_the_bridge_allows():
+    bundle = FakeBundle(step=np.array([0.5] * 6 + [0.05]))  # 5 rad/s asked for: 5x the bridge's max step
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start()
+    out = run(loop, 16)
+    q = np.vstack([HOME] + [r.command.positions for r in out if r.command is not None])
+    steps = np.abs(np.diff(q, axis=0))
+    limit = BridgeConfig().max_step
+    assert np.all(steps <= limit + 1e-12) and np.any(np.isclose(steps, limit))
+    assert any(r.command.step_limited.any() for r in out)
+
+
+def test_rendering_only_the_observations_the_planner_reads_changes_nothing():
+    every = FakeBundle()
+    a = ExecutionLoop.for_bundle(every)
+    a.start()
+    ra = run(a, 30)
+    sparse = FakeBundle()
+    b = ExecutionLoop.for_bundle(sparse)
+    b.start()
+    rendered = []
+
+    def render(loop, k):
+        wanted = k == 0 or loop.needs_observation(k * PERIOD_NS)
+        rendered.append(wanted)
+        return wanted
+
+    rb = run(b, 30, render=render)
+    assert sparse.calls == every.calls
+    for x, y in zip(ra, rb):
+        np.testing.assert_array_equal(x.command.positions, y.command.positions)
+    assert sum(rendered) <= 2 * 4 + 1  # two observations per chunk, not thirty
+
+
+def test_a_refused_chunk_publishes_nothing_and_the_next_observation_is_planned():
+    bundle = FakeBundle(nan_calls=(1,))  # the second chunk comes back NaN
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start()
+    out = run(loop, 12)
+    assert isinstance(out[8].refusal, NonFiniteActionError)
+    assert out[8].command is None and out[8].hold_reason is HoldReason.NO_CHUNK  # the first chunk's 8 rows are spent
+    assert out[9].chunk is not None and out[9].command is not None  # planned at once on the next observation
+    assert all(np.all(np.isfinite(r.command.positions)) for r in out if r.command is not None)
+
+
+def test_a_conditioned_bundle_plans_only_with_its_own_embedding():
+    bundle = FakeBundle(cond_dim=4)
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start()
+    first = loop.step(state=HOME, now_ns=0, observation=obs(0, HOME))
+    assert isinstance(first.refusal, NoConditionError) and first.command is None
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start(InstructionEmbedding(vector=np.ones(4, np.float32), fingerprint=bundle.fingerprint, instruction="go"))
+    assert loop.step(state=HOME, now_ns=0, observation=obs(0, HOME)).command is not None
+
+
+def test_loop_refuses_a_bridge_that_does_not_fit_the_bundle():
+    with pytest.raises(LoopConfigError, match="horizon"):
+        ExecutionLoop.for_bundle(FakeBundle(), bridge=BridgeConfig(chunk_length=8))
+    with pytest.raises(LoopConfigError, match="Hz"):
+        ExecutionLoop.for_bundle(FakeBundle(), bridge=BridgeConfig(control_rate_hz=20.0))
+
+
+def test_planner_config_is_checked_and_fixes_every_chunks_seed():
+    with pytest.raises(ValueError, match="first_point"):
+        PlannerConfig(first_point="middle")
+    with pytest.raises(ValueError, match="replan_every"):
+        PlannerConfig(replan_every=0)
+    bundle = FakeBundle()
+    loop = ExecutionLoop.for_bundle(bundle, planner=PlannerConfig(seed=7))
+    loop.start()
+    run(loop, 17)
+    assert [seed for _, seed in bundle.calls] == [7, 7, 7]
