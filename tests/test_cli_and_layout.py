@@ -58,3 +58,20 @@ def test_bench_unknown_preset_is_a_one_line_error(target, capsys):
     assert cli(["bench", target, "--preset", "gpu"]) == 1
     err = capsys.readouterr().err
     assert "unknown preset 'gpu'; choose from paper, cpu" in err and "Traceback" not in err
+
+
+def test_demo_never_empties_a_folder_it_did_not_create(tmp_path):
+    from t3dp.cli import CommandError
+    from t3dp.cli.demo import MARKER, _prepare_out
+
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    with pytest.raises(CommandError, match="did not create"):
+        _prepare_out(mine)
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    out = tmp_path / "demo"
+    _prepare_out(out)  # created: marked as the demo's
+    (out / "old.rrd").write_text("x")
+    _prepare_out(out)  # an earlier demo's folder is replaced
+    assert sorted(p.name for p in out.iterdir()) == [MARKER]
