@@ -6,8 +6,9 @@ A thin wrapper around :class:`t3dp_core.deploy.bridge.BridgeLogic` (every safety
   gripper in any order, ``time_from_start`` at the control period, ``header.stamp`` = observation stamp.
 * ``joint_state_topic`` (default ``/joint_states_single``, best effort depth 20): the measured state, matched
   by name; its time of receipt feeds the watchdog.
-* ``/t3dp/estop`` (std_msgs/Bool, reliable, transient local): true = stop now and latch; subscribed from
-  ``on_configure`` on, so the e-stop also latches while the node is inactive.
+* ``/t3dp/estop`` (std_msgs/Bool): true = stop now and latch; subscribed from ``on_configure`` on, so the e-stop
+  also latches while the node is inactive, and from any publisher (reliable or best effort, volatile or latched:
+  :data:`t3dp_nodes.qos.ESTOP_SUBSCRIPTIONS`).
 * service ``/t3dp/enable`` (std_srvs/SetBool): the bridge starts **disabled**; enabling is refused while the
   e-stop is pressed or the node is not active, and clears the e-stop latch once the e-stop is released.
 * A timer at ``control_rate_hz`` (10 Hz) calls ``tick`` and publishes the command, if any, on
@@ -162,7 +163,8 @@ class BridgeNode(ReleasingNode):
             "state_sub": self.create_subscription(
                 JointState, values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES
             ),
-            "estop_sub": self.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, qos.LATCHED),
+            **{f"estop_sub_{k}": self.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, profile)
+               for k, profile in enumerate(qos.ESTOP_SUBSCRIPTIONS)},
             "enable_srv": self.create_service(SetBool, ENABLE_SERVICE, self._on_enable),
             "timer": self.create_timer(1.0 / config.control_rate_hz, self._on_timer),
         }

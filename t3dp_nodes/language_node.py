@@ -1,7 +1,9 @@
 """Language: instruction text -> instruction embedding for the policy (lifecycle node ``language``).
 
-Input ``/t3dp/instruction`` (std_msgs/String, reliable, transient local depth 1: publishers must be transient
-local too). Each instruction is checked with the task's ``parse_instruction`` (param ``task``, one of
+Input ``/t3dp/instruction`` (std_msgs/String) from any reliable publisher, latched (transient local: a late
+language node still gets the last instruction) or not (``ros2 topic pub`` defaults):
+:data:`t3dp_nodes.qos.INSTRUCTION_SUBSCRIPTIONS`. The same text again within :data:`DUPLICATE_WINDOW_S` is taken for
+the same sample delivered through the second subscription and ignored. Each instruction is checked with the task's ``parse_instruction`` (param ``task``, one of
 :data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification.
 Accepted instructions are embedded with the text side named by param ``text_encoder``: a policy bundle folder
 (its trained text side and fingerprint: what the policy accepts) or an encoder (``"minilm"`` by default: the
@@ -23,6 +25,7 @@ Run: ``python -m t3dp_nodes.language_node --ros-args -p task:=move_pill_bottle``
 from __future__ import annotations
 
 import sys
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -154,6 +157,9 @@ class LanguageLogic:
         return LanguageResult(instruction, emb, None)
 
 
+#: The same instruction text arriving again within this time [s] is a duplicate delivery, not a new instruction.
+DUPLICATE_WINDOW_S = 0.5
+
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("task", "move_pill_bottle", "task family whose template and feasible region instructions must follow",
               check=one_of(TASKS)),
@@ -188,7 +194,8 @@ class LanguageNode(ReleasingNode):
         self.status: StatusReporter | None = None
         self._status_pub = None
         self._emb_pub = None
-        self._sub = None
+        self._subs: list = []
+        self._last_rx: tuple[str, float] | None = None
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
@@ -213,7 +220,8 @@ class LanguageNode(ReleasingNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         ret = super().on_activate(state)  # enable the publisher before a latched instruction arrives
-        self._sub = self.create_subscription(String, INSTRUCTION_TOPIC, self._on_instruction, qos.LATCHED)
+        self._subs = [self.create_subscription(String, INSTRUCTION_TOPIC, self._on_instruction, profile)
+                      for profile in qos.INSTRUCTION_SUBSCRIPTIONS]
         return ret
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -221,9 +229,9 @@ class LanguageNode(ReleasingNode):
         return super().on_deactivate(state)
 
     def _destroy_subscription(self) -> None:
-        if self._sub is not None:
-            self.destroy_subscription(self._sub)
-            self._sub = None
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
 
     def _release(self) -> None:
         self._destroy_subscription()
@@ -238,6 +246,10 @@ class LanguageNode(ReleasingNode):
     def _on_instruction(self, msg: String) -> None:
         if self.logic is None or self.status is None:
             return
+        now = time.monotonic()
+        if self._last_rx is not None and self._last_rx[0] == msg.data and now - self._last_rx[1] < DUPLICATE_WINDOW_S:
+            return  # the same sample through the other subscription (a latched publisher matches both)
+        self._last_rx = (msg.data, now)
         try:
             result = self.logic.on_instruction(msg.data)
         except Exception as exc:  # noqa: BLE001 - an encoder failure must not kill the node

@@ -20,9 +20,13 @@ Compatibility notes (DDS request/offer rules):
 * Depth 1 on the camera cloud keeps the newest frame only: a slow preprocessing step then works on the freshest
   cloud instead of a queue of old ones. Joint states use depth 20 (>= 10: bursts at 200 Hz are not dropped when
   Python stalls).
-* A transient-local subscription does *not* match a volatile publisher. Publishers of ``/t3dp/instruction`` and
-  ``/t3dp/estop`` must therefore use :data:`LATCHED` too (as the graph table says); late subscribers then get the
-  last sample.
+* A transient-local subscription does *not* match a volatile publisher, and a reliable one does not match a
+  best-effort publisher. Operators publish the e-stop and instructions with whatever their tool uses
+  (``ros2 topic pub`` and rqt: reliable volatile; a pedal node or Foxglove may publish best effort; a latched
+  publisher: transient local), so these inputs are subscribed several times, each subscription matching a kind of
+  publisher (:data:`ESTOP_SUBSCRIPTIONS`, :data:`INSTRUCTION_SUBSCRIPTIONS`): the latched one gives a late
+  subscriber the last sample, the volatile ones match every other publisher. A publisher matched by two of them is
+  delivered twice; both handlers are idempotent (pressing a pressed e-stop, embedding the same instruction).
 """
 
 from __future__ import annotations
@@ -53,5 +57,15 @@ JOINT_COMMAND: QoSProfile = _profile(reliable=True, depth=1)
 OBSERVATION: QoSProfile = _profile(reliable=True, depth=1)
 #: ``/t3dp/status``: reliable with room for a burst of reasons.
 STATUS: QoSProfile = _profile(reliable=True, depth=50)
+#: Operator inputs from default-QoS tools: reliable, volatile.
+OPERATOR_RELIABLE: QoSProfile = _profile(reliable=True, depth=10)
+#: Operator inputs from best-effort publishers (this subscription matches every publisher).
+OPERATOR_BEST_EFFORT: QoSProfile = _profile(reliable=False, depth=10)
+#: ``/t3dp/estop``: from any publisher, latched ones included (a bridge started after the press still sees it).
+ESTOP_SUBSCRIPTIONS: tuple[QoSProfile, ...] = (LATCHED, OPERATOR_RELIABLE, OPERATOR_BEST_EFFORT)
+#: ``/t3dp/instruction``: latched publishers (the documented ``ros2 topic pub -w 1 --qos-durability
+#: transient_local``) and default-QoS ones.
+INSTRUCTION_SUBSCRIPTIONS: tuple[QoSProfile, ...] = (LATCHED, OPERATOR_RELIABLE)
 
-__all__ = ["ACTION_CHUNK", "JOINT_COMMAND", "JOINT_STATES", "LATCHED", "OBSERVATION", "SENSOR_DATA", "STATUS"]
+__all__ = ["ACTION_CHUNK", "ESTOP_SUBSCRIPTIONS", "INSTRUCTION_SUBSCRIPTIONS", "JOINT_COMMAND", "JOINT_STATES", "LATCHED",
+           "OBSERVATION", "OPERATOR_BEST_EFFORT", "OPERATOR_RELIABLE", "SENSOR_DATA", "STATUS"]

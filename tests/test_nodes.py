@@ -328,10 +328,21 @@ def test_language_valid_instruction_gives_an_embedding_with_the_fingerprint(lang
     assert f"fingerprint={minilm.fingerprint}" in labels and f"instruction={GOOD}" in labels
     np.testing.assert_allclose(emb.vector, minilm.embed(GOOD), rtol=1e-5, atol=1e-6)
     rig.h.wait_status("language", "instruction accepted")
+    rig.h.spin_for(0.6)
+    assert len(rig.emb) == 1  # the latched publisher matches both subscriptions: one sample, one embedding
     # repeated instruction: served from the cache
     rig.pub.publish(String(data=GOOD))
     rig.h.spin_until(lambda: len(rig.emb) >= 2, what="the cached embedding")
     assert rig.node.logic.calls == 1
+
+
+def test_language_hears_a_default_qos_publisher(language):
+    """``ros2 topic pub /t3dp/instruction ...`` without QoS flags (reliable volatile) is heard too."""
+    rig = language
+    pub = rig.h.publisher(String, "/t3dp/instruction", 10)
+    pub.publish(String(data=GOOD))
+    rig.h.spin_until(lambda: rig.emb, what="an embedding for a default-QoS instruction")
+    assert embedding_from_msg(rig.emb[-1]).instruction == GOOD
 
 
 @pytest.mark.parametrize(
@@ -514,6 +525,28 @@ def test_bridge_estop_stops_commands_and_latches(bridge):
     rig.chunk_pub.publish(rig.chunk(ramp(step=0.005)))
     rig.h.spin_until(lambda: len(rig.cmds) > n, what="commands after re-enable")
     assert not rig.on_joint_states
+
+
+@pytest.mark.parametrize("publisher_qos", ["default", "best_effort", "latched"])
+def test_bridge_estop_works_from_any_publisher_within_one_control_period(bridge, publisher_qos):
+    """ros2 topic pub / rqt (default QoS: reliable volatile), a best-effort pedal node, a latched publisher: each
+    stops the commands within one control period (0.1 s)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    profile = {"default": 10, "best_effort": QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+               "latched": qos.LATCHED}[publisher_qos]
+    rig = bridge
+    pub = rig.h.publisher(Bool, "/t3dp/estop", profile)
+    assert rig.enable().success
+    rig.chunk_pub.publish(rig.chunk(ramp(step=0.002)))
+    rig.h.spin_until(lambda: len(rig.cmds) >= 2, what="commands")
+    pressed_ns = rig.h.node.get_clock().now().nanoseconds
+    pub.publish(Bool(data=True))
+    rig.h.spin_until(lambda: rig.node.logic.estop_latched, timeout=2.0, what="the e-stop to latch")
+    rig.h.spin_for(0.4)
+    late = [m for m in rig.cmds if stamp_to_ns(m.header.stamp) > pressed_ns + 100_000_000]
+    assert not late, f"{len(late)} commands more than one control period after the press"
+    assert not rig.enable().success  # still pressed
 
 
 def test_bridge_rejects_a_chunk_with_nan(bridge):
