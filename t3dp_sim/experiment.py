@@ -4,7 +4,7 @@
 
 1. Demonstrations: the expert's 20 training demos (one per training specification, start i) — made once,
    reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
-   probe (their instructions never reach training; ``OUT/data/<task>_probe.npz``, made once).
+   probe (their instructions never reach training; ``OUT/data/<task>_probe<sources>.npz``, made once).
 2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
    encoder, demos, splits and optimisation budget (``BUDGETS``).
 3. Closed-loop evaluation of every bundle on the 20 held-out specifications (and the 20 training ones).
@@ -141,7 +141,7 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
                    budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
                    starts: int = 1, workers: int = 1, max_steps: int | None = None, probe_steps: int = 1500,
-                   progress: bool = True) -> dict:
+                   probe_sources: int = 4, progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
 
     Args:
@@ -154,6 +154,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         workers: evaluation episodes run in this many processes at once (2 uses both cores here).
         max_steps: evaluation episode step limit (default the task's, as every table uses).
         probe_steps: optimiser steps of each action-probe fit (:func:`t3dp_core.analysis.probe.same_state_probe`).
+        probe_sources: start configurations of the probe's expert runs (each runs every held-out specification).
 
     Every run is evaluated on the held-out, dev and (``eval_train``) training splits with evaluation seed
     ``EVAL_SEED_OFFSET + seed``; choices are made on dev, held-out is reported.
@@ -183,12 +184,12 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         train_behavior(dataset=dataset, out=behavior, config=replace(cfg.behavior, seed=0), progress=progress)
     heldout = get_task(task).splits()["heldout"]
     instructions = [get_task(task).format_instruction(s) for s in heldout]
-    probe_path = out / "data" / f"{task}_probe.npz"  # expert runs, deterministic: made once
+    probe_path = out / "data" / f"{task}_probe{probe_sources}.npz"  # expert runs, deterministic: made once
     if probe_path.is_file():
         with np.load(probe_path) as z:
             probe_states, probe_targets = z["states"], z["targets"]
     else:
-        probe_states, probe_targets = probe_data(task)
+        probe_states, probe_targets = probe_data(task, sources=probe_sources)
         probe_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = probe_path.with_name(probe_path.stem + ".partial.npz")
         np.savez(tmp, states=probe_states, targets=probe_targets)

@@ -49,7 +49,7 @@ def test_probe_on_unseen_specifications_rewards_a_smooth_condition(rng):
     spec = rng.uniform(-1, 1, (K, 2))
     states = np.repeat(rng.normal(size=(S, 1, 7)), K, axis=1)
     targets = np.concatenate([np.repeat(spec[None], S, axis=0), np.zeros((S, K, 1))], axis=2)
-    res = same_state_probe(states, targets, {"state_only": None, "smooth": spec, "lookup": rng.normal(size=(K, 8))}, steps=600, spec_folds=4)
+    res = same_state_probe(states, targets, {"state_only": None, "smooth": spec, "lookup": rng.normal(size=(K, 8))}, steps=200, spec_folds=4)
     assert res["smooth"]["folds"] == S * 4
     assert res["smooth"]["mae"] < 0.7 * res["lookup"]["mae"]  # a lookup-table condition cannot generalise to new specs
     assert res["smooth"]["mae"] < 0.7 * res["state_only"]["mae"]
