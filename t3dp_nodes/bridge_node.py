@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -216,9 +217,12 @@ class BridgeNode(ReleasingNode):
             if self.logic is None:
                 return
             try:
-                self.logic.on_joint_state(joint_positions_from_msg(msg), now)
+                self.logic.on_joint_state(joint_positions_from_msg(msg), now, steady_ns=time.monotonic_ns())
             except (JointStateError, StateRejectedError) as exc:
-                self.status.warn(f"joint state ignored: {exc}")
+                if self.logic.state_problem is not None:  # an impossible reading: holding, an error
+                    self.status.error(str(exc), key="state:impossible")
+                else:
+                    self.status.warn(f"joint state ignored: {exc}")
 
     def _on_chunk(self, msg: JointTrajectory) -> None:
         now = self._now_ns()
@@ -262,7 +266,7 @@ class BridgeNode(ReleasingNode):
         with self._lock:
             if self.logic is None or not self._active:
                 return
-            cmd = self.logic.tick(now)
+            cmd = self.logic.tick(now, steady_ns=time.monotonic_ns())
             if cmd is None:
                 reason = self.logic.hold_reason
                 if reason in WATCHDOG_REASONS:

@@ -24,9 +24,15 @@ TASK = get_task("move_pill_bottle")
 SPEC = (0.30, 0.05)
 
 
-def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitter_ns=0):
+#: A pose within the PiPer's limits [rad x6, m].
+POSE = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
+
+
+def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitter_ns=0, bad_frame=None):
     calib = twin_calibration()
-    states = np.linspace(0, 0.3, frames)[:, None] * np.ones((1, 7))
+    states = POSE + np.linspace(0, 0.03, frames)[:, None] * np.ones((1, 7))
+    if bad_frame is not None:
+        states[bad_frame, 0] = 2.9  # joint1 beyond its 2.618 rad limit: a reading the driver can publish
     with BagWriter(path) as bag:
         bag.string(INSTRUCTION, TASK.format_instruction(SPEC), stamp_ns=0)
         if with_meta:
@@ -72,6 +78,13 @@ def test_to_dataset_rebuilds_frames_through_the_same_preprocessing(tmp_path):
     np.testing.assert_allclose(ep.timestamp, [0, 0.1, 0.2, 0.3])
 
 
+def test_to_dataset_refuses_an_impossible_joint_reading(tmp_path):
+    write_episode_bag(tmp_path / "ep", bad_frame=2)
+    pre = CloudPreprocessor(calibration=twin_calibration())
+    with pytest.raises(BagError, match=r"ep: frame 2 .*joint1 measured at 2.900 rad, outside its limits"):
+        bags_to_dataset([tmp_path / "ep"], tmp_path / "d.zarr", preprocessor=pre, progress=False)
+
+
 def test_real_recording_without_metadata_or_reward(tmp_path):
     write_episode_bag(tmp_path / "ep", with_meta=False, with_reward=False)
     pre = CloudPreprocessor(calibration=twin_calibration())
@@ -90,7 +103,7 @@ def test_a_30hz_camera_with_200hz_commands_becomes_frames_one_control_period_apa
     frame (the target in force one control period later)."""
     calib = twin_calibration()
     cloud_ns, cmd_ns, duration_ns = 33_333_333, 5_000_000, 1_000_000_000
-    q = lambda t: np.full(7, 0.2 * t / 1e9)  # noqa: E731 - a slow ramp [rad], gripper [m]
+    q = lambda t: POSE + np.full(7, 0.02 * t / 1e9)  # noqa: E731 - a slow ramp [rad], gripper [m], within the limits
 
     def record(path, cloud_stamps):
         with BagWriter(path) as bag:

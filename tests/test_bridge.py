@@ -286,9 +286,9 @@ def test_chunk_older_than_the_timeout_holds():
     # stamp + 1000 ms = t0 + 500 ms: ticks at t0+100..t0+500 execute, later ones hold
     assert [c is not None for c in cmds] == [True] * 5 + [False] * 3
     assert logic.hold_reason is HoldReason.NO_CHUNK  # dropped after the trip
-    logic.on_joint_state(logic.last_command, t0 + 6 * PERIOD)
-    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 6 * PERIOD), t0 + 6 * PERIOD)
-    assert logic.tick(t0 + 6 * PERIOD + 1) is not None
+    logic.on_joint_state(logic.last_command, t0 + 9 * PERIOD)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 9 * PERIOD), t0 + 9 * PERIOD)
+    assert logic.tick(t0 + 9 * PERIOD + 1) is not None
 
 
 def test_stale_chunk_reason_is_reported():
@@ -409,3 +409,154 @@ def test_no_command_ever_holds_non_finite_values_under_random_input(rng):
             assert np.all(np.isfinite(cmd.positions))
             assert np.all(cmd.positions >= POSITION_LOWER) and np.all(cmd.positions <= POSITION_UPPER)
             assert np.all(np.abs(cmd.positions - q) <= logic.config.max_step + 1e-12)
+
+
+# ------------------------------------------------------------------------------------------------ impossible states
+def test_a_reading_outside_the_limits_holds_and_never_becomes_a_jump():
+    """joint1 read at 2.9 rad (the driver can publish it): refused, the bridge holds; the command never jumps to the
+    limit (before, the reference switched to the reading and the command went -0.335 -> 2.618 rad in one tick)."""
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    first = logic.tick(t0 + PERIOD)
+    assert first is not None
+    bad = HOME.copy()
+    bad[0] = 2.9
+    with pytest.raises(StateRejectedError, match="joint1 measured at 2.900 rad, outside its limits"):
+        logic.on_joint_state(bad, t0 + 2 * PERIOD)
+    assert logic.tick(t0 + 2 * PERIOD) is None and logic.hold_reason is HoldReason.STATE_OUT_OF_LIMITS
+    assert logic.state_problem is not None and not logic.has_chunk
+    # a valid reading again: still nothing until a fresh chunk, then steps continue from where the arm is
+    logic.on_joint_state(first.positions, t0 + 3 * PERIOD)
+    assert logic.tick(t0 + 3 * PERIOD) is None and logic.hold_reason is HoldReason.NO_CHUNK
+    logic.on_chunk(make_chunk(ramp(first.positions), stamp_ns=t0 + 3 * PERIOD), t0 + 3 * PERIOD)
+    cmd = logic.tick(t0 + 4 * PERIOD)
+    assert cmd is not None and np.all(np.abs(cmd.positions - first.positions) <= BridgeConfig().max_step + 1e-12)
+    # within the tolerance is a reading, not an error (encoders overshoot the limits a little)
+    edge = HOME.copy()
+    edge[0] = POSITION_UPPER[0] + 0.04
+    logic.on_joint_state(edge, t0 + 5 * PERIOD)
+
+
+def test_a_backwards_clock_jump_drops_motion_and_a_fresh_chunk_resumes_at_once():
+    """A restarted twin or a looping bag rewinds /clock: the bridge resets its motion instead of falling silent
+    until the clock catches up (it used to hold 75 s: its last command lay 'in the future')."""
+    t0 = 100_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert all(c is not None for c in run(logic, t0 + PERIOD, 3))
+    back = 1_000 * MS  # the clock restarts near zero
+    logic.on_joint_state(logic.last_command, back)
+    assert logic.tick(back) is None and logic.hold_reason is HoldReason.CLOCK_JUMPED and not logic.has_chunk
+    logic.on_chunk(make_chunk(ramp(logic.last_command), stamp_ns=back), back)
+    resumed = run(logic, back + PERIOD, 3)
+    assert all(c is not None for c in resumed)
+
+
+def test_the_state_watchdog_runs_on_the_steady_clock_when_the_node_clock_stalls():
+    """A paused /clock (bag paused, twin frozen) must not blind the watchdog: state age is measured on the steady
+    clock the node passes."""
+    t0 = 10_000 * MS
+    logic = BridgeLogic(BridgeConfig())
+    logic.on_joint_state(HOME, t0, steady_ns=5 * MS)
+    assert logic.set_enabled(True)[0]
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert logic.tick(t0, steady_ns=50 * MS) is not None  # 45 ms old on the steady clock
+    # the node clock stands still at t0 while 2 s pass on the steady clock: the reading is stale
+    assert logic.tick(t0 + PERIOD // 2 + 1, steady_ns=2_000 * MS) is None
+    assert logic.hold_reason is HoldReason.STALE_STATE
+
+
+# ------------------------------------------------------------------------------------------------ invariants
+def _invariant_run(ops) -> None:
+    cfg = BridgeConfig()
+    logic = BridgeLogic(cfg)
+    now, steady = 10_000 * MS, 0
+    measured, measured_at, enabled, prev_cmd = None, None, False, None
+    commands = 0
+    for op, value in ops:
+        if op == "period":  # one control period of a driver that follows its commands, then the tick
+            now += PERIOD
+            steady += PERIOD
+            q = logic.last_command if logic.last_command is not None else HOME
+            reading = q + value * np.array([1.0] * 6 + [0.0])
+            try:
+                logic.on_joint_state(reading, now, steady_ns=steady)
+                measured, measured_at = reading, steady
+            except StateRejectedError:  # lagging past a limit: an impossible reading
+                measured = None
+            op = "tick"
+        if op == "advance":
+            now += int(value * MS)
+            steady += abs(int(value * MS))
+        elif op == "state":
+            try:
+                logic.on_joint_state(value, now, steady_ns=steady)
+                measured, measured_at = np.asarray(value, float), steady
+            except StateRejectedError:  # NaN readings are ignored; impossible (out-of-limit) ones stop everything
+                if logic.state_problem is not None:
+                    measured = None
+        elif op == "chunk":
+            stamp, targets = value
+            try:
+                logic.on_chunk(make_chunk(targets, stamp_ns=now + int(stamp * MS)), now)
+            except ChunkRejectedError:
+                pass
+        elif op == "enable":
+            ok = logic.set_enabled(value)[0]
+            enabled = bool(value and ok)
+        elif op == "estop":
+            logic.on_estop(value)
+            if value:
+                enabled = False
+        elif op == "tick":
+            cmd = logic.tick(now, steady_ns=steady)
+            if cmd is None:
+                continue
+            commands += 1
+            q = cmd.positions
+            assert enabled and not logic.estop_latched, "a command while disabled or e-stopped"
+            assert np.all(np.isfinite(q)), "a non-finite command"
+            assert np.all(q >= POSITION_LOWER) and np.all(q <= POSITION_UPPER), "a command outside the limits"
+            assert measured is not None and steady - measured_at <= cfg.state_timeout_ms * MS, "a command on a stale state"
+            near_prev = prev_cmd is not None and np.all(np.abs(q - prev_cmd) <= cfg.max_step + 1e-9)
+            near_measured = np.all(np.abs(q - np.clip(measured, POSITION_LOWER, POSITION_UPPER)) <= cfg.max_step + 1e-9)
+            assert near_prev or near_measured, "a step larger than the max step from both the last command and the arm"
+            prev_cmd = q.copy()
+    return commands
+
+
+def test_bridge_invariants_hold_for_any_sequence_of_inputs():
+    """Property test (hypothesis) over chunks, states, clock and enable/e-stop sequences: every command is finite,
+    within the limits, within the max step of the previous command or of the measured arm, and none is issued
+    while disabled, e-stopped or on a stale (or impossible) joint state."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    joint = st.one_of(st.floats(min_value=-4.0, max_value=4.0), st.sampled_from([np.nan, np.inf, -np.inf]))
+    vec7 = st.lists(joint, min_size=7, max_size=7).map(np.array)
+    near = st.lists(st.floats(min_value=-0.5, max_value=0.5), min_size=7, max_size=7).map(lambda v: HOME + np.array(v))
+    far_chunk = st.lists(st.one_of(vec7, near), min_size=16, max_size=16).map(np.array)
+    near_chunk = near.map(lambda row: np.repeat(row[None], 16, axis=0))
+    chunk = st.tuples(st.sampled_from([0.0, 0.0, -50.0, -900.0, -2000.0, 300.0]), st.one_of(near_chunk, near_chunk, far_chunk))
+    lag = st.sampled_from([0.0, 0.0, 0.02, -0.05, 0.2])  # the arm on the command, lagging, or blocked
+    period = st.tuples(st.just("period"), lag)
+    op = st.one_of(
+        period, period, period, period,
+        st.tuples(st.just("chunk"), chunk), st.tuples(st.just("chunk"), chunk), st.tuples(st.just("chunk"), chunk),
+        st.tuples(st.just("advance"), st.sampled_from([1.0, 50.0, 250.0, -5_000.0])),
+        st.tuples(st.just("state"), st.one_of(vec7, near)),
+        st.tuples(st.just("enable"), st.sampled_from([True, True, False])),
+        st.tuples(st.just("estop"), st.booleans()),
+        st.tuples(st.just("tick"), st.none()),
+    )
+    start = [("enable", True), ("state", HOME), ("chunk", (0.0, np.repeat((HOME + 0.4)[None], 16, axis=0)))]
+    total = []
+
+    @settings(max_examples=150, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(st.lists(op, min_size=10, max_size=60))
+    def check(ops):
+        total.append(_invariant_run(start + ops))
+
+    check()
+    assert sum(total) > 100  # the sequences do reach the arm: the invariants are checked on real commands

@@ -37,6 +37,7 @@ from t3dp_core.bags.io import BagError, read_messages
 from t3dp_core.bags.topics import CLOUD, EPISODE, INSTRUCTION, JOINT_COMMANDS, JOINT_STATES, REWARD
 from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
 from t3dp_core.pointcloud import CloudPreprocessor, cloud_from_message
+from t3dp_core.deploy.bridge import BridgeConfig, out_of_limits
 from t3dp_core.robot import joint_vector
 from t3dp_core.tasks import get_task
 
@@ -131,6 +132,11 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
             from t3dp_core.kinematics.piper import tool_position
 
             rew.append(-float(np.linalg.norm(tool_position(states[i][1]).reshape(-1)[:2] - np.asarray(meta.spec[:2]))))
+    tolerance = BridgeConfig().state_tolerance
+    for k, (q, a) in enumerate(zip(st, act)):
+        problem = out_of_limits(q, tolerance=tolerance) or out_of_limits(a, tolerance=tolerance, what="commanded at")
+        if problem is not None:  # an impossible reading (or command) must not become training data
+            raise BagError(f"{path}: frame {k} (t={stamps[k]} ns): {problem}")
     ts = (np.asarray(stamps, np.float64) - stamps[0]) / 1e9
     return Episode(point_cloud=np.stack(points), state=np.stack(st), action=np.stack(act), reward=np.asarray(rew), meta=meta, timestamp=ts)
 

@@ -30,7 +30,16 @@ Holding = publishing nothing
     and the node publishes nothing. The AgileX driver servos to the last command it received, which is at most
     one step away from where the arm was, so the arm stays where it is; a silent bridge can never move the arm.
     A watchdog trip also drops the current chunk: only a fresh chunk resumes motion.
-    ``hold_reason`` tells why the last tick returned ``None``.
+    ``hold_reason`` tells why the last tick returned ``None``. The state's age is measured on a steady clock the
+    node passes (``steady_ns``), so a paused ``/clock`` cannot blind the watchdog.
+
+Impossible states and clock jumps
+    A finite joint reading outside the position limits by more than ``state_limit_tolerance_rad`` (0.05 rad;
+    0.005 m for the gripper) is refused (:class:`StateRejectedError`) and the bridge holds and drops its chunk
+    until a reading within the limits arrives: it never steps toward, or from, an impossible state. A backwards
+    jump of the node clock by more than half a period (a restarted twin, a looping ``bag play --clock``) drops the
+    motion and the command timing (one tick reports :attr:`HoldReason.CLOCK_JUMPED`); the next fresh chunk
+    resumes at once.
 
 Enable and e-stop
     The bridge starts **disabled** (safe default): nothing is commanded until ``set_enabled(True)``
@@ -82,10 +91,13 @@ class HoldReason(str, enum.Enum):
     STALE_STATE = "joint state is stale"
     STALE_CHUNK = "action chunk is stale"
     TOO_EARLY = "less than half a control period since the last command"
+    STATE_OUT_OF_LIMITS = "the measured joint state lies outside the joint limits"
+    CLOCK_JUMPED = "the clock jumped backwards: motion dropped, waiting for a fresh chunk"
 
 
 #: Hold reasons that are the watchdog tripping (reported as warnings by the node).
-WATCHDOG_REASONS = frozenset({HoldReason.NO_STATE, HoldReason.STALE_STATE, HoldReason.STALE_CHUNK})
+WATCHDOG_REASONS = frozenset({HoldReason.NO_STATE, HoldReason.STALE_STATE, HoldReason.STALE_CHUNK,
+                              HoldReason.STATE_OUT_OF_LIMITS, HoldReason.CLOCK_JUMPED})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +116,9 @@ class BridgeConfig:
     max_tracking_rad: when an arm joint's last command is further than this from its measured position, steps
         are taken from the measured position [rad].
     period_tolerance: relative tolerance on the ``time_from_start`` spacing.
+    state_limit_tolerance_rad: a measured arm joint further than this outside its position limits (the gripper:
+        a tenth of it, in m) is an impossible reading: the bridge holds until a reading within the limits arrives
+        [rad].
     """
 
     control_rate_hz: float = 10.0
@@ -115,6 +130,7 @@ class BridgeConfig:
     state_timeout_ms: float = 100.0
     max_tracking_rad: float = 0.3
     period_tolerance: float = 0.05
+    state_limit_tolerance_rad: float = 0.05
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
@@ -151,12 +167,20 @@ class BridgeConfig:
             bad(f"max_tracking_rad must be >= max_step_rad ({self.max_step_rad}), got {self.max_tracking_rad}")
         if not 0.0 < self.period_tolerance < 0.5:
             bad(f"period_tolerance must be in (0, 0.5), got {self.period_tolerance}")
+        if not 0.0 <= self.state_limit_tolerance_rad <= 0.2:
+            bad(f"state_limit_tolerance_rad must be in [0, 0.2] rad, got {self.state_limit_tolerance_rad}")
         if tuple(self.joint_names) != JOINT_NAMES:
             bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
 
     @property
     def period_ns(self) -> int:
         return int(round(NS_PER_S / self.control_rate_hz))
+
+    @property
+    def state_tolerance(self) -> np.ndarray:
+        """(7,) how far a measured entry may lie outside the position limits [rad x6, m]."""
+        t = self.state_limit_tolerance_rad
+        return np.array([t] * 6 + [t / 10.0], dtype=np.float64)
 
     @property
     def max_step(self) -> np.ndarray:
@@ -193,6 +217,20 @@ class Command:
     limited: np.ndarray
     #: Entries moved by the max-step clamp.
     step_limited: np.ndarray
+
+
+def out_of_limits(q: np.ndarray, *, tolerance: np.ndarray, what: str = "measured at") -> str | None:
+    """Why ``q`` (7,) [rad x6, m] lies outside the position limits by more than ``tolerance`` (7,), or None.
+
+    One rule for the bridge (an impossible reading) and the dataset builder (a recording with one)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    outside = (q < POSITION_LOWER - tolerance) | (q > POSITION_UPPER + tolerance)
+    if not np.any(outside):
+        return None
+    j = int(np.argmax(outside))
+    unit = "m" if j == 6 else "rad"
+    return (f"{JOINT_NAMES[j]} {what} {q[j]:.3f} {unit}, outside its limits "
+            f"[{POSITION_LOWER[j]:g}, {POSITION_UPPER[j]:g}] {unit} (tolerance {tolerance[j]:g})")
 
 
 def clamp_target(
@@ -241,10 +279,13 @@ class BridgeLogic:
         self._estop_latched = False
         self._chunk: _Active | None = None
         self._measured: np.ndarray | None = None
-        self._measured_rx_ns: int | None = None
+        self._measured_rx_ns: int | None = None  # steady clock
+        self._state_invalid: str | None = None
+        self._latest_now_ns: int | None = None
         self._last_cmd: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
         self._continuous = False
+        self._clock_jumped = False
         self.hold_reason: HoldReason | None = HoldReason.DISABLED
 
     # ------------------------------------------------------------------------------------------- state
@@ -312,15 +353,48 @@ class BridgeLogic:
             return "e-stop released: still latched, re-enable via /t3dp/enable"
         return "e-stop released"
 
-    def on_joint_state(self, positions: np.ndarray, now_ns: int) -> None:
-        """Measured positions (7,) in JOINT_NAMES order [rad x6, m], received at ``now_ns``."""
+    def on_joint_state(self, positions: np.ndarray, now_ns: int, *, steady_ns: int | None = None) -> None:
+        """Measured positions (7,) in JOINT_NAMES order [rad x6, m], received at ``now_ns`` (node clock).
+
+        ``steady_ns``: the time of receipt on a clock that never stalls or jumps (``time.monotonic_ns``; default
+        ``now_ns``), on which the state watchdog measures, so a paused or rewound ``/clock`` cannot blind it.
+
+        Raises :class:`StateRejectedError` for a wrong size or NaN/inf, and for a reading outside the position
+        limits by more than ``state_limit_tolerance_rad``: an impossible state, on which the bridge holds (drops
+        its motion) until a reading within the limits arrives.
+        """
+        self._observe_clock(now_ns)
         q = np.asarray(positions, dtype=np.float64).reshape(-1)
         if q.size != len(JOINT_NAMES):
             raise StateRejectedError(f"joint state must have {len(JOINT_NAMES)} positions, got {q.size}")
         if not np.all(np.isfinite(q)):
             raise StateRejectedError("joint state holds NaN/inf positions")
+        problem = out_of_limits(q, tolerance=self.config.state_tolerance)
+        if problem is not None:
+            self._state_invalid = problem
+            self._drop_motion()
+            raise StateRejectedError(f"impossible joint state, holding: {self._state_invalid}")
+        self._state_invalid = None
         self._measured = q.copy()
-        self._measured_rx_ns = int(now_ns)
+        self._measured_rx_ns = int(now_ns if steady_ns is None else steady_ns)
+
+    @property
+    def state_problem(self) -> str | None:
+        """Why the last joint reading was refused as impossible (out of limits), or None."""
+        return self._state_invalid
+
+    def _observe_clock(self, now_ns: int) -> None:
+        """A backwards jump of the node clock (a restarted twin, a looping ``bag play --clock``) drops the motion
+        and the command timing, as perception and the policy reset their histories; the next fresh chunk resumes."""
+        now_ns = int(now_ns)
+        last = self._latest_now_ns
+        if last is not None and now_ns < last - self.config.period_ns // 2:
+            self._drop_motion()
+            self._last_cmd_ns = None
+            self._clock_jumped = True
+            self._latest_now_ns = now_ns
+        elif last is None or now_ns > last:
+            self._latest_now_ns = now_ns
 
     def validate_chunk(self, chunk: ActionChunk, now_ns: int) -> np.ndarray:
         """The chunk's targets (chunk_length, 7) in JOINT_NAMES order, or :class:`ChunkRejectedError`."""
@@ -378,6 +452,7 @@ class BridgeLogic:
         Returns False when it is valid but dropped because the bridge is disabled or e-stopped; raises
         :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
         """
+        self._observe_clock(now_ns)
         targets = self.validate_chunk(chunk, now_ns)
         if not self._enabled or self._estop_latched:
             return False
@@ -391,19 +466,29 @@ class BridgeLogic:
             self._drop_motion()
         return None
 
-    def tick(self, now_ns: int) -> Command | None:
-        """The command for this control period, or None (hold: publish nothing; see ``hold_reason``)."""
+    def tick(self, now_ns: int, *, steady_ns: int | None = None) -> Command | None:
+        """The command for this control period, or None (hold: publish nothing; see ``hold_reason``).
+
+        ``now_ns``: the node clock (chunk stamps live on it); ``steady_ns``: the clock of ``on_joint_state``'s
+        ``steady_ns`` (default ``now_ns``)."""
         cfg = self.config
         now_ns = int(now_ns)
+        steady = now_ns if steady_ns is None else int(steady_ns)
+        self._observe_clock(now_ns)
+        if self._clock_jumped:
+            self._clock_jumped = False
+            return self._hold(HoldReason.CLOCK_JUMPED, drop=True)
         if self._estop_latched:
             return self._hold(HoldReason.ESTOP)
         if not self._enabled:
             return self._hold(HoldReason.DISABLED)
+        if self._state_invalid is not None:
+            return self._hold(HoldReason.STATE_OUT_OF_LIMITS, drop=True)
         if self._chunk is None:
             return self._hold(HoldReason.NO_CHUNK)
         if self._measured is None or self._measured_rx_ns is None:
             return self._hold(HoldReason.NO_STATE, drop=True)
-        if now_ns - self._measured_rx_ns > cfg.state_timeout_ms * NS_PER_MS:
+        if steady - self._measured_rx_ns > cfg.state_timeout_ms * NS_PER_MS:
             return self._hold(HoldReason.STALE_STATE, drop=True)
         if now_ns - self._chunk.stamp_ns > cfg.chunk_timeout_ms * NS_PER_MS:
             return self._hold(HoldReason.STALE_CHUNK, drop=True)
@@ -464,4 +549,5 @@ __all__ = [
     "WATCHDOG_REASONS",
     "clamp_target",
     "make_chunk",
+    "out_of_limits",
 ]
