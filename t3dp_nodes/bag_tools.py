@@ -23,6 +23,12 @@ Playing
     clock see fresh data whose relative timing is preserved. Each loop continues the time line (it never goes
     backwards).
 
+    Robot commands: topics of :data:`t3dp_core.bags.topics.ROBOT_COMMAND_TOPICS` (``/joint_ctrl_single``, the
+    driver's command input: a replay would bypass the bridge's enable, e-stop, clamps and watchdog) are **never
+    published** unless named in ``allow_commands`` (``--allow-command TOPIC``), and even then playing is refused
+    while anything but the twin subscribes to them (a driver is listening). Skipped ones are listed in
+    ``skipped``.
+
     QoS per topic: latched topics (``/t3dp/instruction``, ``/t3dp/instruction_embedding``, ``/t3dp/estop``)
     reliable + transient local; clouds reliable depth 1 (as realsense-ros); everything else reliable depth 10.
 
@@ -39,6 +45,7 @@ from __future__ import annotations
 
 import importlib
 import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -50,7 +57,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from t3dp_core.bags.io import TYPESTORE, BagError
-from t3dp_core.bags.topics import TOPICS
+from t3dp_core.bags.topics import ROBOT_COMMAND_TOPICS, TOPICS
 from t3dp_nodes import qos
 
 HEADER_TYPE = "std_msgs/msg/Header"
@@ -171,11 +178,13 @@ class BagPlayer:
         clock: publish ``/clock``.
         clock_hz: ``/clock`` rate between messages [Hz].
         restamp: map header stamps onto the wall clock.
-        topics: only these topics (default: all).
+        topics: only these topics (default: all but robot commands).
+        allow_commands: robot command topics to publish anyway (the twin only; see the module doc).
     """
 
     def __init__(self, node: Any, bag: str | Path, *, rate: float = 1.0, loops: int = 1, clock: bool = False,
-                 clock_hz: float = 100.0, restamp: bool = False, topics: Sequence[str] | None = None) -> None:
+                 clock_hz: float = 100.0, restamp: bool = False, topics: Sequence[str] | None = None,
+                 allow_commands: Sequence[str] = ()) -> None:
         if not rate > 0:
             raise BagToolError(f"rate must be > 0, got {rate}")
         if loops < 0:
@@ -191,12 +200,28 @@ class BagPlayer:
         reader = self._open()
         try:
             conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            unknown = sorted(set(allow_commands) - ROBOT_COMMAND_TOPICS)
+            if unknown:
+                raise BagToolError(f"allow_commands names {', '.join(unknown)}, not a robot command topic "
+                                   f"({', '.join(sorted(ROBOT_COMMAND_TOPICS))})")
+            asked = sorted(ROBOT_COMMAND_TOPICS & set(topics or ()) - set(allow_commands))
+            if asked:
+                raise BagToolError(f"{', '.join(asked)} moves the arm, bypassing the bridge: name it with "
+                                   f"--allow-command {asked[0]} (the twin only) to play it")
+            self.skipped = sorted({c.topic for c in conns if c.topic in ROBOT_COMMAND_TOPICS and c.topic not in allow_commands})
+            conns = [c for c in conns if c.topic not in self.skipped]
             if not conns:
                 raise BagToolError(f"{self.bag}: none of the topics {list(topics or [])} is in the bag")
             self.topics: dict[str, str] = {c.topic: c.msgtype for c in conns}
             self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
         finally:
             reader.close()
+        for topic in sorted(set(self.topics) & ROBOT_COMMAND_TOPICS):
+            listeners = sorted({i.node_name for i in node.get_subscriptions_info_by_topic(topic)} - {"twin"})
+            if listeners:
+                raise BagToolError(f"refusing to play {topic}: {', '.join(listeners)} subscribes to it (a driver would "
+                                   "move the arm outside the bridge)")
+            node.get_logger().warning(f"playing robot commands on {topic}: they bypass the bridge (twin only)")
         self._publishers = {t: node.create_publisher(message_class(mt), t, publisher_qos(t)) for t, mt in self.topics.items()}
         self._header = {t: has_header(mt) for t, mt in self.topics.items()}
         self._clock_pub = node.create_publisher(message_class(CLOCK_TYPE), CLOCK_TOPIC, 10) if self.clock else None
@@ -375,7 +400,8 @@ class BagRecorder:
 
 # ------------------------------------------------------------------------------------------------ CLI
 def play_command(bag: str, *, rate: float = 1.0, loops: int = 1, clock: bool = False, restamp: bool = False,
-                 topics: Sequence[str] | None = None, wait_for_subscribers_s: float = 0.0) -> PlayStats:
+                 topics: Sequence[str] | None = None, wait_for_subscribers_s: float = 0.0,
+                 allow_commands: Sequence[str] = ()) -> PlayStats:
     """``t3dp bag play``: its own rclpy context and node (``t3dp_bag_player``); Ctrl-C stops."""
     import rclpy
 
@@ -386,7 +412,10 @@ def play_command(bag: str, *, rate: float = 1.0, loops: int = 1, clock: bool = F
     rclpy.init(context=ctx)
     node = rclpy.create_node("t3dp_bag_player", context=ctx)
     try:
-        player = BagPlayer(node, bag, rate=rate, loops=loops, clock=clock, restamp=restamp, topics=topics)
+        player = BagPlayer(node, bag, rate=rate, loops=loops, clock=clock, restamp=restamp, topics=topics,
+                           allow_commands=allow_commands)
+        if player.skipped:
+            print(f"not playing {', '.join(player.skipped)} (robot commands; --allow-command TOPIC for the twin)", file=sys.stderr)
         if wait_for_subscribers_s > 0 and not player.wait_for_subscribers(wait_for_subscribers_s):
             raise BagToolError(f"no subscriber on every topic after {wait_for_subscribers_s:g} s")
         try:

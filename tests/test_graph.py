@@ -603,3 +603,32 @@ def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundl
     assert [s for s, _ in published] == [s for s, _ in planned] == [0, 8 * period_ns, 16 * period_ns]
     for (_, a), (_, b) in zip(published, planned):
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_bag_play_never_publishes_robot_commands_unless_asked(ctx):
+    """A bag's /joint_ctrl_single (the driver's input) is not replayed by default: it would move the arm outside
+    the bridge. Asked by name it plays, but never while a driver subscribes."""
+    from t3dp_nodes.bag_tools import BagToolError
+
+    twin_bag = REPO / "bags" / "reach_train_000"  # a shipped twin recording: it holds /joint_ctrl_single
+    node = rclpy.create_node("cmd_player", context=ctx)
+    driver = None
+    try:
+        player = BagPlayer(node, twin_bag)
+        assert "/joint_ctrl_single" in player.skipped and "/joint_ctrl_single" not in player.topics
+        assert CLOUD_TOPIC in player.topics
+        with pytest.raises(BagToolError, match="--allow-command /joint_ctrl_single"):
+            BagPlayer(node, twin_bag, topics=["/joint_ctrl_single"])
+        driver = rclpy.create_node("piper_ctrl_single_node", context=ctx)
+        driver.create_subscription(JointState, "/joint_ctrl_single", lambda m: None, qos.JOINT_COMMAND)
+        wait_until(lambda: node.get_subscriptions_info_by_topic("/joint_ctrl_single"), what="the driver's subscription")
+        with pytest.raises(BagToolError, match="piper_ctrl_single_node subscribes to it"):
+            BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"])
+        driver.destroy_node()
+        driver = None
+        wait_until(lambda: not node.get_subscriptions_info_by_topic("/joint_ctrl_single"), what="the driver to leave")
+        assert "/joint_ctrl_single" in BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"]).topics
+    finally:
+        if driver is not None:
+            driver.destroy_node()
+        node.destroy_node()

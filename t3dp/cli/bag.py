@@ -43,7 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     loop.add_argument("--loops", type=int, default=1, help="times the bag is played (default 1)")
     play.add_argument("--clock", action="store_true", help="publish /clock (run the graph with use_sim_time)")
     play.add_argument("--restamp", action="store_true", help="map header stamps onto the wall clock")
-    play.add_argument("--topics", nargs="+", default=None, help="only these topics")
+    play.add_argument("--topics", nargs="+", default=None, help="only these topics (default: all but robot commands)")
+    play.add_argument("--allow-command", action="append", default=[], metavar="TOPIC",
+                      help="also publish this robot command topic (/joint_ctrl_single: bypasses the bridge; refused "
+                           "while a driver subscribes; for the twin only)")
     play.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
                       help="wait up to S seconds until every topic has a subscriber")
     play.add_argument("--json", action="store_true", help="print the published counts as JSON")
@@ -87,7 +90,8 @@ def _play(args: argparse.Namespace) -> int:
 
     loops = 0 if args.loop else args.loops
     stats = play_command(args.bag, rate=args.rate, loops=loops, clock=args.clock, restamp=args.restamp,
-                         topics=args.topics, wait_for_subscribers_s=args.wait_for_subscribers)
+                         topics=args.topics, wait_for_subscribers_s=args.wait_for_subscribers,
+                         allow_commands=tuple(args.allow_command))
     if args.json:
         print(json.dumps(stats.to_dict()))
     else:

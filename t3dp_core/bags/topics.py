@@ -10,6 +10,10 @@ INSTRUCTION = "/t3dp/instruction"
 REWARD = "/t3dp/reward"
 EPISODE = "/t3dp/episode"
 
+#: Topics that move the arm (the driver's command input): replaying one bypasses the bridge (no enable, e-stop,
+#: clamps or watchdog), so ``t3dp bag play`` never publishes them unless asked by name.
+ROBOT_COMMAND_TOPICS: frozenset[str] = frozenset({JOINT_COMMANDS})
+
 TOPICS: dict[str, str] = {
     CLOUD: "sensor_msgs/msg/PointCloud2",
     JOINT_STATES: "sensor_msgs/msg/JointState",
