@@ -8,7 +8,7 @@
 
   Why: with the default 512 KiB shared-memory segment, a 640x480 realsense cloud (4.9 MB) at 30 Hz under
   sensor-data QoS loses most messages; a 64 MiB segment delivered 150/150 at 9-16 ms mean latency
-  (shared/ros2/environment.md). useBuiltinTransports is false so that only these two transports exist: no
+  (measured on the 2-core development machine, docs/deployment.md). useBuiltinTransports is false so that only these two transports exist: no
   traffic leaves the machine (pair with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">

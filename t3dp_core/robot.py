@@ -1,7 +1,8 @@
 """The AgileX PiPer as t3dp sees it: driver joint names, units and limits.
 
-Facts from the PiPer robot description and the ``piper_ros`` driver (see docs/ and
-``../shared/piper/kinematics.md``). The proprioceptive state and the action of every t3dp dataset and
+Facts from the PiPer robot description (``piper_description.urdf``) and the ``piper_ros`` driver: the driver
+publishes ``/joint_states_single`` with names joint1..joint6 [rad] and the gripper opening [m], and takes the same
+layout on ``/joint_ctrl_single`` (``docs/graph.md``). The proprioceptive state and the action of every t3dp dataset and
 policy use this order and these units: joint1..joint6 [rad], then the gripper opening [m] (0 .. 0.07).
 """
 

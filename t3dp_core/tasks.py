@@ -9,8 +9,9 @@ scenes) and the evaluators share one definition.
     >>> task.parse_instruction("Pick up the pill bottle and place it at x 31 cm, y -4 cm.")
     array([ 0.31, -0.04])
 
-Location format: integer centimetres, "x 31 cm, y -4 cm" (``../shared/design/instructions.md`` lists the
-alternatives; this one reads as the paper's templates do and is fixed per task).
+Location format: integer centimetres, "x 31 cm, y -4 cm" (other formats - metres, millimetres, polar - were
+considered; this one reads as the paper's templates do, and every integer is one MiniLM token; it is fixed per
+task).
 Specifications are in ``base_link`` [m]: the object's final centre on the table (placement tasks) or the tool
 point (reach). The feasible region is a box intersected with a maximum radius from the base axis, derived from
 the PiPer's straight-down reachability (t3dp_core.kinematics: carry height <= 0.10 m needs r <= 0.36 m).

@@ -2,7 +2,7 @@
 
     player = BagPlayer(node, "bags/pill_000", rate=1.0, clock=True)
     stats = player.play()                 # blocks; publishes at the recorded timing
-    with BagRecorder(node, "out_bag", topics=["/t3dp/action_chunk"]) as rec:
+    with BagRecorder(node, "out_bag", topics=[graph.ACTION_CHUNK]) as rec:
         executor.spin_once(...)            # messages are written as they arrive
 
     t3dp bag play BAG [--rate R] [--loop | --loops N] [--clock] [--restamp] [--topics T ...]
@@ -29,8 +29,9 @@ Playing
     while anything but the twin subscribes to them (a driver is listening). Skipped ones are listed in
     ``skipped``.
 
-    QoS per topic: latched topics (``/t3dp/instruction``, ``/t3dp/instruction_embedding``, ``/t3dp/estop``)
-    reliable + transient local; clouds reliable depth 1 (as realsense-ros); everything else reliable depth 10.
+    QoS per topic: the graph's publisher QoS (:mod:`t3dp_core.graph`) made reliable: latched topics
+    (``/t3dp/instruction``, ``/t3dp/instruction_embedding``) reliable + transient local; clouds reliable depth 1
+    (as realsense-ros); everything else reliable at the graph's depth (10 where anyone may publish).
 
 Recording
     A subscription per topic with ``raw=True`` (serialised bytes) whose QoS is adapted to the publishers found
@@ -56,40 +57,31 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from t3dp_core import graph
 from t3dp_core.bags.io import TYPESTORE, BagError
-from t3dp_core.bags.topics import ROBOT_COMMAND_TOPICS, TOPICS
+from t3dp_core.bags.topics import ROBOT_COMMAND_TOPICS
 from t3dp_nodes import qos
 
 HEADER_TYPE = "std_msgs/msg/Header"
-CLOCK_TOPIC = "/clock"
-CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+CLOCK_TOPIC = graph.CLOCK
+CLOCK_TYPE = graph.MESSAGE_TYPES[graph.CLOCK]
 NS_PER_S = 1_000_000_000
 
-#: Types of the graph's topics (``shared/design/graph.md``), for recording before a publisher is seen.
-KNOWN_TYPES: dict[str, str] = {
-    **TOPICS,
-    "/t3dp/points": "sensor_msgs/msg/PointCloud2",
-    "/t3dp/observation": "std_msgs/msg/Float32MultiArray",
-    "/t3dp/instruction_embedding": "std_msgs/msg/Float32MultiArray",
-    "/t3dp/action_chunk": "trajectory_msgs/msg/JointTrajectory",
-    "/t3dp/status": "std_msgs/msg/String",
-    "/t3dp/estop": "std_msgs/msg/Bool",
-    "/t3dp/policy_latency_ms": "std_msgs/msg/Float32",
-    "/t3dp/graph_latency_ms": "std_msgs/msg/Float32",
-    CLOCK_TOPIC: CLOCK_TYPE,
-}
-LATCHED_TOPICS = frozenset({"/t3dp/instruction", "/t3dp/instruction_embedding", "/t3dp/estop"})
+#: Types of the graph's topics (:mod:`t3dp_core.graph`), for recording before a publisher is seen.
+KNOWN_TYPES: dict[str, str] = graph.MESSAGE_TYPES
+#: Topics whose t3dp publisher is latched (transient local): played and recorded latched.
+LATCHED_TOPICS = frozenset(t.name for t in graph.TOPICS if t.publish is not None and t.publish.durability == "transient_local")
 #: What ``t3dp up --bag`` records.
 GRAPH_TOPICS: tuple[str, ...] = (
-    "/camera/camera/depth/color/points",
-    "/joint_states_single",
-    "/joint_ctrl_single",
-    "/t3dp/instruction",
-    "/t3dp/action_chunk",
-    "/t3dp/points",
-    "/t3dp/status",
-    "/t3dp/policy_latency_ms",
-    "/t3dp/graph_latency_ms",
+    graph.CLOUD,
+    graph.JOINT_STATES,
+    graph.JOINT_COMMANDS,
+    graph.INSTRUCTION,
+    graph.ACTION_CHUNK,
+    graph.POINTS,
+    graph.STATUS,
+    graph.POLICY_LATENCY,
+    graph.GRAPH_LATENCY,
 )
 
 
@@ -109,12 +101,14 @@ def message_class(msgtype: str) -> type:
 
 
 def publisher_qos(topic: str) -> QoSProfile:
-    """The QoS the player publishes ``topic`` with (see the module doc)."""
-    if topic in LATCHED_TOPICS:
-        return qos.LATCHED
-    depth = 1 if KNOWN_TYPES.get(topic) == "sensor_msgs/msg/PointCloud2" else 10
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    """The QoS the player publishes ``topic`` with: the graph's publisher QoS, made reliable (a replay should
+    lose nothing; reliable publishers match every subscriber but a transient-local one, which only latched
+    topics have, and those are published latched); reliable depth 10 for topics the graph does not know or lets
+    anyone publish."""
+    entry = graph.BY_NAME.get(topic)
+    if entry is None or entry.publish is None:
+        return qos.profile(graph.SERIES)
+    return qos.profile(graph.Qos("reliable", entry.publish.depth, entry.publish.durability))
 
 
 def has_header(msgtype: str) -> bool:

@@ -44,6 +44,8 @@ Reported (one JSON object)
 
 from __future__ import annotations
 
+from t3dp_core import graph
+
 import json
 import math
 import os
@@ -60,8 +62,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 FASTDDS_PROFILE = REPO / "config" / "fastdds_shm.xml"
-CLOUD_TOPIC = "/camera/camera/depth/color/points"
-JOINT_STATE_TOPIC = "/joint_states_single"
+CLOUD_TOPIC = graph.CLOUD
+JOINT_STATE_TOPIC = graph.JOINT_STATES
 
 
 class BenchGraphError(RuntimeError):
@@ -304,7 +306,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             with lock:
                 rx.append((now, stamp_to_ns(msg.header.stamp)))
 
-        probe.create_subscription(JointTrajectory, "/t3dp/action_chunk", on_chunk, qos.ACTION_CHUNK)
+        probe.create_subscription(JointTrajectory, graph.ACTION_CHUNK, on_chunk, qos.ACTION_CHUNK)
         counts = {"points": 0, "observations": 0}
 
         def count(key: str):
@@ -322,16 +324,16 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
                 counts["observations"] += 1
                 obs_lat.append((now - stamp) / 1e6)
 
-        probe.create_subscription(PointCloud2, "/t3dp/points", count("points"), qos.SENSOR_DATA, raw=True)
-        probe.create_subscription(Float32MultiArray, "/t3dp/observation", on_observation, qos.OBSERVATION)
+        probe.create_subscription(PointCloud2, graph.POINTS, count("points"), qos.SENSOR_DATA, raw=True)
+        probe.create_subscription(Float32MultiArray, graph.OBSERVATION, on_observation, qos.OBSERVATION)
         status_lines: list[str] = []
-        probe.create_subscription(String, "/t3dp/status", lambda m: status_lines.append(m.data), qos.STATUS)
+        probe.create_subscription(String, graph.STATUS, lambda m: status_lines.append(m.data), qos.STATUS)
         if policy.logic.needs_condition:
             from t3dp_core.bags import read_messages
 
-            texts = [m.data for _, _, m in read_messages(bag, topics=("/t3dp/instruction",))]
+            texts = [m.data for _, _, m in read_messages(bag, topics=(graph.INSTRUCTION,))]
             text = texts[0] if texts else "Move the gripper to x 30 cm, y 0 cm, z 5 cm."
-            emb_pub = probe.create_publisher(Float32MultiArray, "/t3dp/instruction_embedding", qos.LATCHED)
+            emb_pub = probe.create_publisher(Float32MultiArray, graph.EMBEDDING, qos.LATCHED)
             emb_pub.publish(embedding_to_msg(policy.bundle.condition(text), fingerprint=policy.bundle.fingerprint,
                                              instruction=text))
         for node in nodes:
@@ -339,7 +341,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         spin_thread = threading.Thread(target=executor.spin, daemon=True)
         spin_thread.start()
         deadline = time.monotonic() + 30.0
-        while not probe.count_publishers("/t3dp/observation"):
+        while not probe.count_publishers(graph.OBSERVATION):
             if time.monotonic() > deadline or (perception_proc is not None and perception_proc.poll() is not None):
                 raise BenchGraphError("the perception node did not come up")
             time.sleep(0.05)

@@ -39,6 +39,7 @@ from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
+from t3dp_core import graph
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
@@ -65,10 +66,10 @@ from t3dp_nodes.params import (
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "bridge"
-CHUNK_TOPIC = "/t3dp/action_chunk"
-ESTOP_TOPIC = "/t3dp/estop"
-ENABLE_SERVICE = "/t3dp/enable"
-STATUS_TOPIC = "/t3dp/status"
+CHUNK_TOPIC = graph.ACTION_CHUNK
+ESTOP_TOPIC = graph.ESTOP
+ENABLE_SERVICE = graph.ENABLE
+STATUS_TOPIC = graph.STATUS
 FORBIDDEN_COMMAND_TOPICS = ("joint_states",)
 
 
@@ -100,9 +101,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=as_float(lo=0.0, lo_open=True)),
     ParamSpec("max_tracking_rad", 0.3, "last command further than this from the measured arm -> step from measured [rad]",
               check=as_float(lo=0.0, lo_open=True)),
-    ParamSpec("command_topic", "/joint_ctrl_single", "driver command topic (never /joint_states)",
-              check=topic_name(forbidden=("/joint_states",))),
-    ParamSpec("joint_state_topic", "/joint_states_single", "measured joint states of the driver", check=topic_name()),
+    ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
+              check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
+    ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start (the bridge stays disabled)",

@@ -32,6 +32,8 @@ policy's latency figures.
 
 from __future__ import annotations
 
+from t3dp_core import graph
+
 import json
 import threading
 import time
@@ -262,14 +264,14 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
         if text is None and twin is not None and language is not None:
             text = get_task(options.twin).format_instruction(twin.spec)
         if text and language is not None:
-            pub = helper.create_publisher(String, "/t3dp/instruction", qos.LATCHED)
+            pub = helper.create_publisher(String, graph.INSTRUCTION, qos.LATCHED)
             pub.publish(String(data=text))
             log(f"instruction: {text!r}")
         t_run = time.monotonic()  # --duration counts from here (bring-up excluded)
         if twin is not None:
             twin.start()
         if enable:
-            client = helper.create_client(SetBool, "/t3dp/enable")
+            client = helper.create_client(SetBool, graph.ENABLE)
             if not client.wait_for_service(timeout_sec=5.0):
                 raise GraphError("the bridge's /t3dp/enable service did not appear")
             future = client.call_async(SetBool.Request(data=True))

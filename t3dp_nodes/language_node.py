@@ -34,6 +34,7 @@ import numpy as np
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32MultiArray, String
 
+from t3dp_core import graph
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
@@ -52,9 +53,9 @@ from t3dp_nodes.params import (
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "language"
-INSTRUCTION_TOPIC = "/t3dp/instruction"
-EMBEDDING_TOPIC = "/t3dp/instruction_embedding"
-STATUS_TOPIC = "/t3dp/status"
+INSTRUCTION_TOPIC = graph.INSTRUCTION
+EMBEDDING_TOPIC = graph.EMBEDDING
+STATUS_TOPIC = graph.STATUS
 
 Embed = Callable[[str], np.ndarray]
 

@@ -58,6 +58,7 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
+from t3dp_core import graph
 from t3dp_core.calibration import Calibration, CalibrationError, load_calibration
 from t3dp_core.observation import Observation, ObservationError
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
@@ -82,9 +83,9 @@ from t3dp_nodes.params import (
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "perception"
-POINTS_TOPIC = "/t3dp/points"
-OBSERVATION_TOPIC = "/t3dp/observation"
-STATUS_TOPIC = "/t3dp/status"
+POINTS_TOPIC = graph.POINTS
+OBSERVATION_TOPIC = graph.OBSERVATION
+STATUS_TOPIC = graph.STATUS
 OBSERVATION_LABEL = "observation"
 NS_PER_MS = 1_000_000
 
@@ -237,9 +238,9 @@ class PerceptionLogic:
 
 # ------------------------------------------------------------------------------------------------ node
 PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("cloud_topic", "/camera/camera/depth/color/points", "input PointCloud2 (camera optical frame, m)",
+    ParamSpec("cloud_topic", graph.CLOUD, "input PointCloud2 (camera optical frame, m)",
               check=topic_name()),
-    ParamSpec("joint_state_topic", "/joint_states_single", "input JointState of the driver (rad, gripper m)",
+    ParamSpec("joint_state_topic", graph.JOINT_STATES, "input JointState of the driver (rad, gripper m)",
               check=topic_name()),
     ParamSpec("calibration_file", str(TWIN_CALIBRATION_FILE), "calibration YAML: base_link <- camera + workspace",
               check=existing_file()),

@@ -64,6 +64,7 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32, Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from t3dp_core import graph
 from t3dp_core.deploy.planner import (
     FIRST_POINTS,
     EmbeddingRefusedError,
@@ -95,12 +96,12 @@ from t3dp_nodes.perception_node import observation_from_msg
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "policy"
-OBSERVATION_TOPIC = "/t3dp/observation"
-EMBEDDING_TOPIC = "/t3dp/instruction_embedding"
-CHUNK_TOPIC = "/t3dp/action_chunk"
-POLICY_LATENCY_TOPIC = "/t3dp/policy_latency_ms"
-GRAPH_LATENCY_TOPIC = "/t3dp/graph_latency_ms"
-STATUS_TOPIC = "/t3dp/status"
+OBSERVATION_TOPIC = graph.OBSERVATION
+EMBEDDING_TOPIC = graph.EMBEDDING
+CHUNK_TOPIC = graph.ACTION_CHUNK
+POLICY_LATENCY_TOPIC = graph.POLICY_LATENCY
+GRAPH_LATENCY_TOPIC = graph.GRAPH_LATENCY
+STATUS_TOPIC = graph.STATUS
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 
@@ -157,7 +158,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("observation_topic", OBSERVATION_TOPIC, "observations of the perception node", check=topic_name()),
     ParamSpec("embedding_topic", EMBEDDING_TOPIC, "instruction embeddings of the language node", check=topic_name()),
     ParamSpec("chunk_topic", CHUNK_TOPIC, "action chunks out (JointTrajectory)",
-              check=topic_name(forbidden=("/joint_states",))),
+              check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("max_observation_age_ms", _PLANNER.max_observation_age_ms, "observations older than this on the node clock are refused [ms]; 0 = off",
               check=as_float(lo=0.0, hi=60_000.0)),
     ParamSpec("obs_spacing_ms", _PLANNER.obs_spacing_ms, "spacing of the observation history [ms]; -1 = the bundle's control period, "

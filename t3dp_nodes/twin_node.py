@@ -61,6 +61,7 @@ from sensor_msgs.msg import JointState, PointCloud2
 from sensor_msgs.msg import PointField as PointFieldMsg
 from std_msgs.msg import Header, String
 
+from t3dp_core import graph
 from t3dp_core.kinematics.piper import READY_Q
 from t3dp_core.pointcloud import CloudBuffer
 from t3dp_core.robot import JOINT_NAMES
@@ -82,7 +83,7 @@ from t3dp_nodes.params import (
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "twin"
-STATUS_TOPIC = "/t3dp/status"
+STATUS_TOPIC = graph.STATUS
 DRIVER_SILENT_RAD = 3.5  # the AgileX driver publishes no joint state beyond this
 NS_PER_S = 1_000_000_000
 
@@ -167,11 +168,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("cloud_reliable", True, "publish clouds reliable (as realsense-ros) instead of best effort",
               check=as_bool()),
     ParamSpec("publish_clock", True, "publish /clock", check=as_bool()),
-    ParamSpec("cloud_topic", "/camera/camera/depth/color/points", "cloud out", check=topic_name()),
-    ParamSpec("joint_state_topic", "/joint_states_single", "joint states out (never /joint_states)",
-              check=topic_name(forbidden=("/joint_states",))),
-    ParamSpec("command_topic", "/joint_ctrl_single", "driver command topic in (never /joint_states)",
-              check=topic_name(forbidden=("/joint_states",))),
+    ParamSpec("cloud_topic", graph.CLOUD, "cloud out", check=topic_name()),
+    ParamSpec("joint_state_topic", graph.JOINT_STATES, "joint states out (never /joint_states)",
+              check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
+    ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic in (never /joint_states)",
+              check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "start stepping when constructed (else call start())", check=as_bool()),
@@ -229,10 +230,10 @@ class TwinNode(Node):
         self._error: BaseException | None = None
         cloud_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, durability=DurabilityPolicy.VOLATILE,
                                reliability=ReliabilityPolicy.RELIABLE if values["cloud_reliable"] else ReliabilityPolicy.BEST_EFFORT)
-        js_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        js_qos = qos.DRIVER_STATE
         self._cloud_pub = self.create_publisher(PointCloud2, values["cloud_topic"], cloud_qos)
         self._js_pub = self.create_publisher(JointState, values["joint_state_topic"], js_qos)
-        self._clock_pub = self.create_publisher(Clock, "/clock", 10) if values["publish_clock"] else None
+        self._clock_pub = self.create_publisher(Clock, graph.CLOCK, qos.SERIES) if values["publish_clock"] else None
         self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
         self.status: StatusReporter = ros_reporter(self, self._status_pub, period_s=values["status_period_s"])
         self._cmd_sub = self.create_subscription(JointState, values["command_topic"], self._on_command,

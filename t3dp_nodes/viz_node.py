@@ -31,6 +31,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float32, String
 from trajectory_msgs.msg import JointTrajectory
 
+from t3dp_core import graph
 from t3dp_core.calibration import load_calibration
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, decode_xyz
@@ -55,7 +56,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=existing_file()),
     ParamSpec("raw_every", 3, "log every n-th raw cloud (they are large)", check=as_int(lo=1, hi=1000)),
     ParamSpec("raw_decimation", 8, "keep every n-th point of a logged raw cloud", check=as_int(lo=1, hi=1000)),
-    ParamSpec("cloud_topic", "/camera/camera/depth/color/points", "raw cloud in"),
+    ParamSpec("cloud_topic", graph.CLOUD, "raw cloud in"),
 )
 
 
@@ -84,9 +85,9 @@ class VizNode(Node):
         self._closed = False
         # raw=True: a 640x480 cloud (~6 MB) is only deserialised when it is logged (every raw_every-th)
         self.create_subscription(PointCloud2, values["cloud_topic"], self._on_raw, qos.SENSOR_DATA, raw=True)
-        self.create_subscription(PointCloud2, "/t3dp/points", self._on_points, qos.SENSOR_DATA)
-        self.create_subscription(JointTrajectory, "/t3dp/action_chunk", self._on_chunk, qos.ACTION_CHUNK)
-        self.create_subscription(String, "/t3dp/instruction", self._on_instruction, qos.LATCHED)
+        self.create_subscription(PointCloud2, graph.POINTS, self._on_points, qos.SENSOR_DATA)
+        self.create_subscription(JointTrajectory, graph.ACTION_CHUNK, self._on_chunk, qos.ACTION_CHUNK)
+        self.create_subscription(String, graph.INSTRUCTION, self._on_instruction, qos.LATCHED)
         for name in ("policy_ms", "graph_ms"):
             self.create_subscription(Float32, f"/t3dp/{name.replace('_ms', '')}_latency_ms",
                                      lambda m, n=name: self._on_latency(n, m), 10)

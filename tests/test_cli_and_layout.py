@@ -75,3 +75,41 @@ def test_demo_never_empties_a_folder_it_did_not_create(tmp_path):
     (out / "old.rrd").write_text("x")
     _prepare_out(out)  # an earlier demo's folder is replaced
     assert sorted(p.name for p in out.iterdir()) == [MARKER]
+
+
+def test_docs_graph_md_is_the_graph_defined_in_code():
+    """docs/graph.md is generated from t3dp_core/graph.py: regenerate it (python -m t3dp_core.graph > docs/graph.md)."""
+    from t3dp_core.graph import graph_markdown
+
+    assert (REPO / "docs" / "graph.md").read_text() == graph_markdown()
+
+
+def test_no_module_writes_a_graph_topic_name_itself():
+    """Topic names live in t3dp_core/graph.py only; nodes, bag tools, benches and the CLI import them."""
+    import re
+
+    from t3dp_core.graph import TOPICS
+
+    names = {t.name for t in TOPICS}
+    offenders = []
+    for path in sorted((REPO / "t3dp").rglob("*.py")) + sorted((REPO / "t3dp_nodes").rglob("*.py")) + \
+            sorted((REPO / "t3dp_core").rglob("*.py")) + sorted((REPO / "t3dp_sim").rglob("*.py")):
+        if path.name == "graph.py" and path.parent.name == "t3dp_core":
+            continue
+        for k, line in enumerate(path.read_text().splitlines(), 1):
+            for literal in re.findall(r'"(/[a-z_/]+)"', line):
+                if literal in names:
+                    offenders.append(f"{path.relative_to(REPO)}:{k}: {literal}")
+    assert not offenders, offenders
+
+
+def test_nothing_the_product_relies_on_points_outside_the_repository():
+    """README, docs, config and code never send a reader to ../shared (facts are carried into the repository)."""
+    hits = []
+    for path in [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md")), *sorted((REPO / "config").iterdir()),
+                 *sorted(p for d in ("t3dp", "t3dp_core", "t3dp_nodes", "t3dp_sim", "ros2_ws") for p in (REPO / d).rglob("*.py"))]:
+        if path.is_file() and "shared/" in path.read_text(errors="replace").replace("shared_memory", ""):
+            text = path.read_text(errors="replace")
+            if "../shared" in text or "shared/design" in text or "shared/ros2" in text or "shared/piper" in text:
+                hits.append(str(path.relative_to(REPO)))
+    assert not hits, hits

@@ -32,6 +32,7 @@ from std_msgs.msg import Float32, Float32MultiArray, String  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
+from t3dp_core import graph  # noqa: E402
 from t3dp_core.bags import read_messages  # noqa: E402
 from t3dp_core.kinematics.piper import READY_Q  # noqa: E402
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
@@ -170,8 +171,9 @@ def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag,
     g = Graph(ctx, perception, policy, bridge)
     try:
         cloud_stamps: list[int] = []  # raw subscription: the stamp is read off the CDR bytes, no deserialisation
+        # reliable and deep: the player publishes reliable, so the probe sees every cloud's stamp even under load
         g.probe.create_subscription(PointCloud2, CLOUD_TOPIC, lambda raw: cloud_stamps.append(cdr_stamp_ns(raw)),
-                                    qos.SENSOR_DATA, raw=True)
+                                    qos.profile(graph.Qos("reliable", 100)), raw=True)
         points = g.subscribe(PointCloud2, "/t3dp/points", qos.SENSOR_DATA)
         chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
         commands = g.subscribe(JointState, "/joint_ctrl_single", qos.JOINT_COMMAND)
@@ -181,12 +183,14 @@ def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag,
         recorder = BagRecorder(g.probe, tmp_path / "rec", topics=["/t3dp/action_chunk", "/joint_ctrl_single"])
         player_node = rclpy.create_node("player", context=ctx)
         try:
-            player = BagPlayer(player_node, twin_bag, rate=0.5, restamp=True, topics=[CLOUD_TOPIC, "/joint_states_single"])
+            # three loops at half speed (~4 s): on two loaded cores the chain cloud -> perception -> policy -> bridge
+            # may take a second to warm up, and the bridge commands only while the joint states are fresh
+            player = BagPlayer(player_node, twin_bag, rate=0.5, loops=3, restamp=True, topics=[CLOUD_TOPIC, "/joint_states_single"])
             assert player.wait_for_subscribers(5.0)
             stats = player.play()
         finally:
             player_node.destroy_node()
-        assert stats.published[CLOUD_TOPIC] == 20
+        assert stats.published[CLOUD_TOPIC] == 60
         wait_until(lambda: len(chunks) >= 3 and len(commands) >= 2, what="chunks and bridge commands")
         time.sleep(0.5)
         recorder.close()

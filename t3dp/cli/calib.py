@@ -11,6 +11,8 @@ The live collector is the only rclpy code here (t3dp_core never imports rclpy): 
 
 from __future__ import annotations
 
+from t3dp_core import graph
+
 import argparse
 import json
 
@@ -39,8 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     collect.add_argument("--out", required=True, help="pairs YAML to write (what 'calib solve' reads)")
     _add_target_args(collect)
     collect.add_argument("--prior", help="rough calibration YAML: searches the cloud only near the predicted sphere centre (recommended)")
-    collect.add_argument("--cloud-topic", default="/camera/camera/depth/color/points")
-    collect.add_argument("--joint-topic", default="/joint_states_single")
+    collect.add_argument("--cloud-topic", default=graph.CLOUD)
+    collect.add_argument("--joint-topic", default=graph.JOINT_STATES)
     collect.add_argument("--velocity-threshold", type=float, default=0.02, help="[rad/s] joint speed below which the arm counts as still")
     collect.add_argument("--settle", type=float, default=0.5, help="[s] the arm must have been still this long before a cloud is used")
     collect.add_argument("--clouds-per-pose", type=int, default=3, help="clouds fitted per still pose (median centre)")
@@ -55,8 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     check.add_argument("--rrd", help="write a Rerun recording here")
     _add_target_args(check)
     check.add_argument("--max-rms-mm", type=float, default=5.0, help="exit 1 when the RMS residual exceeds this [mm]")
-    check.add_argument("--cloud-topic", default="/camera/camera/depth/color/points")
-    check.add_argument("--joint-topic", default="/joint_states_single")
+    check.add_argument("--cloud-topic", default=graph.CLOUD)
+    check.add_argument("--joint-topic", default=graph.JOINT_STATES)
     check.set_defaults(func=_check)
 
 

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from t3dp_core import graph
+
 import argparse
 import json
 import shutil
@@ -96,7 +98,7 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
     info = PolicyBundle.load(bundle).info()
     task = get_task(info["task"])
     print(f"[closed loop] bundle {bundle.name}: task {task.name}, variant {info['variant']}, fingerprint {info['fingerprint']}")
-    topics = tuple(t for t in GRAPH_TOPICS if t != "/camera/camera/depth/color/points")
+    topics = tuple(t for t in GRAPH_TOPICS if t != graph.CLOUD)
     results = []
     for k, spec in enumerate(task.splits()["heldout"][:episodes]):
         instruction = task.format_instruction(spec)

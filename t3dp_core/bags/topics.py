@@ -1,24 +1,19 @@
-"""Topic names and types of the deployment graph (``../shared/design/graph.md``) that bags carry."""
+"""The graph topics that bags carry (names and types from :mod:`t3dp_core.graph`, defined there once)."""
 
 from __future__ import annotations
 
-CLOUD = "/camera/camera/depth/color/points"
-JOINT_STATES = "/joint_states_single"
-JOINT_COMMANDS = "/joint_ctrl_single"
-INSTRUCTION = "/t3dp/instruction"
-#: Twin recordings only: the dense reward [1] of each control step and the episode's metadata (JSON).
-REWARD = "/t3dp/reward"
-EPISODE = "/t3dp/episode"
+from t3dp_core.graph import (
+    CLOUD,
+    EPISODE,
+    INSTRUCTION,
+    JOINT_COMMANDS,
+    JOINT_STATES,
+    MESSAGE_TYPES,
+    REWARD,
+    ROBOT_COMMAND_TOPICS,
+)
 
-#: Topics that move the arm (the driver's command input): replaying one bypasses the bridge (no enable, e-stop,
-#: clamps or watchdog), so ``t3dp bag play`` never publishes them unless asked by name.
-ROBOT_COMMAND_TOPICS: frozenset[str] = frozenset({JOINT_COMMANDS})
+#: Twin recordings also carry ``REWARD`` (the dense reward of each control step) and ``EPISODE`` (metadata, JSON).
+TOPICS: dict[str, str] = {name: MESSAGE_TYPES[name] for name in (CLOUD, JOINT_STATES, JOINT_COMMANDS, INSTRUCTION, REWARD, EPISODE)}
 
-TOPICS: dict[str, str] = {
-    CLOUD: "sensor_msgs/msg/PointCloud2",
-    JOINT_STATES: "sensor_msgs/msg/JointState",
-    JOINT_COMMANDS: "sensor_msgs/msg/JointState",
-    INSTRUCTION: "std_msgs/msg/String",
-    REWARD: "std_msgs/msg/Float32",
-    EPISODE: "std_msgs/msg/String",
-}
+__all__ = ["CLOUD", "EPISODE", "INSTRUCTION", "JOINT_COMMANDS", "JOINT_STATES", "REWARD", "ROBOT_COMMAND_TOPICS", "TOPICS"]

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from t3dp_core import graph
 from t3dp_core.calibration.file import Calibration, CalibrationError
 from t3dp_core.calibration.sphere import SphereFit, SphereNotFoundError, fit_sphere
 from t3dp_core.pointcloud.errors import CloudError
@@ -59,8 +60,8 @@ __all__ = [
     "save_collected_pairs",
 ]
 
-CLOUD_TOPIC = "/camera/camera/depth/color/points"
-JOINT_TOPIC = "/joint_states_single"
+CLOUD_TOPIC = graph.CLOUD
+JOINT_TOPIC = graph.JOINT_STATES
 #: Default target: a 50 mm ball whose centre is 40 mm beyond the tool point along the approach axis.
 DEFAULT_RADIUS_M = 0.025
 DEFAULT_OFFSET_M = (0.0, 0.0, 0.040)

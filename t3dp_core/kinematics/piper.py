@@ -1,8 +1,8 @@
 """AgileX PiPer kinematics: the URDF table as data, forward kinematics, the tool Jacobian and a DLS IK.
 
 Numpy only (no mujoco, no rclpy). The tables below are the single source of truth for both this module and
-the MuJoCo twin (:mod:`t3dp_sim.piper_mjcf`). Numbers from ``shared/piper/kinematics.md`` (AgileX
-``piper_description.urdf``).
+the MuJoCo twin (:mod:`t3dp_sim.piper_mjcf`). Numbers from AgileX's
+``piper_description.urdf`` (joint origins, axes and limits as listed in the tables).
 
 Frames and units
 ----------------
