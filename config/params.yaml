@@ -56,6 +56,8 @@
     chunk_timeout_ms: 1500.0     # chunks older than this are not executed [ms]
     state_timeout_ms: 100.0      # joint states older than this trip the watchdog [ms]
     max_tracking_rad: 0.3        # command this far from the measured arm -> step from measured [rad]
+    period_tolerance: 0.05       # relative tolerance on the chunk's time_from_start spacing
+    state_limit_tolerance_rad: 0.05  # a joint reading further outside the limits is impossible: hold [rad]
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
     joint_state_topic: /joint_states_single
     status_period_s: 2.0

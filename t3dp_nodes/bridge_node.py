@@ -28,6 +28,7 @@ Run: ``python -m t3dp_nodes.bridge_node [--ros-args -p max_step_rad:=0.05]``.
 from __future__ import annotations
 
 import sys
+from dataclasses import fields
 import threading
 import time
 from typing import Any
@@ -87,20 +88,29 @@ def chunk_from_msg(msg: JointTrajectory) -> ActionChunk:
     return ActionChunk(names=names, positions=positions, time_from_start_s=t, stamp_ns=stamp_to_ns(msg.header.stamp))
 
 
+#: The bridge's defaults are the node's (one definition: :class:`BridgeConfig`).
+_BRIDGE = BridgeConfig()
+
 PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("control_rate_hz", 10.0, "command rate [Hz]; chunks must be spaced at this period",
+    ParamSpec("control_rate_hz", _BRIDGE.control_rate_hz, "command rate [Hz]; chunks must be spaced at this period",
               check=as_float(lo=0.5, hi=200.0)),
-    ParamSpec("n_execute", 8, "actions executed from each chunk (the first ones)", check=as_int(lo=1, hi=1024)),
-    ParamSpec("chunk_length", 16, "points a chunk must have", check=as_int(lo=1, hi=1024)),
-    ParamSpec("max_step_rad", 0.1, "largest joint target change per command [rad]", check=as_float(lo=0.0, lo_open=True)),
-    ParamSpec("max_step_gripper_m", 0.01, "largest gripper opening change per command [m]",
+    ParamSpec("n_execute", _BRIDGE.n_execute, "actions executed from each chunk (the first ones)", check=as_int(lo=1, hi=1024)),
+    ParamSpec("chunk_length", _BRIDGE.chunk_length, "points a chunk must have", check=as_int(lo=1, hi=1024)),
+    ParamSpec("max_step_rad", _BRIDGE.max_step_rad, "largest joint target change per command [rad]",
               check=as_float(lo=0.0, lo_open=True)),
-    ParamSpec("chunk_timeout_ms", 1500.0, "chunks older than this (now - header.stamp) are not executed [ms]",
+    ParamSpec("max_step_gripper_m", _BRIDGE.max_step_gripper_m, "largest gripper opening change per command [m]",
               check=as_float(lo=0.0, lo_open=True)),
-    ParamSpec("state_timeout_ms", 100.0, "joint states older than this trip the watchdog [ms]",
+    ParamSpec("chunk_timeout_ms", _BRIDGE.chunk_timeout_ms, "chunks older than this (now - header.stamp) are not executed [ms]",
               check=as_float(lo=0.0, lo_open=True)),
-    ParamSpec("max_tracking_rad", 0.3, "last command further than this from the measured arm -> step from measured [rad]",
+    ParamSpec("state_timeout_ms", _BRIDGE.state_timeout_ms, "joint states older than this trip the watchdog [ms]",
               check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("max_tracking_rad", _BRIDGE.max_tracking_rad,
+              "last command further than this from the measured arm -> step from measured [rad]", check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("period_tolerance", _BRIDGE.period_tolerance, "relative tolerance on the chunk's time_from_start spacing",
+              check=as_float(lo=0.0, hi=0.5, lo_open=True)),
+    ParamSpec("state_limit_tolerance_rad", _BRIDGE.state_limit_tolerance_rad,
+              "a joint reading further than this outside the limits is impossible: hold [rad; gripper a tenth, m]",
+              check=as_float(lo=0.0, hi=0.2)),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
@@ -110,19 +120,13 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=as_bool()),
 )
 
+#: Parameters that are :class:`BridgeConfig` fields.
+BRIDGE_PARAMS: tuple[str, ...] = tuple(f.name for f in fields(BridgeConfig) if f.name != "joint_names")
+
 
 def config_from_values(values: dict[str, Any]) -> BridgeConfig:
     """:class:`BridgeConfig` from checked parameter values (raises ``BridgeConfigError``)."""
-    return BridgeConfig(
-        control_rate_hz=values["control_rate_hz"],
-        n_execute=values["n_execute"],
-        chunk_length=values["chunk_length"],
-        max_step_rad=values["max_step_rad"],
-        max_step_gripper_m=values["max_step_gripper_m"],
-        chunk_timeout_ms=values["chunk_timeout_ms"],
-        state_timeout_ms=values["state_timeout_ms"],
-        max_tracking_rad=values["max_tracking_rad"],
-    )
+    return BridgeConfig(**{k: values[k] for k in BRIDGE_PARAMS})
 
 
 class BridgeNode(ReleasingNode):
@@ -131,7 +135,7 @@ class BridgeNode(ReleasingNode):
 
     def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        declare_parameters(self, PARAMS)
+        declare_parameters(self, PARAMS, validate=config_from_values)
         self._lock = threading.Lock()
         self.logic: BridgeLogic | None = None
         self.status: StatusReporter | None = None

@@ -8,8 +8,9 @@ with a reason instead of crashing the process.
 
 Parameters are declared with ``dynamic_typing=True`` so that ``-p control_rate_hz:=10`` (an integer for a
 float parameter) does not abort the process at declaration; the checkers below coerce ints to floats and
-reject everything else at configure time. Values are read once per ``on_configure``: to apply a change,
-``cleanup`` then ``configure`` again.
+reject everything else at configure time. A change made while the node runs (``ros2 param set``) is checked
+at once and refused with its reason when invalid; values are read once per ``on_configure``: to apply a valid
+change, ``cleanup`` then ``configure`` again.
 
     SPECS = (ParamSpec("control_rate_hz", 10.0, "command rate [Hz]", check=as_float(lo=1.0, hi=200.0)),)
     declare_parameters(node, SPECS)
@@ -59,10 +60,35 @@ class ParamSpec:
         )
 
 
-def declare_parameters(node: Any, specs: Iterable[ParamSpec]) -> None:
-    """Declare every spec on ``node`` (an rclpy Node) with its default and descriptor."""
+def declare_parameters(node: Any, specs: Iterable[ParamSpec], *, validate: Callable[[dict[str, Any]], Any] | None = None) -> None:
+    """Declare every spec on ``node`` (an rclpy Node) with its default and descriptor, and refuse later changes
+    that fail their checker (``ros2 param set`` answers with the reason; the old value stays).
+
+    ``validate`` receives the full set of checked values a change would give (the node's config dataclass built
+    from them, e.g. :class:`t3dp_core.deploy.bridge.BridgeConfig`) and raises ``ValueError`` for combinations the
+    single checkers cannot see; it runs at set time, as configure runs it.
+    """
+    specs = tuple(specs)
     for spec in specs:
         node.declare_parameter(spec.name, spec.default, spec.descriptor())
+    by_name = {s.name: s for s in specs}
+
+    def on_set(params: list) -> Any:
+        from rcl_interfaces.msg import SetParametersResult
+
+        values = {s.name: node.get_parameter(s.name).value for s in specs}
+        for p in params:
+            if p.name in by_name:
+                values[p.name] = p.value
+        try:
+            checked = check_values(values, specs)
+            if validate is not None:
+                validate(checked)
+        except (TypeError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_set)
 
 
 def check_values(values: dict[str, Any], specs: Sequence[ParamSpec]) -> dict[str, Any]:

@@ -196,7 +196,7 @@ class PolicyNode(WorkerNode):
     def __init__(self, *, node_name: str = NODE_NAME, bundle_loader: Callable[[Path], Any] = load_bundle,
                  **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        declare_parameters(self, PARAMS)
+        declare_parameters(self, PARAMS, validate=lambda v: PlannerConfig(**{k: v[k] for k in PLANNER_PARAMS}))
         self._loader = bundle_loader
         self.values: dict[str, Any] = {}
         self.bundle: Any = None

@@ -718,3 +718,19 @@ def test_every_node_cycles_through_its_lifecycle(ctx):
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_parameter_changes_are_checked_when_set(ctx):
+    """``ros2 param set`` with an invalid value is refused at once with the reason (it used to be accepted until
+    the next configure): single checks (a topic), and the config's own (the max step against the velocity limit)."""
+    node = BridgeNode(context=ctx)
+    try:
+        res = node.set_parameters([Parameter("max_step_rad", value=5.0)])[0]
+        assert not res.successful and "max_step_rad" in res.reason
+        res = node.set_parameters([Parameter("command_topic", value="/joint_states")])[0]
+        assert not res.successful and "joint_states" in res.reason
+        assert node.get_parameter("max_step_rad").value == 0.1  # the old value stays
+        assert node.set_parameters([Parameter("max_step_rad", value=0.05)])[0].successful
+        assert node.get_parameter("max_step_rad").value == 0.05
+    finally:
+        node.destroy_node()
