@@ -41,6 +41,7 @@
     obs_spacing_ms: -1.0         # observation history spacing [ms]; -1 = bundle control period, 0 = consecutive
     first_point: current         # chunk point 0 = the current step's action (DP3 execution) | sequence
     replan_every: -1             # new chunk every N control periods; -1 = bundle n_action_steps (8), 1 = every observation
+    on_refusal: hold             # rejected instruction / refused embedding: hold the arm | keep the previous one
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
     status_period_s: 2.0

@@ -100,6 +100,33 @@ def embedding_from_msg(msg: Float32MultiArray) -> InstructionEmbedding:
     return InstructionEmbedding(vector=data, fingerprint=meta["fingerprint"], instruction=meta["instruction"])
 
 
+#: Label of the message that withdraws the instruction in force (an empty embedding with the reason).
+REJECTED_KEY = "rejected"
+
+
+def rejection_to_msg(reason: str, *, instruction: str) -> Float32MultiArray:
+    """The language side's "no valid instruction" message: zero values, ``rejected=<reason>`` and the text.
+
+    Published on the embedding topic (latched), so a policy that starts later also holds."""
+    msg = Float32MultiArray()
+    msg.layout.data_offset = 0
+    flat = " ".join(str(reason).split())
+    msg.layout.dim = [MultiArrayDimension(label=EMBEDDING_LABEL, size=0, stride=0)] + metadata_dims(
+        {REJECTED_KEY: flat, "instruction": " ".join(str(instruction).split())})
+    return msg
+
+
+def rejection_from_msg(msg: Float32MultiArray) -> str | None:
+    """The reason of a :func:`rejection_to_msg` message, or None for any other message."""
+    dims = list(msg.layout.dim)
+    if not dims or dims[0].label != EMBEDDING_LABEL or int(dims[0].size) != 0:
+        return None
+    try:
+        return read_metadata(msg.layout).get(REJECTED_KEY)
+    except MetadataError:
+        return None
+
+
 __all__ = [
     "EmbeddingMessageError",
     "InstructionEmbedding",
@@ -108,4 +135,6 @@ __all__ = [
     "embedding_to_msg",
     "metadata_dims",
     "read_metadata",
+    "rejection_from_msg",
+    "rejection_to_msg",
 ]

@@ -38,7 +38,7 @@ from t3dp_core import graph
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
-from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg
+from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg, rejection_to_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -258,6 +258,8 @@ class LanguageNode(ReleasingNode):
             return
         if result.embedding is None:
             self.status.warn(f"instruction rejected: {result.error}", key=f"rejected:{result.instruction}")
+            # the instruction in force is withdrawn: the policy holds the arm (its on_refusal) until a valid one
+            self._emb_pub.publish(rejection_to_msg(str(result.error), instruction=result.instruction))
             return
         self._emb_pub.publish(
             embedding_to_msg(

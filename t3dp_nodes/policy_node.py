@@ -17,9 +17,13 @@ Model
 Embedding checks
     An embedding whose fingerprint differs from ``bundle.fingerprint`` (another encoder, another LoRA, another
     variant) or whose size differs from the policy's ``cond_dim`` is **refused**: ``policy: error: embedding
-    refused: ...`` on ``/t3dp/status`` and in the log; the previous accepted embedding (if any) stays in use. A
-    bundle of variant ``none`` (``cond_dim`` 0) needs no embedding and ignores the topic. A conditioned bundle
-    publishes nothing until an accepted embedding arrived (status ``waiting for an instruction embedding``).
+    refused: ...`` on ``/t3dp/status`` and in the log. A refused embedding, and a rejected instruction (the
+    language node's ``rejected=<reason>`` message on the same topic), withdraw the instruction in force: with
+    ``on_refusal: hold`` (the default) the next observation is answered at once with a hold chunk (its own state
+    repeated: the arm stops where it is), and so is every one after, until a valid embedding arrives; with
+    ``keep`` the previous accepted embedding stays in use. A bundle of variant ``none`` (``cond_dim`` 0) needs no
+    embedding and ignores the topic. A conditioned bundle publishes nothing until an accepted embedding arrived
+    (status ``waiting for an instruction embedding``).
 
 Threading
     The subscriptions run in the executor's thread (a SingleThreadedExecutor when the node runs alone); the
@@ -67,6 +71,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from t3dp_core import graph
 from t3dp_core.deploy.planner import (
     FIRST_POINTS,
+    ON_REFUSAL,
     EmbeddingRefusedError,
     InferenceError,
     NoConditionError,
@@ -80,7 +85,7 @@ from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
 from t3dp_nodes.conversions import ns_to_stamp
-from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_from_msg
+from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_from_msg, rejection_from_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -167,6 +172,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "or 'sequence' (the raw predicted sequence)", check=one_of(FIRST_POINTS)),
     ParamSpec("replan_every", _PLANNER.replan_every, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
               "execute-8-then-replan; 1 = every observation)", check=as_int(lo=-1, hi=64)),
+    ParamSpec("on_refusal", _PLANNER.on_refusal, "a rejected instruction or refused embedding: 'hold' the arm until a "
+              "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
@@ -276,6 +283,13 @@ class PolicyNode(WorkerNode):
         if not logic.needs_condition:
             status.info("embedding ignored: the bundle (variant none) takes no language condition", key="emb:unused")
             return
+        rejected = rejection_from_msg(msg)
+        if rejected is not None:
+            logic.clear_condition(f"instruction rejected: {rejected}")
+            status.throttle.reset("emb:rejected")
+            what = "holding the arm until a valid one arrives" if logic.hold_reason else "keeping the previous one (on_refusal keep)"
+            status.warn(f"instruction rejected ({rejected}): {what}", key="emb:rejected")
+            return
         try:
             emb = embedding_from_msg(msg)
             logic.on_embedding(emb)
@@ -336,6 +350,8 @@ class PolicyNode(WorkerNode):
             return
         if self._stopping:  # deactivated while computing: the chunk is not sent
             return
+        if result.hold is not None:
+            status.warn(f"holding (a chunk of the current state): {result.hold}", key="chunk:hold")
         msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
         pubs["chunk"].publish(msg)
         graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS

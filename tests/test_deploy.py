@@ -160,3 +160,42 @@ def test_planner_config_is_checked_and_fixes_every_chunks_seed():
     loop.start()
     run(loop, 17)
     assert [seed for _, seed in bundle.calls] == [7, 7, 7]
+
+
+def test_a_refused_embedding_or_rejected_instruction_stops_the_arm_until_a_valid_one():
+    """on_refusal hold (default): the next observation gets a hold chunk (its own state repeated) at once, even
+    mid-chunk; a valid embedding resumes; on_refusal keep goes on with the previous instruction."""
+    from t3dp_core.deploy.planner import EmbeddingRefusedError
+
+    bundle = FakeBundle(cond_dim=4)
+    good = InstructionEmbedding(vector=np.ones(4, np.float32), fingerprint=bundle.fingerprint, instruction="go")
+    foreign = InstructionEmbedding(vector=np.ones(4, np.float32), fingerprint="ffff", instruction="go")
+    loop = ExecutionLoop.for_bundle(bundle)
+    loop.start(good)
+    q = HOME.copy()
+    for k in range(3):  # moving: the ramp's rows
+        out = loop.step(state=q, now_ns=k * PERIOD_NS, observation=obs(k, q))
+        q = out.command.positions
+    with pytest.raises(EmbeddingRefusedError):
+        loop.planner.on_embedding(foreign)
+    out = loop.step(state=q, now_ns=3 * PERIOD_NS, observation=obs(3, q))
+    assert out.chunk is not None and out.chunk.hold is not None and "fingerprint" in out.chunk.hold
+    np.testing.assert_allclose(out.chunk.positions, np.repeat(q[None], 16, axis=0))
+    np.testing.assert_allclose(out.command.positions, q)  # the arm stays where it is
+    calls = len(bundle.calls)
+    for k in range(4, 14):  # later plans hold too, without inference
+        out = loop.step(state=q, now_ns=k * PERIOD_NS, observation=obs(k, q))
+        if out.command is not None:
+            np.testing.assert_allclose(out.command.positions, q)
+    assert len(bundle.calls) == calls
+    loop.planner.on_embedding(good)
+    loop.planner.clear_condition("instruction rejected: outside the feasible range")  # the language side's rejection
+    assert loop.planner.hold_reason.startswith("instruction rejected")
+    loop.planner.on_embedding(good)
+    assert loop.planner.hold_reason is None
+    keep = ExecutionLoop.for_bundle(bundle, planner=PlannerConfig(on_refusal="keep"))
+    keep.start(good)
+    with pytest.raises(EmbeddingRefusedError):
+        keep.planner.on_embedding(foreign)
+    out = keep.step(state=HOME, now_ns=0, observation=obs(0, HOME))
+    assert out.chunk is not None and out.chunk.hold is None  # the previous instruction goes on

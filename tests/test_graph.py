@@ -264,6 +264,16 @@ def test_policy_refuses_a_foreign_embedding_and_accepts_the_bundles_own(ctx, bun
         obs_pub.publish(observation(now_ns(g.probe)))
         wait_until(lambda: chunks, what="a chunk after the bundle's own embedding")
         assert policy.logic.embedding.fingerprint == policy.bundle.fingerprint
+        # an instruction rejected later withdraws it: the next observation gets a hold chunk (its own state)
+        from t3dp_nodes.embedding_msg import rejection_to_msg
+
+        emb_pub.publish(rejection_to_msg("outside the feasible range", instruction="x 90 cm"))
+        g.wait_status("policy", "holding the arm")
+        n = len(chunks)
+        obs_pub.publish(observation(now_ns(g.probe), seed=7))
+        wait_until(lambda: len(chunks) > n, what="a hold chunk")
+        held = np.array([p.positions for p in chunks[-1].points])
+        np.testing.assert_allclose(held, np.repeat(READY[None], 16, axis=0), atol=1e-6)
     finally:
         g.close()
 

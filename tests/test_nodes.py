@@ -355,14 +355,19 @@ def test_language_hears_a_default_qos_publisher(language):
     ids=["infeasible", "no_template", "other_task"],
 )
 def test_language_rejected_instruction_gives_status_and_no_embedding(language, text, expect):
+    """A rejected instruction embeds nothing; the language node withdraws the instruction in force with a
+    ``rejected=<reason>`` message on the embedding topic (the policy then holds the arm)."""
+    from t3dp_nodes.embedding_msg import rejection_from_msg
+
     rig = language
     rig.pub.publish(String(data=text))
     line = rig.h.wait_status("language", expect)
     assert line.level is Level.WARN and line.reason.startswith("instruction rejected:")
-    rig.h.spin_for(0.3)
-    assert not rig.emb and rig.node.logic.calls == 0
+    rig.h.spin_until(lambda: rig.emb, what="the rejection message")
+    assert len(rig.emb) == 1 and expect in rejection_from_msg(rig.emb[0]) and rig.node.logic.calls == 0
     rig.pub.publish(String(data=GOOD))  # still works afterwards
-    rig.h.spin_until(lambda: rig.emb, what="an embedding")
+    rig.h.spin_until(lambda: len(rig.emb) >= 2, what="an embedding")
+    assert embedding_from_msg(rig.emb[-1]).instruction == GOOD
 
 
 def test_language_late_subscriber_gets_the_last_embedding(language):

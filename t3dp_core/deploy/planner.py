@@ -45,6 +45,8 @@ NS_PER_S = 1_000_000_000
 
 FirstPoint = Literal["current", "sequence"]
 FIRST_POINTS: tuple[str, ...] = ("current", "sequence")
+OnRefusal = Literal["hold", "keep"]
+ON_REFUSAL: tuple[str, ...] = ("hold", "keep")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,6 +60,9 @@ class PlannerConfig:
     replan_every: plan a new chunk every N control periods; -1 = the bundle's ``n_action_steps``, 1 = every
         observation.
     seed: DDIM noise seed of every chunk; -1 = fresh noise for each chunk.
+    on_refusal: what a refused embedding (another encoder) or a rejected instruction does: ``"hold"`` (the
+        default) drops the instruction in force and answers every observation with a hold chunk (its own state
+        repeated: the arm stops) until a valid one arrives; ``"keep"`` goes on with the previous instruction.
     """
 
     max_observation_age_ms: float = 500.0
@@ -65,6 +70,7 @@ class PlannerConfig:
     first_point: FirstPoint = "current"
     replan_every: int = -1
     seed: int = 0
+    on_refusal: OnRefusal = "hold"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.max_observation_age_ms <= 60_000.0:
@@ -77,6 +83,8 @@ class PlannerConfig:
             raise ValueError(f"replan_every must be -1 or in 1 .. 64, got {self.replan_every}")
         if not -1 <= self.seed <= 2**31 - 1:
             raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
+        if self.on_refusal not in ON_REFUSAL:
+            raise ValueError(f"on_refusal must be one of {ON_REFUSAL}, got {self.on_refusal!r}")
 
 
 def chunk_rows(sequence: np.ndarray, *, n_obs_steps: int, first_point: FirstPoint = "current") -> np.ndarray:
@@ -129,6 +137,8 @@ class ChunkResult:
     stamp_ns: int
     inference_ms: float
     history_stamps_ns: tuple[int, ...]
+    #: Why this is a hold chunk (the observation's state repeated: the arm stops where it is), or None.
+    hold: str | None = None
 
 
 @dataclass
@@ -141,6 +151,7 @@ class PolicyStats:
     stale: int = 0
     refused_embeddings: int = 0
     no_condition: int = 0
+    holds: int = 0
     non_finite: int = 0
     errors: int = 0
     inference_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))
@@ -157,6 +168,7 @@ class PolicyStats:
             "stale": self.stale,
             "refused_embeddings": self.refused_embeddings,
             "no_condition": self.no_condition,
+            "holds": self.holds,
             "non_finite": self.non_finite,
             "errors": self.errors,
             "inference_p50_ms": pct(self.inference_ms, 50),
@@ -202,6 +214,7 @@ class PolicyLogic:
         self._history: deque[Observation] = deque()
         self._pending: Observation | None = None
         self._embedding: InstructionEmbedding | None = None
+        self._hold_reason: str | None = None
 
     # inputs --------------------------------------------------------------------------------------------
     @property
@@ -213,22 +226,39 @@ class PolicyLogic:
         return self._embedding
 
     def on_embedding(self, emb: InstructionEmbedding) -> None:
-        """Accept ``emb`` or raise :class:`EmbeddingRefusedError` (the previous embedding stays in use)."""
+        """Accept ``emb`` or raise :class:`EmbeddingRefusedError`; on a refusal the instruction in force is
+        dropped and the arm holds (``on_refusal="hold"``) or kept (``"keep"``)."""
+        problem = None
         if emb.fingerprint != self.bundle.fingerprint:
+            problem = (f"embedding refused: fingerprint {emb.fingerprint} differs from the bundle's {self.bundle.fingerprint} "
+                       f"(computed by another text encoder / variant; instruction {emb.instruction!r})")
+        elif emb.vector.size != self.cond_dim:
+            problem = f"embedding refused: {emb.vector.size} values but the policy expects cond_dim {self.cond_dim}"
+        if problem is not None:
             with self._lock:
                 self.stats.refused_embeddings += 1
-            raise EmbeddingRefusedError(
-                f"embedding refused: fingerprint {emb.fingerprint} differs from the bundle's {self.bundle.fingerprint} "
-                f"(computed by another text encoder / variant; instruction {emb.instruction!r})"
-            )
-        if emb.vector.size != self.cond_dim:
-            with self._lock:
-                self.stats.refused_embeddings += 1
-            raise EmbeddingRefusedError(
-                f"embedding refused: {emb.vector.size} values but the policy expects cond_dim {self.cond_dim}"
-            )
+            self.clear_condition(problem)
+            raise EmbeddingRefusedError(problem)
         with self._lock:
             self._embedding = emb
+            self._hold_reason = None
+
+    def clear_condition(self, reason: str) -> None:
+        """The instruction in force is no longer valid (rejected by the language side, or a refused embedding):
+        with ``on_refusal="hold"`` every plan is a hold chunk until a valid embedding arrives."""
+        if self.config.on_refusal != "hold":
+            return
+        with self._lock:
+            if self._embedding is None and self._hold_reason is None:
+                return  # no instruction in force: nothing moves, the planner waits for one (no chunk)
+            self._embedding = None
+            self._hold_reason = reason
+            self._last_planned_ns = None  # the next observation is planned at once: the arm stops now
+
+    @property
+    def hold_reason(self) -> str | None:
+        """Why the planner answers with hold chunks (a refused or rejected instruction), or None."""
+        return self._hold_reason
 
     def check_fresh(self, obs: Observation, now_ns: int) -> None:
         """Raise :class:`StaleObservationError` when ``obs`` is older than the limit at ``now_ns``."""
@@ -344,6 +374,12 @@ class PolicyLogic:
         self._require_fresh(obs, now_ns)
         condition = None
         if self.needs_condition:
+            if embedding is None and self._hold_reason is not None:
+                with self._lock:
+                    self.stats.holds += 1
+                state = np.asarray(obs.state, dtype=np.float64)
+                return ChunkResult(positions=np.repeat(state[None], self.horizon, axis=0), stamp_ns=int(obs.stamp_ns),
+                                   inference_ms=0.0, history_stamps_ns=(int(obs.stamp_ns),), hold=self._hold_reason)
             if embedding is None:
                 with self._lock:
                     self.stats.no_condition += 1
