@@ -113,3 +113,17 @@ def test_nothing_the_product_relies_on_points_outside_the_repository():
             if "../shared" in text or "shared/design" in text or "shared/ros2" in text or "shared/piper" in text:
                 hits.append(str(path.relative_to(REPO)))
     assert not hits, hits
+
+
+def test_train_all_refuses_steps_and_offers_the_budgets(tmp_path, capsys):
+    """--steps is per stage: refused for train all with the way out; --budget takes the core's presets."""
+    from t3dp.cli import build_parser, main
+    from t3dp_core.training.budgets import BUDGETS, UnknownBudgetError, get_budget
+
+    assert main(["train", "all", "--dataset", str(tmp_path / "d.zarr"), "--out", str(tmp_path / "r"), "--steps", "5"]) == 1
+    assert "--steps is per stage" in capsys.readouterr().err
+    args = build_parser().parse_args(["train", "all", "--dataset", "d", "--out", "o", "--budget", "cpu_long_stage3", "--resume"])
+    assert args.budget == "cpu_long_stage3" and args.resume
+    assert get_budget("cpu_long_stage3").policy.steps == 3000 and set(BUDGETS) >= {"cpu", "paper"}
+    with pytest.raises(UnknownBudgetError, match="choose from cpu"):
+        get_budget("huge")

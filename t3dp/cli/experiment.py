@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+from t3dp_core.training.budgets import BUDGETS
+
 import argparse
 
 from t3dp_core.tasks import TASKS
@@ -21,8 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     variants = ["none", "raw", "global", "fine", "spec"]
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
-    run.add_argument("--budget", default="cpu", choices=("cpu", "cpu_long_stage1", "cpu_all_demos", "cpu_long_stage3", "paper"),
-                     help="optimisation budget of every stage (t3dp_sim.experiment.BUDGETS)")
+    run.add_argument("--budget", default="cpu", choices=tuple(BUDGETS),
+                     help="optimisation budget of every stage (t3dp_core.training.budgets)")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
     run.add_argument("--starts", type=int, default=1, help="start configurations per specification (3: the powered tables)")

@@ -3,7 +3,7 @@
     t3dp train behavior --dataset demos.zarr --out runs/pill/behavior [--config stage1.yaml]
     t3dp train align --variant fine --behavior runs/pill/behavior/best --dataset demos.zarr --out runs/pill/align_fine
     t3dp train policy --variant fine --text runs/pill/align_fine/best --dataset demos.zarr --out runs/pill/policy_fine
-    t3dp train all --variant fine --dataset demos.zarr --out runs/pill [--config pipeline.yaml]
+    t3dp train all --variant fine --dataset demos.zarr --out runs/pill [--budget cpu_long_stage3 | --config pipeline.yaml] [--resume]
 
 Every stage takes ``--config`` (YAML of its dataclass), ``--seed`` and ``--steps``, shows a progress bar and
 writes config.yaml, loss.csv and loss.png beside its checkpoints. Runs under ``torchrun`` unchanged.
@@ -15,6 +15,7 @@ import argparse
 import json
 
 from t3dp_core.models.condition import VARIANTS
+from t3dp_core.training.budgets import BUDGETS
 
 
 def _common(p: argparse.ArgumentParser, *, out_help: str) -> None:
@@ -47,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     al = tsub.add_parser("all", help="stages I, II and III in order (stage I reused when present)")
     _common(al, out_help="run folder")
     al.add_argument("--variant", choices=list(VARIANTS), default="fine")
+    al.add_argument("--budget", default=None, choices=tuple(BUDGETS),
+                    help="the stages' budget (t3dp_core.training.budgets); --config replaces it")
     al.set_defaults(func=_all)
 
 
@@ -93,7 +96,15 @@ def _all(args: argparse.Namespace) -> int:
     from t3dp_core.data import DemoDataset
     from t3dp_core.training.pipeline import PipelineConfig, train_all
 
-    config = load_config(PipelineConfig, args.config)
-    result = train_all(dataset=DemoDataset(args.dataset), out=args.out, config=config, variant=args.variant, seed=args.seed)
+    from t3dp.cli import CommandError
+
+    if args.steps is not None:
+        raise CommandError("--steps is per stage: set behavior.steps, align.steps and policy.steps in --config, "
+                           "or pick a --budget (t3dp train behavior|align|policy take --steps)")
+    if args.config is not None and args.budget is not None:
+        raise CommandError("give --config or --budget, not both")
+    config = load_config(PipelineConfig, args.config) if args.budget is None else BUDGETS[args.budget]
+    result = train_all(dataset=DemoDataset(args.dataset), out=args.out, config=config, variant=args.variant, seed=args.seed,
+                       resume=args.resume)
     print(json.dumps({"bundle": result["bundle"], "align": result["align"].get("best"), "policy_val": result["policy"]["best_val_loss"]}))
     return 0

@@ -24,7 +24,11 @@ class PipelineConfig:
 
 
 def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, variant: str, seed: int | None = None,
-              reuse_behavior: bool = True, progress: bool = True) -> dict:
+              reuse_behavior: bool = True, resume: bool = False, progress: bool = True) -> dict:
+    """Stages I -> II -> III for ``variant`` in ``out`` (layout in the module doc).
+
+    ``resume``: each stage continues from its ``last`` checkpoint (weights, optimiser, schedule) where one exists;
+    a finished stage I is reused either way (``reuse_behavior``)."""
     out = Path(out)
     b_cfg, a_cfg, p_cfg = config.behavior, replace(config.align, variant=variant), replace(config.policy, variant=variant)
     if seed is not None:
@@ -32,9 +36,11 @@ def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, 
     behavior_dir = out / "behavior"
     results: dict = {}
     if not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
-        results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, progress=progress)
-    results["align"] = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg, progress=progress)
+        results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, resume=resume, progress=progress)
+    results["align"] = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg,
+                                   resume=resume, progress=progress)
     text = out / f"align_{variant}" / "best"
-    results["policy"] = train_policy(dataset=dataset, text=text, out=out / f"policy_{variant}", config=p_cfg, progress=progress)
+    results["policy"] = train_policy(dataset=dataset, text=text, out=out / f"policy_{variant}", config=p_cfg, resume=resume,
+                                     progress=progress)
     results["bundle"] = results["policy"]["bundle"]
     return results

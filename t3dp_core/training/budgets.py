@@ -1,0 +1,62 @@
+"""Optimisation budgets of the three stages, identical for every variant: ``t3dp train all --budget NAME`` and
+``t3dp experiment run --budget NAME`` read them here.
+
+``cpu`` fits the 2-core development machine; ``paper`` is the paper's (500 / 375 / 300 epochs at batch 128 /
+128 / 512) for a GPU. Each other entry says what it changes and on what evidence it was chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from t3dp_core.models.behavior import BehaviorEncoderConfig
+from t3dp_core.models.dp3 import PolicyTrainConfig
+from t3dp_core.training.align import AlignTrainConfig
+from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training.pipeline import PipelineConfig
+from t3dp_core.training.policy import PolicyStageConfig
+
+_CPU = PipelineConfig(  # fits this 2-core machine
+    behavior=BehaviorTrainConfig(window=8, batch_size=16, steps=400, lr=3e-4, eval_every=100, val_windows=128,
+                                 encoder=BehaviorEncoderConfig()),
+    align=AlignTrainConfig(batch_size=20, steps=150, lr=3e-4, eval_every=25),
+    policy=PolicyStageConfig(preset="cpu", batch_size=32, steps=1500, eval_every=250, optim=PolicyTrainConfig(lr=3e-4, lr_warmup_steps=100)),
+)
+
+#: The budgets by name.
+BUDGETS: dict[str, PipelineConfig] = {
+    "cpu": _CPU,
+    # ``cpu`` with stage I 4x longer (its validation loss was still falling at 400 steps: 0.0097 -> 0.0016 at 1600);
+    # stages II-III unchanged, so ``none`` and ``raw`` (which never read stage I) are the ``cpu`` runs.
+    "cpu_long_stage1": replace(_CPU, behavior=replace(_CPU.behavior, steps=1600, eval_every=200)),
+    # ``cpu`` with stages II-III on all 20 training demos (``cpu`` holds 3 back for validation, so the text
+    # encoder and the policy see 17 specifications): their checkpoint is chosen on the training loss instead.
+    # Stage I is unchanged (the ``cpu`` encoder can be copied into OUT/behavior).
+    "cpu_all_demos": replace(_CPU, align=replace(_CPU.align, val_fraction=0.0), policy=replace(_CPU.policy, val_fraction=0.0)),
+    # ``cpu`` with stage III twice as long (3000 steps, ~32 epochs of move_pill_bottle): the step where the oracle's
+    # and fine's training-specification success peaked on the session-5 curve (1500 / 3000 / 4500 / 6000 steps,
+    # train and dev splits only; docs/results.md). Longer did not help: the oracle's dev success stayed at 40 %.
+    "cpu_long_stage3": replace(_CPU, policy=replace(_CPU.policy, steps=3000, eval_every=500)),
+    "paper": PipelineConfig(
+        behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
+        align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
+        policy=PolicyStageConfig(preset="paper", batch_size=512, steps=300 * 8, device="cuda"),
+    ),
+}
+
+
+
+
+class UnknownBudgetError(KeyError):
+    """A budget name that is not in :data:`BUDGETS`."""
+
+
+def get_budget(name: str) -> PipelineConfig:
+    """The budget ``name`` (raises :class:`UnknownBudgetError` naming the known ones)."""
+    try:
+        return BUDGETS[name]
+    except KeyError:
+        raise UnknownBudgetError(f"unknown budget {name!r}; choose from {', '.join(BUDGETS)}") from None
+
+
+__all__ = ["BUDGETS", "UnknownBudgetError", "get_budget"]
