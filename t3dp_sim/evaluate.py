@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ from tqdm import tqdm
 from t3dp_core.bundle import PolicyBundle
 from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.deploy.loop import ExecutionLoop
+from t3dp_core.deploy.bridge import BridgeConfig
 from t3dp_core.deploy.planner import InferenceError, PlannerConfig
 from t3dp_core.observation import Observation as PolicyObservation
 from t3dp_core.pointcloud import decode_xyz
@@ -81,10 +83,12 @@ def _episode_seed(seed: int, job: Job) -> int:
 
 
 def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
-                 skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0) -> dict[str, Any]:
+                 skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0,
+                 planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> dict[str, Any]:
     """One closed-loop episode (the module docstring's protocol); appends each chunk's latency [ms]."""
     instruction = task_spec.format_instruction(job.spec)
-    loop = ExecutionLoop.for_bundle(bundle, planner=PlannerConfig(seed=_planner_seed(seed, job)))
+    planner_cfg = replace(planner or PlannerConfig(), seed=_planner_seed(seed, job))
+    loop = ExecutionLoop.for_bundle(bundle, planner=planner_cfg, bridge=bridge)
     embedding = None
     if bundle.config.cond_dim > 0:
         embedding = InstructionEmbedding(vector=bundle.condition(instruction), fingerprint=bundle.fingerprint,
@@ -157,6 +161,7 @@ def _worker_init(bundle_path: str, task: str, kw: dict[str, Any]) -> None:
 def _worker_episode(job: Job) -> tuple[dict[str, Any], list[float], int]:
     w, latencies = _WORKER, []
     entry = _run_episode(w["bundle"], w["env"], w["task_spec"], job, seed=w["kw"]["seed"], settle_steps=w["kw"]["settle_steps"],
+                         planner=w["kw"]["planner"], bridge=w["kw"]["bridge"],
                          skip_unread=w["skip_unread"], latencies=latencies)
     return entry, latencies, w["env"].max_steps
 
@@ -164,7 +169,8 @@ def _worker_episode(job: Job) -> tuple[dict[str, Any], list[float], int]:
 def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, split: str = "heldout",
                     episodes: int | None = None, starts: int = 1, seed: int = 0, workers: int = 1,
                     record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
-                    settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False) -> dict[str, Any]:
+                    settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False,
+                    planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -185,6 +191,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         check_task: refuse a bundle trained on another task.
         render_every_step: render every control step, also those whose observation is never read (slower; the
             same results, see the module docstring).
+        planner, bridge: execution settings other than the robot's defaults (to compare them on the dev split
+            before changing the defaults; the planner's seed is always the episode's).
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
@@ -237,7 +245,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step}
+            kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
+                  "planner": planner, "bridge": bridge}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
                 for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):
@@ -250,6 +259,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                 offset_ns = 0
                 for job in jobs:
                     done(_run_episode(bundle, env, task_spec, job, seed=seed, settle_steps=settle_steps, skip_unread=skip_unread,
+                                      planner=planner, bridge=bridge,
                                       latencies=latencies, recorder=recorder, offset_ns=offset_ns))
                     offset_ns += (env.max_steps + 10) * period_ns
                 used_max_steps = env.max_steps
@@ -277,6 +287,9 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "outcomes": {k: n for k in OUTCOMES if (n := sum(e["outcome"] == k for e in per_spec))},
         "start_seed": START_SEEDS[split],
         "max_steps": used_max_steps,
+        "execution": {"planner": {k: v for k, v in asdict(planner or PlannerConfig()).items() if k != "seed"},
+                      "bridge": {k: v for k, v in asdict(bridge or BridgeConfig(control_rate_hz=1.0 / bundle.control_period_s)).items()
+                                 if k != "joint_names"}},
         "bundle": str(bundle.path),
         "fingerprint": bundle.fingerprint,
     }

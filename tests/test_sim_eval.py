@@ -144,3 +144,16 @@ def test_eval_cli_json(bundle_path, capsys):
     assert np.isfinite(report["mean_final_error_cm"])
     assert cli(["sim", "eval", "--bundle", str(bundle_path), "--task", "move_stapler", "--json"]) == 1
     assert "trained on 'reach'" in capsys.readouterr().err
+
+
+def test_execution_settings_other_than_the_robots_can_be_compared(bundle_path):
+    """For choices on dev: another replan period changes how often the planner plans, and the report says which
+    settings ran (the robot's defaults unless given)."""
+    from t3dp_core.deploy.planner import PlannerConfig
+
+    default = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, settle_steps=100, progress=False)
+    every4 = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, settle_steps=100, progress=False,
+                             planner=PlannerConfig(replan_every=4))
+    assert default["policy_calls"] == 1 and every4["policy_calls"] == 2
+    assert default["execution"]["planner"]["replan_every"] == -1 and every4["execution"]["planner"]["replan_every"] == 4
+    assert default["execution"]["bridge"]["max_step_rad"] == 0.1
