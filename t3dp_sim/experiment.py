@@ -2,8 +2,9 @@
 
     t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu|cpu_long_stage1|cpu_all_demos|paper] [--out results/move_pill_bottle]
 
-1. Demonstrations: the expert's 20 training demos (one per training specification, start i) — made once,
-   reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
+1. Demonstrations: the expert's demos of the 20 training specifications, :data:`DEMO_STARTS` (3) per
+   specification from different object starts (``demo_starts=1``: one, start i, as the earlier tables) — made
+   once, reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
    probe (their instructions never reach training; ``OUT/data/<task>_probe<sources>.npz``, made once).
 2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
    encoder, demos, splits and optimisation budget (``BUDGETS``).
@@ -67,14 +68,26 @@ def stage2_losses(run: Path) -> dict[str, list[float]] | None:
     return losses or None
 
 
-def demonstrations(task: str, out: Path, *, progress: bool = True) -> DemoDataset:
-    """The 20 training demonstrations (made once, then reused)."""
+#: Demonstrations per training specification, each from another object start: chosen on the dev split in
+#: session 6 (move_pill_bottle oracle, 3000 stage III steps: dev success 23 % with 1 start, 60 % with 3; paired
+#: difference +37 points [+20, +57]; docs/results.md).
+DEMO_STARTS = 3
+
+
+def demonstrations(task: str, out: Path, *, starts: int = DEMO_STARTS, progress: bool = True) -> DemoDataset:
+    """The training demonstrations, ``starts`` per specification (made once, then reused; a dataset made with
+    another number of starts is refused rather than silently reused)."""
     from t3dp_sim.demos import record_demos
 
     path = out / "data" / f"{task}_train.zarr"
     if path.exists():
-        return DemoDataset(path)
-    return DemoDataset(record_demos(task, split="train", out=out / "data", bags=False, progress=progress)["dataset"])
+        ds = DemoDataset(path)
+        per_spec = set(Counter(e.spec_id for e in ds.episodes).values())
+        if per_spec != {starts}:
+            raise ValueError(f"{path} holds {sorted(per_spec)} demonstration(s) per specification, not {starts}: "
+                             "use another --out, delete the dataset, or pass the starts it was made with")
+        return ds
+    return DemoDataset(record_demos(task, split="train", out=out / "data", bags=False, progress=progress, starts=starts)["dataset"])
 
 
 def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +120,7 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
                    budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
                    starts: int = 1, workers: int = 1, max_steps: int | None = None, probe_steps: int = 1500,
-                   probe_sources: int = 4, progress: bool = True) -> dict:
+                   probe_sources: int = 4, demo_starts: int = DEMO_STARTS, progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.
 
     Args:
@@ -121,6 +134,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         max_steps: evaluation episode step limit (default the task's, as every table uses).
         probe_steps: optimiser steps of each action-probe fit (:func:`t3dp_core.analysis.probe.same_state_probe`).
         probe_sources: start configurations of the probe's expert runs (each runs every held-out specification).
+        demo_starts: demonstrations per training specification (:data:`DEMO_STARTS`; 1 = the earlier tables).
 
     Every run is evaluated on the held-out, dev and (``eval_train``) training splits with evaluation seed
     ``EVAL_SEED_OFFSET + seed``; choices are made on dev, held-out is reported.
@@ -144,7 +158,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     else:
         raise ValueError(f"unknown budget {budget!r}; choose from {', '.join(BUDGETS)} or pass a PipelineConfig")
     t_start = time.time()
-    dataset = demonstrations(task, out, progress=progress)
+    dataset = demonstrations(task, out, starts=demo_starts, progress=progress)
     behavior = out / "behavior"
     if not (behavior / "best" / "model.safetensors").is_file():
         train_behavior(dataset=dataset, out=behavior, config=replace(cfg.behavior, seed=0), progress=progress)

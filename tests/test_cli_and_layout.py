@@ -124,6 +124,8 @@ def test_train_all_refuses_steps_and_offers_the_budgets(tmp_path, capsys):
     assert "--steps is per stage" in capsys.readouterr().err
     args = build_parser().parse_args(["train", "all", "--dataset", "d", "--out", "o", "--budget", "cpu_long_stage3", "--resume"])
     assert args.budget == "cpu_long_stage3" and args.resume
+    assert main(["train", "all", "--dataset", str(tmp_path / "d.zarr"), "--out", str(tmp_path / "r"), "--budget", "huge"]) == 1
+    assert "unknown budget 'huge'; choose from cpu" in capsys.readouterr().err
     assert get_budget("cpu_long_stage3").policy.steps == 3000 and set(BUDGETS) >= {"cpu", "paper"}
     with pytest.raises(UnknownBudgetError, match="choose from cpu"):
         get_budget("huge")

@@ -21,7 +21,7 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     out = tmp_path / "exp"
     write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos
     kw = dict(task="move_pill_bottle", out=out, budget=tiny_pipeline(), variants=VARIANTS, episodes=1, max_steps=40,
-              probe_steps=100, probe_sources=1, progress=False)
+              probe_steps=100, probe_sources=1, demo_starts=1, progress=False)
     summary = run_experiment(eval_train=False, **kw)
     assert summary["budget"] == "custom" and summary["seeds"] == [0]
     assert list(summary["variants"]) == list(VARIANTS)
@@ -68,5 +68,6 @@ def test_cli_offers_every_budget_and_task():
     args = build_parser().parse_args(["experiment", "run", "--task", "reach", "--budget", "cpu_long_stage1"])
     assert (args.task, args.budget, args.seeds) == ("reach", "cpu_long_stage1", [0])
     choices = {a.dest: a.choices for a in _subparser(build_parser(), "experiment", "run")._actions}
-    assert set(choices["budget"]) == set(BUDGETS) and set(choices["task"]) == set(TASKS)
+    assert choices["budget"] is None and set(choices["task"]) == set(TASKS)  # budgets: checked by name, one-line error
+    assert set(BUDGETS) >= {"cpu", "cpu_long_stage1", "cpu_all_demos", "cpu_long_stage3", "paper"}
     assert list(choices["variants"]) == list(VARIANT_ORDER)

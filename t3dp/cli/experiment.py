@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-from t3dp_core.training.budgets import BUDGETS
 
 import argparse
 
@@ -23,11 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     variants = ["none", "raw", "global", "fine", "spec"]
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
-    run.add_argument("--budget", default="cpu", choices=tuple(BUDGETS),
-                     help="optimisation budget of every stage (t3dp_core.training.budgets)")
+    run.add_argument("--budget", default="cpu",
+                     help="optimisation budget of every stage: a name of t3dp_core.training.budgets.BUDGETS (cpu, "
+                          "cpu_long_stage3, paper, ...); an unknown name is refused with the list")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
-    run.add_argument("--starts", type=int, default=1, help="start configurations per specification (3: the powered tables)")
+    run.add_argument("--starts", type=int, default=1, help="evaluation start configurations per specification (3: the powered tables)")
+    run.add_argument("--demo-starts", type=int, default=None,
+                     help="training demonstrations per specification (default t3dp_sim.experiment.DEMO_STARTS = 3, chosen "
+                          "on dev; 1: the earlier tables)")
     run.add_argument("--workers", type=int, default=1, help="evaluation episodes in this many processes at once (2: both cores)")
     run.add_argument("--out", default=None, help="default results/<task>")
     run.set_defaults(func=_run)
@@ -48,7 +51,8 @@ def _run(args: argparse.Namespace) -> int:
 
     summary = run_experiment(task=args.task, out=args.out or f"results/{args.task}", seeds=tuple(args.seeds), variants=tuple(args.variants),
                              budget=args.budget, episodes=args.episodes, eval_train=not args.no_train_eval,
-                             starts=args.starts, workers=args.workers)
+                             starts=args.starts, workers=args.workers,
+                             **({} if args.demo_starts is None else {"demo_starts": args.demo_starts}))
     print(markdown_table(summary))
     return 0
 

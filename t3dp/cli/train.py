@@ -15,7 +15,6 @@ import argparse
 import json
 
 from t3dp_core.models.condition import VARIANTS
-from t3dp_core.training.budgets import BUDGETS
 
 
 def _common(p: argparse.ArgumentParser, *, out_help: str) -> None:
@@ -48,8 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     al = tsub.add_parser("all", help="stages I, II and III in order (stage I reused when present)")
     _common(al, out_help="run folder")
     al.add_argument("--variant", choices=list(VARIANTS), default="fine")
-    al.add_argument("--budget", default=None, choices=tuple(BUDGETS),
-                    help="the stages' budget (t3dp_core.training.budgets); --config replaces it")
+    al.add_argument("--budget", default=None,
+                    help="the stages' budget: a name of t3dp_core.training.budgets.BUDGETS (cpu, cpu_long_stage3, paper, "
+                         "...); --config replaces it")
     al.set_defaults(func=_all)
 
 
@@ -103,7 +103,12 @@ def _all(args: argparse.Namespace) -> int:
                            "or pick a --budget (t3dp train behavior|align|policy take --steps)")
     if args.config is not None and args.budget is not None:
         raise CommandError("give --config or --budget, not both")
-    config = load_config(PipelineConfig, args.config) if args.budget is None else BUDGETS[args.budget]
+    from t3dp_core.training.budgets import UnknownBudgetError, get_budget
+
+    try:
+        config = load_config(PipelineConfig, args.config) if args.budget is None else get_budget(args.budget)
+    except UnknownBudgetError as exc:
+        raise CommandError(exc.args[0]) from None
     result = train_all(dataset=DemoDataset(args.dataset), out=args.out, config=config, variant=args.variant, seed=args.seed,
                        resume=args.resume)
     print(json.dumps({"bundle": result["bundle"], "align": result["align"].get("best"), "policy_val": result["policy"]["best_val_loss"]}))
