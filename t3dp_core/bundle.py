@@ -20,9 +20,9 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from t3dp_core.checkpoint import CheckpointError, load_weights
+from t3dp_core.checkpoint import CheckpointError, load_weights, read_json, read_safetensors
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TextConditioner
@@ -68,12 +68,15 @@ class PolicyBundle:
         meta_path = directory / "bundle.json"
         if not meta_path.is_file():
             raise CheckpointError(f"not a bundle: {directory} has no bundle.json")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path, what="bundle metadata")
         if meta.get("format") != BUNDLE_FORMAT:
             raise CheckpointError(f"{directory}: bundle.json format is {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}")
+        missing = [k for k in ("policy", "fingerprint", "control_period_s", "task", "variant") if k not in meta]
+        if missing:
+            raise CheckpointError(f"{meta_path}: lacks {', '.join(missing)} (written by an older or another tool?)")
         cfg = load_config(DP3Config, meta["policy"])
         policy = DP3Policy(cfg)
-        load_weights(policy, load_file(str(directory / "policy.safetensors")), where=str(directory / "policy.safetensors"))
+        load_weights(policy, read_safetensors(directory / "policy.safetensors"), where=str(directory / "policy.safetensors"))
         conditioner = TextConditioner.load(directory)
         if conditioner.cond_dim != cfg.cond_dim:
             raise CheckpointError(f"{directory}: text side gives cond_dim {conditioner.cond_dim} but the policy expects {cfg.cond_dim}")

@@ -66,14 +66,43 @@ def read_checkpoint(directory: str | os.PathLike, config_cls: type[T]) -> tuple[
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         if not (directory / name).is_file():
             raise CheckpointError(f"{directory}: missing {name}")
-    payload = json.loads((directory / CONFIG_FILE).read_text())
+    payload = read_json(directory / CONFIG_FILE, what="checkpoint config")
     if payload.get("class") != config_cls.__name__:
         raise CheckpointError(f"{directory}: holds a {payload.get('class')} config, expected {config_cls.__name__}")
     config = load_config(config_cls, payload["config"])
-    tensors = load_file(str(directory / WEIGHTS_FILE))
+    tensors = read_safetensors(directory / WEIGHTS_FILE)
     norm_path = directory / NORMALIZER_FILE
     normalizer = MinMaxNormalizer.load(norm_path) if norm_path.is_file() else None
     return config, tensors, normalizer, payload.get("extra", {})
+
+
+def read_safetensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file; a missing, truncated or garbage file is one
+    :class:`CheckpointError` naming the file (not the library's traceback)."""
+    from safetensors import SafetensorError
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({type(exc).__name__}: {exc}); "
+                              "the file is damaged or truncated: copy it again or retrain") from None
+
+
+def read_json(path: str | os.PathLike, *, what: str = "file") -> dict:
+    """A JSON object from ``path``; a missing file, a syntax error or a non-object is one :class:`CheckpointError`."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing ({what})") from None
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not valid JSON ({what}): {exc}") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: expected a JSON object ({what}), got {type(data).__name__}")
+    return data
 
 
 def load_weights(module: torch.nn.Module, tensors: dict[str, torch.Tensor], *, strict: bool = True, where: str = "checkpoint") -> None:

@@ -129,3 +129,30 @@ def test_train_all_refuses_steps_and_offers_the_budgets(tmp_path, capsys):
     assert get_budget("cpu_long_stage3").policy.steps == 3000 and set(BUDGETS) >= {"cpu", "paper"}
     with pytest.raises(UnknownBudgetError, match="choose from cpu"):
         get_budget("huge")
+
+
+def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
+    """A truncated policy.safetensors, a garbage or incomplete bundle.json: one error line naming the file, exit 1."""
+    import json
+    import shutil
+
+    from t3dp.cli import main
+    from t3dp_nodes.bench_graph import make_untrained_bundle
+
+    good = make_untrained_bundle(tmp_path / "good", task="reach", variant="none", down_dims=(16, 32))
+    cases = {}
+    for name in ("truncated", "garbage_json", "no_policy"):
+        shutil.copytree(good, tmp_path / name)
+        cases[name] = tmp_path / name
+    weights = cases["truncated"] / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    (cases["garbage_json"] / "bundle.json").write_text("{not json")
+    meta = json.loads((cases["no_policy"] / "bundle.json").read_text())
+    del meta["policy"]
+    (cases["no_policy"] / "bundle.json").write_text(json.dumps(meta))
+    expect = {"truncated": "policy.safetensors: not a readable safetensors file", "garbage_json": "bundle.json: not valid JSON",
+              "no_policy": "bundle.json: lacks policy"}
+    for name, path in cases.items():
+        assert main(["bundle", "info", str(path)]) == 1, name
+        err = capsys.readouterr().err.strip()
+        assert expect[name] in err and len(err.splitlines()) == 1, (name, err)

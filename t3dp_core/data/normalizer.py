@@ -113,9 +113,12 @@ class MinMaxNormalizer:
         path = Path(path)
         if not path.is_file():
             raise NormalizerError(f"normaliser file not found: {path}")
-        tensors = load_file(str(path))
-        meta_path = path.with_suffix(".json")
-        eps = json.loads(meta_path.read_text())["eps"] if meta_path.is_file() else 1e-6
+        try:
+            tensors = load_file(str(path))
+            meta_path = path.with_suffix(".json")
+            eps = json.loads(meta_path.read_text())["eps"] if meta_path.is_file() else 1e-6
+        except Exception as exc:  # safetensors raises its own error types for damaged files
+            raise NormalizerError(f"{path}: not a readable normaliser ({type(exc).__name__}: {exc})") from None
         keys = sorted({k.rsplit(".", 1)[0] for k in tensors})
         missing = [k for k in keys if f"{k}.min" not in tensors or f"{k}.max" not in tensors]
         if missing:

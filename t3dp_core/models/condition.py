@@ -28,7 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
+
+from t3dp_core.checkpoint import read_json, read_safetensors
 
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
@@ -142,7 +144,9 @@ class TextConditioner:
         meta_path = directory / TEXT_META
         if not meta_path.is_file():
             raise ConditionError(f"{directory}: missing {TEXT_META}")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path, what="text side metadata")
+        if "variant" not in meta:
+            raise ConditionError(f"{meta_path}: lacks 'variant'")
         variant = get_variant(meta["variant"])
         if variant.reads_spec and "task" not in meta:
             raise ConditionError(f"{directory}: variant {variant.name!r} needs 'task' in {TEXT_META}")
@@ -153,7 +157,7 @@ class TextConditioner:
                 weights = directory / TEXT_WEIGHTS
                 if not weights.is_file():
                     raise ConditionError(f"{directory}: variant {variant.name!r} needs {TEXT_WEIGHTS}")
-                encoder.load_text_state_dict(load_file(str(weights)))
+                encoder.load_text_state_dict(read_safetensors(weights))
             if merge_lora:
                 encoder.merge_lora()
         out = cls(variant, encoder, task=meta.get("task") if variant.reads_spec else None)
