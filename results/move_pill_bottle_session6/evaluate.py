@@ -1,5 +1,6 @@
 """python evaluate.py BUNDLE SPLIT STARTS OUT.json  (one worker, the robot's execution path)"""
-import sys, json
+import sys
+import json
 from t3dp_sim.evaluate import evaluate_bundle, format_report
 if __name__ == "__main__":
     b, split, starts, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]

@@ -1,5 +1,6 @@
 """python evaluate_replan.py BUNDLE SPLIT STARTS REPLAN OUT.json (one worker, the robot's path, replan_every REPLAN)"""
-import sys, json
+import sys
+import json
 from t3dp_core.deploy.planner import PlannerConfig
 from t3dp_sim.evaluate import evaluate_bundle, format_report
 if __name__ == "__main__":

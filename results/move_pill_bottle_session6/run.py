@@ -1,7 +1,8 @@
 """Session 6 runs (stage III only for the oracle: spec needs no stage I/II training), move_pill_bottle, seed 0:
     python run.py DATA.zarr spec 32 3000 OUT
 """
-import sys, json
+import sys
+import json
 from dataclasses import replace
 from pathlib import Path
 from t3dp_core.data import DemoDataset
