@@ -130,6 +130,18 @@ def test_policy_training_under_torchrun_two_processes(toy, tmp_path):
     assert (tmp_path / "ddp" / "best" / "model.safetensors").is_file()
     rows = (tmp_path / "ddp" / "loss.csv").read_text().splitlines()
     assert len(rows) == 1 + 1  # header + one evaluation at step 20, written once (rank 0 only)
+    # stage II under torchrun: rank 0 trains, rank 1 waits at the barrier (no two writers of one file)
+    save_config(dataclasses.replace(cfg.align, steps=8), tmp_path / "a.yaml")
+    out = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "t3dp", "train", "align", "--variant", "fine", "--dataset",
+         str(toy.path), "--behavior", str(tmp_path / "ddp" / "best"), "--out", str(tmp_path / "ddp_align"), "--config",
+         str(tmp_path / "a.yaml")],
+        capture_output=True, text=True, env=env, cwd=REPO, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (tmp_path / "ddp_align" / "best" / "text.json").is_file() and '"rank": 1' in out.stdout
+    rows = (tmp_path / "ddp_align" / "loss.csv").read_text().splitlines()
+    assert len(rows) == 1 + 1  # header + the evaluation at step 8, once
 
 
 @pytest.mark.slow

@@ -29,6 +29,7 @@ from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
 from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
+from t3dp_core.training import distributed
 from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
 
 
@@ -112,7 +113,22 @@ class AlignmentObjective(torch.nn.Module):
 
 def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, resume: bool = False,
                 progress: bool = True) -> dict:
-    """Run stage II for ``config.variant``; returns a summary with the best validation loss and paths."""
+    """Run stage II for ``config.variant``; returns a summary with the best validation loss and paths.
+
+    Under ``torchrun`` only rank 0 trains (stage II is small: 20 instructions); the other ranks wait for it at a
+    barrier and return ``{"variant", "steps", "rank"}``, so no two processes write the same files."""
+    ctx = distributed.setup(config.device)
+    if not ctx.is_main:
+        ctx.barrier()
+        return {"variant": config.variant, "steps": config.steps, "rank": ctx.rank}
+    try:
+        return _train_align_main(dataset=dataset, behavior=behavior, out=out, config=config, resume=resume, progress=progress)
+    finally:
+        ctx.barrier()
+
+
+def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, resume: bool,
+                      progress: bool) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.yaml")
