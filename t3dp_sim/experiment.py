@@ -151,6 +151,8 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     from t3dp_sim.evaluate import evaluate_bundle
 
     out = Path(out)
+    if probe_sources < 2:
+        raise ValueError(f"probe_sources must be >= 2 (the probe trains and evaluates on disjoint sources), got {probe_sources}")
     if isinstance(budget, PipelineConfig):
         cfg, budget = budget, "custom"
     elif isinstance(budget, str) and budget in BUDGETS:

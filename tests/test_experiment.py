@@ -21,7 +21,7 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     out = tmp_path / "exp"
     write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos
     kw = dict(task="move_pill_bottle", out=out, budget=tiny_pipeline(), variants=VARIANTS, episodes=1, max_steps=40,
-              probe_steps=100, probe_sources=1, demo_starts=1, progress=False)
+              probe_steps=100, probe_sources=2, demo_starts=1, progress=False)
     summary = run_experiment(eval_train=False, **kw)
     assert summary["budget"] == "custom" and summary["seeds"] == [0]
     assert list(summary["variants"]) == list(VARIANTS)
