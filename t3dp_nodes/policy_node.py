@@ -186,6 +186,11 @@ PARAMS: tuple[ParamSpec, ...] = (
 PLANNER_PARAMS: tuple[str, ...] = tuple(f.name for f in fields(PlannerConfig))
 
 
+def planner_config_from_values(values: dict[str, Any]) -> PlannerConfig:
+    """:class:`PlannerConfig` from checked parameter values (raises ``ValueError``)."""
+    return PlannerConfig(**{k: values[k] for k in PLANNER_PARAMS})
+
+
 def load_bundle(path: Path) -> Any:
     """Default bundle loader (:meth:`PolicyBundle.load`); tests inject their own."""
     from t3dp_core.bundle import PolicyBundle
@@ -203,7 +208,7 @@ class PolicyNode(WorkerNode):
     def __init__(self, *, node_name: str = NODE_NAME, bundle_loader: Callable[[Path], Any] = load_bundle,
                  **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        declare_parameters(self, PARAMS, validate=lambda v: PlannerConfig(**{k: v[k] for k in PLANNER_PARAMS}))
+        declare_parameters(self, PARAMS, validate=planner_config_from_values)
         self._loader = bundle_loader
         self.values: dict[str, Any] = {}
         self.bundle: Any = None
@@ -218,7 +223,7 @@ class PolicyNode(WorkerNode):
             self.values = read_parameters(self, PARAMS)
             bundle = self._loader(self.values["bundle"])
             period = float(bundle.control_period_s)
-            logic = PolicyLogic(bundle, config=PlannerConfig(**{k: self.values[k] for k in PLANNER_PARAMS}))
+            logic = PolicyLogic(bundle, config=planner_config_from_values(self.values))
         except (ParameterValidationError, OSError, ValueError, KeyError, RuntimeError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE

@@ -82,7 +82,8 @@ READY_OPENING = 0.07
 DEFAULT_MAX_STEPS = {"move_pill_bottle": 240, "move_stapler": 240, "reach": 80}
 #: Physics time run at reset, arm held at the ready pose, so the object settles on the table [s].
 SETTLE_TIME_S = 0.2
-#: What an episode can come to (:meth:`TwinEnv.outcome`); ``refused`` is the evaluator's (a refused chunk or action).
+#: What an episode can come to (:meth:`TwinEnv.outcome`); ``refused`` is kept to read results of evaluators before
+#: session 6, which ended an episode on a refused chunk (the robot's path now holds and replans instead).
 OUTCOMES = ("success", "never_lifted", "toppled", "not_released", "placed_off", "unsettled", "off_target", "refused")
 #: Resting / upright thresholds of the success test.
 REST_SPEED = 0.02  # [m/s]

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from t3dp_core.bundle import PolicyBundle
 from t3dp_core.deploy.embedding import InstructionEmbedding
-from t3dp_core.deploy.loop import ExecutionLoop
+from t3dp_core.deploy.loop import ExecutionLoop, bridge_config_for
 from t3dp_core.deploy.bridge import BridgeConfig
 from t3dp_core.deploy.planner import InferenceError, PlannerConfig
 from t3dp_core.observation import Observation as PolicyObservation
@@ -288,7 +288,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "start_seed": START_SEEDS[split],
         "max_steps": used_max_steps,
         "execution": {"planner": {k: v for k, v in asdict(planner or PlannerConfig()).items() if k != "seed"},
-                      "bridge": {k: v for k, v in asdict(bridge or BridgeConfig(control_rate_hz=1.0 / bundle.control_period_s)).items()
+                      "bridge": {k: v for k, v in asdict(bridge or bridge_config_for(bundle)).items()
                                  if k != "joint_names"}},
         "bundle": str(bundle.path),
         "fingerprint": bundle.fingerprint,

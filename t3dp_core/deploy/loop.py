@@ -51,6 +51,11 @@ class LoopStep:
     hold_reason: HoldReason | None = None
 
 
+def bridge_config_for(bundle) -> BridgeConfig:
+    """The robot's bridge defaults at ``bundle``'s control rate."""
+    return BridgeConfig(control_rate_hz=1.0 / float(bundle.control_period_s))
+
+
 class ExecutionLoop:
     """:class:`PolicyLogic` feeding :class:`BridgeLogic` on one clock (see the module doc)."""
 
@@ -70,10 +75,7 @@ class ExecutionLoop:
     def for_bundle(cls, bundle, *, planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> ExecutionLoop:
         """A loop over ``bundle`` with the robot's defaults (``planner`` / ``bridge`` override them); the bridge's
         control rate is the bundle's."""
-        period = float(bundle.control_period_s)
-        if bridge is None:
-            bridge = BridgeConfig(control_rate_hz=1.0 / period)
-        return cls(PolicyLogic(bundle, config=planner), BridgeLogic(bridge))
+        return cls(PolicyLogic(bundle, config=planner), BridgeLogic(bridge or bridge_config_for(bundle)))
 
     def start(self, embedding: InstructionEmbedding | None = None) -> None:
         """Hand over the instruction (required unless the bundle is unconditioned) and enable the bridge."""
@@ -113,4 +115,4 @@ class ExecutionLoop:
                         hold_reason=None if command is not None else self.bridge.hold_reason)
 
 
-__all__ = ["ExecutionLoop", "LoopConfigError", "LoopStep"]
+__all__ = ["ExecutionLoop", "LoopConfigError", "LoopStep", "bridge_config_for"]
