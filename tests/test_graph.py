@@ -183,14 +183,19 @@ def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag,
         recorder = BagRecorder(g.probe, tmp_path / "rec", topics=["/t3dp/action_chunk", "/joint_ctrl_single"])
         player_node = rclpy.create_node("player", context=ctx)
         try:
-            # three loops at half speed (~4 s): on two loaded cores the chain cloud -> perception -> policy -> bridge
-            # may take a second to warm up, and the bridge commands only while the joint states are fresh
-            player = BagPlayer(player_node, twin_bag, rate=0.5, loops=3, restamp=True, topics=[CLOUD_TOPIC, "/joint_states_single"])
+            # the bag at half speed (~1.3 s a loop), replayed until the bridge has commanded: on two loaded cores the
+            # chain cloud -> perception -> policy -> bridge may take seconds to warm up, and the bridge commands
+            # only while the joint states are fresh (a positive signal, not a fixed number of loops)
+            player = BagPlayer(player_node, twin_bag, rate=0.5, loops=1, restamp=True, topics=[CLOUD_TOPIC, "/joint_states_single"])
             assert player.wait_for_subscribers(5.0)
-            stats = player.play()
+            for _ in range(12):
+                stats = player.play()
+                assert stats.published[CLOUD_TOPIC] == 20
+                with g.lock:
+                    if len(chunks) >= 3 and len(commands) >= 2:
+                        break
         finally:
             player_node.destroy_node()
-        assert stats.published[CLOUD_TOPIC] == 60
         wait_until(lambda: len(chunks) >= 3 and len(commands) >= 2, what="chunks and bridge commands")
         time.sleep(0.5)
         recorder.close()
