@@ -53,12 +53,14 @@
     n_execute: 8                 # actions executed per chunk (the first ones)
     chunk_length: 16             # points a chunk must have
     max_step_rad: 0.1            # largest joint target change per command [rad]
-    max_step_gripper_m: 0.01     # largest gripper opening change per command [m]
+    max_step_gripper_m: 0.07     # largest gripper opening change per command [m] (the full stroke)
     chunk_timeout_ms: 1500.0     # chunks older than this are not executed [ms]
     state_timeout_ms: 100.0      # joint states older than this trip the watchdog [ms]
     max_tracking_rad: 0.3        # command this far from the measured arm -> step from measured [rad]
     period_tolerance: 0.05       # relative tolerance on the chunk's time_from_start spacing
     state_limit_tolerance_rad: 0.05  # a joint reading further outside the limits is impossible: hold [rad]
+    follow_tolerance_rad: 0.3    # an arm joint this far from its command ...
+    follow_timeout_ms: 1000.0    # ... for this long: status error "the arm does not follow" [rad, ms]
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
     joint_state_topic: /joint_states_single
     status_period_s: 2.0

@@ -111,6 +111,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("state_limit_tolerance_rad", _BRIDGE.state_limit_tolerance_rad,
               "a joint reading further than this outside the limits is impossible: hold [rad; gripper a tenth, m]",
               check=as_float(lo=0.0, hi=0.2)),
+    ParamSpec("follow_tolerance_rad", _BRIDGE.follow_tolerance_rad,
+              "an arm joint this far from its command for follow_timeout_ms: 'the arm does not follow' [rad]",
+              check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("follow_timeout_ms", _BRIDGE.follow_timeout_ms, "see follow_tolerance_rad [ms]",
+              check=as_float(lo=0.0, lo_open=True)),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
@@ -256,12 +261,16 @@ class BridgeNode(ReleasingNode):
 
     def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
         with self._lock:
+            unheard = None
             if self.logic is None or not self._active:
                 response.success, response.message = False, "refused: the bridge node is not active"
             else:
                 response.success, response.message = self.logic.set_enabled(bool(request.data))
+                unheard = self._unheard() if response.success and request.data else None
+                if unheard:
+                    response.message += f"; but {unheard}"
             if self.status is not None:
-                level = "info" if response.success else "warn"
+                level = "info" if response.success and not unheard else "warn"
                 self.status.throttle.reset()
                 self.status.report(level, f"/t3dp/enable {bool(request.data)}: {response.message}")
         return response
@@ -271,13 +280,28 @@ class BridgeNode(ReleasingNode):
         with self._lock:
             if self.logic is None or not self._active:
                 return
-            cmd = self.logic.tick(now, steady_ns=time.monotonic_ns())
+            steady = time.monotonic_ns()
+            cmd = self.logic.tick(now, steady_ns=steady)
+            if self.logic.enabled:
+                unheard = self._unheard()
+                if unheard:
+                    self.status.error(unheard, key="cmd:unheard")
+                problem = self.logic.follow_problem(steady)
+                if problem:
+                    self.status.error(problem, key="cmd:not_followed")
             if cmd is None:
                 reason = self.logic.hold_reason
                 if reason in WATCHDOG_REASONS:
                     self.status.warn(f"holding (no command published): {reason.value}", key=f"hold:{reason.name}")
                 return
             self._publish(cmd, now)
+
+    def _unheard(self) -> str | None:
+        """Why commands reach no driver (nobody subscribes to the command topic), or None."""
+        if self._cmd_pub is None or self._cmd_pub.get_subscription_count() > 0:
+            return None
+        return (f"no node subscribes to {self._cmd_pub.topic_name}: the commands reach no driver (piper_ros's "
+                "start_single_piper.launch.py remaps the driver's input to /joint_states; see docs/deployment.md)")
 
     def _publish(self, cmd: Command, now_ns: int) -> None:
         if not np.all(np.isfinite(cmd.positions)):  # BridgeLogic guarantees this; never forward NaN/inf anyway

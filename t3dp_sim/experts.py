@@ -9,7 +9,12 @@ opening [m]): exactly what a policy must output.
 Placement (pill bottle, stapler):
 
     ready -> above the object at the carry height -> descend to the grasp height -> close -> lift ->
-    carry to above the target -> descend to the grasp height (+ clearance) -> open -> retreat up -> hold
+    carry to above the target -> descend to the grasp height (+ clearance) -> open -> let go -> retreat up -> hold
+
+The gripper opens in ``open_s`` (0.2 s: two control periods) and the arm then waits ``let_go_s`` for the fingers
+to clear. A slower opening ramp is invisible to a policy: the fingers blocked on the object do not move until the
+command passes the object's width, so several observations of "lowered at the target, closed" would be followed
+by the ramp's first rows or by nothing, and a policy replanning there restarts the ramp (session 7, docs/results.md).
 
 The carry height respects the straight-down reachability (:mod:`t3dp_core.kinematics.piper`: straight down only
 up to ~0.10 m tool height, r <= 0.36 m at 0.10 m): 0.095 m for the pill bottle (its bottom clears the table by
@@ -71,7 +76,8 @@ class ExpertConfig:
     min_segment_s: float = 0.5
     close_s: float = 0.8
     grip_settle_s: float = 0.3
-    open_s: float = 0.5
+    open_s: float = 0.2
+    let_go_s: float = 0.3
     hold_s: float = 0.5
     place_clearance: float = 0.003
     max_speed_fraction: float = 0.5
@@ -82,7 +88,7 @@ class ExpertConfig:
         for name in ("speed", "vertical_speed", "min_segment_s", "max_speed_fraction", "ik_tolerance", "max_step_fraction"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExpertConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("close_s", "grip_settle_s", "open_s", "hold_s", "place_clearance"):
+        for name in ("close_s", "grip_settle_s", "open_s", "let_go_s", "hold_s", "place_clearance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"ExpertConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.max_speed_fraction > 1.0:
@@ -201,6 +207,7 @@ def _placement_segments(env: TwinEnv, cfg: ExpertConfig, tool0: np.ndarray, yaw0
         Segment("carry", (tx, ty, hc), place_yaw, 0.0),
         Segment("lower", (tx, ty, hp), place_yaw, 0.0),
         Segment("release", (tx, ty, hp), place_yaw, open_w, cfg.open_s),
+        Segment("let_go", (tx, ty, hp), place_yaw, open_w, cfg.let_go_s),
         Segment("retreat", (tx, ty, hc), place_yaw, open_w),
         Segment("hold", (tx, ty, hc), place_yaw, open_w, cfg.hold_s),
     ]

@@ -560,3 +560,35 @@ def test_bridge_invariants_hold_for_any_sequence_of_inputs():
 
     check()
     assert sum(total) > 100  # the sequences do reach the arm: the invariants are checked on real commands
+
+
+# ------------------------------------------------------------------------------------------------ following
+def test_an_arm_that_does_not_follow_is_reported_after_the_timeout_and_one_that_follows_never():
+    """Commands that reach no arm (driver not enabled, listening elsewhere): the arm stays put while the commands
+    walk away; after follow_timeout_ms of more than follow_tolerance_rad the bridge says so, naming the joint."""
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(follow_tolerance_rad=0.25, follow_timeout_ms=500.0)
+    follows = ready(cfg, now=t0)
+    follows.on_chunk(make_chunk(ramp(step=0.1), stamp_ns=t0), t0)
+    run(follows, t0 + PERIOD, 8)  # the arm reaches each command
+    assert follows.follow_problem(t0 + 20 * PERIOD) is None
+
+    stuck = ready(cfg, now=t0)
+    far = np.tile(HOME + np.array([0.0, 0.8, 0.0, 0.0, 0.0, 0.0, 0.0]), (16, 1))
+    stuck.on_chunk(make_chunk(far, stamp_ns=t0), t0)
+    first_late = None
+    for k in range(1, 12):
+        now = t0 + k * PERIOD
+        stuck.on_joint_state(HOME, now)  # never moves
+        if not stuck.has_chunk:  # the policy keeps sending chunks
+            stuck.on_chunk(make_chunk(far, stamp_ns=now), now)
+        assert stuck.tick(now) is not None  # steps stay bounded (max_tracking_rad), the bridge keeps commanding
+        if stuck.follow_problem(now) and first_late is None:
+            first_late = k
+    # the reading before the 4th command is 0.3 rad off (0.1 rad per command); 500 ms later = 5 periods after it.
+    # The gap then saw-tooths (commands re-referenced to the arm) but never closes, so the report stands.
+    assert first_late == 4 + 5
+    text = stuck.follow_problem(t0 + 11 * PERIOD)
+    assert "joint2" in text and "does not follow" in text
+    stuck.set_enabled(False)
+    assert stuck.follow_problem(t0 + 12 * PERIOD) is None  # disabled: nothing is expected of the arm

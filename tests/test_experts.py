@@ -51,6 +51,18 @@ def test_expert_succeeds_on_training_specs(task_name: str) -> None:
             assert rec.reward[-1] > rec.reward[0]
             if task.object_name:
                 assert rec.state[:, 6].min() < 0.045  # the gripper closed on the object
+                _check_release_is_visible(rec.action[:, 6], rec.state[:, 6])
+
+
+def _check_release_is_visible(command: np.ndarray, opening: np.ndarray) -> None:
+    """Once the expert starts opening on the object, the measured opening moves within two periods: a policy sees
+    the release begin (with a slow ramp the fingers stayed on the object for ~4 observations while the command
+    rose, and the policies restarted the ramp instead of releasing)."""
+    closed = int(np.argmax(command == 0.0))
+    start = closed + int(np.argmax(command[closed:] > 0.0))  # the first opening command after the grasp
+    assert start > closed, "the expert never opens again"
+    blocked = opening[start]
+    assert np.max(opening[start + 1:start + 3]) > blocked + 0.005, (command[start:start + 4], opening[start:start + 4])
 
 
 def test_stapler_grasp_is_aligned_with_the_box() -> None:

@@ -33,6 +33,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E
 from builtin_interfaces.msg import Duration  # noqa: E402
 
 from t3dp_core.calibration.defaults import twin_calibration  # noqa: E402
+from t3dp_core.deploy.bridge import BridgeConfig  # noqa: E402
 from t3dp_core.pointcloud import CloudBuffer, decode_xyz, encode_realsense_cloud  # noqa: E402
 from t3dp_core.pointcloud.synthetic import scene_cloud  # noqa: E402
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
@@ -422,6 +423,7 @@ class BridgeRig:
         self.h = Harness(ctx, self.node)
         self.q = HOME.copy()
         self.silent = False
+        self.follows = True  # False: a driver that receives the commands but does not move the arm (not enabled)
         self.cmds = self.h.subscribe(JointState, "/joint_ctrl_single", qos.JOINT_COMMAND)
         self.on_joint_states = self.h.subscribe(JointState, "/joint_states", qos.JOINT_STATES)
         self.h.node.create_subscription(JointState, "/joint_ctrl_single", self._follow, qos.JOINT_COMMAND)
@@ -432,9 +434,13 @@ class BridgeRig:
         assert self.client.wait_for_service(timeout_sec=5.0)
         self.h.node.create_timer(0.02, self._publish_state)
         self.h.spin_until(lambda: self.h.node.count_publishers("/joint_ctrl_single"), what="command publisher")
+        # A chunk that arrives before the first joint state is dropped (BridgeLogic: no state, no motion), so wait
+        # for the bridge to hold a reading: a positive signal, not a sleep (CI failed on this under load).
+        self.h.spin_until(lambda: self.node.logic.measured is not None, timeout=10.0, what="the bridge's first joint state")
 
     def _follow(self, msg: JointState) -> None:
-        self.q = np.array(msg.position)
+        if self.follows:
+            self.q = np.array(msg.position)
 
     def _publish_state(self) -> None:
         if self.silent:
@@ -493,7 +499,7 @@ def test_bridge_executes_chunks_within_limits_and_never_on_joint_states(bridge):
         assert tuple(msg.name) == JOINT_NAMES
         q = np.array(msg.position)
         assert np.all(np.isfinite(q)) and np.all(q >= POSITION_LOWER) and np.all(q <= POSITION_UPPER)
-        assert np.all(np.abs(q - prev) <= np.array([0.1] * 6 + [0.01]) + 1e-9)
+        assert np.all(np.abs(q - prev) <= BridgeConfig().max_step + 1e-9)
         prev = q
     np.testing.assert_allclose(np.array(rig.cmds[0].position)[[0, 2, 3, 4, 5, 6]], targets[0, [0, 2, 3, 4, 5, 6]])
     assert not rig.on_joint_states
@@ -570,11 +576,42 @@ def test_bridge_rejects_a_chunk_with_nan(bridge):
     np.testing.assert_allclose(rig.cmds[0].position, ramp()[0])
 
 
+def test_bridge_reports_an_arm_that_does_not_follow(ctx):
+    """A driver that is not enabled drops the commands: its joint states stay put. The bridge says so on status."""
+    rig = BridgeRig(ctx, follow_timeout_ms=300.0)
+    try:
+        rig.follows = False
+        assert rig.enable().success
+        rig.chunk_pub.publish(rig.chunk(ramp(step=0.1)))
+        line = rig.h.wait_status("bridge", "does not follow")
+        assert line.level == "error" and "joint" in line.reason
+    finally:
+        rig.close()
+
+
+def test_bridge_says_when_no_driver_listens_on_its_command_topic(ctx):
+    """piper_ros's launch file remaps the driver's input away from /joint_ctrl_single: enabling still works, but
+    the answer and the status say that the commands reach nobody."""
+    node = BridgeNode(context=ctx)
+    configure_activate(node)
+    h = Harness(ctx, node)
+    try:
+        client = h.node.create_client(SetBool, "/t3dp/enable")
+        assert client.wait_for_service(timeout_sec=5.0)
+        future = client.call_async(SetBool.Request(data=True))
+        h.spin_until(future.done, what="the /t3dp/enable response")
+        assert future.result().success and "no node subscribes to /joint_ctrl_single" in future.result().message
+        assert h.wait_status("bridge", "/t3dp/enable True").level == "warn"
+        h.spin_until(lambda: any(x.level == "error" and "no node subscribes" in x.reason for x in h.status_of("bridge")),
+                     what="the bridge's error: nobody listens")
+    finally:
+        h.close()
+
+
 def test_bridge_stale_joint_states_hold(ctx):
     rig = BridgeRig(ctx, state_timeout_ms=100.0)
     try:
         assert rig.enable().success
-        rig.h.spin_until(lambda: rig.node.logic.measured is not None, what="a joint state at the bridge")
         rig.silent = True  # the driver goes silent
         rig.h.spin_for(0.3)
         rig.chunk_pub.publish(rig.chunk(ramp()))

@@ -63,7 +63,7 @@ from typing import Sequence
 
 import numpy as np
 
-from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
+from t3dp_core.robot import GRIPPER_MAX_OPENING, JOINT_NAMES, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
 
 NS_PER_S = 1_000_000_000
 NS_PER_MS = 1_000_000
@@ -109,7 +109,11 @@ class BridgeConfig:
     chunk_length: points a chunk must have.
     max_step_rad: largest change of a joint target per command [rad]; ``max_step_rad * control_rate_hz`` may
         not exceed the slowest joint's velocity limit (3 rad/s, joint6).
-    max_step_gripper_m: largest change of the gripper opening per command [m].
+    max_step_gripper_m: largest change of the gripper opening per command [m]; by default the full stroke
+        (:data:`t3dp_core.robot.GRIPPER_MAX_OPENING`, 0.07 m): the gripper's own controller limits its speed and
+        force (the driver's effort), and a step limit would keep a gripper blocked on an object from opening
+        for several periods while its reading does not move (a policy cannot see such a release start: see
+        docs/results.md, session 7).
     chunk_timeout_ms: a chunk older than this (``now - header.stamp``) is not executed [ms]; at least
         ``n_execute`` periods.
     state_timeout_ms: joint states older than this (time of receipt) trip the watchdog [ms].
@@ -119,18 +123,24 @@ class BridgeConfig:
     state_limit_tolerance_rad: a measured arm joint further than this outside its position limits (the gripper:
         a tenth of it, in m) is an impossible reading: the bridge holds until a reading within the limits arrives
         [rad].
+    follow_tolerance_rad, follow_timeout_ms: while enabled, an arm joint that gets further than
+        ``follow_tolerance_rad`` from the last command and does not come back within half a max step of it for
+        ``follow_timeout_ms`` means the arm does not follow (the driver is not enabled, listens on another
+        topic, or the arm is blocked): :meth:`BridgeLogic.follow_problem` says so [rad, ms].
     """
 
     control_rate_hz: float = 10.0
     n_execute: int = 8
     chunk_length: int = 16
     max_step_rad: float = 0.1
-    max_step_gripper_m: float = 0.01
+    max_step_gripper_m: float = GRIPPER_MAX_OPENING
     chunk_timeout_ms: float = 1500.0
     state_timeout_ms: float = 100.0
     max_tracking_rad: float = 0.3
     period_tolerance: float = 0.05
     state_limit_tolerance_rad: float = 0.05
+    follow_tolerance_rad: float = 0.3
+    follow_timeout_ms: float = 1000.0
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
@@ -169,6 +179,10 @@ class BridgeConfig:
             bad(f"period_tolerance must be in (0, 0.5), got {self.period_tolerance}")
         if not 0.0 <= self.state_limit_tolerance_rad <= 0.2:
             bad(f"state_limit_tolerance_rad must be in [0, 0.2] rad, got {self.state_limit_tolerance_rad}")
+        if not self.follow_tolerance_rad >= self.max_step_rad:
+            bad(f"follow_tolerance_rad must be >= max_step_rad ({self.max_step_rad}), got {self.follow_tolerance_rad}")
+        if not self.follow_timeout_ms > 0.0:
+            bad(f"follow_timeout_ms must be > 0, got {self.follow_timeout_ms}")
         if tuple(self.joint_names) != JOINT_NAMES:
             bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
 
@@ -286,6 +300,8 @@ class BridgeLogic:
         self._last_cmd_ns: int | None = None
         self._continuous = False
         self._clock_jumped = False
+        self._lag_since_ns: int | None = None  # steady clock: since when the arm is far from the last command
+        self._lag: tuple[str, float] | None = None  # (joint, distance [rad]) of the last reading
         self.hold_reason: HoldReason | None = HoldReason.DISABLED
 
     # ------------------------------------------------------------------------------------------- state
@@ -317,6 +333,7 @@ class BridgeLogic:
     def _drop_motion(self) -> None:
         self._chunk = None
         self._continuous = False
+        self._lag_since_ns = None
 
     def reset(self) -> None:
         """Back to the start-up state (disabled, no chunk); the e-stop latch is kept."""
@@ -377,6 +394,38 @@ class BridgeLogic:
         self._state_invalid = None
         self._measured = q.copy()
         self._measured_rx_ns = int(now_ns if steady_ns is None else steady_ns)
+        self._track_following(q, self._measured_rx_ns)
+
+    def _track_following(self, q: np.ndarray, steady_ns: int) -> None:
+        if not self._enabled or self._last_cmd is None or not self._continuous:
+            self._lag_since_ns = None
+            return
+        gap = np.abs(self._last_cmd[:6] - q[:6])
+        j = int(np.argmax(gap))
+        if gap[j] > self.config.follow_tolerance_rad:
+            self._lag = (JOINT_NAMES[j], float(gap[j]))
+            if self._lag_since_ns is None:
+                self._lag_since_ns = steady_ns
+        elif gap[j] <= self.config.max_step_rad / 2:
+            # Cleared only once the arm has caught up (hysteresis): an arm that does not move sees its commands
+            # re-referenced to it (max_tracking_rad), so its gap saw-tooths between one max step and
+            # max_tracking_rad + one max step and never falls to half a step.
+            self._lag_since_ns = None
+
+    def follow_problem(self, steady_ns: int) -> str | None:
+        """Why the arm does not follow the commands, or None: while enabled and commanding, an arm joint got more
+        than ``follow_tolerance_rad`` from the last command and has not caught up for ``follow_timeout_ms``
+        (``steady_ns``: the clock of :meth:`on_joint_state`'s ``steady_ns``). The bridge keeps its steps bounded
+        (``max_tracking_rad``); this is the operator's signal that commands do not reach the arm."""
+        since = self._lag_since_ns
+        if since is None or self._lag is None:
+            return None
+        lagged_ms = (int(steady_ns) - since) / NS_PER_MS
+        if lagged_ms < self.config.follow_timeout_ms:
+            return None
+        joint, gap = self._lag
+        return (f"the arm does not follow the commands: {joint} has stayed {gap:.2f} rad from its command for "
+                f"{lagged_ms / 1000:.1f} s (is the driver enabled and listening on the command topic?)")
 
     @property
     def state_problem(self) -> str | None:
