@@ -16,8 +16,12 @@ lint: setup
 	@$(VENV)/bin/ruff check -q .
 	@$(VENV)/bin/lint-imports --no-cache > /dev/null || $(VENV)/bin/lint-imports --no-cache
 
+# one pytest worker per core (pytest-xdist), a file per worker at a time: module fixtures are built once, and each
+# worker has a ROS domain of its own (tests/conftest.py)
+PYTEST = $(VENV)/bin/python -m pytest -q -n auto --dist loadfile
+
 test: lint
-	@$(VENV)/bin/python -m pytest -q
+	@$(PYTEST)
 
 test-fast: lint
-	@$(VENV)/bin/python -m pytest -q -m "not slow"
+	@$(PYTEST) -m "not slow"

@@ -11,7 +11,11 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
+# A ROS domain of its own per test run, and per pytest-xdist worker (``make test`` runs two): the node tests of two
+# workers never hear each other. Workers share the run's base (their parent's pid) and add their index.
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+_base = random.Random(os.getppid() if _worker else os.getpid()).randint(0, 99)
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + (_base + int(_worker.lstrip("gw") or 0)) % 100))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
