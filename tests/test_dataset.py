@@ -174,3 +174,31 @@ def test_normalizer_fits_training_split_only(dataset):
     lo, hi = norm.stats["state"]
     assert hi[0] == 205  # heldout episode (offset 1000) not used
     assert lo[0] == 0
+
+
+def test_a_failed_write_leaves_no_dataset_and_keeps_the_old_one(tmp_path):
+    """DemoWriter is atomic: an error inside the block (a bad bag in to-dataset) leaves nothing half-written, and
+    an overwrite that fails keeps the dataset that was there."""
+    from toy_data import write_toy_dataset
+
+    src = write_toy_dataset(tmp_path / "src.zarr", episodes=4)
+    out = tmp_path / "out"
+    out.mkdir()
+    path = out / "d.zarr"
+    with pytest.raises(RuntimeError, match="bad bag"):
+        with DemoWriter(path) as w:
+            w.add(src.episode(0))
+            raise RuntimeError("bad bag")
+    assert list(out.iterdir()) == []
+    with DemoWriter(path) as w:
+        w.add(src.episode(0))
+        w.add(src.episode(1))
+    with pytest.raises(RuntimeError):
+        with DemoWriter(path, overwrite=True) as w:
+            w.add(src.episode(2))
+            raise RuntimeError("bad bag")
+    assert len(DemoDataset(path)) == 2 and [p.name for p in out.iterdir()] == ["d.zarr"]
+    with DemoWriter(path, overwrite=True) as w:
+        w.add(src.episode(3))
+    assert len(DemoDataset(path)) == 1 and [p.name for p in out.iterdir()] == ["d.zarr"]
+    assert DemoDataset(path).episode(0).meta.spec == src.episode(3).meta.spec

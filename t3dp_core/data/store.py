@@ -18,6 +18,7 @@ and compressed (512x3 float32 clouds compress ~3x), appendable episode by episod
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Literal
@@ -120,13 +121,23 @@ class DemoWriter:
 
         with DemoWriter("demos.zarr") as w:
             w.add(episode)
+
+    Atomic: the episodes go to a temporary sibling folder (``.<name>.partial-<pid>``) that replaces ``path`` only
+    when the writer closes without an error. A failure inside the ``with`` block (a bad bag, Ctrl-C) removes the
+    temporary folder and leaves ``path`` as it was: no half-written dataset, and an ``overwrite`` never loses the
+    old dataset to a failed run.
     """
 
     def __init__(self, path: str | os.PathLike, *, overwrite: bool = False, chunk_frames: int = 64) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
-            raise DatasetError(f"{self.path} exists; pass overwrite=True to replace it")
-        self._root = zarr.open_group(str(self.path), mode="w")
+            raise DatasetError(f"{self.path} exists; replace it with --overwrite (overwrite=True) or choose another path")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+        if self._tmp.exists():
+            shutil.rmtree(self._tmp)  # left by a killed run of this pid's predecessor: never read
+        self._closed = False
+        self._root = zarr.open_group(str(self._tmp), mode="w")
         data = self._root.create_group("data")
         meta = self._root.create_group("meta")
         self._arrays = {
@@ -163,13 +174,32 @@ class DemoWriter:
         return len(self._episodes) - 1
 
     def close(self) -> None:
+        """Finish: the dataset appears at ``path`` (replacing what was there)."""
+        if self._closed:
+            return
         self._write_attrs()
+        old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+        if self.path.exists():
+            self.path.rename(old)
+        self._tmp.rename(self.path)
+        if old.exists():
+            shutil.rmtree(old)
+        self._closed = True
+
+    def abort(self) -> None:
+        """Drop everything written; ``path`` stays as it was."""
+        if not self._closed:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._closed = True
 
     def __enter__(self) -> DemoWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 class DemoDataset:
