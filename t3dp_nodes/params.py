@@ -106,8 +106,35 @@ def check_values(values: dict[str, Any], specs: Sequence[ParamSpec]) -> dict[str
     return out
 
 
+#: Parameters rclpy itself reads from a node's overrides (never ours to refuse).
+ROS_OWNED = ("use_sim_time", "start_type_description_service")
+ROS_OWNED_PREFIXES = ("qos_overrides.",)
+
+
+def unknown_names(given: Iterable[str], specs: Sequence[ParamSpec]) -> list[str]:
+    """One problem per name in ``given`` (a params file's or ``-p``'s) that no spec declares, with the nearest
+    declared name: ``max_step_radd`` -> "unknown parameter 'max_step_radd' (did you mean 'max_step_rad'?)"."""
+    import difflib
+
+    known = [s.name for s in specs]
+    out = []
+    for name in sorted(given):
+        if name in known or name in ROS_OWNED or name.startswith(ROS_OWNED_PREFIXES):
+            continue
+        near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        out.append(f"unknown parameter {name!r}" + (f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(known)})"))
+    return out
+
+
 def read_parameters(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:
-    """Current values of ``specs`` on ``node``, checked (raises :class:`ParameterValidationError`)."""
+    """Current values of ``specs`` on ``node``, checked (raises :class:`ParameterValidationError`).
+
+    Also refuses overrides for names no spec declares (a misspelled key in a params file or ``-p`` would
+    otherwise be ignored silently by rclpy, and the default used instead)."""
+    overrides = getattr(node, "_parameter_overrides", {})  # rclpy keeps the node's -p / --params-file values here
+    problems = unknown_names(overrides, specs)
+    if problems:
+        raise ParameterValidationError("invalid parameters: " + "; ".join(problems))
     return check_values({s.name: node.get_parameter(s.name).value for s in specs}, specs)
 
 

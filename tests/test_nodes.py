@@ -633,8 +633,9 @@ def test_bridge_stale_joint_states_hold(ctx):
         ({}, ["--ros-args", "-r", "/joint_ctrl_single:=/joint_states"]),
         ({"max_step_rad": 1.0}, None),
         ({"control_rate_hz": "fast"}, None),
+        ({"max_step_radd": 0.05}, None),
     ],
-    ids=["param_joint_states", "remapped_to_joint_states", "step_too_large", "wrong_type"],
+    ids=["param_joint_states", "remapped_to_joint_states", "step_too_large", "wrong_type", "misspelled"],
 )
 def test_bridge_bad_configuration_fails_configure(ctx, overrides, cli):
     node = BridgeNode(
@@ -645,6 +646,15 @@ def test_bridge_bad_configuration_fails_configure(ctx, overrides, cli):
         assert "/joint_states" not in dict(node.get_publisher_names_and_types_by_node("bridge", "/"))
     finally:
         node.destroy_node()
+
+
+def test_a_misspelled_parameter_is_refused_with_the_nearest_name():
+    from t3dp_nodes.bridge_node import PARAMS
+    from t3dp_nodes.params import unknown_names
+
+    assert unknown_names(["max_step_radd", "use_sim_time", "qos_overrides./t3dp/estop.subscription.depth"], PARAMS) == [
+        "unknown parameter 'max_step_radd' (did you mean 'max_step_rad'?)"]
+    assert unknown_names(["max_step_rad"], PARAMS) == []
 
 
 def test_bridge_integer_rate_parameter_is_accepted(ctx):
