@@ -15,6 +15,7 @@
   ros__parameters:
     cloud_topic: /camera/camera/depth/color/points   # D435i cloud (camera_depth_optical_frame, m)
     joint_state_topic: /joint_states_single          # AgileX driver feedback (rad, gripper m)
+    driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
     max_state_age_ms: 100.0      # largest |joint state stamp - cloud stamp| paired [ms]
     num_points: 512              # points per observation (must match the policy)
     min_points: 64               # fewer workspace points = rejected cloud
@@ -63,6 +64,8 @@
     follow_timeout_ms: 1000.0    # ... for this long: status error "the arm does not follow" [rad, ms]
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
     joint_state_topic: /joint_states_single
+    driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
+    driver_speed_percent: 0      # the driver's speed per command (velocity[6], 1..100 %); 0 = the driver's default
     status_period_s: 2.0
     autostart: true              # configure + activate; the bridge stays DISABLED until /t3dp/enable
 

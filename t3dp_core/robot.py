@@ -14,6 +14,14 @@ import numpy as np
 JOINT_NAMES: tuple[str, ...] = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
 ARM_JOINT_NAMES: tuple[str, ...] = JOINT_NAMES[:6]
 
+#: The names each driver version uses for JOINT_NAMES, entry by entry (``driver_joint_names`` of the bridge and
+#: perception nodes). ``piper_ros``: the current node (joint1..joint6 + gripper); ``piper_ros_2024``: the 2024
+#: humble/foxy branches (joint0..joint5 + the gripper as joint6). Messages are always matched by name.
+DRIVER_JOINT_NAMES: dict[str, tuple[str, ...]] = {
+    "piper_ros": JOINT_NAMES,
+    "piper_ros_2024": ("joint0", "joint1", "joint2", "joint3", "joint4", "joint5", "joint6"),
+}
+
 #: Dimensions of the proprioceptive state and of one action (6 joint positions + gripper opening).
 STATE_DIM = 7
 ACTION_DIM = 7

@@ -41,7 +41,7 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core import graph
-from t3dp_core.robot import JOINT_NAMES
+from t3dp_core.robot import DRIVER_JOINT_NAMES, JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
 from t3dp_core.deploy.bridge import (
@@ -58,6 +58,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
+    driver_joint_names_param,
     as_float,
     as_int,
     declare_parameters,
@@ -119,6 +120,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
+    driver_joint_names_param(),
+    ParamSpec("driver_speed_percent", 0, "the driver's speed (piper_ros: velocity[6] of each command, 1..100 %); "
+              "0 = leave velocity empty (the driver's default)", check=as_int(lo=0, hi=100)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start (the bridge stays disabled)",
@@ -147,6 +151,8 @@ class BridgeNode(ReleasingNode):
         self._active = False
         self._entities: dict[str, Any] = {}
         self._cmd_pub = None
+        self._driver_names: tuple[str, ...] = JOINT_NAMES
+        self._speed_percent = 0
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -166,6 +172,8 @@ class BridgeNode(ReleasingNode):
             )
             return TransitionCallbackReturn.FAILURE
         self.logic = BridgeLogic(config)
+        self._driver_names = DRIVER_JOINT_NAMES[values["driver_joint_names"]]
+        self._speed_percent = values["driver_speed_percent"]
         status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
         self.status = ros_reporter(self, status_pub, period_s=values["status_period_s"])
         self._entities = {
@@ -227,7 +235,8 @@ class BridgeNode(ReleasingNode):
             if self.logic is None:
                 return
             try:
-                self.logic.on_joint_state(joint_positions_from_msg(msg), now, steady_ns=time.monotonic_ns())
+                self.logic.on_joint_state(joint_positions_from_msg(msg, self._driver_names), now,
+                                          steady_ns=time.monotonic_ns())
             except (JointStateError, StateRejectedError) as exc:
                 if self.logic.state_problem is not None:  # an impossible reading: holding, an error
                     self.status.error(str(exc), key="state:impossible")
@@ -307,7 +316,10 @@ class BridgeNode(ReleasingNode):
         if not np.all(np.isfinite(cmd.positions)):  # BridgeLogic guarantees this; never forward NaN/inf anyway
             self.status.error("internal: non-finite command suppressed", key="cmd:nonfinite")
             return
-        self._cmd_pub.publish(joint_state_msg(cmd.positions, stamp_ns=now_ns, names=JOINT_NAMES))
+        msg = joint_state_msg(cmd.positions, stamp_ns=now_ns, names=self._driver_names)
+        if self._speed_percent:
+            msg.velocity = [0.0] * 6 + [float(self._speed_percent)]
+        self._cmd_pub.publish(msg)
         if cmd.limited.any():
             joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited) if f)
             self.status.warn(f"target clamped to the position limits for {joints}", key="clamp:limits")

@@ -63,7 +63,7 @@ from t3dp_core.calibration import Calibration, CalibrationError, load_calibratio
 from t3dp_core.observation import Observation, ObservationError
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
-from t3dp_core.robot import BASE_FRAME, JOINT_NAMES, STATE_DIM
+from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES, STATE_DIM
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
@@ -73,6 +73,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
+    driver_joint_names_param,
     as_float,
     as_int,
     declare_parameters,
@@ -242,6 +243,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=topic_name()),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "input JointState of the driver (rad, gripper m)",
               check=topic_name()),
+    driver_joint_names_param(),
     ParamSpec("calibration_file", str(TWIN_CALIBRATION_FILE), "calibration YAML: base_link <- camera + workspace",
               check=existing_file()),
     ParamSpec("max_state_age_ms", 100.0, "largest |joint state stamp - cloud stamp| paired [ms]",
@@ -328,7 +330,7 @@ class PerceptionNode(WorkerNode):
         if self.logic is None or self.status is None:
             return
         try:
-            q = joint_positions_from_msg(msg)
+            q = joint_positions_from_msg(msg, DRIVER_JOINT_NAMES[self.values["driver_joint_names"]])
             self.logic.on_joint_state(q, stamp_to_ns(msg.header.stamp))
         except (JointStateError, ValueError) as exc:
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")

@@ -40,7 +40,7 @@ from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa:
 from t3dp_core.tasks import get_task  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
-from t3dp_nodes.conversions import cloud_from_msg, joint_state_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
+from t3dp_nodes.conversions import cloud_from_msg, joint_positions_from_msg, joint_state_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
 from t3dp_nodes.embedding_msg import embedding_from_msg  # noqa: E402
 from t3dp_nodes.language_node import Embedder, LanguageNode, build_embedder  # noqa: E402
 from t3dp_nodes.perception_node import PerceptionNode, observation_from_msg  # noqa: E402
@@ -417,7 +417,8 @@ def test_language_bad_parameters_fail_configure(ctx, minilm):
 class BridgeRig:
     """The bridge plus a fake driver: joint states at 50 Hz echoing the last command, a command recorder."""
 
-    def __init__(self, ctx, **overrides) -> None:
+    def __init__(self, ctx, *, names: tuple[str, ...] = JOINT_NAMES, **overrides) -> None:
+        self.names = names  # the fake driver's joint names
         self.node = BridgeNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         configure_activate(self.node)
         self.h = Harness(ctx, self.node)
@@ -440,13 +441,13 @@ class BridgeRig:
 
     def _follow(self, msg: JointState) -> None:
         if self.follows:
-            self.q = np.array(msg.position)
+            self.q = joint_positions_from_msg(msg, self.names)
 
     def _publish_state(self) -> None:
         if self.silent:
             return
         now = self.h.node.get_clock().now().nanoseconds
-        self.js_pub.publish(joint_state_msg(self.q, stamp_ns=now))
+        self.js_pub.publish(joint_state_msg(self.q, stamp_ns=now, names=self.names))
 
     def enable(self, flag: bool = True) -> SetBool.Response:
         future = self.client.call_async(SetBool.Request(data=flag))
@@ -574,6 +575,25 @@ def test_bridge_rejects_a_chunk_with_nan(bridge):
     rig.chunk_pub.publish(rig.chunk(ramp()[:, perm], names=[JOINT_NAMES[i] for i in perm]))
     rig.h.spin_until(lambda: rig.cmds, what="commands of the reordered chunk")
     np.testing.assert_allclose(rig.cmds[0].position, ramp()[0])
+
+
+def test_bridge_talks_to_a_2024_driver_by_its_joint_names_and_sets_its_speed(ctx):
+    """The 2024 piper_ros branches name the joints joint0..joint6 (gripper joint6): with driver_joint_names
+    piper_ros_2024 the bridge reads their states and commands in their names; driver_speed_percent goes in
+    velocity[6]."""
+    from t3dp_core.robot import DRIVER_JOINT_NAMES
+
+    legacy = DRIVER_JOINT_NAMES["piper_ros_2024"]
+    rig = BridgeRig(ctx, names=legacy, driver_joint_names="piper_ros_2024", driver_speed_percent=40)
+    try:
+        assert rig.enable().success
+        rig.chunk_pub.publish(rig.chunk(ramp()))
+        rig.h.spin_until(lambda: len(rig.cmds) >= 3, what="commands in the 2024 names")
+        msg = rig.cmds[0]
+        assert tuple(msg.name) == legacy and list(msg.velocity) == [0.0] * 6 + [40.0]
+        np.testing.assert_allclose(msg.position, ramp()[0])  # same order, other names
+    finally:
+        rig.close()
 
 
 def test_bridge_reports_an_arm_that_does_not_follow(ctx):
