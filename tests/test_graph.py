@@ -510,8 +510,10 @@ def test_ament_package_is_consistent():
         module, func = target.split(":")
         assert module.startswith("t3dp_nodes.") and func == "main"
         assert callable(getattr(importlib.import_module(module), func)), target
+    # the package holds the params file itself (a copied package builds); config/params.yaml links to it
     params = PKG / "config" / "params.yaml"
-    assert params.is_file() and params.read_text() == (REPO / "config" / "params.yaml").read_text()
+    assert params.is_file() and not params.is_symlink()
+    assert (REPO / "config" / "params.yaml").resolve() == params.resolve()
     # the launch file only starts those scripts with the params file
     launch = ast.parse((PKG / "launch" / "t3dp.launch.py").read_text())
     executables, strings = [], []
