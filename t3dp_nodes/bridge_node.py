@@ -117,6 +117,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=as_float(lo=0.0, lo_open=True)),
     ParamSpec("follow_timeout_ms", _BRIDGE.follow_timeout_ms, "see follow_tolerance_rad [ms]",
               check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("upstream_timeout_ms", _BRIDGE.upstream_timeout_ms,
+              "no chunk for this long while enabled: status warning 'no action chunk' (dead policy / perception) [ms]",
+              check=as_float(lo=0.0, lo_open=True)),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
@@ -249,7 +252,7 @@ class BridgeNode(ReleasingNode):
             if self.logic is None:
                 return
             try:
-                accepted = self.logic.on_chunk(chunk_from_msg(msg), now)
+                accepted = self.logic.on_chunk(chunk_from_msg(msg), now, steady_ns=time.monotonic_ns())
             except ChunkRejectedError as exc:
                 self.status.error(f"chunk rejected: {exc}")
                 return
@@ -298,6 +301,9 @@ class BridgeNode(ReleasingNode):
                 problem = self.logic.follow_problem(steady)
                 if problem:
                     self.status.error(problem, key="cmd:not_followed")
+                silent = self.logic.upstream_problem(steady)
+                if silent:
+                    self.status.warn(silent, key="upstream:silent")
             if cmd is None:
                 reason = self.logic.hold_reason
                 if reason in WATCHDOG_REASONS:

@@ -592,3 +592,20 @@ def test_an_arm_that_does_not_follow_is_reported_after_the_timeout_and_one_that_
     assert "joint2" in text and "does not follow" in text
     stuck.set_enabled(False)
     assert stuck.follow_problem(t0 + 12 * PERIOD) is None  # disabled: nothing is expected of the arm
+
+
+def test_a_silent_policy_side_is_reported_after_the_timeout():
+    """kill -9 of the policy (or perception) leaves the bridge holding: after upstream_timeout_ms without any chunk
+    it says so; a chunk resets the count, and a disabled bridge expects none."""
+    t0 = 10_000 * MS
+    logic = ready(BridgeConfig(upstream_timeout_ms=1000.0), now=t0)
+    logic.tick(t0)  # the first tick after enabling: silence counts from here
+    assert logic.upstream_problem(t0 + 9 * PERIOD) is None
+    assert "no action chunk for 1.0 s" in logic.upstream_problem(t0 + 10 * PERIOD)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 10 * PERIOD), t0 + 10 * PERIOD)
+    assert logic.upstream_problem(t0 + 15 * PERIOD) is None
+    assert logic.upstream_problem(t0 + 20 * PERIOD) is not None
+    logic.set_enabled(False)
+    assert logic.upstream_problem(t0 + 40 * PERIOD) is None
+    with pytest.raises(BridgeConfigError, match="upstream_timeout_ms"):
+        BridgeConfig(upstream_timeout_ms=500.0)  # shorter than the policy's 8-period replanning

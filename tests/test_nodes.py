@@ -596,6 +596,20 @@ def test_bridge_talks_to_a_2024_driver_by_its_joint_names_and_sets_its_speed(ctx
         rig.close()
 
 
+def test_bridge_reports_a_silent_policy(ctx):
+    """The policy node dies (no more chunks): the bridge holds and says so within upstream_timeout_ms."""
+    rig = BridgeRig(ctx, upstream_timeout_ms=800.0)
+    try:
+        assert rig.enable().success
+        rig.chunk_pub.publish(rig.chunk(ramp()))
+        rig.h.spin_until(lambda: len(rig.cmds) >= 8, what="the chunk's commands")
+        line = rig.h.wait_status("bridge", "no action chunk")
+        assert line.level == "warn" and "policy node" in line.reason
+        assert len(rig.cmds) == 8  # held meanwhile
+    finally:
+        rig.close()
+
+
 def test_bridge_reports_an_arm_that_does_not_follow(ctx):
     """A driver that is not enabled drops the commands: its joint states stay put. The bridge says so on status."""
     rig = BridgeRig(ctx, follow_timeout_ms=300.0)

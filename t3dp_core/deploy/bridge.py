@@ -127,6 +127,9 @@ class BridgeConfig:
         ``follow_tolerance_rad`` from the last command and does not come back within half a max step of it for
         ``follow_timeout_ms`` means the arm does not follow (the driver is not enabled, listens on another
         topic, or the arm is blocked): :meth:`BridgeLogic.follow_problem` says so [rad, ms].
+    upstream_timeout_ms: while enabled, no chunk for this long means the policy side is silent (a dead policy
+        or perception node, no instruction): :meth:`BridgeLogic.upstream_problem` says so [ms]; at least
+        ``n_execute`` control periods (the policy's replanning interval).
     """
 
     control_rate_hz: float = 10.0
@@ -141,6 +144,7 @@ class BridgeConfig:
     state_limit_tolerance_rad: float = 0.05
     follow_tolerance_rad: float = 0.3
     follow_timeout_ms: float = 1000.0
+    upstream_timeout_ms: float = 1500.0
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
@@ -183,6 +187,8 @@ class BridgeConfig:
             bad(f"follow_tolerance_rad must be >= max_step_rad ({self.max_step_rad}), got {self.follow_tolerance_rad}")
         if not self.follow_timeout_ms > 0.0:
             bad(f"follow_timeout_ms must be > 0, got {self.follow_timeout_ms}")
+        if not self.upstream_timeout_ms >= min_timeout:
+            bad(f"upstream_timeout_ms must be >= n_execute control periods ({min_timeout:.0f} ms), got {self.upstream_timeout_ms}")
         if tuple(self.joint_names) != JOINT_NAMES:
             bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
 
@@ -302,6 +308,7 @@ class BridgeLogic:
         self._clock_jumped = False
         self._lag_since_ns: int | None = None  # steady clock: since when the arm is far from the last command
         self._lag: tuple[str, float] | None = None  # (joint, distance [rad]) of the last reading
+        self._heard_ns: int | None = None  # steady clock: the last chunk, or enabling (what silence counts from)
         self.hold_reason: HoldReason | None = HoldReason.DISABLED
 
     # ------------------------------------------------------------------------------------------- state
@@ -355,6 +362,7 @@ class BridgeLogic:
         self._estop_latched = False
         self._enabled = True
         self._drop_motion()
+        self._heard_ns = None  # silence counts from the first tick after enabling
         return True, "enabled" + (" (e-stop latch cleared)" if was_latched else "")
 
     def on_estop(self, pressed: bool) -> str:
@@ -411,6 +419,18 @@ class BridgeLogic:
             # re-referenced to it (max_tracking_rad), so its gap saw-tooths between one max step and
             # max_tracking_rad + one max step and never falls to half a step.
             self._lag_since_ns = None
+
+    def upstream_problem(self, steady_ns: int) -> str | None:
+        """Why no chunk comes, or None: while enabled, nothing on the chunk topic for ``upstream_timeout_ms``
+        (counted from the last chunk, valid or not, or from the first tick after enabling; ``steady_ns``: the
+        clock of :meth:`tick`'s ``steady_ns``). The bridge holds meanwhile; this tells the operator why."""
+        if not self._enabled or self._heard_ns is None:
+            return None
+        silent_ms = (int(steady_ns) - self._heard_ns) / NS_PER_MS
+        if silent_ms < self.config.upstream_timeout_ms:
+            return None
+        return (f"no action chunk for {silent_ms / 1000:.1f} s while enabled: is the policy node running, with a "
+                "valid instruction, and perception publishing observations?")
 
     def follow_problem(self, steady_ns: int) -> str | None:
         """Why the arm does not follow the commands, or None: while enabled and commanding, an arm joint got more
@@ -495,12 +515,14 @@ class BridgeLogic:
         order = [names.index(n) for n in JOINT_NAMES]
         return pos[:, order]
 
-    def on_chunk(self, chunk: ActionChunk, now_ns: int) -> bool:
+    def on_chunk(self, chunk: ActionChunk, now_ns: int, *, steady_ns: int | None = None) -> bool:
         """Validate ``chunk`` and make it the one executed from the next tick.
 
         Returns False when it is valid but dropped because the bridge is disabled or e-stopped; raises
-        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
+        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues). ``steady_ns``: the time
+        of receipt on the steady clock (default ``now_ns``), from which :meth:`upstream_problem` counts.
         """
+        self._heard_ns = int(now_ns if steady_ns is None else steady_ns)
         self._observe_clock(now_ns)
         targets = self.validate_chunk(chunk, now_ns)
         if not self._enabled or self._estop_latched:
@@ -523,6 +545,8 @@ class BridgeLogic:
         cfg = self.config
         now_ns = int(now_ns)
         steady = now_ns if steady_ns is None else int(steady_ns)
+        if self._enabled and self._heard_ns is None:
+            self._heard_ns = steady
         self._observe_clock(now_ns)
         if self._clock_jumped:
             self._clock_jumped = False

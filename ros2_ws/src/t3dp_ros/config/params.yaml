@@ -62,6 +62,7 @@
     state_limit_tolerance_rad: 0.05  # a joint reading further outside the limits is impossible: hold [rad]
     follow_tolerance_rad: 0.3    # an arm joint this far from its command ...
     follow_timeout_ms: 1000.0    # ... for this long: status error "the arm does not follow" [rad, ms]
+    upstream_timeout_ms: 1500.0  # no chunk this long while enabled: status warning (dead policy / perception) [ms]
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
     joint_state_topic: /joint_states_single
     driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
