@@ -11,11 +11,15 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-# A ROS domain of its own per test run, and per pytest-xdist worker (``make test`` runs two): the node tests of two
-# workers never hear each other. Workers share the run's base (their parent's pid) and add their index.
-_worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-_base = random.Random(os.getppid() if _worker else os.getpid()).randint(0, 99)
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + (_base + int(_worker.lstrip("gw") or 0)) % 100))
+# A ROS domain of its own per test run, and per pytest-xdist worker (``make test`` runs one per core): the node
+# tests of two workers never hear each other. The run's base is drawn once (the workers inherit it through the
+# environment, as they inherit everything the controller set) and each worker adds its index.
+_base = int(os.environ.setdefault("T3DP_TEST_DOMAIN_BASE", str(random.Random(os.getpid()).randint(0, 99))))
+_worker = os.environ.get("PYTEST_XDIST_WORKER")
+if _worker:
+    os.environ["ROS_DOMAIN_ID"] = str(1 + (_base + int(_worker.lstrip("gw"))) % 100)
+else:
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + _base % 100))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
