@@ -399,7 +399,7 @@ def play_command(bag: str, *, rate: float = 1.0, loops: int = 1, clock: bool = F
     """``t3dp bag play``: its own rclpy context and node (``t3dp_bag_player``); Ctrl-C stops."""
     import rclpy
 
-    from t3dp_nodes.bench_graph import use_shm_profile
+    from t3dp_nodes.transport import use_shm_profile
 
     use_shm_profile()
     ctx = rclpy.Context()
@@ -428,7 +428,7 @@ def record_command(out: str, *, topics: Sequence[str], duration_s: float = 0.0,
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    from t3dp_nodes.bench_graph import use_shm_profile
+    from t3dp_nodes.transport import use_shm_profile
 
     use_shm_profile()
     ctx = rclpy.Context()

@@ -60,23 +60,14 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-FASTDDS_PROFILE = REPO / "config" / "fastdds_shm.xml"
+from t3dp_nodes.transport import use_shm_profile
+
 CLOUD_TOPIC = graph.CLOUD
 JOINT_STATE_TOPIC = graph.JOINT_STATES
 
 
 class BenchGraphError(RuntimeError):
     """The graph bench could not run (no chunks, player failure, bad bag)."""
-
-
-def use_shm_profile() -> str:
-    """Point Fast DDS at ``config/fastdds_shm.xml`` unless a profile is already set; returns the one in use.
-
-    Must run before the first rclpy context is initialised in this process.
-    """
-    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
-    return os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
 
 
 # ------------------------------------------------------------------------------------------------ bundle
@@ -440,4 +431,4 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         rclpy.try_shutdown(context=ctx)
 
 
-__all__ = ["BenchGraphError", "bench_graph", "make_untrained_bundle", "use_shm_profile", "write_twin_bag"]
+__all__ = ["BenchGraphError", "bench_graph", "make_untrained_bundle", "write_twin_bag"]

@@ -41,10 +41,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from t3dp_nodes.bench_graph import REPO, use_shm_profile
+from t3dp_core.paths import PARAMS_FILE
+from t3dp_nodes.transport import use_shm_profile
 from t3dp_nodes.runner import make_executor
 
-DEFAULT_PARAMS_FILE = REPO / "config" / "params.yaml"
+DEFAULT_PARAMS_FILE = PARAMS_FILE
 
 
 class GraphError(RuntimeError):

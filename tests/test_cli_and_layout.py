@@ -156,3 +156,17 @@ def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
         assert main(["bundle", "info", str(path)]) == 1, name
         err = capsys.readouterr().err.strip()
         assert expect[name] in err and len(err.splitlines()) == 1, (name, err)
+
+
+def test_shipped_files_are_where_the_one_path_table_says():
+    """t3dp_core.paths is the one place that locates the checkout's files; each exists, and a missing one is a
+    one-line error naming it and the fix."""
+    from t3dp_core import paths
+
+    for p in (paths.SHIPPED_BUNDLE, paths.TWIN_CALIBRATION_FILE, paths.FASTDDS_PROFILE, paths.PARAMS_FILE):
+        assert paths.shipped(p) == p
+    with pytest.raises(paths.ShippedFileMissing, match="pip install -e"):
+        paths.shipped(paths.REPO_ROOT / "bundles" / "no_such_bundle")
+    offenders = [str(p) for p in sorted(REPO.glob("t3dp*/**/*.py")) if "parents[" in p.read_text() and p.name != "paths.py"]
+    assert not offenders, offenders
+

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 from t3dp_core import graph
+from t3dp_core.paths import SHIPPED_BUNDLE
 
 import argparse
 import json
@@ -22,8 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
-SHIPPED_BUNDLE = REPO / "bundles" / "move_pill_bottle_fine"
 #: The bridge, policy and perception run with the shipped parameters (config/params.yaml), as on the robot. Only
 #: the twin's clock differs: half real time leaves the 2-core machine room for the graph's latency (the policy
 #: saw no latency in training, and the twin evaluation charges none).

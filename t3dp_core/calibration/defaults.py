@@ -5,14 +5,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
 from t3dp_core.calibration.file import Calibration, Provenance, Workspace, load_calibration, save_calibration
 
-REPO_CALIBRATION_DIR = Path(__file__).resolve().parents[2] / "calibration"
-TWIN_CALIBRATION_FILE = REPO_CALIBRATION_DIR / "twin_d435i.yaml"
+from t3dp_core.paths import TWIN_CALIBRATION_FILE
 
 #: The twin's D435i: in front of the arm, above the table, looking back down at the workspace [m, base_link].
 TWIN_CAMERA_POSITION = (0.62, 0.0, 0.60)
