@@ -93,6 +93,7 @@ GRAPH_LATENCY = "/t3dp/graph_latency_ms"
 REWARD = "/t3dp/reward"
 EPISODE = "/t3dp/episode"
 CLOCK = "/clock"
+DIAGNOSTICS = "/diagnostics"
 
 TOPICS: tuple[Topic, ...] = (
     Topic(CLOUD, "sensor_msgs/msg/PointCloud2", Qos("reliable", 1), (SENSOR_DATA,),
@@ -127,6 +128,10 @@ TOPICS: tuple[Topic, ...] = (
     Topic(EPISODE, "std_msgs/msg/String", LATCHED, (), "twin recordings", "bags -> dataset", "the episode's metadata (JSON)"),
     Topic(CLOCK, "rosgraph_msgs/msg/Clock", SERIES, (), "twin, `t3dp bag play --clock`", "every node with use_sim_time",
           "sim / bag time"),
+    Topic(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", SERIES, (SERIES,),
+          "every node, 1 Hz", "rqt_robot_monitor, Foxglove, the aggregator",
+          "one status `t3dp/<node>`: the worst level reported in the last status period (OK when none) and its reason; "
+          "its arrival is the node's heartbeat"),
 )
 
 BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}

@@ -226,6 +226,8 @@ class BridgeNode(ReleasingNode):
         if self._cmd_pub is not None:
             self.destroy_lifecycle_publisher(self._cmd_pub)
             self._cmd_pub = None
+        if self.status is not None:
+            self.status.close()  # its /diagnostics heartbeat
         self.status = None
 
     # callbacks ---------------------------------------------------------------------------------------

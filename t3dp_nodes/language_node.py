@@ -242,6 +242,8 @@ class LanguageNode(ReleasingNode):
             self.destroy_publisher(self._status_pub)
         self._emb_pub = self._status_pub = None
         self.logic = None  # frees the encoder
+        if self.status is not None:
+            self.status.close()  # its /diagnostics heartbeat
         self.status = None
 
     def _on_instruction(self, msg: String) -> None:

@@ -323,6 +323,8 @@ class PerceptionNode(WorkerNode):
             self.destroy_publisher(self._status_pub)
         self._points_pub = self._obs_pub = self._status_pub = None
         self.logic = None
+        if self.status is not None:
+            self.status.close()  # its /diagnostics heartbeat
         self.status = None
 
     # callbacks ---------------------------------------------------------------------------------------

@@ -269,6 +269,8 @@ class PolicyNode(WorkerNode):
         self._status_pub = None
         self.logic = None
         self.bundle = None
+        if self.status is not None:
+            self.status.close()  # its /diagnostics heartbeat
         self.status = None
 
     # API -----------------------------------------------------------------------------------------------

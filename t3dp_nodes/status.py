@@ -150,6 +150,9 @@ class StatusReporter:
         self._log = log
         self._clock_s = clock_s
         self.throttle = StatusThrottle(period_s=period_s)
+        self._recent: dict[str, tuple[float, Level, str]] = {}  # key -> (time, level, reason), suppressed or not
+        self._recent_lock = threading.Lock()
+        self.heartbeat: Heartbeat | None = None
 
     def report(self, level: Level | str, reason: str, *, key: str | None = None) -> bool:
         """Report ``reason`` unless ``key`` (default: :func:`default_key` of the reason) was reported within
@@ -158,13 +161,36 @@ class StatusReporter:
         Returns True when something was logged and published.
         """
         lvl = Level(level)
-        ok, suppressed = self.throttle.allow(key if key is not None else default_key(reason), self._clock_s())
+        key = key if key is not None else default_key(reason)
+        now = self._clock_s()
+        with self._recent_lock:
+            self._recent[key] = (now, lvl, reason)
+        ok, suppressed = self.throttle.allow(key, now)
         if not ok:
             return False
         text = reason if not suppressed else f"{reason} ({suppressed} similar suppressed)"
         self._log(lvl, text)
         self._publish(format_status(self.node, lvl, text))
         return True
+
+    def summary(self) -> tuple[Level, str]:
+        """The worst level reported (throttled or not) within the last ``max(2 x period, 2 s)`` and its reason;
+        ``(INFO, "ok")`` when nothing worse than info was: what the node's diagnostics status says."""
+        window = max(2.0 * self.throttle.period_s, 2.0)
+        now = self._clock_s()
+        order = {Level.INFO: 0, Level.WARN: 1, Level.ERROR: 2}
+        with self._recent_lock:
+            live = [(order[lvl], t, reason) for t, lvl, reason in self._recent.values() if now - t <= window and lvl is not Level.INFO]
+        if not live:
+            return Level.INFO, "ok"
+        rank, _, reason = max(live)
+        return (Level.WARN if rank == 1 else Level.ERROR), reason
+
+    def close(self) -> None:
+        """Free the ``/diagnostics`` heartbeat (ROS side), if any."""
+        if self.heartbeat is not None:
+            self.heartbeat.destroy()
+            self.heartbeat = None
 
     def info(self, reason: str, *, key: str | None = None) -> bool:
         return self.report(Level.INFO, reason, key=key)
@@ -176,9 +202,11 @@ class StatusReporter:
         return self.report(Level.ERROR, reason, key=key)
 
 
-def ros_reporter(node, publisher, *, period_s: float = 2.0) -> StatusReporter:
+def ros_reporter(node, publisher, *, period_s: float = 2.0, heartbeat: bool = True) -> StatusReporter:
     """A :class:`StatusReporter` for an rclpy ``node``: lines go to ``publisher`` (std_msgs/String on
-    ``/t3dp/status``) and to the node's logger; the throttle runs on the monotonic clock (not ``/clock``)."""
+    ``/t3dp/status``) and to the node's logger; the throttle runs on the monotonic clock (not ``/clock``). With
+    ``heartbeat``, the node's summary also goes to ``/diagnostics`` at 1 Hz (:class:`Heartbeat`; freed by
+    :meth:`StatusReporter.close`)."""
     import time
 
     from std_msgs.msg import String
@@ -197,16 +225,54 @@ def ros_reporter(node, publisher, *, period_s: float = 2.0) -> StatusReporter:
     def publish(line: str) -> None:
         publisher.publish(String(data=line))
 
-    return StatusReporter(
+    reporter = StatusReporter(
         node.get_name(),
         publish=publish,
         log=log,
         clock_s=time.monotonic,
         period_s=period_s,
     )
+    if heartbeat:
+        reporter.heartbeat = Heartbeat(node, reporter)
+    return reporter
+
+
+class Heartbeat:
+    """The node's ``/diagnostics`` status at ``rate_hz``: :meth:`StatusReporter.summary` as a
+    ``diagnostic_msgs/DiagnosticStatus`` named ``t3dp/<node>`` (OK / WARN / ERROR). Its arrival is the node's
+    heartbeat: a tool that stops hearing it knows the node is dead or wedged. :meth:`destroy` frees the publisher
+    and timer (call it where the node frees its other resources)."""
+
+    def __init__(self, node, reporter: StatusReporter, *, rate_hz: float = 1.0) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from t3dp_core import graph
+        from t3dp_nodes import qos
+
+        self._node, self._reporter = node, reporter
+        self._t0 = node.get_clock().now().nanoseconds
+        self._pub = node.create_publisher(DiagnosticArray, graph.DIAGNOSTICS, qos.SERIES)
+        self._timer = node.create_timer(1.0 / rate_hz, self.publish)
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        level, reason = self._reporter.summary()
+        code = {Level.INFO: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN, Level.ERROR: DiagnosticStatus.ERROR}[level]
+        now = self._node.get_clock().now()
+        status = DiagnosticStatus(level=code, name=f"t3dp/{self._reporter.node}", message=reason, hardware_id="t3dp",
+                                  values=[KeyValue(key="uptime_s", value=f"{(now.nanoseconds - self._t0) / 1e9:.1f}")])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = now.to_msg()
+        self._pub.publish(msg)
+
+    def destroy(self) -> None:
+        self._node.destroy_timer(self._timer)
+        self._node.destroy_publisher(self._pub)
 
 
 __all__ = [
+    "Heartbeat",
     "Level",
     "StatusFormatError",
     "StatusLine",

@@ -610,6 +610,40 @@ def test_bridge_reports_a_silent_policy(ctx):
         rig.close()
 
 
+def test_every_report_reaches_diagnostics_and_the_heartbeat_says_ok_again_later():
+    from t3dp_nodes.status import Level, StatusReporter
+
+    now = [0.0]
+    rep = StatusReporter("bridge", publish=lambda line: None, log=lambda lvl, t: None, clock_s=lambda: now[0], period_s=1.0)
+    assert rep.summary() == (Level.INFO, "ok")
+    rep.info("enabled")
+    rep.warn("no action chunk for 1.5 s")
+    rep.error("the arm does not follow")
+    assert rep.summary() == (Level.ERROR, "the arm does not follow")
+    now[0] = 1.5
+    rep.warn("no action chunk for 3.0 s", key="upstream")  # throttled or not, it counts
+    now[0] = 2.5
+    assert rep.summary() == (Level.WARN, "no action chunk for 3.0 s")  # the error is older than the 2 s window
+    now[0] = 10.0
+    assert rep.summary() == (Level.INFO, "ok")
+
+
+def test_nodes_publish_a_diagnostics_heartbeat_with_their_worst_recent_problem(ctx):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    rig = BridgeRig(ctx, upstream_timeout_ms=800.0)
+    try:
+        diags = rig.h.subscribe(DiagnosticArray, "/diagnostics", qos.SERIES)
+        mine = lambda: [st for m in diags for st in m.status if st.name == "t3dp/bridge"]  # noqa: E731
+        rig.h.spin_until(lambda: len(mine()) >= 2, timeout=5.0, what="two bridge heartbeats")
+        assert mine()[0].level == DiagnosticStatus.OK and mine()[0].message == "ok"
+        assert rig.enable().success  # no chunk comes: after 0.8 s the bridge warns, and its diagnostics say so
+        rig.h.spin_until(lambda: any(st.level == DiagnosticStatus.WARN and "no action chunk" in st.message for st in mine()),
+                         timeout=5.0, what="a WARN heartbeat")
+    finally:
+        rig.close()
+
+
 def test_bridge_reports_an_arm_that_does_not_follow(ctx):
     """A driver that is not enabled drops the commands: its joint states stay put. The bridge says so on status."""
     rig = BridgeRig(ctx, follow_timeout_ms=300.0)
