@@ -48,9 +48,6 @@ itself unless ``autostart`` is false).
 from __future__ import annotations
 
 import sys
-import threading
-from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -62,8 +59,9 @@ from t3dp_core import graph
 from t3dp_core.calibration import Calibration, CalibrationError, load_calibration
 from t3dp_core.observation import Observation, ObservationError
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
-from t3dp_core.pointcloud import CloudBuffer, CloudError, CloudPreprocessor, PreprocessConfig, ProcessedCloud
+from t3dp_core.pointcloud import CloudError, CloudPreprocessor, PreprocessConfig
 from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES, STATE_DIM
+from t3dp_core.deploy.perception import PerceptionLogic, PerceptionResult, StaleStateError
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
@@ -147,94 +145,6 @@ def observation_from_msg(msg: Float32MultiArray) -> Observation:
         state_stamp_ns=state_stamp_ns,
         frame_id=meta["frame_id"],
     )
-
-
-# ------------------------------------------------------------------------------------------------ logic
-class StaleStateError(ValueError):
-    """No joint state lies within ``max_state_age_ms`` of the cloud stamp."""
-
-
-@dataclass(frozen=True)
-class PerceptionResult:
-    """One processed cloud: ``cloud`` always, ``observation`` when a joint state paired, else ``state_problem``."""
-
-    cloud: ProcessedCloud
-    stamp_ns: int
-    observation: Observation | None
-    state_problem: StaleStateError | None
-
-
-class PerceptionLogic:
-    """Pairs clouds with joint states and runs the preprocessor; ROS-free.
-
-    ``max_state_age_ms``: largest |joint state stamp - cloud stamp| accepted [ms].
-    ``history_s``: how much joint-state history is kept [s] (states older than the newest by more are dropped).
-    ``seed``: FPS start seed (the same for every cloud, as in training data construction).
-    """
-
-    def __init__(
-        self,
-        preprocessor: CloudPreprocessor,
-        *,
-        max_state_age_ms: float = 100.0,
-        history_s: float = 2.0,
-        seed: int = 0,
-    ) -> None:
-        if not max_state_age_ms > 0:
-            raise ValueError(f"max_state_age_ms must be > 0, got {max_state_age_ms}")
-        self.preprocessor = preprocessor
-        self.max_state_age_ns = int(max_state_age_ms * NS_PER_MS)
-        self.history_ns = int(history_s * 1e9)
-        self.seed = int(seed)
-        self._states: deque[tuple[int, np.ndarray]] = deque()
-        # Joint states (200 Hz) arrive in the executor thread, concurrently with a cloud being processed in the
-        # node's worker thread.
-        self._lock = threading.Lock()
-
-    def on_joint_state(self, positions: np.ndarray, stamp_ns: int) -> None:
-        """A measured state (7,) in JOINT_NAMES order [rad x6, m] with its header stamp [ns]."""
-        q = np.asarray(positions, dtype=np.float64).reshape(-1)
-        if q.size != STATE_DIM or not np.all(np.isfinite(q)):
-            raise ValueError(f"joint state must be {STATE_DIM} finite values")
-        stamp_ns = int(stamp_ns)
-        with self._lock:
-            if self._states and stamp_ns < self._states[-1][0]:
-                self._states.clear()  # time went backwards (bag loop, twin reset): start over
-            self._states.append((stamp_ns, q))
-            while self._states and stamp_ns - self._states[0][0] > self.history_ns:
-                self._states.popleft()
-
-    @property
-    def num_states(self) -> int:
-        """Joint states currently kept for pairing."""
-        return len(self._states)
-
-    def pair(self, stamp_ns: int) -> tuple[int, np.ndarray]:
-        """(stamp, state) of the newest joint state within ``max_state_age_ms`` of ``stamp_ns``."""
-        with self._lock:
-            states = list(self._states)
-        if not states:
-            raise StaleStateError("no joint state received yet")
-        for t, q in reversed(states):
-            if abs(t - stamp_ns) <= self.max_state_age_ns:
-                return t, q
-        nearest = min(states, key=lambda s: abs(s[0] - stamp_ns))[0]
-        dt_ms = (nearest - stamp_ns) / NS_PER_MS
-        side = "after" if dt_ms > 0 else "before"
-        raise StaleStateError(
-            f"no joint state within {self.max_state_age_ns / NS_PER_MS:g} ms of the cloud stamp "
-            f"(nearest is {abs(dt_ms):.0f} ms {side} it)"
-        )
-
-    def on_cloud(self, cloud: CloudBuffer) -> PerceptionResult:
-        """Preprocess ``cloud`` (raises a ``CloudError`` subclass for bad clouds) and pair a joint state."""
-        processed = self.preprocessor(cloud, seed=self.seed)
-        try:
-            t_state, q = self.pair(cloud.stamp_ns)
-        except StaleStateError as exc:
-            return PerceptionResult(processed, cloud.stamp_ns, None, exc)
-        obs = Observation(points=processed.points, state=q, stamp_ns=cloud.stamp_ns, state_stamp_ns=t_state)
-        return PerceptionResult(processed, cloud.stamp_ns, obs, None)
 
 
 # ------------------------------------------------------------------------------------------------ node

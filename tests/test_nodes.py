@@ -812,7 +812,7 @@ def test_language_logic_without_ros():
 
 def test_perception_logic_pairs_the_newest_state_within_the_window(scene):
     from t3dp_core.pointcloud import CloudPreprocessor
-    from t3dp_nodes.perception_node import PerceptionLogic, StaleStateError
+    from t3dp_core.deploy.perception import PerceptionLogic, StaleStateError
 
     logic = PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()), max_state_age_ms=50.0)
     with pytest.raises(StaleStateError, match="no joint state received yet"):
