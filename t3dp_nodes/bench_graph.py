@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from t3dp_core.paths import TWIN_CALIBRATION_FILE
 from t3dp_nodes.transport import use_shm_profile
 
 CLOUD_TOPIC = graph.CLOUD
@@ -276,11 +277,12 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         if perception_process:
             perception_proc = subprocess.Popen(
                 [sys.executable, "-m", "t3dp_nodes.perception_node", "--ros-args", "-p",
-                 f"max_state_age_ms:={float(max_state_age_ms)}"],
+                 f"max_state_age_ms:={float(max_state_age_ms)}", "-p", f"calibration_file:={TWIN_CALIBRATION_FILE}"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
         else:
             perception = PerceptionNode(context=ctx, parameter_overrides=[
-                Parameter("max_state_age_ms", value=float(max_state_age_ms))])
+                Parameter("max_state_age_ms", value=float(max_state_age_ms)),
+                Parameter("calibration_file", value=str(TWIN_CALIBRATION_FILE))])  # the bag is the twin's
         policy = PolicyNode(context=ctx, parameter_overrides=[
             Parameter("bundle", value=str(bundle_path)), Parameter("torch_threads", value=torch_threads),
             Parameter("max_observation_age_ms", value=1000.0), Parameter("replan_every", value=int(replan_every))])

@@ -230,10 +230,13 @@ def non_empty_string() -> Checker:
     return _describe(check, "non-empty string")
 
 
-def existing_file() -> Checker:
-    """Path of an existing file (``~`` expanded); returned as a :class:`Path`."""
+def existing_file(*, allow_empty: bool = False) -> Checker:
+    """Path of an existing file (``~`` expanded); returned as a :class:`Path` (``None`` for ``""`` with
+    ``allow_empty``: the node decides what unset means)."""
 
-    def check(value: Any) -> Path:
+    def check(value: Any) -> Path | None:
+        if allow_empty and value == "":
+            return None
         if not isinstance(value, str) or not value:
             raise ValueError("must be a file path")
         path = Path(os.path.expanduser(value))

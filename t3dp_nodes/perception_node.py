@@ -48,6 +48,7 @@ itself unless ``autostart`` is false).
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -154,8 +155,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "input JointState of the driver (rad, gripper m)",
               check=topic_name()),
     driver_joint_names_param(),
-    ParamSpec("calibration_file", str(TWIN_CALIBRATION_FILE), "calibration YAML: base_link <- camera + workspace",
-              check=existing_file()),
+    ParamSpec("calibration_file", "", "calibration YAML: base_link <- camera + workspace (t3dp calib); "
+              "unset: refused, except with use_sim_time (the twin's camera)", check=existing_file(allow_empty=True)),
     ParamSpec("max_state_age_ms", 100.0, "largest |joint state stamp - cloud stamp| paired [ms]",
               check=as_float(lo=0.0, hi=10_000.0, lo_open=True)),
     ParamSpec("num_points", 512, "points per observation (must match the policy)", check=as_int(lo=1, hi=65536)),
@@ -170,9 +171,21 @@ PARAMS: tuple[ParamSpec, ...] = (
 )
 
 
-def build_logic(values: dict[str, Any]) -> tuple[PerceptionLogic, Calibration]:
+def calibration_path(value: Path | None, *, sim_time: bool) -> Path:
+    """The calibration file perception uses: the one set, or, when unset, the twin's camera only on sim time (the
+    twin or a replayed twin bag). On the robot an unset file is refused: the twin's extrinsics would put every
+    point in the wrong place and the policy would act on it."""
+    if value is not None:
+        return value
+    if sim_time:
+        return TWIN_CALIBRATION_FILE
+    raise CalibrationError("calibration_file is not set: set it to your camera's calibration (`t3dp calib solve`, "
+                           "docs/calibration.md); the twin's is used only with use_sim_time (the twin, a replayed bag)")
+
+
+def build_logic(values: dict[str, Any], *, sim_time: bool = False) -> tuple[PerceptionLogic, Calibration]:
     """Logic from checked parameter values; raises ``ValueError`` (CalibrationError included) naming the problem."""
-    calibration = load_calibration(values["calibration_file"])
+    calibration = load_calibration(calibration_path(values["calibration_file"], sim_time=sim_time))
     if calibration.parent_frame != BASE_FRAME:
         raise CalibrationError(f"calibration parent frame is {calibration.parent_frame!r}, expected {BASE_FRAME!r}")
     config = PreprocessConfig(
@@ -199,7 +212,7 @@ class PerceptionNode(WorkerNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self.values = read_parameters(self, PARAMS)
-            self.logic, calibration = build_logic(self.values)
+            self.logic, calibration = build_logic(self.values, sim_time=bool(self.get_parameter("use_sim_time").value))
         except (ParameterValidationError, CalibrationError, ValueError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE

@@ -34,6 +34,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E
 
 from t3dp_core import graph  # noqa: E402
 from t3dp_core.bags import read_messages  # noqa: E402
+from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE  # noqa: E402
 from t3dp_core.kinematics.piper import READY_Q  # noqa: E402
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
@@ -164,7 +165,8 @@ def now_ns(node) -> int:
 # ------------------------------------------------------------------------------------------------ replay
 def test_bag_replay_through_perception_policy_and_bridge(ctx, bundles, twin_bag, tmp_path):
     # generous time limits: on 2 busy cores, processing a cloud can lag its stamp by a few hundred ms
-    perception = PerceptionNode(context=ctx, parameter_overrides=[Parameter("max_state_age_ms", value=300.0)])
+    perception = PerceptionNode(context=ctx, parameter_overrides=[Parameter("max_state_age_ms", value=300.0),
+                                                                  Parameter("calibration_file", value=str(TWIN_CALIBRATION_FILE))])
     policy = policy_node(ctx, bundles["none"], max_observation_age_ms=3000.0, replan_every=1)
     bridge = BridgeNode(context=ctx)
     configure_activate(perception, policy, bridge)

@@ -32,7 +32,7 @@ from std_srvs.srv import SetBool  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 from builtin_interfaces.msg import Duration  # noqa: E402
 
-from t3dp_core.calibration.defaults import twin_calibration  # noqa: E402
+from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_calibration  # noqa: E402
 from t3dp_core.deploy.bridge import BridgeConfig  # noqa: E402
 from t3dp_core.pointcloud import CloudBuffer, decode_xyz, encode_realsense_cloud  # noqa: E402
 from t3dp_core.pointcloud.synthetic import scene_cloud  # noqa: E402
@@ -136,8 +136,12 @@ def scene() -> CloudBuffer:
     return scene_cloud(twin_calibration())
 
 
+TWIN_CALIBRATION = str(TWIN_CALIBRATION_FILE)  # the rigs' synthetic clouds come from the twin's camera
+
+
 class PerceptionRig:
     def __init__(self, ctx, **overrides) -> None:
+        overrides.setdefault("calibration_file", TWIN_CALIBRATION)
         params = [Parameter(k, value=v) for k, v in overrides.items()]
         self.node = PerceptionNode(context=ctx, parameter_overrides=params)
         configure_activate(self.node)
@@ -273,14 +277,34 @@ def test_perception_stale_joint_state_gives_no_observation(perception, scene):
     ids=["missing_calibration", "negative_age", "wrong_type"],
 )
 def test_perception_bad_parameter_fails_configure(ctx, overrides):
+    overrides = {"calibration_file": TWIN_CALIBRATION, **overrides}
     node = PerceptionNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
     try:
         assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
-        node.set_parameters([Parameter(k, value=_default(k)) for k in overrides])
+        node.set_parameters([Parameter(k, value=TWIN_CALIBRATION if k == "calibration_file" else _default(k)) for k in overrides])
         assert node.trigger_configure() == SUCCESS  # fixed -> configures
         assert node.trigger_cleanup() == SUCCESS
     finally:
         node.destroy_node()
+
+
+def test_perception_without_a_calibration_file_refuses_on_the_robot_and_uses_the_twins_on_sim_time(ctx):
+    """Unset calibration_file: on the robot (wall clock) configure fails naming the fix; on sim time (the twin, a
+    replayed twin bag) the twin's camera calibration is used."""
+    from t3dp_core.calibration import CalibrationError
+    from t3dp_nodes.perception_node import calibration_path
+
+    with pytest.raises(CalibrationError, match="calibration_file is not set"):
+        calibration_path(None, sim_time=False)
+    assert calibration_path(None, sim_time=True) == TWIN_CALIBRATION_FILE
+    robot = PerceptionNode(context=ctx)
+    twin = PerceptionNode(context=ctx, node_name="perception_sim", parameter_overrides=[Parameter("use_sim_time", value=True)])
+    try:
+        assert robot.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert twin.trigger_configure() == SUCCESS
+    finally:
+        robot.destroy_node()
+        twin.destroy_node()
 
 
 def _default(name: str):
@@ -830,7 +854,8 @@ def test_perception_logic_pairs_the_newest_state_within_the_window(scene):
 
 def test_every_node_cycles_through_its_lifecycle(ctx):
     fake = Embedder(embed=lambda text: np.ones(4, np.float32), fingerprint="0123", name="fake")
-    nodes = [PerceptionNode(context=ctx), LanguageNode(context=ctx, embedder_factory=lambda name: fake), BridgeNode(context=ctx)]
+    nodes = [PerceptionNode(context=ctx, parameter_overrides=[Parameter("calibration_file", value=TWIN_CALIBRATION)]),
+             LanguageNode(context=ctx, embedder_factory=lambda name: fake), BridgeNode(context=ctx)]
     try:
         for node in nodes:
             for step in ("configure", "activate", "deactivate", "cleanup", "configure", "activate", "shutdown"):

@@ -7,9 +7,10 @@
 # Units are in the comments. Values here are the nodes' defaults unless noted; `t3dp up` overrides a few
 # (policy.bundle from --bundle, language.text_encoder = the policy's bundle, use_sim_time with --twin, ...).
 # Paths: relative paths are resolved against the working directory of the process.
-#   calibration_file (perception, viz): default = calibration/twin_d435i.yaml shipped with t3dp (the twin's
-#   camera). On the robot set it to the file `t3dp calib` wrote, e.g.
+#   calibration_file (perception): REQUIRED on the robot: the file `t3dp calib` wrote, e.g.
 #     calibration_file: /home/robot/t3dp/calibration/d435i_piper.yaml
+#   Unset, perception refuses to configure, except with use_sim_time (the twin, a replayed twin bag), where it
+#   uses calibration/twin_d435i.yaml. viz (display only) defaults to the twin's file.
 
 /**/perception:
   ros__parameters:

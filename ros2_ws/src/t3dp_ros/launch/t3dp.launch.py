@@ -2,7 +2,7 @@
 
     ros2 launch t3dp_ros t3dp.launch.py                              # robot: perception, language, policy, bridge
     ros2 launch t3dp_ros t3dp.launch.py params_file:=/abs/params.yaml
-    ros2 launch t3dp_ros t3dp.launch.py twin:=true use_sim_time:=true  # the MuJoCo twin instead of camera + driver
+    ros2 launch t3dp_ros t3dp.launch.py twin:=true                   # the MuJoCo twin instead of camera + driver (sim time)
     ros2 launch t3dp_ros t3dp.launch.py viz:=true                     # + Rerun (set viz.rrd or viz.spawn in the file)
 
 Set ``policy.bundle`` (and ``language.text_encoder`` to the same bundle folder, ``language.task``) in the params
@@ -26,8 +26,10 @@ def generate_launch_description():
     viz = IfCondition(LaunchConfiguration("viz"))
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=default_params, description="t3dp params file"),
-        DeclareLaunchArgument("use_sim_time", default_value="false", description="true with the twin or a bag + /clock"),
         DeclareLaunchArgument("twin", default_value="false", description="start the MuJoCo twin node"),
+        # the twin publishes /clock: twin:=true implies sim time for the other nodes (override for a bag + /clock)
+        DeclareLaunchArgument("use_sim_time", default_value=LaunchConfiguration("twin"),
+                              description="default: the value of twin; true with a bag played with --clock"),
         DeclareLaunchArgument("viz", default_value="false", description="start the Rerun viz node"),
         Node(package="t3dp_ros", executable="perception", name="perception", output="screen", parameters=params),
         Node(package="t3dp_ros", executable="language", name="language", output="screen", parameters=params),
