@@ -19,11 +19,39 @@ import yaml
 
 T = TypeVar("T")
 
-__all__ = ["ConfigError", "load_config", "save_config", "config_to_dict"]
+__all__ = ["ConfigError", "config_to_dict", "load_config", "save_config", "unknown_keys"]
 
 
 class ConfigError(ValueError):
     """A config file or mapping does not match its dataclass."""
+
+
+def unknown_keys(given, known, *, kind: str = "key") -> list[str]:
+    """One problem per name in ``given`` that is not in ``known``, with the nearest known name (difflib):
+    ``["unknown key 'max_step_radd' (did you mean 'max_step_rad'?)"]``; the one rule for every file and
+    parameter set t3dp reads (configs, calibration, bundles, node parameters)."""
+    import difflib
+
+    known = list(known)
+    out = []
+    for name in sorted(str(g) for g in given):
+        if name in known:
+            continue
+        near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        out.append(f"unknown {kind} {name!r}" + (f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(known)})"))
+    return out
+
+
+def _check_keys(cls: type, data: dict[str, Any], where: str) -> None:
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    problems = unknown_keys(data, hints)
+    if problems:
+        raise ConfigError(f"{where}: " + "; ".join(problems))
+    for key, value in data.items():
+        if dataclasses.is_dataclass(hints[key]) and isinstance(value, dict):
+            _check_keys(hints[key], value, f"{where}.{key}")
 
 
 def _dacite_config() -> dacite.Config:
@@ -44,6 +72,7 @@ def load_config(cls: type[T], source: str | os.PathLike | dict[str, Any] | None,
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     data.update(overrides)
+    _check_keys(cls, data, cls.__name__)
     try:
         return dacite.from_dict(cls, _coerce_numbers(cls, data), config=_dacite_config())
     except (dacite.DaciteError, TypeError, ValueError) as exc:

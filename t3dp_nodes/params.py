@@ -114,16 +114,10 @@ ROS_OWNED_PREFIXES = ("qos_overrides.",)
 def unknown_names(given: Iterable[str], specs: Sequence[ParamSpec]) -> list[str]:
     """One problem per name in ``given`` (a params file's or ``-p``'s) that no spec declares, with the nearest
     declared name: ``max_step_radd`` -> "unknown parameter 'max_step_radd' (did you mean 'max_step_rad'?)"."""
-    import difflib
+    from t3dp_core.config import unknown_keys
 
-    known = [s.name for s in specs]
-    out = []
-    for name in sorted(given):
-        if name in known or name in ROS_OWNED or name.startswith(ROS_OWNED_PREFIXES):
-            continue
-        near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
-        out.append(f"unknown parameter {name!r}" + (f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(known)})"))
-    return out
+    ours = [g for g in given if g not in ROS_OWNED and not str(g).startswith(ROS_OWNED_PREFIXES)]
+    return unknown_keys(ours, [s.name for s in specs], kind="parameter")
 
 
 def read_parameters(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:

@@ -186,8 +186,6 @@ def calibration_path(value: Path | None, *, sim_time: bool) -> Path:
 def build_logic(values: dict[str, Any], *, sim_time: bool = False) -> tuple[PerceptionLogic, Calibration]:
     """Logic from checked parameter values; raises ``ValueError`` (CalibrationError included) naming the problem."""
     calibration = load_calibration(calibration_path(values["calibration_file"], sim_time=sim_time))
-    if calibration.parent_frame != BASE_FRAME:
-        raise CalibrationError(f"calibration parent frame is {calibration.parent_frame!r}, expected {BASE_FRAME!r}")
     config = PreprocessConfig(
         num_points=values["num_points"], voxel_size=values["voxel_size"], min_points=values["min_points"]
     )

@@ -59,6 +59,13 @@ def test_default_config_matches_paper() -> None:
     # loadable from a YAML-like mapping (tuples from lists)
     cfg2 = load_config(BehaviorEncoderConfig, {"num_points": 64, "pointnet_dims": [8, 16]})
     assert cfg2.pointnet_dims == (8, 16) and cfg2.num_points == 64
+    from t3dp_core.config import ConfigError
+    from t3dp_core.training.pipeline import PipelineConfig
+
+    with pytest.raises(ConfigError, match="unknown key 'num_point' \\(did you mean 'num_points'\\?\\)"):
+        load_config(BehaviorEncoderConfig, {"num_point": 64})
+    with pytest.raises(ConfigError, match="PipelineConfig.policy: unknown key 'step' \\(did you mean 'steps'\\?\\)"):
+        load_config(PipelineConfig, {"policy": {"step": 10}})  # a nested config names its section
     with pytest.raises(ValueError, match="n_heads"):
         BehaviorEncoderConfig(d_model=30, n_heads=4)
 

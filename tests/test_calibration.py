@@ -49,6 +49,9 @@ def test_near_unit_quaternion_is_normalised(tmp_path):
         ({"rotation_xyzw": [0, 0, 0, 2]}, "not a unit quaternion"),
         ({"workspace": {"min": [0.1, 0.2, 0.0], "max": [0.4, 0.2, 0.3]}}, "empty along y"),
         ({"workspace": None}, "missing field 'workspace'"),
+        ({"translaton": [0.5, 0.0, 0.6]}, "unknown key 'translaton' \\(did you mean 'translation'\\?\\)"),
+        ({"workspace": {"min": [0.1, -0.2, 0.0], "max": [0.4, 0.2, 0.3], "maxx": [0.5, 0.2, 0.3]}}, "workspace: unknown key 'maxx'"),
+        ({"parent_frame": "world"}, "parent_frame is 'world'"),
     ],
 )
 def test_invalid_files_name_the_problem(tmp_path, patch, words):

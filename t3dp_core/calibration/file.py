@@ -158,10 +158,23 @@ def _vector(data: dict[str, Any], key: str, n: int, where: str) -> tuple[float, 
     return out
 
 
+#: The keys of a calibration file (and of its workspace and provenance sections).
+CALIBRATION_KEYS = ("translation", "rotation_xyzw", "workspace", "parent_frame", "child_frame", "provenance")
+PROVENANCE_KEYS = ("date", "method", "num_poses", "residual_rms_m", "notes")
+
+
 def calibration_from_dict(data: dict[str, Any], *, where: str = "calibration") -> Calibration:
     """Validate and build a :class:`Calibration` from a parsed YAML mapping."""
     if not isinstance(data, dict):
         raise CalibrationError(f"{where}: expected a mapping, got {type(data).__name__}")
+    from t3dp_core.config import unknown_keys
+
+    problems = unknown_keys(data, CALIBRATION_KEYS)
+    for section, keys in (("workspace", ("min", "max")), ("provenance", PROVENANCE_KEYS)):
+        if isinstance(data.get(section), dict):
+            problems += [f"{section}: {p}" for p in unknown_keys(data[section], keys)]
+    if problems:
+        raise CalibrationError(f"{where}: " + "; ".join(problems))
     translation = _vector(data, "translation", 3, where)
     quat = np.asarray(_vector(data, "rotation_xyzw", 4, where))
     norm = float(np.linalg.norm(quat))
@@ -179,6 +192,9 @@ def calibration_from_dict(data: dict[str, Any], *, where: str = "calibration") -
     if empty:
         raise CalibrationError(f"{where}: workspace box is empty along {', '.join(empty)} (min must be < max)")
     parent = str(data.get("parent_frame", BASE_FRAME))
+    if parent != BASE_FRAME:  # the one rule: every reader (perception, to-dataset, calib show) refuses the same files
+        raise CalibrationError(f"{where}: parent_frame is {parent!r}; t3dp calibrates the camera in {BASE_FRAME!r} (the "
+                               "arm's base, where the policy's points and the FK live)")
     child = str(data.get("child_frame", CAMERA_FRAME))
     prov = data.get("provenance") or {}
     if not isinstance(prov, dict):
