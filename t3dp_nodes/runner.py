@@ -114,8 +114,17 @@ def make_executor(threads: int = 1, *, context=None):
 
 def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None = None, threads: int = 1,
              lifecycle: bool = True, startup_errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> int:
-    """Run one node under :func:`make_executor` (``threads``)."""
-    rclpy.init(args=args)
+    """Run one node under :func:`make_executor` (``threads``).
+
+    Start-up problems are one line on stderr and exit code 1: a params file rclpy cannot parse, ``startup_errors``
+    raised while making the node, a failed configure or activate (its reason is logged by the node)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    try:
+        rclpy.init(args=args)
+    except RCLError as exc:  # e.g. "Couldn't parse params file: '--params-file x.yaml'. Error: ... near line 3"
+        print(f"{name}: error: {str(exc).split(', at /')[0]}", file=sys.stderr)
+        return 1
     try:
         node = make_node()
     except startup_errors as exc:

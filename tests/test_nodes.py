@@ -740,6 +740,18 @@ def test_bridge_bad_configuration_fails_configure(ctx, overrides, cli):
         node.destroy_node()
 
 
+def test_a_broken_params_file_is_one_line_and_exit_code_1(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "params.yaml"
+    bad.write_text("/**/bridge:\n  ros__parameters:\n    max_step_rad: [0.1\n")
+    out = subprocess.run([sys.executable, "-m", "t3dp_nodes.bridge_node", "--ros-args", "--params-file", str(bad)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "bridge: error:" in out.stderr and "Couldn't parse params file" in out.stderr and str(bad) in out.stderr
+
+
 def test_a_misspelled_parameter_is_refused_with_the_nearest_name():
     from t3dp_nodes.bridge_node import PARAMS
     from t3dp_nodes.params import unknown_names
