@@ -41,6 +41,12 @@ Impossible states and clock jumps
     motion and the command timing (one tick reports :attr:`HoldReason.CLOCK_JUMPED`); the next fresh chunk
     resumes at once.
 
+Reports (the bridge keeps its steps bounded either way; these tell the operator why nothing moves)
+    :meth:`BridgeLogic.follow_problem`: an arm joint got more than ``follow_tolerance_rad`` from the last command
+    and has not caught up for ``follow_timeout_ms`` (the driver is not enabled, listens elsewhere, or the arm is
+    blocked). :meth:`BridgeLogic.upstream_problem`: no chunk for ``upstream_timeout_ms`` while enabled (a dead
+    policy or perception node, no instruction).
+
 Enable and e-stop
     The bridge starts **disabled** (safe default): nothing is commanded until ``set_enabled(True)``
     (service ``/t3dp/enable``). Chunks received while disabled are validated and dropped; enabling also drops
