@@ -26,7 +26,9 @@ def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     assert summary["budget"] == "custom" and summary["seeds"] == [0]
     assert list(summary["variants"]) == list(VARIANTS)
     for v, entry in summary["variants"].items():
-        assert 0.0 <= entry["heldout"]["success_rate"]["mean"] <= 1.0 and "train" not in entry
+        assert "train" not in entry
+        record = json.loads((out / "runs" / "seed0" / v / "result.json").read_text())
+        assert entry["heldout"]["success_rate"]["mean"] == record["eval"]["heldout"]["success_rate"]  # one seed: its own
         assert ("geometry" in entry) == (v != "none")
     # the stage II losses say how far each alignment got: global for both aligned variants, local for fine only
     assert "stage2_loss" not in summary["variants"]["none"] and "stage2_loss" not in summary["variants"]["spec"]

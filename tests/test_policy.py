@@ -296,8 +296,8 @@ def test_bench_policy_smoke() -> None:
     assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "params", "threads", "horizon", "inference_steps", "iters"}
     assert res["preset"] == "cpu" and res["iters"] == 2 and res["threads"] == 1
     assert res["horizon"] == 16 and res["inference_steps"] == 10
-    assert res["params"] > 0 and res["p50_ms"] > 0 and res["p99_ms"] >= res["p50_ms"]
-    assert torch.get_num_threads() >= 1
+    assert res["params"] == sum(p.numel() for p in DP3Policy(make_config("cpu", cond_dim=256)).parameters())
+    assert res["p50_ms"] > 0 and res["mean_ms"] > 0  # timings are measured, not checked against a bar here
     with pytest.raises(KeyError):
         bench_policy(preset="nope", iters=1)
 

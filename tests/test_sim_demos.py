@@ -186,7 +186,8 @@ def test_sim_targets_expert_and_bench_cli(tmp_path, capsys):
     capsys.readouterr()
     assert cli(["sim", "expert", "--task", "reach", "--split", "heldout", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["episodes"] == 20 and r["seed"] == 1 and 0.0 <= r["success_rate"] <= 1.0 and r["split"] == "heldout"
+    assert r["episodes"] == 20 and r["seed"] == 1 and r["split"] == "heldout"
+    assert r["success_rate"] == 1.0 - len(r["failures"]) / 20  # the rate counts the failures it lists
     assert cli(["bench", "sim", "--json", "--frames", "1", "--physics-steps", "10", "--task", "reach"]) == 0
     b = json.loads(capsys.readouterr().out)
     assert b["render_ms"]["p50"] > 0 and b["physics_steps_per_s"] > 0 and b["backend"] in ("egl", "osmesa")

@@ -63,7 +63,7 @@ def test_report_has_the_shape_and_finite_values(bundle_path, tmp_path):
     assert KEYS <= set(report) and json.loads(json.dumps(report)) == report
     assert (report["task"], report["split"], report["variant"], report["episodes"]) == ("reach", "heldout", "fine", 2)
     assert report["start_seed"] == 1 and report["max_steps"] == 12 and report["errors"] == 0
-    assert 0.0 <= report["success_rate"] <= 1.0
+    assert report["success_rate"] == sum(e["success"] for e in report["per_spec"]) / 2  # the rate of its episodes
     for key in ("mean_final_error_cm", "mean_episode_length", "policy_ms_p50"):
         assert math.isfinite(report[key]) and report[key] > 0, key
     assert [e["spec_id"] for e in report["per_spec"]] == [0, 1]

@@ -129,7 +129,7 @@ def test_lora_trainable_parameters_and_gradients(minilm_lora: TextEncoder) -> No
 def test_fingerprint_tracks_lora_and_projection_values(minilm: TextEncoder, minilm_lora: TextEncoder) -> None:
     enc = minilm_lora
     fp = enc.fingerprint()
-    assert len(fp) == 16 and int(fp, 16) >= 0
+    assert len(fp) == 16 and set(fp) <= set("0123456789abcdef")  # 64 bits in hex
     assert enc.fingerprint() == fp  # stable
     enc.embed([SHORT])
     assert enc.fingerprint() == fp  # inference does not change it
