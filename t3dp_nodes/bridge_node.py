@@ -254,7 +254,7 @@ class BridgeNode(ReleasingNode):
             if self.logic is None:
                 return
             try:
-                accepted = self.logic.on_chunk(chunk_from_msg(msg), now, steady_ns=time.monotonic_ns())
+                accepted = self.logic.on_chunk(chunk_from_msg(msg), now)
             except ChunkRejectedError as exc:
                 self.status.error(f"chunk rejected: {exc}")
                 return
@@ -303,7 +303,7 @@ class BridgeNode(ReleasingNode):
                 problem = self.logic.follow_problem(steady)
                 if problem:
                     self.status.error(problem, key="cmd:not_followed")
-                silent = self.logic.upstream_problem(steady)
+                silent = self.logic.upstream_problem(now)
                 if silent:
                     self.status.warn(silent, key="upstream:silent")
             if cmd is None:

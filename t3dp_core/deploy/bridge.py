@@ -133,7 +133,7 @@ class BridgeConfig:
         ``follow_tolerance_rad`` from the last command and does not come back within half a max step of it for
         ``follow_timeout_ms`` means the arm does not follow (the driver is not enabled, listens on another
         topic, or the arm is blocked): :meth:`BridgeLogic.follow_problem` says so [rad, ms].
-    upstream_timeout_ms: while enabled, no chunk for this long means the policy side is silent (a dead policy
+    upstream_timeout_ms: while enabled, no chunk for this long (node clock) means the policy side is silent (a dead policy
         or perception node, no instruction): :meth:`BridgeLogic.upstream_problem` says so [ms]; at least
         ``n_execute`` control periods (the policy's replanning interval).
     """
@@ -426,13 +426,14 @@ class BridgeLogic:
             # max_tracking_rad + one max step and never falls to half a step.
             self._lag_since_ns = None
 
-    def upstream_problem(self, steady_ns: int) -> str | None:
+    def upstream_problem(self, now_ns: int) -> str | None:
         """Why no chunk comes, or None: while enabled, nothing on the chunk topic for ``upstream_timeout_ms``
-        (counted from the last chunk, valid or not, or from the first tick after enabling; ``steady_ns``: the
-        clock of :meth:`tick`'s ``steady_ns``). The bridge holds meanwhile; this tells the operator why."""
+        (counted from the last chunk, valid or not, or from the first tick after enabling). ``now_ns``: the node
+        clock, on which the policy's replanning runs (a twin at half real time sends a chunk every 1.6 s of wall
+        time). The bridge holds meanwhile; this tells the operator why."""
         if not self._enabled or self._heard_ns is None:
             return None
-        silent_ms = (int(steady_ns) - self._heard_ns) / NS_PER_MS
+        silent_ms = (int(now_ns) - self._heard_ns) / NS_PER_MS
         if silent_ms < self.config.upstream_timeout_ms:
             return None
         return (f"no action chunk for {silent_ms / 1000:.1f} s while enabled: is the policy node running, with a "
@@ -466,6 +467,7 @@ class BridgeLogic:
         if last is not None and now_ns < last - self.config.period_ns // 2:
             self._drop_motion()
             self._last_cmd_ns = None
+            self._heard_ns = None
             self._clock_jumped = True
             self._latest_now_ns = now_ns
         elif last is None or now_ns > last:
@@ -521,15 +523,14 @@ class BridgeLogic:
         order = [names.index(n) for n in JOINT_NAMES]
         return pos[:, order]
 
-    def on_chunk(self, chunk: ActionChunk, now_ns: int, *, steady_ns: int | None = None) -> bool:
+    def on_chunk(self, chunk: ActionChunk, now_ns: int) -> bool:
         """Validate ``chunk`` and make it the one executed from the next tick.
 
         Returns False when it is valid but dropped because the bridge is disabled or e-stopped; raises
-        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues). ``steady_ns``: the time
-        of receipt on the steady clock (default ``now_ns``), from which :meth:`upstream_problem` counts.
+        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
         """
-        self._heard_ns = int(now_ns if steady_ns is None else steady_ns)
         self._observe_clock(now_ns)
+        self._heard_ns = int(now_ns)
         targets = self.validate_chunk(chunk, now_ns)
         if not self._enabled or self._estop_latched:
             return False
@@ -551,9 +552,9 @@ class BridgeLogic:
         cfg = self.config
         now_ns = int(now_ns)
         steady = now_ns if steady_ns is None else int(steady_ns)
-        if self._enabled and self._heard_ns is None:
-            self._heard_ns = steady
         self._observe_clock(now_ns)
+        if self._enabled and self._heard_ns is None:
+            self._heard_ns = now_ns
         if self._clock_jumped:
             self._clock_jumped = False
             return self._hold(HoldReason.CLOCK_JUMPED, drop=True)
