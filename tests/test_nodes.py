@@ -620,6 +620,41 @@ def test_bridge_talks_to_a_2024_driver_by_its_joint_names_and_sets_its_speed(ctx
         rig.close()
 
 
+def test_bridge_on_sim_time_survives_the_clock_jumping_back(ctx):
+    """A twin restart or a looping `bag play --clock`: /clock goes back 20 s. The bridge drops its motion, says so,
+    and a fresh chunk stamped on the new clock moves again at once (no silence until the clock catches up)."""
+    from rosgraph_msgs.msg import Clock
+
+    from t3dp_nodes.conversions import ns_to_stamp
+
+    rig = BridgeRig(ctx, use_sim_time=True)
+    sim = {"ns": 100 * 10**9, "rate": 1.0}
+    clock_pub = rig.h.publisher(Clock, "/clock", qos.SERIES)
+    t_wall = [time.monotonic()]
+
+    def tick_clock() -> None:
+        now = time.monotonic()
+        sim["ns"] += int((now - t_wall[0]) * 1e9)
+        t_wall[0] = now
+        clock_pub.publish(Clock(clock=ns_to_stamp(sim["ns"])))
+
+    rig.h.node.create_timer(0.01, tick_clock)
+    try:
+        rig.h.spin_for(0.3)
+        assert rig.enable().success
+        rig.chunk_pub.publish(rig.chunk(ramp(step=0.002), stamp_ns=sim["ns"]))
+        rig.h.spin_until(lambda: len(rig.cmds) >= 3, what="commands on sim time")
+        sim["ns"] -= 20 * 10**9  # the clock restarts
+        rig.h.wait_status("bridge", "clock jumped backwards")
+        n = len(rig.cmds)
+        rig.h.spin_for(0.3)
+        assert len(rig.cmds) == n  # the old chunk is dropped
+        rig.chunk_pub.publish(rig.chunk(rig.q + ramp(step=0.002) - HOME, stamp_ns=sim["ns"]))
+        rig.h.spin_until(lambda: len(rig.cmds) >= n + 3, what="commands again after the jump")
+    finally:
+        rig.close()
+
+
 def test_bridge_reports_a_silent_policy(ctx):
     """The policy node dies (no more chunks): the bridge holds and says so within upstream_timeout_ms."""
     rig = BridgeRig(ctx, upstream_timeout_ms=800.0)
