@@ -170,3 +170,12 @@ def test_shipped_files_are_where_the_one_path_table_says():
     offenders = [str(p) for p in sorted(REPO.glob("t3dp*/**/*.py")) if "parents[" in p.read_text() and p.name != "paths.py"]
     assert not offenders, offenders
 
+
+
+def test_a_missing_ros_is_one_line_naming_both_ways_to_get_it():
+    """On a robot without the [ros] extra and without a sourced apt ROS 2, t3dp up says what to do."""
+    code = ("import sys; sys.modules['rclpy'] = None; from t3dp.cli import main; "
+            "sys.exit(main(['up', '--twin', 'reach', '--duration', '1']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "ROS 2 is not importable (rclpy)" in out.stderr and "/opt/ros/jazzy/setup.bash" in out.stderr and "[ros]" in out.stderr
