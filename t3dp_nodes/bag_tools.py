@@ -58,7 +58,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from t3dp_core import graph
-from t3dp_core.bags.io import TYPESTORE, BagError
+from t3dp_core.bags.io import TYPESTORE, BagError, offered_qos
 from t3dp_core.bags.topics import ROBOT_COMMAND_TOPICS
 from t3dp_nodes import qos
 
@@ -354,7 +354,8 @@ class BagRecorder:
         self._lock = threading.Lock()
         self._closed = False
         self.counts: dict[str, int] = {t: 0 for t in topics}
-        self._conns = {t: self._writer.add_connection(t, mt, typestore=TYPESTORE) for t, mt in self.types.items()}
+        self._conns = {t: self._writer.add_connection(t, mt, typestore=TYPESTORE, offered_qos_profiles=offered_qos(t))
+                       for t, mt in self.types.items()}
         self._subs = [
             node.create_subscription(message_class(mt), t, self._callback(t), adapted_qos(node, t), raw=True,
                                      callback_group=callback_group)

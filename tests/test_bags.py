@@ -149,3 +149,18 @@ def test_bag_cli_info_and_errors(tmp_path, capsys):
     assert "bag not found" in capsys.readouterr().err
     with pytest.raises(BagError, match="exists"):
         BagWriter(tmp_path / "ep")
+
+
+def test_bags_record_the_offered_qos_so_ros2_bag_play_replays_latched_topics_latched(tmp_path):
+    """rosbag2's player republishes with the offered QoS a bag records; without it a replayed instruction was
+    volatile and a latched-only subscriber never got it."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import QosDurability, QosReliability
+
+    write_episode_bag(tmp_path / "b", frames=1)
+    with AnyReader([tmp_path / "b"]) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    (instr,) = qos["/t3dp/instruction"]
+    assert instr.durability == QosDurability.TRANSIENT_LOCAL and instr.reliability == QosReliability.RELIABLE
+    (cloud,) = qos["/camera/camera/depth/color/points"]
+    assert cloud.durability == QosDurability.VOLATILE and cloud.depth == 1

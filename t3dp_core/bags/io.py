@@ -39,6 +39,25 @@ def _header(ns: int, frame_id: str = ""):
     return _T["std_msgs/msg/Header"](stamp=_stamp(ns), frame_id=frame_id)
 
 
+def offered_qos(topic: str) -> list[Any]:
+    """The QoS a bag records as offered for ``topic`` (the graph's publisher QoS; none for topics anyone may publish
+    with any QoS): ``ros2 bag play`` republishes with it, so a latched ``/t3dp/instruction`` replays latched."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    from t3dp_core import graph
+
+    entry = graph.BY_NAME.get(topic)
+    if entry is None or entry.publish is None:
+        return []
+    q = entry.publish
+    default = QosTime(sec=0, nsec=0)  # rosbag2's "unspecified"
+    return [Qos(history=QosHistory.KEEP_LAST, depth=q.depth,
+                reliability=QosReliability.RELIABLE if q.reliability == "reliable" else QosReliability.BEST_EFFORT,
+                durability=QosDurability.TRANSIENT_LOCAL if q.durability == "transient_local" else QosDurability.VOLATILE,
+                deadline=default, lifespan=default, liveliness=QosLiveliness.AUTOMATIC,
+                liveliness_lease_duration=default, avoid_ros_namespace_conventions=False)]
+
+
 class BagWriter:
     """Writes the graph's topics into a new MCAP bag folder (the folder must not exist)."""
 
@@ -52,7 +71,8 @@ class BagWriter:
 
     def _conn(self, topic: str, msgtype: str | None = None):
         if topic not in self._conns:
-            self._conns[topic] = self._writer.add_connection(topic, msgtype or TOPICS[topic], typestore=TYPESTORE)
+            self._conns[topic] = self._writer.add_connection(topic, msgtype or TOPICS[topic], typestore=TYPESTORE,
+                                                             offered_qos_profiles=offered_qos(topic))
         return self._conns[topic]
 
     def write(self, topic: str, msg: Any, *, stamp_ns: int) -> None:
