@@ -58,7 +58,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
-    driver_joint_names_param,
+    DRIVER_JOINT_NAMES_PARAM,
     as_float,
     as_int,
     declare_parameters,
@@ -123,7 +123,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
-    driver_joint_names_param(),
+    DRIVER_JOINT_NAMES_PARAM,
     ParamSpec("driver_speed_percent", 0, "the driver's speed (piper_ros: velocity[6] of each command, 1..100 %); "
               "0 = leave velocity empty (the driver's default)", check=as_int(lo=0, hi=100)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",

@@ -41,11 +41,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from t3dp_core.paths import PARAMS_FILE
+from t3dp_core.paths import PARAMS_FILE as DEFAULT_PARAMS_FILE
 from t3dp_nodes.transport import use_shm_profile
 from t3dp_nodes.runner import make_executor
-
-DEFAULT_PARAMS_FILE = PARAMS_FILE
 
 
 class GraphError(RuntimeError):

@@ -28,6 +28,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor
 
+from t3dp_core.robot import DRIVER_JOINT_NAMES
+
 ParamValue = bool | int | float | str
 Checker = Callable[[Any], Any]
 
@@ -203,14 +205,11 @@ def one_of(choices: Iterable[str]) -> Checker:
     return _describe(check, "one of " + ", ".join(options))
 
 
-def driver_joint_names_param() -> ParamSpec:
-    """The ``driver_joint_names`` parameter of every node that reads or writes the driver's JointState (one
-    definition): which names the driver uses (:data:`t3dp_core.robot.DRIVER_JOINT_NAMES`)."""
-    from t3dp_core.robot import DRIVER_JOINT_NAMES
-
-    return ParamSpec("driver_joint_names", "piper_ros",
-                     "the driver's joint names: piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6)",
-                     check=one_of(DRIVER_JOINT_NAMES))
+#: The ``driver_joint_names`` parameter of every node that reads or writes the driver's JointState (one
+#: definition): which names the driver uses (:data:`t3dp_core.robot.DRIVER_JOINT_NAMES`).
+DRIVER_JOINT_NAMES_PARAM = ParamSpec("driver_joint_names", "piper_ros",
+                                     "the driver's joint names: piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6)",
+                                     check=one_of(DRIVER_JOINT_NAMES))
 
 
 def non_empty_string() -> Checker:

@@ -72,7 +72,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
-    driver_joint_names_param,
+    DRIVER_JOINT_NAMES_PARAM,
     as_float,
     as_int,
     declare_parameters,
@@ -87,7 +87,6 @@ POINTS_TOPIC = graph.POINTS
 OBSERVATION_TOPIC = graph.OBSERVATION
 STATUS_TOPIC = graph.STATUS
 OBSERVATION_LABEL = "observation"
-NS_PER_MS = 1_000_000
 
 
 # ------------------------------------------------------------------------------------------------ observation
@@ -154,7 +153,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=topic_name()),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "input JointState of the driver (rad, gripper m)",
               check=topic_name()),
-    driver_joint_names_param(),
+    DRIVER_JOINT_NAMES_PARAM,
     ParamSpec("calibration_file", "", "calibration YAML: base_link <- camera + workspace (t3dp calib); "
               "unset: refused, except with use_sim_time (the twin's camera)", check=existing_file(allow_empty=True)),
     ParamSpec("max_state_age_ms", 100.0, "largest |joint state stamp - cloud stamp| paired [ms]",
@@ -200,6 +199,7 @@ class PerceptionNode(WorkerNode):
         super().__init__(node_name, **kwargs)
         declare_parameters(self, PARAMS)
         self.values: dict[str, Any] = {}
+        self._driver_names: tuple[str, ...] = JOINT_NAMES
         self.logic: PerceptionLogic | None = None
         self.status: StatusReporter | None = None
         self._status_pub = None
@@ -211,6 +211,7 @@ class PerceptionNode(WorkerNode):
         try:
             self.values = read_parameters(self, PARAMS)
             self.logic, calibration = build_logic(self.values, sim_time=bool(self.get_parameter("use_sim_time").value))
+            self._driver_names = DRIVER_JOINT_NAMES[self.values["driver_joint_names"]]
         except (ParameterValidationError, CalibrationError, ValueError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
@@ -253,7 +254,7 @@ class PerceptionNode(WorkerNode):
         if self.logic is None or self.status is None:
             return
         try:
-            q = joint_positions_from_msg(msg, DRIVER_JOINT_NAMES[self.values["driver_joint_names"]])
+            q = joint_positions_from_msg(msg, self._driver_names)
             self.logic.on_joint_state(q, stamp_to_ns(msg.header.stamp))
         except (JointStateError, ValueError) as exc:
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")

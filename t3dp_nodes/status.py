@@ -178,13 +178,12 @@ class StatusReporter:
         ``(INFO, "ok")`` when nothing worse than info was: what the node's diagnostics status says."""
         window = max(2.0 * self.throttle.period_s, 2.0)
         now = self._clock_s()
-        order = {Level.INFO: 0, Level.WARN: 1, Level.ERROR: 2}
         with self._recent_lock:
-            live = [(order[lvl], t, reason) for t, lvl, reason in self._recent.values() if now - t <= window and lvl is not Level.INFO]
+            live = [(t, lvl, reason) for t, lvl, reason in self._recent.values() if now - t <= window and lvl is not Level.INFO]
         if not live:
             return Level.INFO, "ok"
-        rank, _, reason = max(live)
-        return (Level.WARN if rank == 1 else Level.ERROR), reason
+        _, lvl, reason = max(live, key=lambda e: (e[1] is Level.ERROR, e[0]))  # errors first, then the newest
+        return lvl, reason
 
     def close(self) -> None:
         """Free the ``/diagnostics`` heartbeat (ROS side), if any."""
@@ -202,10 +201,10 @@ class StatusReporter:
         return self.report(Level.ERROR, reason, key=key)
 
 
-def ros_reporter(node, publisher, *, period_s: float = 2.0, heartbeat: bool = True) -> StatusReporter:
+def ros_reporter(node, publisher, *, period_s: float = 2.0) -> StatusReporter:
     """A :class:`StatusReporter` for an rclpy ``node``: lines go to ``publisher`` (std_msgs/String on
-    ``/t3dp/status``) and to the node's logger; the throttle runs on the monotonic clock (not ``/clock``). With
-    ``heartbeat``, the node's summary also goes to ``/diagnostics`` at 1 Hz (:class:`Heartbeat`; freed by
+    ``/t3dp/status``) and to the node's logger; the throttle runs on the monotonic clock (not ``/clock``). The
+    node's summary also goes to ``/diagnostics`` at 1 Hz (:class:`Heartbeat`; freed by
     :meth:`StatusReporter.close`)."""
     import time
 
@@ -232,8 +231,7 @@ def ros_reporter(node, publisher, *, period_s: float = 2.0, heartbeat: bool = Tr
         clock_s=time.monotonic,
         period_s=period_s,
     )
-    if heartbeat:
-        reporter.heartbeat = Heartbeat(node, reporter)
+    reporter.heartbeat = Heartbeat(node, reporter)
     return reporter
 
 

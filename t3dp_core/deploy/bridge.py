@@ -314,7 +314,7 @@ class BridgeLogic:
         self._clock_jumped = False
         self._lag_since_ns: int | None = None  # steady clock: since when the arm is far from the last command
         self._lag: tuple[str, float] | None = None  # (joint, distance [rad]) of the last reading
-        self._heard_ns: int | None = None  # steady clock: the last chunk, or enabling (what silence counts from)
+        self._heard_ns: int | None = None  # node clock: the last chunk, or enabling (what silence counts from)
         self.hold_reason: HoldReason | None = HoldReason.DISABLED
 
     # ------------------------------------------------------------------------------------------- state
