@@ -46,7 +46,7 @@ if [ ! -f "$stamp" ]; then
   say "installing t3dp and its pinned dependencies (first run: a few minutes)"
   # torch first and alone: 2.13.0 is the CPU build; nothing else may pull another torch.
   "$VENV/bin/python" -m pip install -q -c constraints.txt torch==2.13.0
-  "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[ros,dev]"   # [ros]: ROS 2 Jazzy from PyPI wheels
+  "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[ros,dev,piper]"   # [ros]: ROS 2 Jazzy from PyPI wheels; [piper]: the CAN backend
   rm -f "$VENV"/.t3dp-installed-*
   touch "$stamp"
 fi

@@ -22,6 +22,18 @@ configure fail, because the AgileX launch file remaps the driver's command input
 Deactivating disables the bridge (a later activate needs a new ``/t3dp/enable``). Refusals, watchdog holds,
 clamps and e-stop events go to ``/t3dp/status`` as ``bridge: <level>: <reason>`` (throttled).
 
+Backends (parameter ``backend``; one place decides: the command sink made in ``on_configure``)
+    ``piper_ros`` (default): all of the above; AgileX's ROS driver talks to the arm.
+    ``piper_sdk``: no ROS driver; the bridge opens ``can_port`` itself (:class:`t3dp_core.deploy.piper_can.PiperCanArm`)
+    in ``on_configure`` (configure fails with the reason when the port or the arm is not there) and closes it in
+    cleanup / shutdown / ``destroy_node``. No ``command_topic`` publisher and no ``joint_state_topic`` subscription:
+    a timer at 100 Hz reads the arm's feedback, feeds it to the logic as a received joint state would be (its
+    age counts for the watchdog) and publishes it on ``joint_state_topic`` (never ``/joint_states``), so perception
+    gets its joint states as from piper_ros. ``/t3dp/enable`` true first energises the motors (``EnablePiper``,
+    blocking up to 3 s; nothing moves) and then enables the logic; false and the e-stop only stop the commands (the
+    motors stay energised and hold the last target). Each tick's command goes to the arm as ``MotionCtrl_2`` +
+    ``JointCtrl`` + ``GripperCtrl`` at ``driver_speed_percent`` (0: 100 %, piper_ros's default).
+
 Run: ``python -m t3dp_nodes.bridge_node [--ros-args -p max_step_rad:=0.05]``.
 """
 
@@ -31,7 +43,7 @@ import sys
 from dataclasses import fields
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
@@ -44,7 +56,9 @@ from t3dp_core import graph
 from t3dp_core.robot import DRIVER_JOINT_NAMES, JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
+from t3dp_core.deploy.piper_can import PiperCanArm, PiperCanConfig, PiperCanError
 from t3dp_core.deploy.bridge import (
+    SCHEDULES,
     WATCHDOG_REASONS,
     ActionChunk,
     BridgeConfig,
@@ -62,6 +76,8 @@ from t3dp_nodes.params import (
     as_float,
     as_int,
     declare_parameters,
+    non_empty_string,
+    one_of,
     read_parameters,
     topic_name,
 )
@@ -73,6 +89,10 @@ ESTOP_TOPIC = graph.ESTOP
 ENABLE_SERVICE = graph.ENABLE
 STATUS_TOPIC = graph.STATUS
 FORBIDDEN_COMMAND_TOPICS = ("joint_states",)
+#: ``backend`` values: who talks to the arm.
+BACKENDS = ("piper_ros", "piper_sdk")
+#: piper_sdk backend: feedback read + published at this rate [Hz].
+FEEDBACK_RATE_HZ = 100.0
 
 
 def chunk_from_msg(msg: JointTrajectory) -> ActionChunk:
@@ -120,12 +140,21 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("upstream_timeout_ms", _BRIDGE.upstream_timeout_ms,
               "no chunk for this long while enabled: status warning 'no action chunk' (dead policy / perception) [ms]",
               check=as_float(lo=0.0, lo_open=True)),
+    ParamSpec("schedule", _BRIDGE.schedule, "which chunk point a tick executes: timed (the one due now: points that fell "
+              "due during inference are skipped) | sequential (DP3: one after the other from arrival)", check=one_of(SCHEDULES)),
+    ParamSpec("blend_steps", _BRIDGE.blend_steps, "commands after a chunk switch cross-faded with the previous chunk "
+              "(0 = none)", check=as_int(lo=0, hi=63)),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
-    ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver", check=topic_name()),
+    ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver (piper_sdk backend: published by "
+              "the bridge, never /joint_states)", check=topic_name()),
+    ParamSpec("backend", "piper_ros", "who talks to the arm: piper_ros (the AgileX ROS driver, command_topic) | piper_sdk "
+              "(the bridge itself over CAN, can_port; no ROS driver)", check=one_of(BACKENDS)),
+    ParamSpec("can_port", "can0", "piper_sdk backend: the arm's CAN interface (1 Mbit/s, up)", check=non_empty_string()),
     DRIVER_JOINT_NAMES_PARAM,
     ParamSpec("driver_speed_percent", 0, "the driver's speed (piper_ros: velocity[6] of each command, 1..100 %); "
-              "0 = leave velocity empty (the driver's default)", check=as_int(lo=0, hi=100)),
+              "0 = leave velocity empty (the driver's default); piper_sdk: MotionCtrl_2's speed, 0 = 100 %",
+              check=as_int(lo=0, hi=100)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start (the bridge stays disabled)",
@@ -141,11 +170,75 @@ def config_from_values(values: dict[str, Any]) -> BridgeConfig:
     return BridgeConfig(**{k: values[k] for k in BRIDGE_PARAMS})
 
 
+def _is_forbidden(resolved: str) -> bool:
+    return resolved.rstrip("/").rsplit("/", 1)[-1] in FORBIDDEN_COMMAND_TOPICS
+
+
+class TopicSink:
+    """``piper_ros`` backend: each command as a JointState on ``command_topic`` (a lifecycle publisher)."""
+
+    def __init__(self, node: Any, topic: str, names: tuple[str, ...], speed_percent: int) -> None:
+        self._node = node
+        self.pub = node.create_lifecycle_publisher(JointState, topic, qos.JOINT_COMMAND)
+        self.target = self.pub.topic_name
+        self._names = names
+        self._speed_percent = speed_percent
+
+    def enable(self) -> str | None:
+        """Nothing to do before the logic is enabled (the driver enables the arm itself)."""
+        return None
+
+    def send(self, positions: np.ndarray, now_ns: int) -> None:
+        msg = joint_state_msg(positions, stamp_ns=now_ns, names=self._names)
+        if self._speed_percent:
+            msg.velocity = [0.0] * 6 + [float(self._speed_percent)]
+        self.pub.publish(msg)
+
+    def unheard(self) -> str | None:
+        """Why commands reach no driver (nobody subscribes to the command topic), or None."""
+        if self.pub.get_subscription_count() > 0:
+            return None
+        return (f"no node subscribes to {self.target}: the commands reach no driver (piper_ros's "
+                "start_single_piper.launch.py remaps the driver's input to /joint_states; see docs/deployment.md)")
+
+    def close(self) -> None:
+        self._node.destroy_lifecycle_publisher(self.pub)
+
+
+class CanSink:
+    """``piper_sdk`` backend: each command straight to the arm over CAN (:class:`PiperCanArm`, connected)."""
+
+    def __init__(self, arm: PiperCanArm) -> None:
+        self.arm = arm
+        self.target = f"piper_sdk on {arm.config.can_port}"
+
+    def enable(self) -> str | None:
+        """Energise the motors (``EnablePiper``, blocking up to ``enable_timeout_s``); None or why it failed."""
+        try:
+            self.arm.enable()
+        except PiperCanError as exc:
+            return str(exc)
+        return None
+
+    def send(self, positions: np.ndarray, now_ns: int) -> None:
+        self.arm.send(positions)
+
+    def unheard(self) -> str | None:
+        return None  # a silent arm shows as stale feedback (the feedback timer reports it; the watchdog holds)
+
+    def close(self) -> None:
+        self.arm.close()
+
+
 class BridgeNode(ReleasingNode):
     """Lifecycle node; everything is made in on_configure and freed in on_cleanup, commands flow only while
-    active *and* enabled."""
+    active *and* enabled.
 
-    def __init__(self, *, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+    ``arm_factory`` (default :class:`PiperCanArm`) makes the arm of the ``piper_sdk`` backend from its
+    :class:`PiperCanConfig` (the tests pass one on python-can's virtual bus)."""
+
+    def __init__(self, *, node_name: str = NODE_NAME, arm_factory: Callable[[PiperCanConfig], PiperCanArm] = PiperCanArm,
+                 **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         declare_parameters(self, PARAMS, validate=config_from_values)
         self._lock = threading.Lock()
@@ -153,9 +246,9 @@ class BridgeNode(ReleasingNode):
         self.status: StatusReporter | None = None
         self._active = False
         self._entities: dict[str, Any] = {}
-        self._cmd_pub = None
+        self._sink: TopicSink | CanSink | None = None
         self._driver_names: tuple[str, ...] = JOINT_NAMES
-        self._speed_percent = 0
+        self._arm_factory = arm_factory
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -165,37 +258,58 @@ class BridgeNode(ReleasingNode):
         except (ParameterValidationError, ValueError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
-        self._cmd_pub = self.create_lifecycle_publisher(JointState, values["command_topic"], qos.JOINT_COMMAND)
-        resolved = self._cmd_pub.topic_name
-        if resolved.rstrip("/").rsplit("/", 1)[-1] in FORBIDDEN_COMMAND_TOPICS:
-            self.destroy_lifecycle_publisher(self._cmd_pub)
-            self._cmd_pub = None
-            self.get_logger().error(
-                f"configure failed: command topic resolves to {resolved!r}; the bridge never publishes joint_states"
-            )
+        self._driver_names = DRIVER_JOINT_NAMES[values["driver_joint_names"]]
+        state_entities = self._make_sink(values)
+        if state_entities is None:
             return TransitionCallbackReturn.FAILURE
         self.logic = BridgeLogic(config)
-        self._driver_names = DRIVER_JOINT_NAMES[values["driver_joint_names"]]
-        self._speed_percent = values["driver_speed_percent"]
         status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
         self.status = ros_reporter(self, status_pub, period_s=values["status_period_s"])
         self._entities = {
             "status_pub": status_pub,
             "chunk_sub": self.create_subscription(JointTrajectory, CHUNK_TOPIC, self._on_chunk, qos.ACTION_CHUNK),
-            "state_sub": self.create_subscription(
-                JointState, values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES
-            ),
+            **state_entities,
             **{f"estop_sub_{k}": self.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, profile)
                for k, profile in enumerate(qos.ESTOP_SUBSCRIPTIONS)},
             "enable_srv": self.create_service(SetBool, ENABLE_SERVICE, self._on_enable),
             "timer": self.create_timer(1.0 / config.control_rate_hz, self._on_timer),
         }
+        resolved = self._sink.target
         self.get_logger().info(
             f"configured: {CHUNK_TOPIC} -> {resolved} at {config.control_rate_hz:g} Hz, first {config.n_execute} of "
             f"{config.chunk_length} actions, max step {config.max_step_rad} rad / {config.max_step_gripper_m} m; "
             f"disabled until {ENABLE_SERVICE}"
         )
         return super().on_configure(state)
+
+    def _make_sink(self, values: dict[str, Any]) -> dict[str, Any] | None:
+        """The backend's command sink (``self._sink``) and its joint state entities, or None after logging why not."""
+        if values["backend"] == "piper_ros":
+            sink = TopicSink(self, values["command_topic"], self._driver_names, values["driver_speed_percent"])
+            if _is_forbidden(sink.target):
+                sink.close()
+                self.get_logger().error(
+                    f"configure failed: command topic resolves to {sink.target!r}; the bridge never publishes joint_states"
+                )
+                return None
+            self._sink = sink
+            return {"state_sub": self.create_subscription(
+                JointState, values["joint_state_topic"], self._on_joint_state, qos.JOINT_STATES)}
+        state_pub = self.create_publisher(JointState, values["joint_state_topic"], qos.DRIVER_STATE)
+        if _is_forbidden(state_pub.topic_name):
+            self.destroy_publisher(state_pub)
+            self.get_logger().error(f"configure failed: joint_state_topic resolves to {state_pub.topic_name!r}; the bridge "
+                                    "never publishes joint_states")
+            return None
+        try:
+            arm = self._arm_factory(PiperCanConfig(can_port=values["can_port"], speed_percent=values["driver_speed_percent"] or 100))
+            arm.connect()
+        except (PiperCanError, ValueError) as exc:
+            self.destroy_publisher(state_pub)
+            self.get_logger().error(f"configure failed: {exc}")
+            return None
+        self._sink = CanSink(arm)
+        return {"state_pub": state_pub, "feedback_timer": self.create_timer(1.0 / FEEDBACK_RATE_HZ, self._on_feedback)}
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         with self._lock:
@@ -215,7 +329,7 @@ class BridgeNode(ReleasingNode):
             self.logic = None
         ents, self._entities = self._entities, {}
         for name, ent in ents.items():
-            if name == "timer":
+            if name.endswith("timer"):
                 self.destroy_timer(ent)
             elif name.endswith("_sub"):
                 self.destroy_subscription(ent)
@@ -223,25 +337,51 @@ class BridgeNode(ReleasingNode):
                 self.destroy_service(ent)
             else:
                 self.destroy_publisher(ent)
-        if self._cmd_pub is not None:
-            self.destroy_lifecycle_publisher(self._cmd_pub)
-            self._cmd_pub = None
+        self._close_sink()
         if self.status is not None:
             self.status.close()  # its /diagnostics heartbeat
         self.status = None
+
+    def _close_sink(self) -> None:
+        with self._lock:
+            sink, self._sink = self._sink, None
+        if sink is not None:
+            sink.close()
+
+    def _stop_workers(self) -> None:
+        self._close_sink()  # destroy_node without cleanup (Ctrl-C, tests): the CAN bus is closed all the same
 
     # callbacks ---------------------------------------------------------------------------------------
     def _now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
 
     def _on_joint_state(self, msg: JointState) -> None:
+        self._take_state(msg, self._now_ns())
+
+    def _on_feedback(self) -> None:
+        """piper_sdk backend: the arm's newest feedback -> ``joint_state_topic`` and the logic (its age counts)."""
+        sink, pub = self._sink, self._entities.get("state_pub")
+        if not isinstance(sink, CanSink) or pub is None or not sink.arm.connected:
+            return
+        feedback = sink.arm.read_feedback()
+        if feedback is None:
+            with self._lock:
+                if self.status is not None:
+                    self.status.warn(f"no fresh joint feedback from the arm on {sink.arm.config.can_port} (holding)",
+                                     key="arm:feedback")
+            return
         now = self._now_ns()
+        pub.publish(joint_state_msg(feedback.positions, stamp_ns=now, names=self._driver_names))
+        self._take_state(feedback.positions, now, steady_ns=time.monotonic_ns() - int(feedback.age_s * 1e9))
+
+    def _take_state(self, source: JointState | np.ndarray, now: int, *, steady_ns: int | None = None) -> None:
+        """A measured state (a JointState matched by name, or positions in JOINT_NAMES order) into the logic."""
         with self._lock:
             if self.logic is None:
                 return
             try:
-                self.logic.on_joint_state(joint_positions_from_msg(msg, self._driver_names), now,
-                                          steady_ns=time.monotonic_ns())
+                q = joint_positions_from_msg(source, self._driver_names) if isinstance(source, JointState) else source
+                self.logic.on_joint_state(q, now, steady_ns=time.monotonic_ns() if steady_ns is None else steady_ns)
             except (JointStateError, StateRejectedError) as exc:
                 if self.logic.state_problem is not None:  # an impossible reading: holding, an error
                     self.status.error(str(exc), key="state:impossible")
@@ -278,6 +418,8 @@ class BridgeNode(ReleasingNode):
             unheard = None
             if self.logic is None or not self._active:
                 response.success, response.message = False, "refused: the bridge node is not active"
+            elif request.data and not self.logic.estop_pressed and (problem := self._sink.enable()):
+                response.success, response.message = False, f"refused: {problem}"  # piper_sdk: the motors did not enable
             else:
                 response.success, response.message = self.logic.set_enabled(bool(request.data))
                 unheard = self._unheard() if response.success and request.data else None
@@ -315,19 +457,17 @@ class BridgeNode(ReleasingNode):
 
     def _unheard(self) -> str | None:
         """Why commands reach no driver (nobody subscribes to the command topic), or None."""
-        if self._cmd_pub is None or self._cmd_pub.get_subscription_count() > 0:
-            return None
-        return (f"no node subscribes to {self._cmd_pub.topic_name}: the commands reach no driver (piper_ros's "
-                "start_single_piper.launch.py remaps the driver's input to /joint_states; see docs/deployment.md)")
+        return None if self._sink is None else self._sink.unheard()
 
     def _publish(self, cmd: Command, now_ns: int) -> None:
         if not np.all(np.isfinite(cmd.positions)):  # BridgeLogic guarantees this; never forward NaN/inf anyway
             self.status.error("internal: non-finite command suppressed", key="cmd:nonfinite")
             return
-        msg = joint_state_msg(cmd.positions, stamp_ns=now_ns, names=self._driver_names)
-        if self._speed_percent:
-            msg.velocity = [0.0] * 6 + [float(self._speed_percent)]
-        self._cmd_pub.publish(msg)
+        try:
+            self._sink.send(cmd.positions, now_ns)
+        except (PiperCanError, ValueError) as exc:  # piper_sdk: the bus went away, or a target it refuses
+            self.status.error(f"command not sent: {exc}", key="cmd:send")
+            return
         if cmd.limited.any():
             joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited) if f)
             self.status.warn(f"target clamped to the position limits for {joints}", key="clamp:limits")

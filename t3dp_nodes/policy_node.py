@@ -172,6 +172,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "or 'sequence' (the raw predicted sequence)", check=one_of(FIRST_POINTS)),
     ParamSpec("replan_every", _PLANNER.replan_every, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
               "execute-8-then-replan; 1 = every observation)", check=as_int(lo=-1, hi=64)),
+    ParamSpec("lead_steps", _PLANNER.lead_steps, "plan the next chunk this many control periods before the current one "
+              "runs out (-1 = from the measured camera-to-chunk latency, 0 = DP3's replanning)", check=as_int(lo=-1, hi=63)),
     ParamSpec("on_refusal", _PLANNER.on_refusal, "a rejected instruction or refused embedding: 'hold' the arm until a "
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),

@@ -13,9 +13,10 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
   :class:`~t3dp_core.deploy.bridge.BridgeConfig` at the bundle's control rate): the planner keeps the
   observation history and plans a chunk every ``n_action_steps`` (8) steps from the instruction's embedding
   (computed once per episode; DDIM seed fixed per episode, as the node's ``seed`` parameter fixes it), and the
-  bridge executes its first 8 points through the position limits, the 0.1 rad / 0.01 m max step and the
+  bridge executes its first 8 points through the position limits, the 0.1 rad / 0.07 m max step and the
   watchdog; a tick that holds steps the env with its current target (the driver servos to the last command);
-  inference takes no sim time;
+  inference takes no sim time unless ``latency_steps`` says how many control periods a chunk takes to reach the
+  bridge (the graph's latency; the planner's lead and the bridge's timed schedule then act as on the robot);
 * the camera renders only the steps whose observations the planner reads
   (:meth:`ExecutionLoop.needs_observation`; every step with ``render_every_step`` or a noisy camera): the
   results are the same, since frame k's point sampling uses seed k and the noise-free camera draws nothing;
@@ -84,11 +85,12 @@ def _episode_seed(seed: int, job: Job) -> int:
 
 def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
                  skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0,
-                 planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> dict[str, Any]:
+                 planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
+                 latency_steps: int = 0) -> dict[str, Any]:
     """One closed-loop episode (the module docstring's protocol); appends each chunk's latency [ms]."""
     instruction = task_spec.format_instruction(job.spec)
     planner_cfg = replace(planner or PlannerConfig(), seed=_planner_seed(seed, job))
-    loop = ExecutionLoop.for_bundle(bundle, planner=planner_cfg, bridge=bridge)
+    loop = ExecutionLoop.for_bundle(bundle, planner=planner_cfg, bridge=bridge, latency_steps=latency_steps)
     embedding = None
     if bundle.config.cond_dim > 0:
         embedding = InstructionEmbedding(vector=bundle.condition(instruction), fingerprint=bundle.fingerprint,
@@ -161,7 +163,7 @@ def _worker_init(bundle_path: str, task: str, kw: dict[str, Any]) -> None:
 def _worker_episode(job: Job) -> tuple[dict[str, Any], list[float], int]:
     w, latencies = _WORKER, []
     entry = _run_episode(w["bundle"], w["env"], w["task_spec"], job, seed=w["kw"]["seed"], settle_steps=w["kw"]["settle_steps"],
-                         planner=w["kw"]["planner"], bridge=w["kw"]["bridge"],
+                         planner=w["kw"]["planner"], bridge=w["kw"]["bridge"], latency_steps=w["kw"]["latency_steps"],
                          skip_unread=w["skip_unread"], latencies=latencies)
     return entry, latencies, w["env"].max_steps
 
@@ -170,7 +172,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     episodes: int | None = None, starts: int = 1, seed: int = 0, workers: int = 1,
                     record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
                     settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False,
-                    planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> dict[str, Any]:
+                    planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
+                    latency_steps: int = 0) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -193,6 +196,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             same results, see the module docstring).
         planner, bridge: execution settings other than the robot's defaults (to compare them on the dev split
             before changing the defaults; the planner's seed is always the episode's).
+        latency_steps: each chunk reaches the bridge this many control periods after its observation, as the
+            graph's camera-to-chunk latency makes it on the robot (:class:`ExecutionLoop`); 0 = at once.
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
@@ -246,7 +251,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             from concurrent.futures import ProcessPoolExecutor
 
             kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
-                  "planner": planner, "bridge": bridge}
+                  "planner": planner, "bridge": bridge, "latency_steps": latency_steps}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
                 for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):
@@ -259,7 +264,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                 offset_ns = 0
                 for job in jobs:
                     done(_run_episode(bundle, env, task_spec, job, seed=seed, settle_steps=settle_steps, skip_unread=skip_unread,
-                                      planner=planner, bridge=bridge,
+                                      planner=planner, bridge=bridge, latency_steps=latency_steps,
                                       latencies=latencies, recorder=recorder, offset_ns=offset_ns))
                     offset_ns += (env.max_steps + 10) * period_ns
                 used_max_steps = env.max_steps
@@ -289,7 +294,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "max_steps": used_max_steps,
         "execution": {"planner": {k: v for k, v in asdict(planner or PlannerConfig()).items() if k != "seed"},
                       "bridge": {k: v for k, v in asdict(bridge or bridge_config_for(bundle)).items()
-                                 if k != "joint_names"}},
+                                 if k != "joint_names"},
+                      "latency_steps": int(latency_steps)},
         "bundle": str(bundle.path),
         "fingerprint": bundle.fingerprint,
     }

@@ -144,7 +144,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     """
     from t3dp_core.analysis.geometry import specification_geometry
     from t3dp_core.analysis.probe import same_state_probe
-    from t3dp_core.models.condition import TextConditioner
+    from t3dp_core.models.condition import TextConditioner, get_variant
     from t3dp_core.training.align import train_align
     from t3dp_core.training.behavior import train_behavior
     from t3dp_core.training.policy import train_policy
@@ -162,7 +162,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     t_start = time.time()
     dataset = demonstrations(task, out, starts=demo_starts, progress=progress)
     behavior = out / "behavior"
-    if not (behavior / "best" / "model.safetensors").is_file():
+    if any(get_variant(v).needs_behavior for v in variants) and not (behavior / "best" / "model.safetensors").is_file():
         train_behavior(dataset=dataset, out=behavior, config=replace(cfg.behavior, seed=0), progress=progress)
     heldout = get_task(task).splits()["heldout"]
     instructions = [get_task(task).format_instruction(s) for s in heldout]

@@ -105,6 +105,87 @@ def test_new_chunk_replaces_the_rest_of_the_old_one():
     np.testing.assert_allclose(np.stack([c.positions for c in sent]), second[:8])
 
 
+def test_timed_schedule_executes_the_point_due_now_and_skips_the_ones_past():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    targets = ramp()
+    # point k is due at stamp + (k + 1) periods; the chunk arrives 250 ms after its observation
+    stamp = t0 - 250 * MS
+    logic.on_chunk(make_chunk(targets, stamp_ns=stamp), t0)
+    cmds = run(logic, t0 + 30 * MS, 8)  # ticks at stamp + 280, 380, ... ms
+    sent = [c for c in cmds if c is not None]
+    assert [c.index for c in sent] == [2, 3, 4, 5, 6, 7]  # points 0 and 1 were due before arrival: skipped
+    assert cmds[-1] is None and logic.hold_reason is HoldReason.NO_CHUNK
+    np.testing.assert_allclose(sent[0].positions, HOME + np.clip(targets[2] - HOME, -0.1, 0.1))
+
+
+def test_timed_schedule_never_repeats_a_point_when_ticks_jitter():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    index = []
+    for now in (t0 + 100 * MS, t0 + 200 * MS, t0 + 430 * MS, t0 + 500 * MS, t0 + 560 * MS, t0 + 590 * MS):
+        logic.on_joint_state(HOME, now)
+        cmd = logic.tick(now)
+        index.append(None if cmd is None else cmd.index)
+    # point k is due at t0 + (k + 1) * 100 ms. 430 ms: point 3 is due (2 is skipped, not executed late);
+    # 560 ms (an early tick): the next point, never one again; 590 ms: under half a period since the last: hold
+    assert index == [0, 1, 3, 4, 5, None]
+
+
+def test_a_chunk_that_arrives_after_all_its_executable_points_is_dropped_and_reported():
+    t0 = 10_000 * MS
+    logic = ready(now=t0)
+    logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 - 900 * MS), t0)  # point 7 was due at t0 - 100 ms
+    assert logic.tick(t0 + 10 * MS) is None
+    assert logic.hold_reason is HoldReason.LATE_CHUNK and not logic.has_chunk
+    sequential = ready(BridgeConfig(schedule="sequential"), now=t0)
+    sequential.on_chunk(make_chunk(ramp(), stamp_ns=t0 - 900 * MS), t0)
+    assert sequential.tick(t0 + 10 * MS).index == 0  # DP3's execution: from the first point, however late
+
+
+def test_blending_cross_fades_the_first_commands_of_a_new_chunk_with_the_old_prediction():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(blend_steps=2, max_step_rad=0.3)
+    logic = ready(cfg, now=t0)
+    old = np.repeat(HOME[None], 16, axis=0)
+    new = old + np.array([0.09] * 6 + [0.0])
+    logic.on_chunk(make_chunk(old, stamp_ns=t0, first_at_zero=True), t0)
+    run(logic, t0, 3)  # points 0, 1, 2 of the old chunk
+    t1 = t0 + 3 * PERIOD
+    logic.on_chunk(make_chunk(new, stamp_ns=t1, first_at_zero=True), t1)
+    cmds = run(logic, t1, 4)
+    jumps = [float(c.positions[0] - HOME[0]) for c in cmds]
+    np.testing.assert_allclose(jumps, [0.03, 0.06, 0.09, 0.09])  # weights 1/3, 2/3, then the new chunk alone
+    assert [c.index for c in cmds] == [0, 1, 2, 3]
+    # without blending the boundary is one jump
+    plain = ready(BridgeConfig(max_step_rad=0.3), now=t0)
+    plain.on_chunk(make_chunk(old, stamp_ns=t0, first_at_zero=True), t0)
+    run(plain, t0, 3)
+    plain.on_chunk(make_chunk(new, stamp_ns=t1, first_at_zero=True), t1)
+    assert float(run(plain, t1, 1)[0].positions[0] - HOME[0]) == pytest.approx(0.09)
+
+
+def test_no_blending_after_a_hold_or_a_first_chunk():
+    t0 = 10_000 * MS
+    logic = ready(BridgeConfig(blend_steps=3, max_step_rad=0.3), now=t0)
+    new = np.repeat(HOME[None], 16, axis=0) + np.array([0.09] * 6 + [0.0])
+    logic.on_chunk(make_chunk(new, stamp_ns=t0, first_at_zero=True), t0)
+    assert float(logic.tick(t0).positions[0] - HOME[0]) == pytest.approx(0.09)  # nothing to blend with
+    logic.set_enabled(False)
+    logic.set_enabled(True)
+    logic.on_chunk(make_chunk(new, stamp_ns=t0 + PERIOD, first_at_zero=True), t0 + PERIOD)
+    logic.on_joint_state(HOME, t0 + PERIOD)
+    assert float(logic.tick(t0 + PERIOD).positions[0] - HOME[0]) == pytest.approx(0.09)
+
+
+def test_schedule_and_blend_steps_are_checked():
+    with pytest.raises(BridgeConfigError, match="schedule"):
+        BridgeConfig(schedule="asap")
+    with pytest.raises(BridgeConfigError, match="blend_steps"):
+        BridgeConfig(blend_steps=8)  # n_execute 8: at most 7
+
+
 def test_reordered_joint_names_are_matched_by_name():
     t0 = 10_000 * MS
     logic = ready(now=t0)
@@ -277,14 +358,17 @@ def test_bad_joint_state_is_refused():
 
 
 # ------------------------------------------------------------------------------------------------ watchdog
-def test_chunk_older_than_the_timeout_holds():
+@pytest.mark.parametrize("schedule", ["timed", "sequential"])
+def test_chunk_older_than_the_timeout_holds(schedule):
     t0 = 10_000 * MS
-    cfg = BridgeConfig(chunk_timeout_ms=1000.0)
+    cfg = BridgeConfig(chunk_timeout_ms=1000.0, n_execute=10, schedule=schedule)
     logic = ready(cfg, now=t0)
     logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 - 500 * MS), t0)  # 500 ms inference latency
     cmds = run(logic, t0 + PERIOD, 8)
     # stamp + 1000 ms = t0 + 500 ms: ticks at t0+100..t0+500 execute, later ones hold
     assert [c is not None for c in cmds] == [True] * 5 + [False] * 3
+    # timed: points 5.. (the ones due at t0+100 ..); sequential: from point 0 however late
+    assert [c.index for c in cmds[:5]] == list(range(5, 10) if schedule == "timed" else range(5))
     assert logic.hold_reason is HoldReason.NO_CHUNK  # dropped after the trip
     logic.on_joint_state(logic.last_command, t0 + 9 * PERIOD)
     logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 9 * PERIOD), t0 + 9 * PERIOD)

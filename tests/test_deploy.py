@@ -199,3 +199,54 @@ def test_a_refused_embedding_or_rejected_instruction_stops_the_arm_until_a_valid
         keep.planner.on_embedding(foreign)
     out = keep.step(state=HOME, now_ns=0, observation=obs(0, HOME))
     assert out.chunk is not None and out.chunk.hold is None  # the previous instruction goes on
+
+
+def test_with_latency_the_planner_plans_ahead_and_the_bridge_executes_the_points_due():
+    """Chunks reach the bridge 2 periods after their observation. The default (timed schedule, lead from the
+    measured latency) plans every 6 steps after the first chunk and executes at step k the point due at k: no idle
+    tick, no point late. DP3's execution (sequential, no lead) executes every point 2 steps late; timed without a
+    lead idles 2 ticks per chunk."""
+    def planned_and_points(**kw):
+        bridge = BridgeConfig(schedule=kw.pop("schedule", "timed"))
+        loop = ExecutionLoop.for_bundle(FakeBundle(), bridge=bridge, latency_steps=2, **kw)
+        loop.start()
+        out = run(loop, 40)
+        planned = [k for k, r in enumerate(out) if r.chunk is not None]
+        owner = {}
+        for k in range(40):  # the chunk a command at step k came from: the last one delivered by then
+            owner[k] = max((p for p in planned if p + 2 <= k), default=None)
+        late = [k - owner[k] - r.command.index for k, r in enumerate(out) if r.command is not None]
+        idle = [k for k, r in enumerate(out) if r.command is None]
+        return loop, planned, late, idle
+
+    loop, planned, late, idle = planned_and_points()
+    assert loop.planner.lead == 2
+    assert planned[:5] == [0, 6, 12, 18, 24]
+    assert idle == [0, 1]  # only before the first chunk arrives
+    assert set(late) == {0}  # every command is its chunk's point due at that step
+
+    _, planned, late, idle = planned_and_points(schedule="sequential", planner=PlannerConfig(lead_steps=0))
+    assert planned[:3] == [0, 8, 16] and idle == [0, 1] and set(late) == {2}
+
+    _, planned, late, idle = planned_and_points(planner=PlannerConfig(lead_steps=0))
+    assert set(late) == {0} and idle[:6] == [0, 1, 8, 9, 16, 17]
+
+
+def test_the_automatic_lead_follows_the_measured_latency_and_is_capped():
+    from t3dp_core.deploy.planner import PolicyLogic
+
+    logic = PolicyLogic(FakeBundle())
+    assert logic.lead == 0 and logic.replan_ns == int(7.5 * PERIOD_NS)  # nothing measured yet: DP3's 8 steps
+    for ms in (80.0, 90.0, 85.0):
+        logic.record_published(ms)
+    assert logic.lead == 1 and logic.replan_ns == int(6.5 * PERIOD_NS)
+    for _ in range(30):
+        logic.record_published(2500.0)  # 25 periods: more than a chunk executes
+    assert logic.lead == 7  # at most replan_every - 1: one new chunk per control period at the worst
+    fixed = PolicyLogic(FakeBundle(), config=PlannerConfig(lead_steps=3))
+    fixed.record_published(10.0)
+    assert fixed.lead == 3
+    with pytest.raises(ValueError, match="lead_steps"):
+        PlannerConfig(lead_steps=-2)
+    with pytest.raises(LoopConfigError, match="latency_steps"):
+        ExecutionLoop.for_bundle(FakeBundle(), latency_steps=-1)

@@ -593,9 +593,12 @@ def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundl
     evaluator's ExecutionLoop plans, so evaluation numbers come from what the robot would be sent."""
     from t3dp_core.bundle import PolicyBundle
     from t3dp_core.deploy.loop import ExecutionLoop
+    from t3dp_core.deploy.planner import PlannerConfig
     from t3dp_nodes.perception_node import observation_from_msg
 
-    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0)
+    # lead_steps 0 on both sides: the node's clock is wall time against stamps from 0, so its measured latency
+    # (and an automatic lead) would be meaningless here
+    policy = policy_node(ctx, bundles["none"], max_observation_age_ms=0.0, lead_steps=0)
     configure_activate(policy)
     g = Graph(ctx, policy)
     try:
@@ -615,7 +618,7 @@ def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundl
             published = [(stamp_to_ns(m.header.stamp), np.array([p.positions for p in m.points])) for m in chunks]
     finally:
         g.close()
-    loop = ExecutionLoop.for_bundle(PolicyBundle.load(bundles["none"]))
+    loop = ExecutionLoop.for_bundle(PolicyBundle.load(bundles["none"]), planner=PlannerConfig(lead_steps=0))
     loop.start()
     planned = []
     for msg in msgs:

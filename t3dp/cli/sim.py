@@ -17,6 +17,7 @@ import json
 import sys
 
 from t3dp.cli import CommandError
+from t3dp_core.deploy.bridge import SCHEDULES
 from t3dp_core.tasks import TASKS
 
 TASK_CHOICES = tuple(TASKS)
@@ -73,6 +74,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--workers", type=int, default=1, help="episodes run in this many processes at once (one core each)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--max-steps", type=int, default=None, help="episode step limit [control steps] (default the task's)")
+    e.add_argument("--latency-steps", type=int, default=0,
+                   help="chunks reach the bridge this many control periods after their observation (the graph's "
+                        "latency; default 0: at once)")
+    e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
+    e.add_argument("--blend-steps", type=int, default=None, help="the bridge's blend_steps (default: the robot's)")
+    e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
@@ -127,10 +134,22 @@ def _demos(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from t3dp_sim.evaluate import EvaluationError, evaluate_bundle, format_report
 
+    from dataclasses import replace
+
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_core.deploy.loop import bridge_config_for
+    from t3dp_core.deploy.planner import PlannerConfig
+
     try:
-        report = evaluate_bundle(args.bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
+        bundle = PolicyBundle.load(args.bundle)
+        bridge = bridge_config_for(bundle)
+        bridge = replace(bridge, **{k: v for k, v in (("schedule", args.schedule), ("blend_steps", args.blend_steps))
+                                    if v is not None})
+        planner = PlannerConfig() if args.lead_steps is None else PlannerConfig(lead_steps=args.lead_steps)
+        report = evaluate_bundle(bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
                                  starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
-                                 max_steps=args.max_steps)
+                                 max_steps=args.max_steps, planner=planner, bridge=bridge,
+                                 latency_steps=args.latency_steps)
     except EvaluationError as exc:
         raise CommandError(str(exc)) from None
     if args.json:

@@ -8,13 +8,21 @@ messages and calls it from a timer.
 Units and order everywhere: ``JOINT_NAMES`` order, joint1..joint6 [rad] then the gripper opening [m]; times
 in integer nanoseconds of the node's clock (``/clock`` when replaying or running the twin).
 
-Execution
-    A valid chunk is executed from its first point: one target per tick, the first ``n_execute`` (8) points,
-    then nothing until the next chunk. A new chunk replaces what is left of the previous one (its first point
-    goes out on the next tick). Chunk times: ``header.stamp`` is the observation stamp, and the chunk counts
-    as stale once ``now - stamp > chunk_timeout_ms`` (so ``chunk_timeout_ms`` must cover inference latency plus
-    ``n_execute`` control periods). Two commands are never issued less than half a period apart, so a burst of
-    timer callbacks cannot speed the arm up.
+Execution (``schedule``)
+    Point k of a chunk is the target for ``header.stamp + time_from_start[k]`` (the stamp is the observation's).
+    ``"timed"`` (the default) executes on each tick the point due now (the nearest to ``now``), so the points
+    that fell due while the chunk was computed and sent are skipped, not executed late; within a chunk a point
+    is never executed twice. ``"sequential"`` (DP3's original execution, kept for comparison) executes the
+    first point on the tick after arrival and one point per tick after it, however late the chunk came. Either
+    way only the first ``n_execute`` (8) points are executed, then nothing until the next chunk (a ``"timed"``
+    chunk whose executable points are all past is dropped: :attr:`HoldReason.LATE_CHUNK`). A new chunk
+    replaces what is left of the previous one; with ``blend_steps`` B > 0 its first B commands are
+    cross-faded with the previous chunk's prediction for the same times (weights 1/(B+1) .. B/(B+1) on the new
+    one), so a chunk boundary is not a jump. With zero latency and ticks on the observation grid (the twin
+    evaluator) both schedules execute the same points. The chunk counts as stale once
+    ``now - stamp > chunk_timeout_ms`` (so ``chunk_timeout_ms`` must cover inference latency plus ``n_execute``
+    control periods). Two commands are never issued less than half a period apart, so a burst of timer
+    callbacks cannot speed the arm up.
 
 Clamping (every command)
     First to the PiPer position limits (:data:`t3dp_core.robot.POSITION_LOWER` / ``UPPER``), then to at most
@@ -65,7 +73,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -73,6 +81,9 @@ from t3dp_core.robot import GRIPPER_MAX_OPENING, JOINT_NAMES, POSITION_LOWER, PO
 
 NS_PER_S = 1_000_000_000
 NS_PER_MS = 1_000_000
+
+Schedule = Literal["timed", "sequential"]
+SCHEDULES: tuple[str, ...] = ("timed", "sequential")
 
 
 class BridgeConfigError(ValueError):
@@ -99,11 +110,12 @@ class HoldReason(str, enum.Enum):
     TOO_EARLY = "less than half a control period since the last command"
     STATE_OUT_OF_LIMITS = "the measured joint state lies outside the joint limits"
     CLOCK_JUMPED = "the clock jumped backwards: motion dropped, waiting for a fresh chunk"
+    LATE_CHUNK = "the chunk arrived after its executable points were due: dropped (latency above n_execute periods)"
 
 
 #: Hold reasons that are the watchdog tripping (reported as warnings by the node).
 WATCHDOG_REASONS = frozenset({HoldReason.NO_STATE, HoldReason.STALE_STATE, HoldReason.STALE_CHUNK,
-                              HoldReason.STATE_OUT_OF_LIMITS, HoldReason.CLOCK_JUMPED})
+                              HoldReason.STATE_OUT_OF_LIMITS, HoldReason.CLOCK_JUMPED, HoldReason.LATE_CHUNK})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -133,6 +145,9 @@ class BridgeConfig:
         ``follow_tolerance_rad`` from the last command and does not come back within half a max step of it for
         ``follow_timeout_ms`` means the arm does not follow (the driver is not enabled, listens on another
         topic, or the arm is blocked): :meth:`BridgeLogic.follow_problem` says so [rad, ms].
+    schedule: which chunk point each tick executes: ``"timed"`` (the point due now) or ``"sequential"`` (one
+        after the other from arrival); see the module doc.
+    blend_steps: commands after a chunk switch that are cross-faded with the previous chunk [0 .. n_execute - 1].
     upstream_timeout_ms: while enabled, no chunk for this long (node clock) means the policy side is silent (a dead policy
         or perception node, no instruction): :meth:`BridgeLogic.upstream_problem` says so [ms]; at least
         ``n_execute`` control periods (the policy's replanning interval).
@@ -151,6 +166,8 @@ class BridgeConfig:
     follow_tolerance_rad: float = 0.3
     follow_timeout_ms: float = 1000.0
     upstream_timeout_ms: float = 1500.0
+    schedule: Schedule = "timed"
+    blend_steps: int = 0
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
@@ -195,6 +212,10 @@ class BridgeConfig:
             bad(f"follow_timeout_ms must be > 0, got {self.follow_timeout_ms}")
         if not self.upstream_timeout_ms >= min_timeout:
             bad(f"upstream_timeout_ms must be >= n_execute control periods ({min_timeout:.0f} ms), got {self.upstream_timeout_ms}")
+        if self.schedule not in SCHEDULES:
+            bad(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not 0 <= self.blend_steps < self.n_execute:
+            bad(f"blend_steps must be in 0 .. n_execute - 1 ({self.n_execute - 1}), got {self.blend_steps}")
         if tuple(self.joint_names) != JOINT_NAMES:
             bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
 
@@ -288,9 +309,14 @@ def clamp_target(
 
 @dataclass
 class _Active:
-    targets: np.ndarray  # (n_execute, 7) in JOINT_NAMES order
+    targets: np.ndarray  # (chunk_length, 7) in JOINT_NAMES order; the first n_execute are executed
     stamp_ns: int
+    first_ns: int  # when point 0 is due: stamp + time_from_start[0]
     next_index: int = 0
+
+    def index_at(self, t_ns: int, period_ns: int) -> int:
+        """The point due at ``t_ns`` (the nearest; may be negative or past the end)."""
+        return int(np.floor((int(t_ns) - self.first_ns) / period_ns + 0.5))
 
 
 @dataclass
@@ -304,6 +330,9 @@ class BridgeLogic:
         self._estop_pressed = False
         self._estop_latched = False
         self._chunk: _Active | None = None
+        self._blend_from: _Active | None = None  # the chunk the current one took over from (blend_steps > 0)
+        self._blend_left = 0
+        self._executed: _Active | None = None  # the chunk the last command came from (while continuous)
         self._measured: np.ndarray | None = None
         self._measured_rx_ns: int | None = None  # steady clock
         self._state_invalid: str | None = None
@@ -345,6 +374,9 @@ class BridgeLogic:
 
     def _drop_motion(self) -> None:
         self._chunk = None
+        self._executed = None
+        self._blend_from = None
+        self._blend_left = 0
         self._continuous = False
         self._lag_since_ns = None
 
@@ -534,7 +566,10 @@ class BridgeLogic:
         targets = self.validate_chunk(chunk, now_ns)
         if not self._enabled or self._estop_latched:
             return False
-        self._chunk = _Active(targets=targets[: self.config.n_execute].copy(), stamp_ns=int(chunk.stamp_ns))
+        first_ns = int(chunk.stamp_ns) + int(round(float(np.asarray(chunk.time_from_start_s).reshape(-1)[0]) * NS_PER_S))
+        previous = self._executed if self._continuous else None
+        self._chunk = _Active(targets=targets.copy(), stamp_ns=int(chunk.stamp_ns), first_ns=first_ns)
+        self._blend_from, self._blend_left = (previous, self.config.blend_steps) if previous is not None else (None, 0)
         return True
 
     # ------------------------------------------------------------------------------------------- tick
@@ -577,9 +612,14 @@ class BridgeLogic:
 
         chunk = self._chunk
         index = chunk.next_index
-        target = chunk.targets[index]
-        chunk.next_index += 1
-        if chunk.next_index >= chunk.targets.shape[0]:
+        if cfg.schedule == "timed":
+            index = max(index, chunk.index_at(now_ns, cfg.period_ns))  # skip what fell due meanwhile, never repeat
+        if index >= cfg.n_execute:
+            self._chunk = None
+            return self._hold(HoldReason.LATE_CHUNK if chunk.next_index == 0 else HoldReason.NO_CHUNK)
+        target = self._blended(chunk, index)
+        chunk.next_index = index + 1
+        if chunk.next_index >= cfg.n_execute:
             self._chunk = None
 
         measured = self._measured
@@ -595,10 +635,28 @@ class BridgeLogic:
         self._last_cmd = out.copy()
         self._last_cmd_ns = now_ns
         self._continuous = True
+        self._executed = chunk
         self.hold_reason = None
         return Command(
             positions=out, index=index, chunk_stamp_ns=chunk.stamp_ns, limited=limited, step_limited=step_limited
         )
+
+
+    def _blended(self, chunk: _Active, index: int) -> np.ndarray:
+        """Point ``index`` of ``chunk``, cross-faded with the previous chunk's point for the same time during the
+        first ``blend_steps`` commands after a switch (where the previous chunk predicted that time)."""
+        target = chunk.targets[index]
+        prev, left = self._blend_from, self._blend_left
+        if prev is None or left <= 0:
+            return target
+        self._blend_left = left - 1
+        if self._blend_left == 0:
+            self._blend_from = None
+        j = prev.index_at(chunk.first_ns + index * self.config.period_ns, self.config.period_ns)
+        if not 0 <= j < prev.targets.shape[0]:
+            return target
+        w = (self.config.blend_steps - left + 1) / (self.config.blend_steps + 1)
+        return w * target + (1.0 - w) * prev.targets[j]
 
 
 def make_chunk(
@@ -625,6 +683,8 @@ __all__ = [
     "ChunkRejectedError",
     "Command",
     "HoldReason",
+    "SCHEDULES",
+    "Schedule",
     "StateRejectedError",
     "WATCHDOG_REASONS",
     "clamp_target",

@@ -17,7 +17,10 @@ Per control period the caller passes the measured joint state and, when it rende
 
 Equivalence with the graph: a chunk's ``time_from_start`` is k control periods from 0 (what
 :func:`t3dp_nodes.policy_node.chunk_to_msg` publishes) and its stamp is the observation's, so the bridge
-validates and executes it exactly as the bridge node would with zero transport latency.
+validates and executes it exactly as the bridge node would. ``latency_steps`` d > 0 hands each chunk to the
+bridge d control periods after its observation instead of at once (the graph's camera-to-chunk latency, which
+the twin's clock otherwise does not see), and tells the planner so (:meth:`PolicyLogic.record_published`, as the
+policy node does), so the planner's lead and the bridge's timed schedule run as on the robot.
 """
 
 from __future__ import annotations
@@ -59,7 +62,9 @@ def bridge_config_for(bundle) -> BridgeConfig:
 class ExecutionLoop:
     """:class:`PolicyLogic` feeding :class:`BridgeLogic` on one clock (see the module doc)."""
 
-    def __init__(self, planner: PolicyLogic, bridge: BridgeLogic) -> None:
+    def __init__(self, planner: PolicyLogic, bridge: BridgeLogic, *, latency_steps: int = 0) -> None:
+        if not 0 <= int(latency_steps) <= 64:
+            raise LoopConfigError(f"latency_steps must be in 0 .. 64 control periods, got {latency_steps}")
         period_s = 1.0 / bridge.config.control_rate_hz
         if abs(period_s - planner.control_period_s) > 1e-6:
             raise LoopConfigError(f"the bridge runs at {bridge.config.control_rate_hz:g} Hz but the bundle's control period "
@@ -70,12 +75,16 @@ class ExecutionLoop:
         self.planner = planner
         self.bridge = bridge
         self._period_ns = bridge.config.period_ns
+        self.latency_ns = int(latency_steps) * self._period_ns
+        self._in_flight: list[ChunkResult] = []  # planned, not yet handed to the bridge (latency_steps > 0)
 
     @classmethod
-    def for_bundle(cls, bundle, *, planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None) -> ExecutionLoop:
+    def for_bundle(cls, bundle, *, planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
+                   latency_steps: int = 0) -> ExecutionLoop:
         """A loop over ``bundle`` with the robot's defaults (``planner`` / ``bridge`` override them); the bridge's
         control rate is the bundle's."""
-        return cls(PolicyLogic(bundle, config=planner), BridgeLogic(bridge or bridge_config_for(bundle)))
+        return cls(PolicyLogic(bundle, config=planner), BridgeLogic(bridge or bridge_config_for(bundle)),
+                   latency_steps=latency_steps)
 
     def start(self, embedding: InstructionEmbedding | None = None) -> None:
         """Hand over the instruction (required unless the bundle is unconditioned) and enable the bridge."""
@@ -107,9 +116,13 @@ class ExecutionLoop:
             except PlannerError as exc:
                 refusal = exc
             if chunk is not None:
-                self.bridge.on_chunk(make_chunk(chunk.positions, stamp_ns=chunk.stamp_ns,
-                                                control_rate_hz=self.bridge.config.control_rate_hz, first_at_zero=True),
-                                     now_ns)
+                self._in_flight.append(chunk)
+        while self._in_flight and now_ns - self._in_flight[0].stamp_ns >= self.latency_ns:
+            sent = self._in_flight.pop(0)
+            self.bridge.on_chunk(make_chunk(sent.positions, stamp_ns=sent.stamp_ns,
+                                            control_rate_hz=self.bridge.config.control_rate_hz, first_at_zero=True),
+                                 now_ns)
+            self.planner.record_published((now_ns - sent.stamp_ns) / 1e6)
         command = self.bridge.tick(now_ns)
         return LoopStep(command=command, chunk=chunk, refusal=refusal,
                         hold_reason=None if command is not None else self.bridge.hold_reason)

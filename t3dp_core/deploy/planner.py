@@ -14,11 +14,19 @@ Chunk layout
     predicted sequence.
 
 Replan gate
-    A new chunk is planned only for an observation at least ``replan_every`` control periods (default the
-    bundle's ``n_action_steps``, 8) after the last planned one, less half a period of stamp jitter: DP3's
+    A new chunk is planned only for an observation at least ``replan_every - lead`` control periods (default
+    the bundle's ``n_action_steps``, 8) after the last planned one, less half a period of stamp jitter: DP3's
     execute-8-then-replan, since the bridge executes 8 points of each chunk. Observations in between only
     enter the history. A stamp at or before the last one (time went backwards: a bag loop, a restarted twin)
     clears the history and the gate.
+
+Planning ahead (``lead_steps``)
+    A chunk reaches the bridge ``latency`` after its observation (inference and transport), and the bridge
+    executes the point due at each tick (its ``"timed"`` schedule), so the points that fell due meanwhile are
+    skipped. Planning ``lead`` periods before the current chunk's executable points run out makes the next one
+    arrive in time: no idle tick at a chunk boundary. ``lead_steps=-1`` (the default) takes ``lead`` from the
+    measured latency (:meth:`PolicyLogic.record_published`): the 90th percentile of the last
+    :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
 History
     ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = one
@@ -42,6 +50,8 @@ from t3dp_core.robot import ACTION_DIM, JOINT_NAMES
 
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
+#: Chunks whose latency sets the automatic lead (``lead_steps=-1``).
+LEAD_WINDOW = 20
 
 FirstPoint = Literal["current", "sequence"]
 FIRST_POINTS: tuple[str, ...] = ("current", "sequence")
@@ -59,6 +69,8 @@ class PlannerConfig:
     first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
     replan_every: plan a new chunk every N control periods; -1 = the bundle's ``n_action_steps``, 1 = every
         observation.
+    lead_steps: plan the next chunk this many control periods before the current one runs out; -1 = from the
+        measured latency (see the module doc), 0 = DP3's replanning after the last executed point.
     seed: DDIM noise seed of every chunk; -1 = fresh noise for each chunk.
     on_refusal: what a refused embedding (another encoder) or a rejected instruction does: ``"hold"`` (the
         default) drops the instruction in force and answers every observation with a hold chunk (its own state
@@ -69,6 +81,7 @@ class PlannerConfig:
     obs_spacing_ms: float = -1.0
     first_point: FirstPoint = "current"
     replan_every: int = -1
+    lead_steps: int = -1
     seed: int = 0
     on_refusal: OnRefusal = "hold"
 
@@ -81,6 +94,8 @@ class PlannerConfig:
             raise ValueError(f"first_point must be one of {FIRST_POINTS}, got {self.first_point!r}")
         if not (self.replan_every == -1 or 1 <= self.replan_every <= 64):
             raise ValueError(f"replan_every must be -1 or in 1 .. 64, got {self.replan_every}")
+        if not -1 <= self.lead_steps <= 63:
+            raise ValueError(f"lead_steps must be -1 (from the measured latency) or in 0 .. 63, got {self.lead_steps}")
         if not -1 <= self.seed <= 2**31 - 1:
             raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
         if self.on_refusal not in ON_REFUSAL:
@@ -204,9 +219,9 @@ class PolicyLogic:
         self.spacing_ns = int(round(spacing_s * NS_PER_S))
         self.seed = None if config.seed < 0 else int(config.seed)
         self.first_point = config.first_point
-        steps = int(cfg.n_action_steps) if config.replan_every < 0 else max(1, int(config.replan_every))
-        # Half a period of slack: camera stamps jitter around the control grid.
-        self.replan_ns = int(round((steps - 0.5) * period * NS_PER_S)) if steps > 1 else 0
+        self.replan_steps = int(cfg.n_action_steps) if config.replan_every < 0 else max(1, int(config.replan_every))
+        self.lead = 0 if config.lead_steps < 0 else min(int(config.lead_steps), self.replan_steps - 1)
+        self.replan_ns = self._replan_ns()
         self._last_planned_ns: int | None = None
         self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
         self.stats = PolicyStats()
@@ -215,6 +230,11 @@ class PolicyLogic:
         self._pending: Observation | None = None
         self._embedding: InstructionEmbedding | None = None
         self._hold_reason: str | None = None
+
+    def _replan_ns(self) -> int:
+        steps = self.replan_steps - self.lead
+        # Half a period of slack: camera stamps jitter around the control grid.
+        return int(round((steps - 0.5) * self.control_period_s * NS_PER_S)) if steps > 1 else 0
 
     # inputs --------------------------------------------------------------------------------------------
     @property
@@ -413,9 +433,16 @@ class PolicyLogic:
                            history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
 
     def record_published(self, graph_ms: float) -> None:
+        """A chunk was handed to the bridge ``graph_ms`` after its observation (node clock) [ms]; with
+        ``lead_steps=-1`` this sets the lead (the module doc)."""
         with self._lock:
             self.stats.chunks += 1
             self.stats.graph_ms.append(float(graph_ms))
+            if self.config.lead_steps < 0:
+                recent = list(self.stats.graph_ms)[-LEAD_WINDOW:]
+                periods = float(np.percentile(recent, 90)) / (self.control_period_s * 1e3)
+                self.lead = int(min(max(np.ceil(periods - 1e-6), 0), self.replan_steps - 1))
+                self.replan_ns = self._replan_ns()
 
 
 __all__ = [
@@ -423,6 +450,7 @@ __all__ = [
     "EmbeddingRefusedError",
     "FIRST_POINTS",
     "InferenceError",
+    "LEAD_WINDOW",
     "NoConditionError",
     "NonFiniteActionError",
     "PlannerConfig",

@@ -47,6 +47,12 @@ class Variant:
     #: The condition is the parsed specification (the oracle), not text.
     reads_spec: bool = False
 
+    @property
+    def needs_behavior(self) -> bool:
+        """Whether stage II needs the stage I behaviour encoder (it aligns the text to it); only these variants
+        train stage I."""
+        return self.trains_text
+
 
 VARIANTS: dict[str, Variant] = {
     "none": Variant("none", uses_text=False, trains_text=False, local_loss=False, projected=False),

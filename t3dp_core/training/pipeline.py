@@ -1,6 +1,6 @@
 """``t3dp train all``: stage I -> II -> III for one variant, in one run folder.
 
-    RUN/behavior/best   stage I checkpoint (reused when present)
+    RUN/behavior/best   stage I checkpoint (reused when present; only for the variants that align text to it)
     RUN/align_<variant>/best   stage II text checkpoint
     RUN/policy_<variant>/bundle   the deployable bundle
 """
@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from t3dp_core.data import DemoDataset
+from t3dp_core.models.condition import get_variant
 from t3dp_core.training.align import AlignTrainConfig, train_align
 from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
 from t3dp_core.training.policy import PolicyStageConfig, train_policy
@@ -35,7 +36,8 @@ def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, 
         b_cfg, a_cfg, p_cfg = replace(b_cfg, seed=seed), replace(a_cfg, seed=seed), replace(p_cfg, seed=seed)
     behavior_dir = out / "behavior"
     results: dict = {}
-    if not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
+    needed = get_variant(variant).needs_behavior  # none / raw / spec align nothing to it: no stage I
+    if needed and not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
         results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, resume=resume, progress=progress)
     results["align"] = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg,
                                    resume=resume, progress=progress)

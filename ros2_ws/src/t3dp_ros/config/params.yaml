@@ -43,6 +43,7 @@
     obs_spacing_ms: -1.0         # observation history spacing [ms]; -1 = bundle control period, 0 = consecutive
     first_point: current         # chunk point 0 = the current step's action (DP3 execution) | sequence
     replan_every: -1             # new chunk every N control periods; -1 = bundle n_action_steps (8), 1 = every observation
+    lead_steps: -1               # plan the next chunk N periods early; -1 = from the measured camera-to-chunk latency
     on_refusal: hold             # rejected instruction / refused embedding: hold the arm | keep the previous one
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
@@ -64,8 +65,12 @@
     follow_tolerance_rad: 0.3    # an arm joint this far from its command ...
     follow_timeout_ms: 1000.0    # ... for this long: status error "the arm does not follow" [rad, ms]
     upstream_timeout_ms: 1500.0  # no chunk this long while enabled: status warning (dead policy / perception) [ms]
+    schedule: timed              # tick executes the chunk point due now (timed) | one after the other from arrival (sequential)
+    blend_steps: 0               # commands after a chunk switch cross-faded with the previous chunk
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
-    joint_state_topic: /joint_states_single
+    joint_state_topic: /joint_states_single  # piper_sdk backend: the bridge publishes the arm's state here
+    backend: piper_ros           # piper_ros (AgileX ROS driver on command_topic) | piper_sdk (the bridge drives can_port itself)
+    can_port: can0               # piper_sdk backend: the arm's CAN interface (sudo ip link set can0 up type can bitrate 1000000)
     driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
     driver_speed_percent: 0      # the driver's speed per command (velocity[6], 1..100 %); 0 = the driver's default
     status_period_s: 2.0
