@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from safetensors.torch import save_file
 from t3dp_core.checkpoint import CheckpointError, load_weights, read_json, read_safetensors
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.data.normalizer import MinMaxNormalizer
-from t3dp_core.models.condition import TextConditioner
+from t3dp_core.models.condition import TEXT_META, TextConditioner
 from t3dp_core.models.dp3 import DP3Config, DP3Policy
 from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
@@ -56,14 +56,42 @@ def write_bundle(directory: str | os.PathLike, *, conditioner: TextConditioner, 
     return directory
 
 
+def _check_text_side(directory: Path, cfg: DP3Config, meta: dict[str, Any], *, cond_dim: int | None, fingerprint: str | None) -> None:
+    if cond_dim is not None and cond_dim != cfg.cond_dim:
+        raise CheckpointError(f"{directory}: text side gives cond_dim {cond_dim} but the policy expects {cfg.cond_dim}")
+    if fingerprint is not None and fingerprint != meta["fingerprint"]:
+        raise CheckpointError(f"{directory}: text fingerprint {fingerprint} != bundle.json {meta['fingerprint']}")
+
+
+def _load_text_side(directory: Path, cfg: DP3Config, meta: dict[str, Any]) -> TextConditioner:
+    conditioner = TextConditioner.load(directory)
+    _check_text_side(directory, cfg, meta, cond_dim=conditioner.cond_dim, fingerprint=conditioner.fingerprint)
+    return conditioner
+
+
 class PolicyBundle:
     """A loaded bundle; ``predict`` is what the ROS policy node and the twin's evaluator call."""
 
-    def __init__(self, *, meta: dict[str, Any], conditioner: TextConditioner, policy: DP3Policy, normalizer: MinMaxNormalizer, path: Path) -> None:
-        self.meta, self.conditioner, self.policy, self.normalizer, self.path = meta, conditioner, policy.eval(), normalizer, path
+    def __init__(self, *, meta: dict[str, Any], conditioner: TextConditioner | None, policy: DP3Policy, normalizer: MinMaxNormalizer,
+                 path: Path) -> None:
+        self.meta, self._conditioner, self.policy, self.normalizer, self.path = meta, conditioner, policy.eval(), normalizer, path
+
+    @property
+    def conditioner(self) -> TextConditioner:
+        """The text side (loaded and checked on first use for a bundle loaded with ``text="lazy"``)."""
+        if self._conditioner is None:
+            self._conditioner = _load_text_side(self.path, self.policy.cfg, self.meta)
+        return self._conditioner
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> PolicyBundle:
+    def load(cls, directory: str | os.PathLike, *, text: Literal["eager", "lazy"] = "eager") -> PolicyBundle:
+        """Load and check a bundle folder (raises :class:`CheckpointError` naming the file and the problem).
+
+        ``text="lazy"`` defers loading the text side (MiniLM through transformers: most of the load time) to the
+        first :meth:`condition`; its ``text.json`` is still checked against the policy (cond_dim, fingerprint)
+        here. The policy node uses it: it takes embeddings from the language node and never encodes text."""
+        if text not in ("eager", "lazy"):
+            raise ValueError(f"text must be 'eager' or 'lazy', got {text!r}")
         directory = Path(directory)
         meta_path = directory / "bundle.json"
         if not meta_path.is_file():
@@ -77,11 +105,9 @@ class PolicyBundle:
         cfg = load_config(DP3Config, meta["policy"])
         policy = DP3Policy(cfg)
         load_weights(policy, read_safetensors(directory / "policy.safetensors"), where=str(directory / "policy.safetensors"))
-        conditioner = TextConditioner.load(directory)
-        if conditioner.cond_dim != cfg.cond_dim:
-            raise CheckpointError(f"{directory}: text side gives cond_dim {conditioner.cond_dim} but the policy expects {cfg.cond_dim}")
-        if conditioner.fingerprint != meta["fingerprint"]:
-            raise CheckpointError(f"{directory}: text fingerprint {conditioner.fingerprint} != bundle.json {meta['fingerprint']}")
+        text_meta = read_json(directory / TEXT_META, what="text side metadata") if (directory / TEXT_META).is_file() else {}
+        _check_text_side(directory, cfg, meta, cond_dim=text_meta.get("cond_dim"), fingerprint=text_meta.get("fingerprint"))
+        conditioner = _load_text_side(directory, cfg, meta) if text == "eager" else None
         normalizer = MinMaxNormalizer.load(directory / "normalizer.safetensors")
         return cls(meta=meta, conditioner=conditioner, policy=policy, normalizer=normalizer, path=directory)
 

@@ -194,10 +194,12 @@ def planner_config_from_values(values: dict[str, Any]) -> PlannerConfig:
 
 
 def load_bundle(path: Path) -> Any:
-    """Default bundle loader (:meth:`PolicyBundle.load`); tests inject their own."""
+    """Default bundle loader (:meth:`PolicyBundle.load`); tests inject their own. The text side is loaded only
+    if something asks for it (the node takes embeddings from the language node), so a (re)started policy node
+    does not import transformers."""
     from t3dp_core.bundle import PolicyBundle
 
-    return PolicyBundle.load(path)
+    return PolicyBundle.load(path, text="lazy")
 
 
 # ------------------------------------------------------------------------------------------------ node

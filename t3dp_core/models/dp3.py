@@ -5,6 +5,11 @@ into a compact 3D feature, flattens the steps into one global condition, appends
 embedding ``c_l`` of the instruction, and denoises a ``horizon``-long action sequence with a FiLM-conditioned
 1-D U-Net (:class:`~t3dp_core.models.unet1d.ConditionalUnet1D`) under a DDIM scheduler.
 
+The DDIM scheduler (:mod:`t3dp_core.models.ddim`), the learning-rate schedule (:func:`build_lr_scheduler`) and
+the EMA (:mod:`t3dp_core.models.ema`) are our own small implementations of what DP3 takes from diffusers,
+with the same numbers (``tests/test_ddim.py`` compares them with diffusers, a dev-only dependency): importing
+diffusers cost 7-13 s in every process that loads a policy.
+
 Units and normalisation (the caller's job):
 
 * ``point_cloud`` (B, n_obs, num_points, 3): xyz in metres in the robot base frame, **not** normalised
@@ -25,21 +30,19 @@ v_prediction -> the velocity), exactly as DP3's code does.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 import torch.nn.functional as F
-from diffusers import DDIMScheduler
-from diffusers.optimization import get_scheduler
 from torch import Tensor, nn
 
+from t3dp_core.models.ddim import DDIMScheduler
+from t3dp_core.models.ema import EMA
 from t3dp_core.models.unet1d import ConditionalUnet1D
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
-
-if TYPE_CHECKING:  # diffusers.training_utils imports transformers (~2 s): load it only in build_ema.
-    from diffusers.training_utils import EMAModel
 
 __all__ = [
     "DP3Config",
@@ -53,9 +56,13 @@ __all__ = [
     "build_optimizer",
     "build_lr_scheduler",
     "build_ema",
+    "LR_SCHEDULES",
+    "lr_lambda",
 ]
 
 _PREDICTION_TYPES = ("sample", "epsilon", "v_prediction")
+#: The learning-rate schedules :func:`build_lr_scheduler` knows (names and formulas as diffusers' ``get_scheduler``).
+LR_SCHEDULES = ("cosine", "linear", "constant_with_warmup", "constant")
 
 
 @dataclass(frozen=True)
@@ -148,6 +155,7 @@ class PolicyTrainConfig:
     betas: tuple[float, float] = (0.95, 0.999)
     eps: float = 1.0e-8
     weight_decay: float = 1.0e-6
+    #: One of :data:`LR_SCHEDULES` (``cosine``, ``linear``, ``constant_with_warmup``, ``constant``).
     lr_scheduler: str = "cosine"
     lr_warmup_steps: int = 500
     use_ema: bool = True
@@ -164,6 +172,8 @@ class PolicyTrainConfig:
             raise ValueError(f"PolicyTrainConfig.betas must be two values in [0, 1), got {self.betas}")
         if self.lr_warmup_steps < 0:
             raise ValueError(f"PolicyTrainConfig.lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}")
+        if self.lr_scheduler not in LR_SCHEDULES:
+            raise ValueError(f"PolicyTrainConfig.lr_scheduler must be one of {LR_SCHEDULES}, got {self.lr_scheduler!r}")
         if not 0.0 <= self.ema_min_decay <= self.ema_max_decay <= 1.0:
             raise ValueError("PolicyTrainConfig: need 0 <= ema_min_decay <= ema_max_decay <= 1")
 
@@ -188,7 +198,8 @@ def make_config(preset: str, **overrides: Any) -> DP3Config:
 
 
 def build_noise_scheduler(cfg: DP3Config) -> DDIMScheduler:
-    """DDIM as DP3 configures it: squaredcos_cap_v2 betas, clipped samples, alpha_T=1, no step offset."""
+    """DDIM as DP3 configures it: squaredcos_cap_v2 betas, clipped samples, alpha_T=1, no step offset
+    (:class:`t3dp_core.models.ddim.DDIMScheduler`, the numbers of diffusers' DDIMScheduler with this config)."""
     return DDIMScheduler(
         num_train_timesteps=cfg.num_train_timesteps,
         beta_schedule=cfg.beta_schedule,
@@ -391,7 +402,7 @@ class DP3Policy(nn.Module):
                                           batch=bsz)
         for i, t in enumerate(scheduler.timesteps):
             model_output = self.model(trajectory, t, film=[f[i] for f in film])
-            trajectory = scheduler.step(model_output, t, trajectory, generator=generator).prev_sample
+            trajectory = scheduler.step(model_output, t, trajectory).prev_sample  # eta 0: no noise drawn
         return trajectory
 
 
@@ -405,34 +416,61 @@ def build_optimizer(policy: nn.Module, cfg: PolicyTrainConfig | None = None) -> 
     return torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
 
 
+def lr_lambda(name: str, *, warmup_steps: int, total_steps: int) -> Callable[[int], float]:
+    """The factor on the base learning rate after ``step`` optimiser steps, for ``LambdaLR``.
+
+    Warm-up (all but ``constant``): step / max(1, warmup_steps) while step < warmup_steps. Then, with
+    progress = (step - warmup_steps) / max(1, total_steps - warmup_steps):
+    ``cosine``: max(0, (1 + cos(pi * progress)) / 2) (a half cosine from 1 to 0 at ``total_steps``);
+    ``linear``: max(0, 1 - progress); ``constant_with_warmup`` and ``constant``: 1.
+    """
+    if name not in LR_SCHEDULES:
+        raise ValueError(f"unknown learning-rate schedule {name!r}; known: {LR_SCHEDULES}")
+    if name == "constant":
+        warmup_steps = 0
+    decay_steps = float(max(1, total_steps - warmup_steps))
+
+    # A plain function (not a callable object): LambdaLR.state_dict then stores ``lr_lambdas: [None]``, as the
+    # checkpoints written with diffusers' get_scheduler do.
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return float(step) / float(max(1, warmup_steps))
+        if name == "cosine":
+            return max(0.0, 0.5 * (1.0 + math.cos(math.pi * (float(step - warmup_steps) / decay_steps))))
+        if name == "linear":
+            return max(0.0, float(total_steps - step) / decay_steps)
+        return 1.0
+
+    return factor
+
+
 def build_lr_scheduler(
     optimizer: torch.optim.Optimizer, cfg: PolicyTrainConfig | None = None, total_steps: int = 1
 ) -> torch.optim.lr_scheduler.LambdaLR:
-    """Cosine decay to 0 over ``total_steps`` optimiser steps after a linear warm-up of ``lr_warmup_steps``.
+    """``cfg.lr_scheduler`` (default cosine decay to 0 over ``total_steps`` optimiser steps after a linear warm-up of
+    ``lr_warmup_steps``) as a ``LambdaLR`` with :func:`lr_lambda`: the same factors as diffusers' ``get_scheduler``.
 
     Call ``scheduler.step()`` once per optimiser step.
     """
     cfg = cfg or PolicyTrainConfig()
     if total_steps < 1:
         raise ValueError(f"build_lr_scheduler: total_steps must be >= 1, got {total_steps}")
-    return get_scheduler(
-        cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.lr_warmup_steps, num_training_steps=total_steps
-    )
+    factor = lr_lambda(cfg.lr_scheduler, warmup_steps=cfg.lr_warmup_steps, total_steps=total_steps)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig | None = None) -> "EMAModel":
-    """diffusers ``EMAModel`` with DP3's warm-up schedule: decay_k = 1 - (1 + k / inv_gamma) ** -power,
-    clipped to [ema_min_decay, ema_max_decay] (inv_gamma 1.0, power 0.75, max 0.9999).
+def build_ema(policy: nn.Module | Iterable[nn.Parameter], cfg: PolicyTrainConfig | None = None) -> EMA:
+    """:class:`~t3dp_core.models.ema.EMA` with DP3's warm-up schedule: decay_k = 1 - (1 + j / inv_gamma) ** -power,
+    j = k - 1 - update_after_step (0 for j <= 0), clipped to [ema_min_decay, ema_max_decay] (inv_gamma 1.0, power
+    0.75, max 0.9999); the fused (``foreach``) update.
 
     Use ``ema.step(policy.parameters())`` after each optimiser step, ``ema.copy_to(eval_policy.parameters())``
     (or ``ema.store`` / ``copy_to`` / ``restore``) for evaluation, and ``ema.state_dict()`` for checkpoints.
     The policy has no buffers (LayerNorm / GroupNorm only), so parameters are its whole state.
     """
-    from diffusers.training_utils import EMAModel
-
     cfg = cfg or PolicyTrainConfig()
     params = policy.parameters() if isinstance(policy, nn.Module) else policy
-    return EMAModel(
+    return EMA(
         params,
         decay=cfg.ema_max_decay,
         min_decay=cfg.ema_min_decay,
