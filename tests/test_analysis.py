@@ -96,3 +96,34 @@ def test_readout_error_rewards_a_smooth_condition_and_punishes_a_lookup(rng):
     lookup = specification_geometry(held, fourier(held), train_specs=train, train_embeddings=fourier(train))
     assert lookup["readout_cm"] > 2.0  # exact but not smooth: no interpolation between training targets
     assert "readout_cm" not in specification_geometry(held, held @ lift)
+
+
+def _report(successes: dict[tuple[int, int], bool], *, split: str = "dev") -> dict:
+    per_spec = [{"spec_id": i, "repeat": r, "success": ok, "outcome": "success" if ok else "toppled"}
+                for (i, r), ok in sorted(successes.items())]
+    return {"task": "move_pill_bottle", "split": split, "starts": 2, "episodes": len(per_spec), "per_spec": per_spec,
+            "outcomes": {"success": sum(successes.values()), "toppled": sum(not v for v in successes.values())}}
+
+
+def test_sim_compare_reads_reports_and_pairs_them_per_specification(tmp_path, capsys):
+    import json
+
+    from t3dp.cli import main as cli
+
+    base = {(i, r): i < 3 for i in range(6) for r in range(2)}  # specifications 0-2 succeed: 50 %
+    better = {**base, (3, 0): True, (3, 1): True, (4, 0): True, (4, 1): True}  # + specifications 3 and 4
+    paths = []
+    for name, rep in (("a", _report(base)), ("b", _report(better))):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(rep))
+    assert cli(["sim", "compare", *map(str, paths), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["success"]["rate"] for r in out["reports"]] == [0.5, pytest.approx(10 / 12)]
+    d = out["differences"][0]
+    assert d["diff"] == pytest.approx(2 / 6) and d["specs"] == 6 and d["low"] >= 0.0
+    (tmp_path / "held.json").write_text(json.dumps(_report(base, split="heldout")))
+    assert cli(["sim", "compare", str(paths[0]), str(tmp_path / "held.json")]) == 1  # another split: not paired
+    assert "not paired" in capsys.readouterr().err
+    (tmp_path / "junk.json").write_text("{}")
+    assert cli(["sim", "compare", str(tmp_path / "junk.json")]) == 1
+    assert "not a t3dp sim eval --json report" in capsys.readouterr().err

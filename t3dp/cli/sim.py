@@ -84,6 +84,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
 
+    c = ssub.add_parser("compare", help="success of evaluation reports and their differences, paired per specification",
+                        description="Read `t3dp sim eval --json` reports of the same split, episodes and evaluation seed "
+                                    "(e.g. one bundle under two execution settings, or two bundles): each one's success "
+                                    "with its 95 %% interval (bootstrap over specifications) and outcomes, then each "
+                                    "report minus the first, paired per specification.")
+    c.add_argument("reports", nargs="+", help="report JSON files (the first is the reference)")
+    c.add_argument("--json", action="store_true", help="print one JSON object")
+    c.set_defaults(func=_compare)
+
     t = ssub.add_parser("targets", help="PNG of the training / held-out targets over the feasible region",
                         description="Plot the task's 20 training and 20 held-out specifications (t3dp_core.tasks.plot_splits).")
     t.add_argument("--task", required=True, choices=TASK_CHOICES)
@@ -161,6 +170,43 @@ def _eval(args: argparse.Namespace) -> int:
     if report["errors"]:
         print(f"t3dp: warning: {report['errors']} episode(s) ended on a refused policy output (see per_spec errors)",
               file=sys.stderr)
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from t3dp_core.analysis.stats import paired_difference, success_interval
+
+    reports = []
+    for path in args.reports:
+        try:
+            r = json.loads(Path(path).read_text())
+            episodes = r["per_spec"]
+            key = (r["task"], r["split"], r.get("starts", 1), r.get("episodes"))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CommandError(f"{path}: not a t3dp sim eval --json report ({type(exc).__name__}: {exc})") from None
+        reports.append((path, r, episodes, key))
+    first = reports[0]
+    for path, _, _, key in reports[1:]:
+        if key != first[3]:
+            raise CommandError(f"{path} covers (task, split, starts, episodes) {key}, {first[0]} {first[3]}: not paired")
+    out = {"reports": [{"report": path, "success": success_interval(eps), "outcomes": r.get("outcomes", {}),
+                        "execution": r.get("execution")} for path, r, eps, _ in reports],
+           "differences": [{"report": path, "minus": first[0], **paired_difference(eps, first[2])}
+                           for path, _, eps, _ in reports[1:]]}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for item in out["reports"]:
+        s = item["success"]
+        outcomes = ", ".join(f"{k} {v}" for k, v in item["outcomes"].items())
+        print(f"{item['report']}: {100 * s['rate']:.1f} % [{100 * s['low']:.1f}, {100 * s['high']:.1f}] of {s['episodes']} "
+              f"episodes ({outcomes})")
+    for d in out["differences"]:
+        mark = " (significant)" if d["significant"] else ""
+        print(f"{d['report']} - {d['minus']}: {100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] "
+              f"points over {d['specs']} specifications{mark}")
     return 0
 
 
