@@ -274,7 +274,7 @@ class TwinEnv:
 
         Returns:
             ``(observation, reward, done, info)``; ``done`` when the episode reached ``max_steps``. ``info``:
-            ``object_pose`` (7,: position [m, base_link], quaternion w, x, y, z; absent for reach),
+            ``object_pose`` (7,: position [m, base_link], quaternion in MuJoCo's w, x, y, z order; absent for reach),
             ``tool_position`` (3,) [m, base_link], ``applied_action``, ``action_clamped``, ``success``,
             ``final_error`` [m], ``step``, ``time_s``.
 
@@ -349,7 +349,9 @@ class TwinEnv:
         return self.data.site_xpos[self._tool].copy()
 
     def object_pose(self) -> np.ndarray:
-        """Object pose (7,): centre [m, base_link] and quaternion (w, x, y, z). EnvError for reach."""
+        """Object pose (7,): centre [m, base_link] and quaternion in MuJoCo's (w, x, y, z) order, the free joint's
+        qpos as is (:func:`t3dp_sim.scene.get_object_pose`; ``from_mujoco_quat`` gives t3dp's x, y, z, w). EnvError
+        for reach."""
         if self.object is None:
             raise EnvError(f"{self.task_name} has no object")
         return get_object_pose(self.model, self.data)

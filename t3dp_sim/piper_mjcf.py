@@ -40,9 +40,8 @@ from t3dp_core.kinematics.piper import (
     TOOL_OFFSET,
     JointSpec,
     LinkExtent,
-    matrix_to_quat,
-    rpy_to_matrix,
 )
+from t3dp_core.kinematics.rotation import matrix_to_quat_xyzw, rpy_to_matrix, to_mujoco_quat
 from t3dp_core.robot import ARM_JOINT_NAMES, GRIPPER_MAX_OPENING
 
 __all__ = [
@@ -151,7 +150,8 @@ def _body_xml(link: str, indent: int) -> list[str]:
     if link == "gripper_base":
         lines.append(f'{pad}  <site name="{TOOL_SITE}" pos="{_f(TOOL_OFFSET)}" size="0.005" rgba="0 1 0 1"/>')
     for child_joint in (j for j in PIPER_JOINTS if j.parent == link):
-        quat = matrix_to_quat(rpy_to_matrix(child_joint.origin_rpy))
+        # MJCF quat= is MuJoCo's (w, x, y, z); "+ 0.0" writes scipy's -0.0 components as "0"
+        quat = to_mujoco_quat(matrix_to_quat_xyzw(rpy_to_matrix(child_joint.origin_rpy))) + 0.0
         lines.append(f'{pad}  <body name="{child_joint.child}" pos="{_f(child_joint.origin_xyz)}" '
                      f'quat="{_f(quat)}" gravcomp="1">')
         jx = _joint_xml(child_joint)

@@ -51,6 +51,7 @@ import numpy as np  # noqa: E402
 
 from t3dp_core.calibration import Calibration  # noqa: E402
 from t3dp_core.calibration.defaults import twin_ground_truth  # noqa: E402
+from t3dp_core.kinematics.rotation import to_mujoco_quat, yaw_quat_xyzw  # noqa: E402
 from t3dp_core.pointcloud.synthetic import Intrinsics  # noqa: E402
 from t3dp_core.tasks import TASKS, get_task  # noqa: E402
 from t3dp_sim.piper_mjcf import piper_mjcf  # noqa: E402
@@ -181,9 +182,9 @@ def camera_fovy_deg(intrinsics: Intrinsics = D435I_INTRINSICS) -> float:
 def object_mjcf(obj: ObjectSpec, *, pos: tuple[float, float] = (0.27, -0.15), yaw: float = 0.0) -> str:
     """``<body>`` of a task object resting upright at ``pos`` (x, y) [m, base_link] with ``yaw`` [rad]."""
     z = obj.rest_height
-    c, s = math.cos(yaw / 2.0), math.sin(yaw / 2.0)
+    quat = " ".join(f"{v:.9g}" for v in to_mujoco_quat(yaw_quat_xyzw(yaw)) + 0.0)  # MJCF (w, x, y, z), no "-0"
     contact = 'friction="1.0 0.01 0.0001" condim="4" solref="0.004 1" solimp="0.95 0.99 0.001"'
-    return (f'<body name="{OBJECT_BODY}" pos="{pos[0]:.9g} {pos[1]:.9g} {z:.9g}" quat="{c:.9g} 0 0 {s:.9g}">'
+    return (f'<body name="{OBJECT_BODY}" pos="{pos[0]:.9g} {pos[1]:.9g} {z:.9g}" quat="{quat}">'
             f'<freejoint name="{OBJECT_BODY}_free"/>'
             f'<geom name="{OBJECT_GEOM}" type="{obj.kind}" size="{_f(obj.half_size)}" mass="{obj.mass:.9g}" '
             f'rgba="{_f(obj.rgba)}" {contact}/></body>')
@@ -224,7 +225,8 @@ def build_scene(task_name: str, *, calibration: Calibration | None = None,
 
 
 def object_qpos_address(model: mujoco.MjModel) -> int:
-    """First qpos index of the object's free joint (x, y, z, qw, qx, qy, qz); SceneError without an object."""
+    """First qpos index of the object's free joint (x, y, z, qw, qx, qy, qz: MuJoCo's scalar-first quaternion);
+    SceneError without an object."""
     try:
         body = model.body(OBJECT_BODY)
     except KeyError:
@@ -248,12 +250,18 @@ def set_object_pose(model: mujoco.MjModel, data: mujoco.MjData, x: float, y: flo
         else:
             g = model.geom(OBJECT_GEOM)
             z = float(g.size[1] if g.type[0] == mujoco.mjtGeom.mjGEOM_CYLINDER else g.size[2])
-    data.qpos[adr:adr + 7] = (x, y, z, math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+    data.qpos[adr:adr + 3] = (x, y, z)
+    data.qpos[adr + 3:adr + 7] = to_mujoco_quat(yaw_quat_xyzw(yaw))  # free-joint qpos: MuJoCo (w, x, y, z)
     dof = int(model.jnt_dofadr[model.body_jntadr[model.body(OBJECT_BODY).id]])
     data.qvel[dof:dof + 6] = 0.0
 
 
 def get_object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """Object pose (7,): position [m, base_link] and unit quaternion (w, x, y, z) from the free joint."""
+    """Object pose (7,): position [m, base_link] and unit quaternion, read from the free joint's qpos as is.
+
+    The quaternion is in MuJoCo's scalar-first order (w, x, y, z), not t3dp's (x, y, z, w): this is the raw
+    free-joint state (callers unpack ``w, x, y, z = pose[3:]``); :func:`t3dp_core.kinematics.rotation.from_mujoco_quat`
+    ``(pose[3:])`` gives the t3dp order.
+    """
     adr = object_qpos_address(model)
     return np.array(data.qpos[adr:adr + 7], dtype=np.float64)

@@ -59,6 +59,20 @@ def test_invalid_files_name_the_problem(tmp_path, patch, words):
         load_calibration(write(tmp_path, {**GOOD, **patch}))
 
 
+def test_rotation_xyzw_is_scalar_last(tmp_path):
+    """The file's quaternion is (x, y, z, w): +90 deg about base z is (0, 0, sin45, cos45)."""
+    s45 = float(np.sin(np.pi / 4))
+    c = load_calibration(write(tmp_path, {**GOOD, "rotation_xyzw": [0.0, 0.0, s45, s45]}))
+    np.testing.assert_allclose(c.rotation, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    back = c.from_matrix(c.T_base_camera, workspace=c.workspace)
+    np.testing.assert_allclose(back.rotation_xyzw, [0.0, 0.0, s45, s45], atol=1e-15)
+    x, y, z, w = twin_ground_truth().rotation_xyzw  # the explicit unit-quaternion matrix, scalar last
+    expect = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+              [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+              [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    np.testing.assert_allclose(load_calibration(TWIN_CALIBRATION_FILE).rotation, expect, atol=1e-12)
+
+
 def test_missing_field_and_file(tmp_path):
     data = dict(GOOD)
     del data["rotation_xyzw"]

@@ -21,6 +21,15 @@ from t3dp_core.kinematics.piper import (
     tool_position,
     top_down_rotation,
 )
+from t3dp_core.kinematics.piper import _axis_rotation, _rotation_log
+from t3dp_core.kinematics.rotation import (
+    from_mujoco_quat,
+    matrix_to_quat_xyzw,
+    quat_xyzw_to_matrix,
+    to_mujoco_quat,
+    yaw_matrix,
+    yaw_quat_xyzw,
+)
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER
 from t3dp_sim.piper_mjcf import ACTUATOR_NAMES, GRIPPER_TENDON, PAD_SITES, TOOL_SITE, load_piper_model, piper_mjcf
 
@@ -62,6 +71,52 @@ def test_table_matches_robot_constants() -> None:
     ry = np.array([[c(-0.2), 0, s(-0.2)], [0, 1, 0], [-s(-0.2), 0, c(-0.2)]])
     rz = np.array([[c(1.1), -s(1.1), 0], [s(1.1), c(1.1), 0], [0, 0, 1]])
     assert np.allclose(r, rz @ ry @ rx)
+
+
+def test_quaternion_convention_xyzw_inside_wxyz_at_mujoco() -> None:
+    """t3dp quaternions are scalar last (x, y, z, w); MuJoCo's scalar-first order only via the two helpers."""
+    s45 = np.sin(np.pi / 4)
+    q = yaw_quat_xyzw(np.pi / 2)  # +90 deg about +z
+    assert np.allclose(q, [0.0, 0.0, s45, s45], atol=1e-15)
+    assert np.allclose(to_mujoco_quat(q), [s45, 0.0, 0.0, s45], atol=1e-15)
+    assert np.allclose(quat_xyzw_to_matrix(q), yaw_matrix(np.pi / 2), atol=1e-15)
+    assert np.allclose(yaw_matrix(np.pi / 2) @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
+    assert np.allclose(matrix_to_quat_xyzw(yaw_matrix(np.pi / 2)), q, atol=1e-15)
+    assert np.allclose(matrix_to_quat_xyzw(yaw_matrix(-1.0)), [0.0, 0.0, -np.sin(0.5), np.cos(0.5)], atol=1e-15)
+    assert matrix_to_quat_xyzw(-np.diag([1.0, 1.0, -1.0]))[3] >= 0.0  # canonical sign, w >= 0
+    rng = np.random.default_rng(0)
+    qs = rng.normal(size=(20, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    assert np.array_equal(from_mujoco_quat(to_mujoco_quat(qs)), qs)  # the round trip is the identity
+    assert np.array_equal(to_mujoco_quat(from_mujoco_quat(qs)), qs)
+    assert np.array_equal(to_mujoco_quat(qs[0]), qs[0, [3, 0, 1, 2]])
+    with pytest.raises(ValueError):
+        to_mujoco_quat([0.0, 0.0, 1.0])
+    # the MJCF bodies carry (w, x, y, z) of the URDF rpy: MuJoCo's compiled body_quat is the same rotation
+    model = mujoco.MjModel.from_xml_string(piper_mjcf())
+    for joint in PIPER_JOINTS:
+        mj = model.body_quat[model.body(joint.child).id]
+        assert np.allclose(quat_xyzw_to_matrix(from_mujoco_quat(mj)), rpy_to_matrix(joint.origin_rpy), atol=1e-9)
+
+
+def test_hand_written_rotations_match_scipy() -> None:
+    """The per-joint Rodrigues and the IK's rotation log stay by hand (speed); they equal scipy's."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    angles = rng.uniform(-np.pi, np.pi, 50)
+    for axis in (np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, 0.8])):
+        expect = Rotation.from_rotvec(angles[:, None] * axis).as_matrix()
+        assert np.allclose(_axis_rotation(axis, angles), expect, atol=1e-12)
+    rots = Rotation.random(200, rng=rng)
+    small = Rotation.from_rotvec([[1e-8, 0.0, 0.0], [0.0, 1e-5, 2e-5]])
+    near_pi = Rotation.from_rotvec(np.array([[0.3, -0.5, 0.8], [0.0, 0.0, 1.0]]) / np.linalg.norm(
+        [[0.3, -0.5, 0.8], [0.0, 0.0, 1.0]], axis=1, keepdims=True) * (np.pi - 1e-5))
+    for r in (rots, small, near_pi):
+        assert np.allclose(_rotation_log(r.as_matrix()), r.as_rotvec(), atol=1e-9)
+    # URDF rpy = extrinsic X-Y-Z (lowercase "xyz" in scipy)
+    rpy = rng.uniform(-np.pi, np.pi, (20, 3))
+    assert np.allclose(rpy_to_matrix(rpy), Rotation.from_euler("xyz", rpy).as_matrix(), atol=1e-15)
 
 
 def test_zero_pose_hand_computed() -> None:

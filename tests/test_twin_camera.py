@@ -11,12 +11,14 @@ import pytest
 from t3dp_core.calibration import load_calibration
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_ground_truth
 from t3dp_core.kinematics.piper import READY_Q
+from t3dp_core.kinematics.rotation import from_mujoco_quat, yaw_quat_xyzw
 from t3dp_core.pointcloud import CloudPreprocessor, decode_xyz
 from t3dp_core.pointcloud.layout import FLOAT32
 from t3dp_sim.bench import bench_sim
 from t3dp_sim.camera import CameraError, DepthCamera, DepthNoise, gl_backend
 from t3dp_sim.scene import (
     CAMERA_NAME,
+    OBJECT_BODY,
     STAPLER,
     SceneError,
     build_scene,
@@ -181,7 +183,10 @@ def test_object_pose_round_trip() -> None:
     set_object_pose(model, data, 0.3, -0.1, 0.5)
     pose = get_object_pose(model, data)
     assert np.allclose(pose[:3], [0.3, -0.1, 0.04])
-    assert 2 * math.atan2(pose[6], pose[3]) == pytest.approx(0.5)
+    assert 2 * math.atan2(pose[6], pose[3]) == pytest.approx(0.5)  # free-joint qpos: MuJoCo (w, x, y, z)
+    assert np.allclose(from_mujoco_quat(pose[3:]), yaw_quat_xyzw(0.5), atol=1e-12)  # t3dp (x, y, z, w)
+    mjcf_quat = model.body_quat[model.body(OBJECT_BODY).id]  # object_mjcf's quat= at yaw 0, (w, x, y, z)
+    assert np.allclose(from_mujoco_quat(mjcf_quat), yaw_quat_xyzw(0.0), atol=1e-12)
     with pytest.raises(SceneError):
         set_object_pose(model, data, float("nan"), 0.0)
     with pytest.raises(SceneError, match="no object"):

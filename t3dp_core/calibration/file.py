@@ -3,7 +3,7 @@
     parent_frame: base_link
     child_frame: camera_depth_optical_frame
     translation: [0.62, 0.0, 0.55]          # [m], camera origin in base_link
-    rotation_xyzw: [..., ..., ..., ...]      # unit quaternion, camera -> base rotation
+    rotation_xyzw: [..., ..., ..., ...]      # unit quaternion (x, y, z, w: scalar last), camera -> base rotation
     workspace: {min: [0.12, -0.25, 0.008], max: [0.45, 0.25, 0.30]}   # [m], crop box in base_link
     provenance: {date: "2026-12-13", method: ground_truth, num_poses: 0, residual_rms_m: 0.0}
 
@@ -68,8 +68,8 @@ class Provenance:
 class Calibration:
     """Extrinsic of the depth camera in the robot base plus the workspace crop box.
 
-    ``translation`` [m] and ``rotation_xyzw`` map camera-frame points into ``parent_frame``:
-    p_base = R p_camera + t.
+    ``translation`` [m] and ``rotation_xyzw`` (unit quaternion, scalar last: x, y, z, w, as everywhere in t3dp)
+    map camera-frame points into ``parent_frame``: p_base = R p_camera + t.
     """
 
     translation: tuple[float, float, float]
@@ -124,23 +124,17 @@ class Calibration:
 
 
 def quat_xyzw_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Rotation matrix of a unit quaternion (x, y, z, w) (scalar last); see :mod:`t3dp_core.kinematics.rotation`."""
+    from t3dp_core.kinematics.rotation import quat_xyzw_to_matrix as convert  # scipy on first use, not on import
+
+    return convert(q)
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
+    """Unit quaternion (x, y, z, w) (scalar last), w >= 0, of a rotation matrix."""
+    from t3dp_core.kinematics.rotation import matrix_to_quat_xyzw as convert
 
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    return -q if q[3] < 0 else q
+    return convert(R)
 
 
 def _vector(data: dict[str, Any], key: str, n: int, where: str) -> tuple[float, ...]:

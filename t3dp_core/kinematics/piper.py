@@ -1,6 +1,6 @@
 """AgileX PiPer kinematics: the URDF table as data, forward kinematics, the tool Jacobian and a DLS IK.
 
-Numpy only (no mujoco, no rclpy). The tables below are the single source of truth for both this module and
+Numpy and scipy (no mujoco, no rclpy). The tables below are the single source of truth for both this module and
 the MuJoCo twin (:mod:`t3dp_sim.piper_mjcf`). Numbers from AgileX's
 ``piper_description.urdf`` (joint origins, axes and limits as listed in the tables).
 
@@ -11,8 +11,10 @@ Frames and units
 * Joint vectors are in t3dp order (:data:`t3dp_core.robot.JOINT_NAMES`): joint1..joint6 [rad], then the
   gripper opening [m] (0 .. 0.07). Each finger moves half the opening: ``joint7 = opening / 2`` and
   ``joint8 = -opening / 2`` (URDF prismatic joints, 0 .. 0.035 m and -0.035 .. 0 m).
-* URDF ``rpy`` convention: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``; a joint's origin is the parent->child
-  transform at zero motion and the joint axis is expressed in the child frame.
+* URDF ``rpy`` convention: fixed axes X, then Y, then Z, ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` =
+  ``Rotation.from_euler("xyz", rpy)`` (:func:`t3dp_core.kinematics.rotation.rpy_to_matrix`); a joint's origin
+  is the parent->child transform at zero motion and the joint axis is expressed in the child frame.
+* Rotation conversions live in :mod:`t3dp_core.kinematics.rotation` (scipy; quaternions are (x, y, z, w)).
 
 Tool point
 ----------
@@ -64,6 +66,7 @@ from typing import Literal
 
 import numpy as np
 
+from t3dp_core.kinematics.rotation import matrix_to_rotvec, rpy_to_matrix, yaw_matrix
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER
 
 __all__ = [
@@ -83,7 +86,6 @@ __all__ = [
     "IKResult",
     "KinematicsError",
     "rpy_to_matrix",
-    "matrix_to_quat",
     "forward_kinematics",
     "tool_pose",
     "tool_position",
@@ -222,38 +224,6 @@ assert np.allclose([j.upper for j in ARM_JOINTS], POSITION_UPPER[:6])
 # ----------------------------------------------------------------------------------------------------------
 
 
-def rpy_to_matrix(rpy: Vec3 | np.ndarray) -> np.ndarray:
-    """URDF roll-pitch-yaw [rad] to a 3x3 rotation: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
-    """3x3 rotation to a unit quaternion (w, x, y, z) with w >= 0 (MuJoCo convention)."""
-    m = np.asarray(rot, dtype=np.float64)
-    if m.shape != (3, 3):
-        raise KinematicsError(f"matrix_to_quat expects a 3x3 matrix, got shape {m.shape}")
-    tr = np.trace(m)
-    if tr > 0.0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = np.array([(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s])
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = np.array([(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0.0 else -q
-
-
 def _origin_transform(joint: JointSpec) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = rpy_to_matrix(joint.origin_rpy)
@@ -261,8 +231,14 @@ def _origin_transform(joint: JointSpec) -> np.ndarray:
     return t
 
 
+# Hand-written on purpose (not scipy): the FK (per joint) and every IK iteration (6 joints + 1 log) call these
+# two, and scipy's ``Rotation.from_rotvec(...).as_matrix()`` / ``Rotation.from_matrix(...).as_rotvec()`` are
+# slower on such small inputs (object construction and checks dominate). Measured on the 2-core dev machine
+# (timeit, a few hundred calls, min of rounds): Rodrigues 31-44 us vs scipy 52-67 us per call, log 134-168 us
+# vs 267-307 us; FK of one q 1.2-2.3x and a 4-target IK 1.1-1.6x slower with scipy's rotation.
+# tests/test_kinematics.py checks both against scipy.
 def _axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rodrigues: (N,) angles about a unit axis -> (N,3,3)."""
+    """Rodrigues: (N,) angles about a unit axis -> (N,3,3) (= ``Rotation.from_rotvec(angle * axis).as_matrix()``)."""
     k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     s = np.sin(angle)[:, None, None]
     c = np.cos(angle)[:, None, None]
@@ -270,7 +246,7 @@ def _axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 def _rotation_log(rot: np.ndarray) -> np.ndarray:
-    """(N,3,3) rotations -> (N,3) rotation vectors [rad] (axis * angle)."""
+    """(N,3,3) rotations -> (N,3) rotation vectors [rad] (axis * angle; = ``Rotation.from_matrix(rot).as_rotvec()``)."""
     cos = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     angle = np.arccos(cos)
     vee = np.stack([rot[:, 2, 1] - rot[:, 1, 2], rot[:, 0, 2] - rot[:, 2, 0], rot[:, 1, 0] - rot[:, 0, 1]], -1)
@@ -280,13 +256,8 @@ def _rotation_log(rot: np.ndarray) -> np.ndarray:
     big = ~small & (angle < np.pi - 1e-4)
     out[big] = (angle[big] / (2.0 * np.sin(angle[big])))[:, None] * vee[big]
     near_pi = ~small & ~big
-    for i in np.flatnonzero(near_pi):  # axis from the symmetric part, sign from the skew part
-        b = (rot[i] + np.eye(3)) / 2.0
-        col = int(np.argmax(np.diag(b)))
-        axis = b[:, col] / np.sqrt(max(b[col, col], 1e-12))
-        if np.dot(axis, vee[i]) < 0.0:
-            axis = -axis
-        out[i] = angle[i] * axis / np.linalg.norm(axis)
+    if np.any(near_pi):  # within 1e-4 rad of a half turn (rare): scipy, exact there (the hand-written axis from
+        out[near_pi] = matrix_to_rotvec(rot[near_pi])  # (R + I) / 2 was off by up to ~1e-5); speed is moot
     return out
 
 
@@ -415,9 +386,7 @@ def top_down_rotation(yaw: float = 0.0) -> np.ndarray:
     orientation in front of the base (joint1 = joint6 = 0): tool x along base -x, fingers closing along base
     +y. A parallel grasp at ``yaw`` equals one at ``yaw + pi`` (see ``gripper_flip`` in :func:`solve_ik`).
     """
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return rz @ _TOP_DOWN_0
+    return yaw_matrix(yaw) @ _TOP_DOWN_0
 
 
 @dataclass(frozen=True)
@@ -470,6 +439,8 @@ def _arm_pose_jacobian(q6: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def _orientation_error(rot: np.ndarray, target: np.ndarray, free_yaw: bool) -> tuple[np.ndarray, np.ndarray, float]:
     """World-frame error rotation vector, the rows of the angular part that count, and the error angle [rad]."""
     if free_yaw:
+        # the shortest-arc rotation vector taking tool z onto the target's, by hand like _rotation_log (per IK
+        # iteration; ``Rotation.align_vectors`` is a least-squares solver, far heavier for one vector pair)
         z, zt = rot[:, 2], target[:, 2]
         axis = np.cross(z, zt)
         sin, cos = float(np.linalg.norm(axis)), float(np.dot(z, zt))
