@@ -7,9 +7,11 @@ What runs
     * The player is a separate process (``t3dp bag play BAG --restamp``), as the camera driver is: it publishes
       the bag's raw CDR bytes at the recorded timing, scaled so that the clouds come at ``rate_hz``, with every
       header stamp shifted onto the system clock (stamp = the wall time the message is published).
-    * Perception runs in its own process (``python -m t3dp_nodes.perception_node``, as ``ros2 launch`` runs
-      it; ``--in-process``: in this process, as ``t3dp up`` does) and the policy in this process under a
-      SingleThreadedExecutor (its chunks in its worker thread), all with the Fast DDS profile
+    * What ``t3dp up`` runs by default: perception and the policy each in its own process, started exactly as
+      ``t3dp up`` starts them (:class:`t3dp_nodes.supervisor.Supervisor`: ``python -m t3dp_nodes.supervisor
+      NODE --ros-args --params-file ...``, each node's own ``main()`` and SingleThreadedExecutor, the policy's
+      chunks in its worker thread); this process only holds the probe that measures. ``--in-process``: both
+      nodes in this process (as ``t3dp up --single-process``). All with the Fast DDS profile
       ``config/fastdds_shm.xml`` (64 MiB shared-memory segment) unless ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set.
       The policy uses ``torch_threads`` = 1. A conditioned bundle gets its embedding from this process (the
       bundle's own text side, published latched), so the language node is not part of the timed path.
@@ -33,10 +35,11 @@ Reported (one JSON object)
     receipt here - cloud stamp [ms] (the perception stage with both DDS hops).
     ``latency_trend_ms`` / ``perception_trend_ms``: median latency of the second half minus the first, for
     chunks / observations (a growing queue shows as a large positive trend; ``queue_growing`` is true when
-    either is above 20 ms). ``cpu_percent_graph``: CPU time of this process
-    (perception + policy + executor) / wall time x 100 (``resource.getrusage``; 100 = one core);
-    ``cpu_percent_player`` / ``cpu_percent_perception``: the same for the player and (with
-    ``perception_process``) the perception process (psutil when installed, else null).
+    either is above 20 ms). ``cpu_percent_graph``: CPU time of the graph (the perception and policy processes;
+    ``--in-process``: this process) / wall time x 100 (100 = one core); ``cpu_percent_player`` /
+    ``cpu_percent_perception`` / ``cpu_percent_policy`` / ``cpu_percent_probe``: the same for the player, each
+    node process and this process (the probe) (psutil when installed, else null). ``policy_skipped`` /
+    ``policy_stale`` / ``policy_inference_*``: the policy's statistics (from its process's exit report).
     ``perception_clouds``: clouds perception processed (``/t3dp/points`` messages); ``observations``: of those,
     the ones paired with a joint state within ``max_state_age_ms`` (``/t3dp/observation``);
     ``load_average_1min``: the machine's load when the bench ended (other processes compete for the cores).
@@ -190,7 +193,7 @@ def _cpu_s() -> float:
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
                 frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
                 max_state_age_ms: float = 100.0, replan_every: int = -1, joint_states_per_frame: int = 8,
-                perception_process: bool = True, workdir: str | os.PathLike | None = None,
+                in_process: bool = False, workdir: str | os.PathLike | None = None,
                 progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
 
@@ -205,8 +208,9 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         replan_every: the policy's ``replan_every`` (-1: the bundle's ``n_action_steps``, as deployed; 1: a
             chunk for every observation, a stress test of the policy's newest-wins hand-off).
         torch_threads: the policy's intra-op threads.
-        perception_process: run perception in its own process (as ``ros2 launch`` does: one process per node,
-            no GIL shared with the policy); False: perception and policy in this process (as ``t3dp up``).
+        in_process: perception and the policy in this process (as ``t3dp up --single-process``); False (the
+            default): each in its own process, started as ``t3dp up`` starts them
+            (:class:`t3dp_nodes.supervisor.Supervisor`; their logs under ``workdir/logs``).
         max_state_age_ms: the perception node's pairing window [ms] (100 = the deployed value; a larger one
             keeps clouds from being rejected when joint states lag on a loaded machine).
         workdir: where the bag / bundle are written (default: a temporary folder, removed afterwards).
@@ -231,7 +235,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             raise BenchGraphError(f"loops must be >= 1, got {loops}")
         result = _run(bag_path, bundle_path, play_rate=play_rate, loops=loops, torch_threads=torch_threads,
                       replan_every=replan_every,
-                      max_state_age_ms=max_state_age_ms, perception_process=perception_process, progress=progress)
+                      max_state_age_ms=max_state_age_ms, in_process=in_process, progress=progress,
+                      log_dir=work / "logs")
         result.update({
             "bag": str(bag_path) if bag is not None else f"twin reach, {frames} frames (recorded by the bench)",
             "bundle": str(bundle_path) if bundle is not None else "untrained cpu preset (global variant, cond_dim 256)",
@@ -239,7 +244,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             "fastdds_profile": profile,
             "torch_threads": torch_threads,
             "max_state_age_ms": max_state_age_ms,
-            "processes": "player | perception | policy" if perception_process else "player | perception + policy",
+            "processes": "player | perception + policy (single process)" if in_process
+                         else "player | perception | policy (process per node, as t3dp up)",
             "load_average_1min": round(os.getloadavg()[0], 2),
             "cpu_count": os.cpu_count(),
         })
@@ -250,7 +256,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
 
 
 def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_threads: int, replan_every: int,
-         max_state_age_ms: float, perception_process: bool, progress: bool) -> dict[str, Any]:
+         max_state_age_ms: float, in_process: bool, progress: bool, log_dir: Path) -> dict[str, Any]:
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
@@ -261,36 +267,46 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     from t3dp_nodes import qos
     from t3dp_nodes.conversions import stamp_to_ns
     from t3dp_nodes.embedding_msg import embedding_to_msg
-    from t3dp_nodes.perception_node import PerceptionNode, observation_from_msg
-    from t3dp_nodes.policy_node import PolicyNode
+    from t3dp_nodes.perception_node import observation_from_msg
     from t3dp_nodes.runner import make_executor
+    from t3dp_nodes.supervisor import LifecycleWatch, Supervisor, describe_exit
 
+    try:
+        import psutil
+    except ImportError:  # psutil is optional
+        psutil = None
     SUCCESS = TransitionCallbackReturn.SUCCESS
+    meta = json.loads((bundle_path / "bundle.json").read_text())
+    needs_condition = int(meta.get("cond_dim", 0) or 0) > 0
+    perception_params = {"max_state_age_ms": float(max_state_age_ms), "calibration_file": str(TWIN_CALIBRATION_FILE)}
+    policy_params = {"bundle": str(bundle_path), "torch_threads": int(torch_threads), "max_observation_age_ms": 1000.0,
+                     "replan_every": int(replan_every)}
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     nodes: list = []
-    perception_proc: subprocess.Popen | None = None
+    sup: Supervisor | None = None
     executor = make_executor(1, context=ctx)
     spin_thread = None
     try:
-        perception = None
-        if perception_process:
-            perception_proc = subprocess.Popen(
-                [sys.executable, "-m", "t3dp_nodes.perception_node", "--ros-args", "-p",
-                 f"max_state_age_ms:={float(max_state_age_ms)}", "-p", f"calibration_file:={TWIN_CALIBRATION_FILE}"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        else:
-            perception = PerceptionNode(context=ctx, parameter_overrides=[
-                Parameter("max_state_age_ms", value=float(max_state_age_ms)),
-                Parameter("calibration_file", value=str(TWIN_CALIBRATION_FILE))])  # the bag is the twin's
-        policy = PolicyNode(context=ctx, parameter_overrides=[
-            Parameter("bundle", value=str(bundle_path)), Parameter("torch_threads", value=torch_threads),
-            Parameter("max_observation_age_ms", value=1000.0), Parameter("replan_every", value=int(replan_every))])
+        policy = None
         probe = rclpy.create_node("bench_graph_probe", context=ctx)
-        nodes = [n for n in (perception, policy, probe) if n is not None]
-        for node in nodes[:-1]:
-            if node.trigger_configure() != SUCCESS or node.trigger_activate() != SUCCESS:
-                raise BenchGraphError(f"{node.get_name()} failed to configure/activate (see its log)")
+        if in_process:  # as t3dp up --single-process
+            from t3dp_nodes.perception_node import PerceptionNode
+            from t3dp_nodes.policy_node import PolicyNode
+
+            perception = PerceptionNode(context=ctx, parameter_overrides=[
+                Parameter(k, value=v) for k, v in perception_params.items()])  # the bag is the twin's
+            policy = PolicyNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in policy_params.items()])
+            nodes = [perception, policy]
+            for node in nodes:
+                if node.trigger_configure() != SUCCESS or node.trigger_activate() != SUCCESS:
+                    raise BenchGraphError(f"{node.get_name()} failed to configure/activate (see its log)")
+        else:  # as t3dp up: a process per node, the same child command and parameter files
+            sup = Supervisor(log_dir, params_file=None, echo=False,
+                             log=(lambda line: print(f"bench graph: {line}", file=sys.stderr)) if progress else (lambda line: None))
+            sup.start("perception", {**perception_params, "autostart": True})
+            sup.start("policy", {**policy_params, "autostart": True})
+        nodes.append(probe)
         rx: list[tuple[int, int]] = []  # (receipt ns on the system clock, header stamp ns)
         lock = threading.Lock()
 
@@ -321,64 +337,96 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         probe.create_subscription(Float32MultiArray, graph.OBSERVATION, on_observation, qos.OBSERVATION)
         status_lines: list[str] = []
         probe.create_subscription(String, graph.STATUS, lambda m: status_lines.append(m.data), qos.STATUS)
-        if policy.logic.needs_condition:
-            from t3dp_core.bags import read_messages
-
-            texts = [m.data for _, _, m in read_messages(bag, topics=(graph.INSTRUCTION,))]
-            text = texts[0] if texts else "Move the gripper to x 30 cm, y 0 cm, z 5 cm."
-            emb_pub = probe.create_publisher(Float32MultiArray, graph.EMBEDDING, qos.LATCHED)
-            emb_pub.publish(embedding_to_msg(policy.bundle.condition(text), fingerprint=policy.bundle.fingerprint,
-                                             instruction=text))
         for node in nodes:
             executor.add_node(node)
         spin_thread = threading.Thread(target=executor.spin, daemon=True)
         spin_thread.start()
+        if sup is not None:
+            watch = LifecycleWatch(probe)
+            deadline = time.monotonic() + 180.0
+            while not all(watch.state(n) == "active" for n in ("perception", "policy")):
+                for node in sup.poll():
+                    raise BenchGraphError(f"{node.name} failed to come up ({describe_exit(node.returncode)}):\n"
+                                          f"{sup.tail(node.name)}")
+                if time.monotonic() > deadline:
+                    raise BenchGraphError("perception / policy did not become active within 180 s")
+                time.sleep(0.1)
+        if needs_condition:
+            from t3dp_core.bags import read_messages
+
+            texts = [m.data for _, _, m in read_messages(bag, topics=(graph.INSTRUCTION,))]
+            text = texts[0] if texts else "Move the gripper to x 30 cm, y 0 cm, z 5 cm."
+            if policy is not None:
+                condition, fingerprint = policy.bundle.condition(text), policy.bundle.fingerprint
+            else:
+                from t3dp_core.bundle import PolicyBundle
+
+                own = PolicyBundle.load(bundle_path)  # its text side, here: not on the timed path
+                condition, fingerprint = own.condition(text), own.fingerprint
+                del own
+            emb_pub = probe.create_publisher(Float32MultiArray, graph.EMBEDDING, qos.LATCHED)
+            emb_pub.publish(embedding_to_msg(condition, fingerprint=fingerprint, instruction=text))
         deadline = time.monotonic() + 30.0
         while not probe.count_publishers(graph.OBSERVATION):
-            if time.monotonic() > deadline or (perception_proc is not None and perception_proc.poll() is not None):
+            if time.monotonic() > deadline or (sup is not None and sup.poll()):
                 raise BenchGraphError("the perception node did not come up")
             time.sleep(0.05)
-        deadline = time.monotonic() + 10.0
-        while policy.logic is not None and policy.logic.needs_condition and policy.logic.embedding is None:
+        deadline = time.monotonic() + 20.0
+        while needs_condition and not any(line.startswith("policy: info: embedding accepted") for line in status_lines):
             if time.monotonic() > deadline:
-                raise BenchGraphError("the policy did not receive the embedding")
+                raise BenchGraphError("the policy did not accept the embedding; status: " + " | ".join(status_lines[-5:]))
             time.sleep(0.02)
         cmd = [sys.executable, "-m", "t3dp", "bag", "play", str(bag), "--rate", f"{play_rate:.6f}", "--restamp",
                "--topics", CLOUD_TOPIC, JOINT_STATE_TOPIC, "--wait-for-subscribers", "15", "--json"]
         if loops > 1:
             cmd += ["--loops", str(loops)]
+
+        def cpu_of(pid: int | None) -> Any:
+            if psutil is None or pid is None:
+                return None
+            try:
+                return psutil.Process(pid)
+            except psutil.Error:
+                return None
+
+        def cpu_s(proc: Any) -> float:
+            try:
+                ct = proc.cpu_times()
+                return ct.user + ct.system
+            except psutil.Error:  # the process just ended
+                return 0.0
+
+        graph_procs = {n: cpu_of(sup.nodes[n].pid) for n in ("perception", "policy")} if sup is not None else {}
+        graph_cpu0 = {n: cpu_s(p) for n, p in graph_procs.items() if p is not None}
         cpu0, wall0 = _cpu_s(), time.perf_counter()
         player = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env={**os.environ, "OMP_NUM_THREADS": "1"})
-        player_cpu = None
-        try:
-            import psutil
-
-            proc = psutil.Process(player.pid)
-        except ImportError:  # psutil is optional
-            proc = None
+        proc = cpu_of(player.pid)
         cpu_player_s = 0.0
-        perc = psutil.Process(perception_proc.pid) if (proc is not None and perception_proc is not None) else None
-        perc_cpu0 = sum(perc.cpu_times()[:2]) if perc is not None else 0.0
         while player.poll() is None:
             if proc is not None:
-                try:
-                    ct = proc.cpu_times()
-                    cpu_player_s = ct.user + ct.system
-                except psutil.Error:  # the process just ended
-                    pass
+                cpu_player_s = max(cpu_player_s, cpu_s(proc))
+            if sup is not None:
+                for node in sup.poll():
+                    player.kill()
+                    raise BenchGraphError(f"{node.name} died during the bench ({describe_exit(node.returncode)}):\n"
+                                          f"{sup.tail(node.name)}")
             time.sleep(0.05)
-        perc_cpu = (sum(perc.cpu_times()[:2]) - perc_cpu0) if perc is not None else None
+        graph_cpu = {n: cpu_s(p) - graph_cpu0.get(n, 0.0) for n, p in graph_procs.items() if p is not None}
         out, err = player.communicate()
         time.sleep(0.3)  # let the last chunk arrive
         wall = time.perf_counter() - wall0
-        cpu_graph = _cpu_s() - cpu0
+        cpu_here = _cpu_s() - cpu0
         if player.returncode != 0:
             raise BenchGraphError(f"player failed (exit {player.returncode}): {err.strip()[-2000:]}")
         play = json.loads(out.strip().splitlines()[-1])
-        if proc is not None:
-            player_cpu = 100.0 * cpu_player_s / max(play.get("wall_s", wall), 1e-9)
-        stats = policy.stats()
+        player_cpu = 100.0 * cpu_player_s / max(play.get("wall_s", wall), 1e-9) if proc is not None else None
+        if policy is not None:
+            stats = policy.stats()
+        else:  # the policy process's exit report (t3dp_nodes.supervisor)
+            sup.stop()
+            reports = sup.reports("policy")
+            stats = (reports[-1] or {}).get("policy", {}) if reports else {}
         with lock:
             data = list(rx)
         if not data:
@@ -390,6 +438,11 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         obs_trend = _trend(olat)
         span_s = (data[-1][0] - data[0][0]) / 1e9
         clouds = int(play["published"].get(CLOUD_TOPIC, 0))
+        n_action_steps = int(meta.get("policy", {}).get("n_action_steps", 8))
+
+        def pct(v: float | None) -> float | None:
+            return None if v is None else round(100.0 * v / wall, 1)
+
         return {
             "p50_ms": round(float(np.percentile(lat, 50)), 2),
             "p99_ms": round(float(np.percentile(lat, 99)), 2),
@@ -404,7 +457,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             "observations": counts["observations"],
             "perception_p50_ms": round(float(np.percentile(olat, 50)), 2) if olat.size else None,
             "perception_p99_ms": round(float(np.percentile(olat, 99)), 2) if olat.size else None,
-            "replan_every": int(replan_every) if replan_every > 0 else int(policy.bundle.config.n_action_steps),
+            "replan_every": int(replan_every) if replan_every > 0 else n_action_steps,
             "policy_skipped": stats.get("skipped"),
             "policy_stale": stats.get("stale"),
             "policy_inference_p50_ms": stats.get("inference_p50_ms"),
@@ -412,19 +465,17 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             "latency_trend_ms": round(trend, 2),
             "perception_trend_ms": round(obs_trend, 2),
             "queue_growing": bool(trend > 20.0 or obs_trend > 20.0),
-            "cpu_percent_graph": round(100.0 * cpu_graph / wall, 1),
+            "cpu_percent_graph": pct(cpu_here) if in_process else (pct(sum(graph_cpu.values())) if graph_cpu else None),
             "cpu_percent_player": None if player_cpu is None else round(player_cpu, 1),
-            "cpu_percent_perception": None if perc_cpu is None else round(100.0 * perc_cpu / wall, 1),
+            "cpu_percent_perception": pct(graph_cpu.get("perception")),
+            "cpu_percent_policy": pct(graph_cpu.get("policy")),
+            "cpu_percent_probe": None if in_process else pct(cpu_here),
             "player_max_late_ms": play.get("max_late_ms"),
             "target_p99_ms": 100.0,
         }
     finally:
-        if perception_proc is not None:
-            perception_proc.terminate()
-            try:
-                perception_proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                perception_proc.kill()
+        if sup is not None:
+            sup.stop()
         executor.shutdown()
         if spin_thread is not None:
             spin_thread.join(timeout=5.0)

@@ -1,33 +1,62 @@
-"""Bring-up of the whole deployment graph in one process (``t3dp up``).
+"""Bring-up of the whole deployment graph (``t3dp up``): one OS process per node, supervised.
 
     result = run_graph(GraphOptions(config="config/params.yaml", twin="reach", bundle="runs/reach/bundle",
                                     duration_s=10.0))
     print(result.summary_lines())
 
-Nodes (one rclpy context, one executor, single-threaded unless ``num_threads`` > 1:
-:func:`t3dp_nodes.runner.make_executor`): ``perception``, ``language`` (skipped for a ``none``-variant
-bundle), ``policy``, ``bridge``, and optionally ``twin`` (:mod:`t3dp_nodes.twin_node`) and ``viz``
-(:mod:`t3dp_nodes.viz_node`). Parameters come from the params file (``config/params.yaml``: one
-``/**/<node>:`` section per node) with these overrides, which win over the file:
+Nodes: ``perception``, ``language`` (skipped for a ``none``-variant bundle), ``policy``, ``bridge``, and
+optionally ``twin`` (:mod:`t3dp_nodes.twin_node`) and ``viz`` (:mod:`t3dp_nodes.viz_node`). Parameters come from
+the params file (``config/params.yaml``: one ``/**/<node>:`` section per node) with these overrides, which win
+over the file:
 
 * ``policy.bundle`` = ``bundle`` when given; ``language.text_encoder`` = the policy's bundle folder (so the
   embedding carries the bundle's fingerprint) and ``language.task`` = the twin's task, else the bundle's task;
 * with a twin: ``use_sim_time`` true on every node but the twin (the twin publishes ``/clock``), ``twin.task``,
   ``twin.instruction`` = ``instruction`` and ``twin.episodes``;
-* ``viz.rrd`` = ``rrd``.
+* ``viz.rrd`` = ``rrd``;
+* ``overrides`` (``{node: {name: value}}``) win over all of the above.
+
+Processes (the default)
+    Each node is its own process, started by :class:`t3dp_nodes.supervisor.Supervisor` as
+    ``python -m t3dp_nodes.supervisor NODE --ros-args --params-file CONFIG --params-file LOG_DIR/params/NODE.yaml``
+    (the node module's own ``main()``; the second file holds the overrides above, plus ``autostart: true``, so each
+    child's main configures and activates it, also after a restart). This process keeps one small rclpy node
+    (``t3dp_up``) that publishes the instruction, calls ``/t3dp/enable``, counts bridge commands, records the
+    bag and watches the graph. Logs: ``LOG_DIR/NODE.log`` per node (default ``LOG_DIR``: a new folder under
+    ``$ROS_LOG_DIR`` or ``~/.ros/log``, ``t3dp_up/<date>-<time>-*``), each line also on stderr prefixed
+    ``[NODE]``. The summary comes from each child's exit report (``LOG_DIR/NODE.<n>.json``: the policy's
+    statistics, the twin's episodes; :mod:`t3dp_nodes.supervisor` says why files rather than topics).
+
+    Order: perception, policy, language, bridge (and viz) start together; each lifecycle node must reach
+    ``active`` (asked over ``/<node>/get_state``) within ``startup_timeout_s``, else -- or when one exits first
+    -- the bring-up stops every child and raises :class:`GraphError` naming the node, its exit code and the last
+    lines of its log. Then the instruction is published, the twin starts (``--duration`` counts from its first
+    ``/clock``) and, **only when running against the twin** (or with ``enable_bridge``), the bridge is enabled
+    through ``/t3dp/enable``. On the real robot the bridge stays disabled until the operator calls
+    ``/t3dp/enable`` (``ros2 service call /t3dp/enable std_srvs/srv/SetBool "{data: true}"``).
+
+    Supervision: a node whose process ends while the graph runs (crash, kill -9) is reported at once (one line:
+    the node, its exit code) and restarted -- at most ``max_restarts`` times within ``restart_window_s``; one more
+    death and the graph is stopped and :attr:`GraphResult.error` says why (``t3dp up`` exits 1). The restarted
+    node is configured and activated by its own main; its time back in the loop (from the death to its first
+    output: a chunk for the policy, an observation for perception, an embedding for the language node, a
+    command for an enabled bridge, ``/clock`` for the twin) is logged and kept in :attr:`GraphResult.restarts`.
+    A restarted bridge is re-enabled only against the twin: on the robot it stays **disabled** (one log line
+    says so) until the operator enables it again.
+
+    Stopping (duration, the twin's episodes done, Ctrl-C / SIGTERM, ``stop``): SIGINT to every child, SIGTERM to
+    those still running after ``stop_grace_s``, SIGKILL 5 s later.
+
+``single_process`` (``t3dp up --single-process``, for debugging in one interpreter): every node in this
+process, one rclpy context and executor (single-threaded unless ``num_threads`` > 1:
+:func:`t3dp_nodes.runner.make_executor`), with the same order, overrides and summary, and no supervision.
 
 Transport: ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set to ``config/fastdds_shm.xml`` (64 MiB shared-memory
-segment for 640x480 clouds) unless already set, before the context is created.
+segment for 640x480 clouds) unless already set, before any context is created (the children inherit it).
 
-Order: every lifecycle node is configured, then activated (a failure stops the bring-up with the node's name);
-then ``instruction`` (or, with a twin and no instruction, the twin target's instruction) is published on
-``/t3dp/instruction`` (reliable, transient local); then, **only when running against the twin** (or with
-``enable_bridge``), the bridge is enabled through ``/t3dp/enable``. On the real robot the bridge stays disabled
-until the operator calls ``/t3dp/enable`` (``ros2 service call /t3dp/enable std_srvs/srv/SetBool "{data: true}"``).
-
-The graph runs until ``duration_s`` of wall time after bring-up (0: no limit), until the twin finished its episodes, or until
-Ctrl-C / an external shutdown; :class:`GraphResult` then holds the per-episode final error and success and the
-policy's latency figures.
+The graph runs until ``duration_s`` of wall time after bring-up (0: no limit), until the twin finished its
+episodes, or until Ctrl-C / an external shutdown; :class:`GraphResult` then holds the per-episode final error
+and success and the policy's latency figures.
 """
 
 from __future__ import annotations
@@ -35,11 +64,17 @@ from __future__ import annotations
 from t3dp_core import graph
 
 import json
+import os
+import re
+import signal
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
+
+import numpy as np
 
 from t3dp_core.paths import PARAMS_FILE as DEFAULT_PARAMS_FILE
 from t3dp_nodes.transport import use_shm_profile
@@ -47,7 +82,7 @@ from t3dp_nodes.runner import make_executor
 
 
 class GraphError(RuntimeError):
-    """The graph could not be brought up (bad options, a node failed to configure or activate)."""
+    """The graph could not be brought up (bad options, a node failed to configure, activate or start)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,8 +98,15 @@ class GraphOptions:
     rrd: Rerun recording file (starts the viz node).
     bag: record the graph's topics into this new bag.
     enable_bridge: enable the bridge after activation; None = only with the twin.
-    num_threads: executor threads (1: SingleThreadedExecutor; the nodes' long work runs in their worker threads).
+    num_threads: executor threads of the single process (1: SingleThreadedExecutor); each child process runs
+        its node's own executor.
     overrides: extra per-node parameter overrides ``{node: {name: value}}`` (win over everything above).
+    single_process: every node in this process (debugging) instead of a process per node.
+    log_dir: per-node logs, parameter files and exit reports (None: a new folder under ``~/.ros/log/t3dp_up``).
+    max_restarts / restart_window_s: a node that dies is restarted at most this often within this window [s].
+    startup_timeout_s: longest wait for a node to become active (model loading on a loaded machine) [s].
+    stop_grace_s: SIGINT -> SIGTERM wait when stopping the children [s] (then SIGKILL after 5 s more).
+    echo_node_logs: copy every child's log lines to stderr, prefixed ``[NODE]``.
     """
 
     config: str | Path | None = DEFAULT_PARAMS_FILE
@@ -80,12 +122,21 @@ class GraphOptions:
     enable_bridge: bool | None = None
     num_threads: int = 1
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    single_process: bool = False
+    log_dir: str | Path | None = None
+    max_restarts: int = 3
+    restart_window_s: float = 60.0
+    startup_timeout_s: float = 180.0
+    stop_grace_s: float = 10.0
+    echo_node_logs: bool = True
 
 
 @dataclass
 class GraphResult:
     """Outcome of :func:`run_graph`: twin episodes (finished ones; plus the running one when stopped early,
-    marked ``complete`` false), policy statistics (:meth:`PolicyNode.stats`), bridge commands seen, wall time."""
+    marked ``complete`` false), policy statistics (:meth:`PolicyNode.stats`), bridge commands seen, wall time;
+    with processes also the restarts (node, exit code, seconds from the death to active and back in the loop),
+    ``error`` (why the supervisor gave up; None) and the log folder."""
 
     episodes: list[dict[str, Any]]
     policy: dict[str, Any]
@@ -94,6 +145,10 @@ class GraphResult:
     stop_reason: str
     bridge_enabled: bool
     bag_counts: dict[str, int] | None = None
+    restarts: list[dict[str, Any]] = field(default_factory=list)
+    error: str | None = None
+    mode: str = "processes"
+    log_dir: str | None = None
 
     def summary_lines(self, *, first_episode: int = 1) -> list[str]:
         """Printable summary; episodes are numbered from ``first_episode`` (a caller running several graphs)."""
@@ -115,31 +170,487 @@ class GraphResult:
         )
         lines.append(f"bridge: {'enabled' if self.bridge_enabled else 'disabled'}, {self.commands} commands; "
                      f"stopped after {self.wall_s:.1f} s ({self.stop_reason})")
+        for r in self.restarts:
+            back = "not back before the end" if r.get("back_s") is None else f"back in the loop after {r['back_s']:.1f} s"
+            active = "" if r.get("active_s") is None else f", active after {r['active_s']:.1f} s"
+            lines.append(f"restart: {r['node']} ({r['exit']}) {back}{active}")
         if self.bag_counts is not None:
             lines.append("bag: " + json.dumps(self.bag_counts))
+        if self.error:
+            lines.append(f"error: {self.error.splitlines()[0]}")
         return lines
 
     def to_dict(self) -> dict[str, Any]:
         return {"episodes": self.episodes, "policy": self.policy, "commands": self.commands, "wall_s": self.wall_s,
-                "stop_reason": self.stop_reason, "bridge_enabled": self.bridge_enabled, "bag_counts": self.bag_counts}
+                "stop_reason": self.stop_reason, "bridge_enabled": self.bridge_enabled, "bag_counts": self.bag_counts,
+                "restarts": self.restarts, "error": self.error, "mode": self.mode, "log_dir": self.log_dir}
 
 
 def _bundle_meta(path: str | Path) -> dict[str, Any]:
     meta_path = Path(path).expanduser() / "bundle.json"
     if not meta_path.is_file():
-        raise GraphError(f"not a bundle folder: {path} (no bundle.json)")
-    return json.loads(meta_path.read_text())
+        raise GraphError(f"policy: not a bundle folder: {path} (no bundle.json)")
+    try:
+        return json.loads(meta_path.read_text())
+    except ValueError as exc:
+        raise GraphError(f"policy: {meta_path}: not valid JSON ({exc})") from None
 
 
-def _episode_dict(result: Any, *, complete: bool) -> dict[str, Any]:
-    return {"index": result.index, "success": result.success, "final_error_m": result.final_error_m,
-            "spec": [round(v, 4) for v in result.spec], "duration_s": result.duration_s,
-            "commands": result.commands, "complete": complete}
+def _check(options: GraphOptions) -> tuple[Path | None, bool, bool]:
+    """(params file, with the twin, enable the bridge) after checking the options."""
+    from t3dp_core.tasks import TASKS
+
+    if options.duration_s < 0:
+        raise GraphError(f"duration_s must be >= 0 [s], got {options.duration_s}")
+    if options.twin is not None and options.twin not in TASKS:
+        raise GraphError(f"unknown twin task {options.twin!r}; choose from {', '.join(TASKS)}")
+    config = Path(options.config) if options.config is not None else None
+    if config is not None and not config.is_file():
+        raise GraphError(f"params file not found: {config}")
+    sim = options.twin is not None
+    return config, sim, options.enable_bridge if options.enable_bridge is not None else sim
+
+
+def file_params(config: Path | None, node: str) -> dict[str, Any]:
+    """``node``'s parameters in the params file (sections ``/**``, ``/**/<node>``, ``<node>``, ``/<node>``)."""
+    if config is None:
+        return {}
+    import yaml
+
+    try:
+        doc = yaml.safe_load(config.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise GraphError(f"params file {config} is not valid YAML: {exc}") from None
+    merged: dict[str, Any] = {}
+    for key in ("/**", "**", f"/**/{node}", node, f"/{node}"):
+        section = doc.get(key) if isinstance(doc, dict) else None
+        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
+            merged.update(section["ros__parameters"])
+    return merged
 
 
 def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
               stop: threading.Event | None = None) -> GraphResult:
     """Bring the graph up, run it, take it down (see the module doc). ``stop`` ends the run when set."""
+    if options.single_process:
+        return _run_single_process(options, log=log, stop=stop)
+    return _run_processes(options, log=log, stop=stop)
+
+
+# ------------------------------------------------------------------------------------------------ processes
+_EPISODE_LINE = re.compile(
+    r"^twin: info: episode (?P<k>\d+)(?:/(?P<n>\d+))? done: (?P<ok>success|failure), final error (?P<err>\S+) m "
+    r"\(\S+, target \[(?P<spec>[^\]]*)\] m, (?P<dur>\S+) s sim, (?P<cmds>\d+) commands\)")
+
+
+def episode_from_status(line: str) -> tuple[dict[str, Any], bool] | None:
+    """(episode dict, last episode?) of the twin's ``episode k/n done: ...`` status line; None for other lines."""
+    m = _EPISODE_LINE.match(line)
+    if m is None:
+        return None
+    k = int(m["k"])
+    spec = [round(float(v), 4) for v in m["spec"].split(",") if v.strip()]
+    ep = {"index": k - 1, "success": m["ok"] == "success", "final_error_m": float(m["err"]), "spec": spec,
+          "duration_s": float(m["dur"]), "commands": int(m["cmds"]), "complete": True}
+    return ep, m["n"] is not None and k >= int(m["n"])
+
+
+def _default_log_dir() -> Path:
+    base = Path(os.environ["ROS_LOG_DIR"]) if os.environ.get("ROS_LOG_DIR") else \
+        Path(os.environ.get("ROS_HOME") or "~/.ros").expanduser() / "log"
+    root = base / "t3dp_up"
+    root.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%d-%H%M%S-"), dir=root))
+
+
+class _Stopped(Exception):
+    """``stop`` was set (or the context shut down) during the bring-up."""
+
+
+class _Watch:
+    """What the supervisor hears from the graph (callbacks in the executor thread, read by the main loop)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.last: dict[str, float] = {}  # what -> monotonic time of the last message
+        self.counts: dict[str, int] = {}
+        self.episodes: list[tuple[int, dict[str, Any]]] = []  # (twin process, episode) from the status lines
+        self.twin_process = 0
+        self.twin_finished = False
+        self.policy_ms: list[float] = []
+        self.graph_ms: list[float] = []
+
+    def seen(self, what: str) -> Callable[[Any], None]:
+        def cb(_msg: Any) -> None:
+            now = time.monotonic()
+            with self.lock:
+                self.last[what] = now
+                self.counts[what] = self.counts.get(what, 0) + 1
+        return cb
+
+    def since(self, what: str, t: float) -> bool:
+        with self.lock:
+            return self.last.get(what, -1.0) > t
+
+    def count(self, what: str) -> int:
+        with self.lock:
+            return self.counts.get(what, 0)
+
+    def on_status(self, msg: Any) -> None:
+        parsed = episode_from_status(msg.data)
+        if parsed is not None:
+            with self.lock:
+                self.episodes.append((self.twin_process, parsed[0]))
+                self.twin_finished = self.twin_finished or parsed[1]
+
+    def series(self, into: list[float]) -> Callable[[Any], None]:
+        def cb(msg: Any) -> None:
+            with self.lock:
+                into.append(float(msg.data))
+        return cb
+
+
+#: What shows a restarted node is back in the loop: its first output after its death.
+_BACK = {"policy": ("chunk", "first chunk"), "perception": ("observation", "first observation"),
+         "language": ("embedding", "first embedding"), "twin": ("clock", "first /clock")}
+
+
+def _policy_summary(reports: list[dict[str, Any] | None], watch: _Watch) -> dict[str, Any]:
+    """The policy's figures: its one process's stats; over restarts the counters summed over the exit reports
+    and the latency percentiles from ``/t3dp/policy_latency_ms`` / ``/t3dp/graph_latency_ms`` (every process);
+    from the topics alone when no report came back."""
+    stats = [r["policy"] for r in reports if r and r.get("policy")]
+    if len(reports) == 1 and len(stats) == 1:
+        return stats[0]
+    out: dict[str, Any] = {}
+    for s in stats:
+        for k, v in s.items():
+            if isinstance(v, int) and not isinstance(v, bool):
+                out[k] = out.get(k, 0) + v
+    with watch.lock:
+        pol, gra = list(watch.policy_ms), list(watch.graph_ms)
+    if len(stats) < len(reports):  # a process wrote no report (killed): count chunks on the topic
+        out["chunks"] = max(out.get("chunks", 0), watch.count("chunk"))
+    for key, values in (("inference", pol), ("graph", gra)):
+        out[f"{key}_p50_ms"] = float(np.percentile(values, 50)) if values else None
+        out[f"{key}_p99_ms"] = float(np.percentile(values, 99)) if values else None
+    out["processes"] = len(reports)
+    return out
+
+
+def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
+                   stop: threading.Event | None) -> GraphResult:
+    """The default: a process per node under a :class:`~t3dp_nodes.supervisor.Supervisor` (module doc)."""
+    use_shm_profile()
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float32, Float32MultiArray, String
+    from std_srvs.srv import SetBool
+    from trajectory_msgs.msg import JointTrajectory
+
+    from t3dp_core.tasks import TASKS, get_task
+    from t3dp_nodes import qos
+    from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
+    from t3dp_nodes.supervisor import LIFECYCLE_NODES, NODE_MODULES, LifecycleWatch, Supervisor, describe_exit
+
+    config, sim, enable = _check(options)
+    if options.max_restarts < 0 or options.restart_window_s <= 0 or options.startup_timeout_s <= 0:
+        raise GraphError("max_restarts must be >= 0, restart_window_s and startup_timeout_s > 0")
+    in_file = {n: file_params(config, n) for n in NODE_MODULES}
+
+    def node_params(name: str, base: dict[str, Any]) -> dict[str, Any]:
+        merged = {**base, **options.overrides.get(name, {})}
+        if sim and name != "twin":
+            merged.setdefault("use_sim_time", True)
+        if name in LIFECYCLE_NODES or name == "twin":
+            merged["autostart"] = True  # each child's main configures + activates it (twin: starts stepping)
+        return {k: str(v) if isinstance(v, Path) else v for k, v in merged.items()}
+
+    bundle = options.overrides.get("policy", {}).get("bundle") or options.bundle or in_file["policy"].get("bundle")
+    if not bundle:
+        raise GraphError("no bundle: pass --bundle or set policy.bundle in the params file")
+    meta = _bundle_meta(bundle)
+    bundle = str(Path(bundle).expanduser().resolve())
+    task = options.twin or (meta.get("task") if meta.get("task") in TASKS else None)
+    params: dict[str, dict[str, Any]] = {"perception": node_params("perception", {}),
+                                         "policy": node_params("policy", {"bundle": bundle})}
+    with_language = meta.get("variant") != "none"
+    if with_language:
+        lang: dict[str, Any] = {"text_encoder": bundle}
+        if task is not None:
+            lang["task"] = task
+        params["language"] = node_params("language", lang)
+    params["bridge"] = node_params("bridge", {})
+    if options.rrd is not None:
+        params["viz"] = node_params("viz", {"rrd": str(Path(options.rrd).expanduser().resolve())})
+    text = options.instruction
+    if sim:
+        twin_over: dict[str, Any] = {"task": options.twin}
+        if options.instruction:
+            twin_over["instruction"] = options.instruction
+        if options.episodes is not None:
+            twin_over["episodes"] = int(options.episodes)
+        params["twin"] = node_params("twin", twin_over)
+        if text is None and with_language:
+            from t3dp_nodes.twin_node import TwinNodeError, resolve_spec
+
+            values = {**in_file["twin"], **params["twin"]}
+            try:
+                spec = resolve_spec(get_task(options.twin), spec=str(values.get("spec") or ""),
+                                    instruction=str(values.get("instruction") or ""))
+            except TwinNodeError as exc:
+                raise GraphError(f"twin: {exc}") from None
+            text = get_task(options.twin).format_instruction(spec)
+    period = float(meta.get("control_period_s", 0.1))
+    bridge_hz = float({**in_file["bridge"], **params["bridge"]}.get("control_rate_hz", 10.0))
+    if abs(bridge_hz * period - 1.0) > 0.05:
+        log(f"warning: bridge control_rate_hz {bridge_hz:g} does not match the bundle's control period "
+            f"{period:g} s: every chunk will be rejected")
+    log_dir = Path(options.log_dir) if options.log_dir is not None else _default_log_dir()
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    helper = rclpy.create_node("t3dp_up", context=ctx)
+    executor = make_executor(1, context=ctx)
+    executor.add_node(helper)
+    spin_error: list[BaseException] = []
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            spin_error.append(exc)
+
+    spin_thread = threading.Thread(target=spin, name="t3dp-up-executor", daemon=True)
+    spin_thread.start()
+    watch = _Watch()
+    helper.create_subscription(JointState, graph.JOINT_COMMANDS, watch.seen("command"), qos.JOINT_COMMAND, raw=True)
+    helper.create_subscription(JointTrajectory, graph.ACTION_CHUNK, watch.seen("chunk"), qos.ACTION_CHUNK, raw=True)
+    helper.create_subscription(Float32MultiArray, graph.OBSERVATION, watch.seen("observation"), qos.OBSERVATION, raw=True)
+    helper.create_subscription(Float32MultiArray, graph.EMBEDDING, watch.seen("embedding"), qos.LATCHED, raw=True)
+    helper.create_subscription(Clock, graph.CLOCK, watch.seen("clock"), qos.SERIES, raw=True)
+    helper.create_subscription(String, graph.STATUS, watch.on_status, qos.STATUS)
+    helper.create_subscription(Float32, graph.POLICY_LATENCY, watch.series(watch.policy_ms), qos.SERIES)
+    helper.create_subscription(Float32, graph.GRAPH_LATENCY, watch.series(watch.graph_ms), qos.SERIES)
+    lifecycle = LifecycleWatch(helper)
+    enable_client = helper.create_client(SetBool, graph.ENABLE)
+    sup = Supervisor(log_dir, params_file=config, log=log, echo=options.echo_node_logs,
+                     sigint_grace_s=options.stop_grace_s, max_restarts=options.max_restarts,
+                     window_s=options.restart_window_s)
+    recorder = None
+    t_start = time.monotonic()
+    stop_reason = "finished"
+    enabled = False
+    error: str | None = None
+    restarts: list[dict[str, Any]] = []
+
+    def died(name: str) -> GraphError:
+        node = sup.nodes[name]
+        return GraphError(f"{name} failed to come up ({describe_exit(node.returncode)}); last lines of its log "
+                          f"{node.log_path}:\n{sup.tail(name)}")
+
+    def is_up(name: str) -> bool:
+        if name in LIFECYCLE_NODES:
+            return lifecycle.state(name) == "active"
+        if name == "twin":
+            return watch.since("clock", sup.nodes[name].started_s)
+        return any(n == name for n, _ in helper.get_node_names_and_namespaces())
+
+    def wait_up(names: list[str]) -> None:
+        deadline = time.monotonic() + options.startup_timeout_s
+        while True:
+            for node in sup.poll():
+                raise died(node.name)
+            if spin_error:
+                raise GraphError(f"executor failed: {spin_error[0]!r}")
+            if signalled:
+                raise KeyboardInterrupt  # Ctrl-C during the bring-up: t3dp: interrupted (after the children stopped)
+            if (stop is not None and stop.is_set()) or not ctx.ok():
+                raise _Stopped
+            pending = [n for n in names if not is_up(n)]
+            if not pending:
+                return
+            if time.monotonic() > deadline:
+                raise GraphError("; ".join(
+                    f"{n} did not come up within {options.startup_timeout_s:g} s (lifecycle state: "
+                    f"{lifecycle.state(n) if n in LIFECYCLE_NODES else 'n/a'}); last lines of its log "
+                    f"{sup.nodes[n].log_path}:\n{sup.tail(n)}" for n in pending))
+            time.sleep(0.1)
+
+    def request_enable() -> Any:
+        if not enable_client.wait_for_service(timeout_sec=10.0):
+            raise GraphError("the bridge's /t3dp/enable service did not appear")
+        return enable_client.call_async(SetBool.Request(data=True))
+
+    pending: dict[str, dict[str, Any]] = {}  # restarted nodes not back in the loop yet
+    # Ctrl-C / SIGTERM stop the graph in order (the children have sessions of their own: the terminal's SIGINT
+    # reaches only this process); restored in the finally below.
+    signalled: list[str] = []
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        def on_signal(signum: int, _frame: Any) -> None:
+            signalled.append("interrupted" if signum == signal.SIGINT else "terminated")
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    try:
+        log(f"logs: {log_dir}")
+        first = [n for n in ("perception", "policy", "language", "bridge", "viz") if n in params]
+        for name in first:
+            sup.start(name, params[name])
+        wait_up(first)
+        log(f"graph up: {', '.join(first)} active ({time.monotonic() - t_start:.1f} s)")
+        if text and with_language:
+            pub = helper.create_publisher(String, graph.INSTRUCTION, qos.LATCHED)
+            pub.publish(String(data=text))
+            log(f"instruction: {text!r}")
+        if sim:
+            sup.start("twin", params["twin"])
+            wait_up(["twin"])
+        if options.bag is not None:
+            topics = list(options.bag_topics) if options.bag_topics is not None else list(GRAPH_TOPICS)
+            recorder = BagRecorder(helper, options.bag, topics=topics, discovery_timeout_s=0.0)
+        t_run = time.monotonic()  # --duration counts from here (bring-up excluded)
+        if enable:
+            future = request_enable()
+            deadline = time.monotonic() + 10.0
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not future.done() or not future.result().success:
+                why = future.result().message if future.done() else "no response"
+                raise GraphError(f"enabling the bridge failed: {why}")
+            enabled = True
+            log("bridge enabled (twin)" if sim else "bridge enabled")
+        else:
+            log("bridge disabled: enable it with ros2 service call /t3dp/enable std_srvs/srv/SetBool '{data: true}'")
+
+        while True:
+            now = time.monotonic()
+            for node in sup.poll():
+                name, code = node.name, node.returncode
+                lifecycle.forget(name)
+                if name == "twin":
+                    with watch.lock:
+                        watch.twin_process += 1
+                allowed = sup.may_restart(node, now)
+                budget = f"at most {options.max_restarts} per {options.restart_window_s:g} s"
+                if not allowed:
+                    error = (f"{name} died {sup.budgets[name].recent} times within {options.restart_window_s:g} s "
+                             f"({describe_exit(code)}; {budget}); last lines of its log {node.log_path}:\n{sup.tail(name)}")
+                    log(f"{name} died ({describe_exit(code)}) after {now - node.started_s:.1f} s: giving up "
+                        f"({sup.budgets[name].recent} deaths within {options.restart_window_s:g} s)")
+                    break
+                log(f"{name} died ({describe_exit(code)}) after {now - node.started_s:.1f} s: restarting it "
+                    f"(restart {node.incarnation + 1}; {budget})")
+                sup.restart(name)
+                if name in pending:  # died again before it was back: one entry per death
+                    restarts.append(pending.pop(name))
+                pending[name] = {"node": name, "exit": describe_exit(code), "exit_code": code, "died_s": now,
+                                 "active_s": None, "back_s": None, "enable": None}
+            if error is not None:
+                stop_reason = "gave up"
+                break
+            for name, rec in list(pending.items()):
+                t0 = rec["died_s"]
+                if name in LIFECYCLE_NODES and rec["active_s"] is None and lifecycle.state(name) == "active":
+                    rec["active_s"] = round(time.monotonic() - t0, 2)
+                    log(f"{name} active again {rec['active_s']:.1f} s after it died")
+                    if name == "bridge":
+                        if sim and enabled:
+                            rec["enable"] = request_enable()
+                        elif not sim:  # the robot: never re-enabled by t3dp up (safety)
+                            enabled = False
+                            log("bridge restarted: it stays DISABLED (re-enabled automatically only against the twin); "
+                                "enable it with ros2 service call /t3dp/enable std_srvs/srv/SetBool '{data: true}'")
+                if name == "bridge":
+                    fut = rec["enable"]
+                    if rec["active_s"] is not None and fut is None:
+                        back, what = True, "active (disabled)"
+                    elif fut is not None and fut.done():
+                        ok = fut.result() is not None and fut.result().success
+                        if not ok:
+                            enabled = False
+                            log(f"bridge restarted but re-enabling it failed: {fut.result().message if fut.result() else 'no answer'}")
+                            back, what = True, "active (enabling failed)"
+                        else:
+                            back, what = watch.since("command", t0), "first command"
+                    else:
+                        back, what = False, ""
+                elif name in _BACK:
+                    key, what = _BACK[name]
+                    back = watch.since(key, t0) and (name not in LIFECYCLE_NODES or rec["active_s"] is not None)
+                else:
+                    back, what = is_up(name), "node discovered"
+                if back:
+                    rec["back_s"] = round(time.monotonic() - t0, 2)
+                    rec["back_on"] = what
+                    log(f"{name} back in the loop {rec['back_s']:.1f} s after it died ({what})")
+                    rec.pop("enable", None)
+                    restarts.append(pending.pop(name))
+            if spin_error:
+                raise GraphError(f"executor failed: {spin_error[0]!r}")
+            if signalled:
+                stop_reason = signalled[0]
+                break
+            if not ctx.ok():
+                stop_reason = "external shutdown"
+                break
+            if stop is not None and stop.is_set():
+                stop_reason = "stopped"
+                break
+            if options.duration_s and time.monotonic() - t_run >= options.duration_s:
+                stop_reason = f"duration {options.duration_s:g} s"
+                break
+            if sim and watch.twin_finished:
+                stop_reason = "twin episodes done"
+                break
+            time.sleep(0.05)
+    except _Stopped:
+        stop_reason = "stopped" if ctx.ok() else "external shutdown"
+    finally:
+        for rec in pending.values():
+            rec.pop("enable", None)
+            restarts.append(rec)
+        sup.stop()
+        bag_counts = None
+        if recorder is not None:
+            recorder.close()
+            bag_counts = dict(recorder.counts)
+        executor.shutdown(timeout_sec=5.0)
+        spin_thread.join(timeout=5.0)
+        helper.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    for rec in restarts:
+        rec.pop("died_s", None)
+    episodes: list[dict[str, Any]] = []
+    if sim:
+        with watch.lock:
+            heard = list(watch.episodes)
+        for k, report in enumerate(sup.reports("twin")):
+            if report is not None and "episodes" in report:
+                episodes += report["episodes"]
+            else:  # no exit report (killed): the episodes its status lines announced
+                episodes += [ep for proc, ep in heard if proc == k]
+        for i, ep in enumerate(episodes):
+            ep["index"] = i
+    commands = watch.count("command")
+    return GraphResult(episodes=episodes, policy=_policy_summary(sup.reports("policy"), watch), commands=commands,
+                       wall_s=round(time.monotonic() - t_start, 3), stop_reason=stop_reason, bridge_enabled=enabled,
+                       bag_counts=bag_counts, restarts=restarts, error=error, mode="processes", log_dir=str(log_dir))
+
+
+# ------------------------------------------------------------------------------------------------ one process
+def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
+                        stop: threading.Event | None) -> GraphResult:
+    """``--single-process``: every node in this process, one rclpy context + executor (debugging)."""
     use_shm_profile()
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -150,6 +661,7 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
     from std_srvs.srv import SetBool
 
     from t3dp_core.tasks import TASKS, get_task
+    from t3dp_nodes.supervisor import episode_dict
     from t3dp_nodes import qos
     from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
     from t3dp_nodes.bridge_node import BridgeNode
@@ -157,15 +669,7 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
     from t3dp_nodes.perception_node import PerceptionNode
     from t3dp_nodes.policy_node import PolicyNode
 
-    if options.duration_s < 0:
-        raise GraphError(f"duration_s must be >= 0 [s], got {options.duration_s}")
-    if options.twin is not None and options.twin not in TASKS:
-        raise GraphError(f"unknown twin task {options.twin!r}; choose from {', '.join(TASKS)}")
-    config = Path(options.config) if options.config is not None else None
-    if config is not None and not config.is_file():
-        raise GraphError(f"params file not found: {config}")
-    sim = options.twin is not None
-    enable = options.enable_bridge if options.enable_bridge is not None else sim
+    config, sim, enable = _check(options)
 
     def params(node: str, base: dict[str, Any]) -> list:
         merged = {**base, **options.overrides.get(node, {})}
@@ -311,10 +815,10 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
         episodes: list[dict[str, Any]] = []
         if twin is not None:
             twin.stop()
-            episodes = [_episode_dict(r, complete=True) for r in twin.results]
+            episodes = [episode_dict(r, complete=True) for r in twin.results]
             running = twin.current_result()
             if running is not None and running.duration_s > 0 and not twin.finished:
-                episodes.append(_episode_dict(running, complete=False))
+                episodes.append(episode_dict(running, complete=False))
         policy_stats = policy.stats() if policy is not None else {}
         bag_counts = None
         if recorder is not None:
@@ -328,7 +832,7 @@ def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
         rclpy.try_shutdown(context=ctx)
     return GraphResult(episodes=episodes, policy=policy_stats, commands=commands[0],
                        wall_s=round(time.monotonic() - t_start, 3), stop_reason=stop_reason, bridge_enabled=enabled,
-                       bag_counts=bag_counts)
+                       bag_counts=bag_counts, mode="single-process")
 
 
-__all__ = ["DEFAULT_PARAMS_FILE", "GraphError", "GraphOptions", "GraphResult", "run_graph"]
+__all__ = ["DEFAULT_PARAMS_FILE", "GraphError", "GraphOptions", "GraphResult", "file_params", "run_graph"]

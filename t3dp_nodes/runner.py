@@ -7,6 +7,8 @@
 - :func:`make_executor`: the executor the nodes run under (single-threaded unless asked).
 - :func:`run_node`: ``main()`` of every node: init, build, (configure + activate a lifecycle node unless
   ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
+- :data:`EXIT_HOOKS`: called when :func:`run_node` ends, before the node is destroyed (``t3dp up``'s child
+  entry, :mod:`t3dp_nodes.supervisor`, writes the node's exit report with one).
 """
 
 from __future__ import annotations
@@ -112,6 +114,19 @@ def make_executor(threads: int = 1, *, context=None):
     return MultiThreadedExecutor(num_threads=threads, context=context) if threads > 1 else SingleThreadedExecutor(context=context)
 
 
+#: ``hook(node, exit_code)`` for each entry, when :func:`run_node` ends: after the executor stopped and before the
+#: node is destroyed (``node`` is None when it could not be made). A hook's exception is printed, never raised.
+EXIT_HOOKS: list[Callable[[Node | None, int], None]] = []
+
+
+def _run_exit_hooks(node: Node | None, code: int) -> None:
+    for hook in list(EXIT_HOOKS):
+        try:
+            hook(node, code)
+        except Exception as exc:  # noqa: BLE001 - the node's teardown goes on
+            print(f"exit hook {getattr(hook, '__name__', hook)!r} failed: {exc!r}", file=sys.stderr)
+
+
 def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None = None, threads: int = 1,
              lifecycle: bool = True, startup_errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> int:
     """Run one node under :func:`make_executor` (``threads``).
@@ -124,11 +139,13 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         rclpy.init(args=args)
     except RCLError as exc:  # e.g. "Couldn't parse params file: '--params-file x.yaml'. Error: ... near line 3"
         print(f"{name}: error: {str(exc).split(', at /')[0]}", file=sys.stderr)
+        _run_exit_hooks(None, 1)
         return 1
     try:
         node = make_node()
     except startup_errors as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
+        _run_exit_hooks(None, 1)
         rclpy.try_shutdown()
         return 1
     executor = make_executor(threads)
@@ -146,6 +163,7 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         pass
     finally:
         executor.shutdown()
+        _run_exit_hooks(node, code)
         node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import configparser
+import json
 import os
 import threading
 import time
@@ -438,19 +439,27 @@ def test_twin_closed_loop_with_the_bridge(ctx):
 # ------------------------------------------------------------------------------------------------ t3dp up
 @pytest.mark.slow
 def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
+    """The default bring-up (a process per node) with the twin: summary from the children, logs per node."""
     from t3dp.cli import main as cli
 
     rrd = tmp_path / "up.rrd"
+    logs = tmp_path / "logs"
     code = cli(["up", "--twin", "reach", "--bundle", str(bundles["global"]), "--duration", "7",
-                "--instruction", REACH, "--rrd", str(rrd)])
-    out = capsys.readouterr().out
-    assert code == 0, out
+                "--instruction", REACH, "--rrd", str(rrd), "--log-dir", str(logs)])
+    captured = capsys.readouterr()
+    out = captured.out
+    assert code == 0, out + captured.err[-3000:]
     assert "bridge enabled (twin)" in out
+    for node in ("perception", "policy", "language", "bridge", "twin", "viz"):
+        assert f"started {node} (pid " in out, node
+        assert (logs / f"{node}.log").is_file() and json.loads((logs / f"{node}.0.json").read_text())["exit_code"] == 0
+    assert "configured: bundle" in (logs / "policy.log").read_text()
+    assert "[policy] " in captured.err  # each child's lines also reach stderr, prefixed with its node
     assert "episode 1:" in out and "final error" in out
     policy_line = next(line for line in out.splitlines() if line.startswith("policy:"))
-    assert " 0 chunks" not in policy_line and "inference p50" in policy_line
+    assert " 0 chunks" not in policy_line and "inference p50 n/a" not in policy_line
     bridge_line = next(line for line in out.splitlines() if line.startswith("bridge:"))
-    assert " 0 commands" not in bridge_line
+    assert " 0 commands" not in bridge_line and "(duration 7 s)" in bridge_line
     assert rrd.is_file() and rrd.stat().st_size > 1000
 
 

@@ -131,7 +131,9 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
                    help="the policy's replan_every (-1: the bundle's n_action_steps, as deployed; 1: every observation)")
     p.add_argument("--threads", type=int, default=1, help="the policy's torch threads")
     p.add_argument("--max-state-age-ms", type=float, default=100.0, help="perception's joint-state pairing window [ms]")
-    p.add_argument("--in-process", action="store_true", help="perception in the policy's process (as t3dp up)")
+    p.add_argument("--in-process", action="store_true",
+                   help="perception + policy in one process (as t3dp up --single-process); default: a process per "
+                        "node, as t3dp up runs them")
 
 
 @bench("graph", "a bag replayed at 30 Hz through perception + policy: cloud stamp -> chunk latency", _graph_args)
@@ -148,7 +150,7 @@ def _graph(args: argparse.Namespace) -> dict:
                        duration_s=args.duration_s, replan_every=args.replan_every,
                        joint_states_per_frame=args.joint_states_per_frame,
                        torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
-                       perception_process=not args.in_process, progress=not args.json)
+                       in_process=args.in_process, progress=not args.json)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

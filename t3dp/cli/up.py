@@ -1,8 +1,16 @@
-"""``t3dp up``: the whole deployment graph in one process (perception, language, policy, bridge [+ twin, viz]).
+"""``t3dp up``: the whole deployment graph, one supervised process per node (perception, language, policy, bridge
+[+ twin, viz]).
 
     t3dp up --bundle runs/reach/bundle --twin reach                 # closed loop on the twin, bridge enabled
     t3dp up --config config/params.yaml --bundle B --instruction "Pick up the pill bottle and place it at x 30 cm, y 5 cm."
     t3dp up --twin reach --bundle B --duration 10 --rrd run.rrd --bag out_bag
+    t3dp up --twin reach --bundle B --single-process               # every node in this process (debugging)
+
+Each node's log is ``LOG_DIR/<node>.log`` (``--log-dir``; default a new folder under ``~/.ros/log/t3dp_up/``),
+and each line is also written to stderr prefixed ``[<node>]``. A node that dies is restarted (``--max-restarts``
+per ``--restart-window`` seconds, then the graph stops and the exit code is 1); a node that fails to come up
+stops the bring-up with exit code 1, naming it and the last lines of its log. Ctrl-C stops every child (SIGINT,
+then SIGTERM, then SIGKILL).
 
 Against the real robot (no ``--twin``) the bridge starts **disabled**: enable it explicitly with
 ``ros2 service call /t3dp/enable std_srvs/srv/SetBool "{data: true}"`` (or any SetBool client) once the
@@ -15,12 +23,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from t3dp.cli import CommandError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("up", help="bring up the ROS 2 graph in one process (optionally with the twin)")
+    p = sub.add_parser("up", help="bring up the ROS 2 graph, a supervised process per node (optionally with the twin)")
     p.add_argument("--config", default=None, help="params file (default: config/params.yaml of this checkout)")
     p.add_argument("--bundle", default=None, help="policy bundle folder (default: policy.bundle of the params file)")
     p.add_argument("--twin", default=None, metavar="TASK", help="run the MuJoCo twin of TASK instead of the robot")
@@ -31,7 +40,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rrd", default=None, help="record to this Rerun .rrd file (starts the viz node)")
     p.add_argument("--bag", default=None, help="record the graph's topics into this new bag folder")
     p.add_argument("--enable-bridge", action="store_true", help="enable the bridge at start-up also without --twin")
-    p.add_argument("--threads", type=int, default=1, help="executor threads (1: SingleThreadedExecutor, the default)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="--single-process: executor threads (1: SingleThreadedExecutor, the default)")
+    p.add_argument("--single-process", action="store_true",
+                   help="every node in this process (debugging; slower: one GIL; no restarts)")
+    p.add_argument("--log-dir", default=None, help="per-node logs (default: a new folder under ~/.ros/log/t3dp_up)")
+    p.add_argument("--max-restarts", type=int, default=3, help="restarts of one node per --restart-window (default 3)")
+    p.add_argument("--restart-window", type=float, default=60.0, help="seconds (default 60)")
+    p.add_argument("--startup-timeout", type=float, default=180.0,
+                   help="seconds a node may take to become active (default 180)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_up)
 
@@ -50,7 +67,15 @@ def _up(args: argparse.Namespace) -> int:
         bag=args.bag,
         enable_bridge=True if args.enable_bridge else None,
         num_threads=args.threads,
+        single_process=args.single_process,
+        log_dir=args.log_dir,
+        max_restarts=args.max_restarts,
+        restart_window_s=args.restart_window,
+        startup_timeout_s=args.startup_timeout,
     )
+    if args.threads != 1 and not args.single_process:
+        print("t3dp up: --threads applies to --single-process only (each node process runs its own executor)",
+              file=sys.stderr)
     try:
         result = run_graph(options, log=(lambda s: None) if args.json else print)
     except GraphError as exc:
@@ -60,4 +85,6 @@ def _up(args: argparse.Namespace) -> int:
     else:
         for line in result.summary_lines():
             print(line)
+    if result.error:
+        raise CommandError(result.error)
     return 0

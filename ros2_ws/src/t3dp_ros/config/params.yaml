@@ -1,6 +1,6 @@
 # Parameters of every t3dp node, one section per node name (`/**/<node>` matches the node in any namespace).
 #
-#   t3dp up --config config/params.yaml [--twin reach] [--bundle B]      # all nodes in one process
+#   t3dp up --config config/params.yaml [--twin reach] [--bundle B]      # one supervised process per node
 #   ros2 launch t3dp_ros t3dp.launch.py params_file:=/path/to/params.yaml # one process per node (apt ROS 2)
 #   python -m t3dp_nodes.policy_node --ros-args --params-file config/params.yaml
 #

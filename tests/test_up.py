@@ -1,0 +1,267 @@
+"""``t3dp up`` as a process per node: supervision (restart after kill -9), Ctrl-C, a node that fails to come up.
+
+The graph tests run ``t3dp up`` as a subprocess (``python -m t3dp up``), as a person does, on the test run's ROS
+domain (tests/conftest.py), with untrained ``none``-variant bundles (no language node: the quickest bring-up).
+Children are found from the supervisor's ``started <node> (pid N, ...)`` lines.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from t3dp_core.paths import PARAMS_FILE, TWIN_CALIBRATION_FILE
+from t3dp_nodes.bench_graph import make_untrained_bundle
+from t3dp_nodes.graph import episode_from_status, file_params
+from t3dp_nodes.supervisor import RestartBudget, describe_exit
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    return make_untrained_bundle(tmp_path_factory.mktemp("bundle") / "none", task="reach", variant="none",
+                                 down_dims=(16, 32))
+
+
+@pytest.fixture(scope="module")
+def robot_params(tmp_path_factory):
+    """The shipped params file with perception's calibration set (no twin: perception refuses to guess it)."""
+    doc = yaml.safe_load(PARAMS_FILE.read_text())
+    doc["/**/perception"]["ros__parameters"]["calibration_file"] = str(TWIN_CALIBRATION_FILE)
+    path = tmp_path_factory.mktemp("params") / "params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+class Up:
+    """``t3dp up ARGS`` as a subprocess; its stdout lines are collected as they come."""
+
+    def __init__(self, args: list[str], tmp: Path) -> None:
+        self.log_dir = tmp / "logs"
+        self.err_path = tmp / "up.stderr"
+        self.err = open(self.err_path, "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "t3dp", "up", *args, "--log-dir", str(self.log_dir)],
+                                     cwd=REPO, stdout=subprocess.PIPE, stderr=self.err, text=True,
+                                     env={**os.environ, "OMP_NUM_THREADS": "1"})
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_line(self, contains: str, *, timeout: float = 120.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            hit = next((line for line in list(self.lines) if contains in line), None)
+            if hit is not None:
+                return hit
+            if self.proc.poll() is not None:
+                self._reader.join(timeout=2.0)
+                hit = next((line for line in self.lines if contains in line), None)
+                if hit is not None:
+                    return hit
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no line containing {contains!r} (rc {self.proc.poll()}):\n" + "\n".join(self.lines)
+                             + "\n--- stderr:\n" + self.stderr()[-3000:])
+
+    def wait_file_line(self, path: Path, contains: str, *, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if path.is_file() and contains in path.read_text():
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"{path} never had {contains!r}")
+
+    def pids(self) -> dict[str, list[int]]:
+        """node -> pids of its processes (started and restarted)."""
+        out: dict[str, list[int]] = {}
+        for line in list(self.lines):
+            if line.startswith(("started ", "restarted ")) and "(pid " in line:
+                node = line.split()[1]
+                out.setdefault(node, []).append(int(line.split("(pid ", 1)[1].split(",", 1)[0]))
+        return out
+
+    def finish(self, timeout: float = 60.0) -> int:
+        code = self.proc.wait(timeout=timeout)
+        self._reader.join(timeout=5.0)
+        self.err.close()
+        return code
+
+    def stderr(self) -> str:
+        if not self.err.closed:
+            self.err.flush()
+        return self.err_path.read_text()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def alive(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+def assert_no_child_alive(pids: dict[str, list[int]]) -> None:
+    end = time.monotonic() + 5.0
+    left = []
+    while time.monotonic() < end:
+        left = [(node, pid) for node, ps in pids.items() for pid in ps if alive(pid)]
+        if not left:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"children still alive after t3dp up exited: {left}")
+
+
+# ------------------------------------------------------------------------------------------------ units
+def test_restart_budget_allows_n_deaths_per_window():
+    budget = RestartBudget(max_restarts=3, window_s=60.0)
+    assert [budget.record(t) for t in (0.0, 10.0, 20.0)] == [True, True, True]
+    assert budget.record(30.0) is False  # the 4th death within 60 s
+    later = RestartBudget(max_restarts=3, window_s=60.0)
+    assert all(later.record(t) for t in (0.0, 30.0, 61.0, 92.0, 123.0))  # never more than 3 in any 60 s
+    assert RestartBudget(max_restarts=0).record(0.0) is False
+    assert describe_exit(-9) == "exit code -9 (SIGKILL)" and describe_exit(1) == "exit code 1"
+
+
+def test_the_twins_episode_status_line_is_read_back():
+    line = ("twin: info: episode 2/3 done: success, final error 0.0123 m (reach, target [0.3, 0.0, 0.06] m, "
+            "8 s sim, 41 commands)")
+    ep, last = episode_from_status(line)
+    assert ep == {"index": 1, "success": True, "final_error_m": 0.0123, "spec": [0.3, 0.0, 0.06], "duration_s": 8.0,
+                  "commands": 41, "complete": True} and last is False
+    assert episode_from_status(line.replace("2/3", "3/3"))[1] is True
+    assert episode_from_status(line.replace("2/3", "4"))[1] is False  # episodes 0: forever
+    assert episode_from_status("twin: info: twin stopped") is None
+
+
+def test_params_file_sections_are_merged_per_node(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"use_sim_time": True, "x": 1}},
+                                    "/**/policy": {"ros__parameters": {"x": 2, "bundle": "b"}},
+                                    "/**/bridge": {"ros__parameters": {"x": 3}}}))
+    assert file_params(path, "policy") == {"use_sim_time": True, "x": 2, "bundle": "b"}
+    assert file_params(path, "twin") == {"use_sim_time": True, "x": 1}
+    assert file_params(PARAMS_FILE, "bridge")["control_rate_hz"] == 10.0
+
+
+# ------------------------------------------------------------------------------------------------ graph
+@pytest.mark.slow
+def test_a_policy_killed_with_sigkill_is_restarted_and_chunks_come_again(bundle, tmp_path):
+    up = Up(["--twin", "reach", "--bundle", str(bundle), "--episodes", "0", "--duration", "120"], tmp_path)
+    try:
+        up.wait_line("bridge enabled (twin)")
+        policy_log = up.log_dir / "policy.log"
+        up.wait_file_line(policy_log, "first chunk published")
+        first = up.pids()["policy"][0]
+        os.kill(first, signal.SIGKILL)
+        died = up.wait_line("policy died", timeout=10.0)
+        assert "exit code -9 (SIGKILL)" in died and "restarting it" in died
+        back = up.wait_line("policy back in the loop", timeout=90.0)
+        assert "(first chunk)" in back
+        second = up.pids()["policy"][-1]
+        assert second != first and alive(second)
+        time.sleep(2.0)  # chunks keep coming from the new process
+        pids = up.pids()
+        up.proc.send_signal(signal.SIGINT)
+        code = up.finish()
+    finally:
+        up.kill()
+    out = "\n".join(up.lines)
+    assert code == 0, out + up.stderr()[-3000:]
+    assert_no_child_alive(pids)
+    report = json.loads((up.log_dir / "policy.1.json").read_text())  # the restarted process's exit report
+    assert report["pid"] == second and report["policy"]["chunks"] >= 2, report
+    assert not (up.log_dir / "policy.0.json").exists()  # SIGKILL: the first process wrote none
+    restart = next(line for line in up.lines if line.startswith("restart: policy"))
+    assert "exit code -9" in restart and "back in the loop after" in restart
+    assert "(interrupted)" in next(line for line in up.lines if line.startswith("bridge: enabled, "))
+    print(back)
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_the_bring_up_leaves_no_child_alive(bundle, robot_params, tmp_path):
+    up = Up(["--config", str(robot_params), "--bundle", str(bundle)], tmp_path)
+    try:
+        up.wait_line("started bridge (pid")  # every child started; the policy is still loading torch
+        pids = up.pids()
+        assert set(pids) == {"perception", "policy", "bridge"}
+        up.proc.send_signal(signal.SIGINT)
+        code = up.finish()
+    finally:
+        up.kill()
+    assert code == 130, "\n".join(up.lines) + up.stderr()[-3000:]
+    assert "t3dp: interrupted" in up.stderr()
+    assert_no_child_alive(pids)
+
+
+@pytest.mark.slow
+def test_a_node_that_fails_to_configure_makes_up_exit_1_naming_it(bundle, robot_params, tmp_path, capsys):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(bundle, broken)
+    weights = broken / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])  # bundle.json is fine: only the policy's configure sees it
+    up = Up(["--config", str(robot_params), "--bundle", str(broken)], tmp_path)
+    try:
+        code = up.finish(timeout=120.0)
+    finally:
+        up.kill()
+    err = up.stderr()
+    assert code == 1, err[-3000:]
+    assert "t3dp: error: policy failed to come up (exit code 1)" in err
+    assert "policy.safetensors" in err.split("t3dp: error:", 1)[1]  # the last lines of its log name the cause
+    assert_no_child_alive(up.pids())
+    # a bundle path that does not exist is refused before any process starts, naming the node
+    from t3dp.cli import main as cli
+
+    assert cli(["up", "--bundle", str(tmp_path / "nope"), "--log-dir", str(tmp_path / "logs2")]) == 1
+    assert "t3dp: error: policy: not a bundle folder" in capsys.readouterr().err
+    assert not (tmp_path / "logs2").exists()
+
+
+@pytest.mark.slow
+def test_a_restarted_bridge_stays_disabled_on_the_robot(bundle, robot_params, tmp_path):
+    """Without the twin, --enable-bridge enables the bridge once; after a kill -9 it comes back disabled."""
+    up = Up(["--config", str(robot_params), "--bundle", str(bundle), "--enable-bridge", "--duration", "120"], tmp_path)
+    try:
+        up.wait_line("bridge enabled")
+        os.kill(up.pids()["bridge"][0], signal.SIGKILL)
+        assert "exit code -9 (SIGKILL)" in up.wait_line("bridge died", timeout=10.0)
+        up.wait_line("bridge active again", timeout=60.0)
+        assert "stays DISABLED" in up.wait_line("bridge restarted: it stays", timeout=5.0)
+        up.wait_line("bridge back in the loop", timeout=10.0)
+        pids = up.pids()
+        up.proc.send_signal(signal.SIGINT)
+        code = up.finish()
+    finally:
+        up.kill()
+    assert code == 0, "\n".join(up.lines) + up.stderr()[-3000:]
+    assert_no_child_alive(pids)
+    assert next(line for line in up.lines if line.startswith("bridge: ")).startswith("bridge: disabled, ")
+    bridge_log = (up.log_dir / "bridge.log").read_text().split("--- t3dp up: bridge restart 1", 1)[1]
+    assert "enabled" not in bridge_log.replace("disabled", "")  # the new process was never enabled
