@@ -30,7 +30,9 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
 Failure policy: as on the robot, a chunk the planner refuses (the bundle returns NaN / inf) publishes nothing;
 the bridge runs out its chunk and holds, and the next observation is planned at once. Such refusals are counted
 per episode (``refusals``, the first message under ``error``; ``errors`` counts the episodes with any), as are the
-ticks that held (``holds``). A bundle that cannot run on the twin's observations at all (a predict error: wrong
+ticks that held (``holds``; ``idle_ticks``: those after the first command, i.e. the control loop waiting for a chunk or
+the watchdog), and ``boundary_step_rad`` is the largest arm-joint change between the last command of one chunk and
+the first of the next [rad]. A bundle that cannot run on the twin's observations at all (a predict error: wrong
 observation or condition shapes) raises :class:`EvaluationError`, since every episode would hit it.
 """
 
@@ -103,6 +105,7 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         recorder.target(target, stamp_ns=offset_ns, label=instruction)
     period_ns = int(round(env.control_period_s * 1e9))
     streak, lifted, refusals, holds, first_refusal = 0, False, 0, 0, None
+    idle, boundary_step, prev = 0, 0.0, None  # holds between the first and the last command; arm step at chunk switches
     while env.steps < env.max_steps and streak < settle_steps:
         out = loop.step(state=obs.state, now_ns=obs.stamp_ns,
                         observation=_policy_obs(obs) if obs.points is not None else None)
@@ -124,6 +127,12 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
                 recorder.latency("policy_ms", out.chunk.inference_ms, stamp_ns=t)
         if out.command is None:
             holds += 1
+            if prev is not None:
+                idle += 1
+        else:
+            if prev is not None and out.command.chunk_stamp_ns != prev.chunk_stamp_ns:
+                boundary_step = max(boundary_step, float(np.max(np.abs(out.command.positions[:6] - prev.positions[:6]))))
+            prev = out.command
         action = out.command.positions if out.command is not None else env.target
         read = not skip_unread or loop.needs_observation(obs.stamp_ns + period_ns)
         obs, _, done, info = env.step(action, observe=read)
@@ -135,6 +144,7 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
         "success": bool(env.success()), "final_error_cm": env.final_error() * 100.0,
         "length": env.steps, "outcome": env.outcome(lifted=lifted), "holds": holds, "refusals": refusals,
+        "idle_ticks": idle, "boundary_step_rad": boundary_step,
     }
     if first_refusal is not None:
         entry["error"] = first_refusal
@@ -284,6 +294,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "success_ci95": success_interval(per_spec),
         "mean_final_error_cm": float(errs.mean()),
         "mean_episode_length": float(np.mean([e["length"] for e in per_spec])),
+        "mean_idle_ticks": float(np.mean([e["idle_ticks"] for e in per_spec])),
+        "max_boundary_step_rad": float(max(e["boundary_step_rad"] for e in per_spec)),
         "per_spec": per_spec,
         "policy_ms_p50": float(np.percentile(lat, 50)) if lat.size else math.nan,
         "policy_ms_p90": float(np.percentile(lat, 90)) if lat.size else math.nan,

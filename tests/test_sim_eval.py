@@ -157,3 +157,21 @@ def test_execution_settings_other_than_the_robots_can_be_compared(bundle_path):
     assert default["policy_calls"] == 1 and every4["policy_calls"] == 2
     assert default["execution"]["planner"]["replan_every"] == -1 and every4["execution"]["planner"]["replan_every"] == 4
     assert default["execution"]["bridge"]["max_step_rad"] == 0.1
+
+
+def test_with_graph_latency_the_robots_scheduler_never_idles_and_dp3s_waits_for_each_chunk(bundle_path):
+    """Chunks 2 periods late (as in the graph): the robot's default (timed schedule, lead from the measured latency)
+    keeps commanding between chunks; the timed schedule without a lead idles 2 ticks per chunk."""
+    from t3dp_core.deploy.bridge import BridgeConfig
+    from t3dp_core.deploy.planner import PlannerConfig
+
+    kw = dict(task="reach", split="dev", episodes=2, max_steps=30, settle_steps=100, progress=False, latency_steps=2)
+    robot = evaluate_bundle(bundle_path, **kw)
+    no_lead = evaluate_bundle(bundle_path, planner=PlannerConfig(lead_steps=0), **kw)
+    assert robot["execution"]["latency_steps"] == 2 and robot["execution"]["bridge"]["schedule"] == "timed"
+    assert [e["idle_ticks"] for e in robot["per_spec"]] == [0, 0] and robot["mean_idle_ticks"] == 0.0
+    assert all(e["idle_ticks"] >= 4 for e in no_lead["per_spec"])  # 2 per chunk boundary, >= 2 boundaries in 30 steps
+    assert [e["holds"] for e in robot["per_spec"]] == [2, 2]  # only before the first chunk arrives
+    assert 0.0 < robot["max_boundary_step_rad"] <= 0.1 + 1e-9  # the bridge's max step bounds every jump
+    sequential = evaluate_bundle(bundle_path, planner=PlannerConfig(lead_steps=0), bridge=BridgeConfig(schedule="sequential"), **kw)
+    assert sequential["mean_idle_ticks"] == 0.0  # DP3's execution does not idle: it executes every point 2 periods late
