@@ -263,6 +263,26 @@ def _default_log_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%d-%H%M%S-"), dir=root))
 
 
+def _spin_in_thread(executor: Any) -> tuple[threading.Thread, list[BaseException]]:
+    """Spin ``executor`` in a daemon thread; an exception it raises (other than the context's shutdown) lands in
+    the returned list, for the main thread to report."""
+    from rclpy.executors import ExternalShutdownException
+
+    errors: list[BaseException] = []
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=spin, name="t3dp-up-executor", daemon=True)
+    thread.start()
+    return thread, errors
+
+
 class _Stopped(Exception):
     """``stop`` was set (or the context shut down) during the bring-up."""
 
@@ -343,7 +363,6 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     """The default: a process per node under a :class:`~t3dp_nodes.supervisor.Supervisor` (module doc)."""
     use_shm_profile()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -417,18 +436,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     helper = rclpy.create_node("t3dp_up", context=ctx)
     executor = make_executor(1, context=ctx)
     executor.add_node(helper)
-    spin_error: list[BaseException] = []
-
-    def spin() -> None:
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            pass
-        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-            spin_error.append(exc)
-
-    spin_thread = threading.Thread(target=spin, name="t3dp-up-executor", daemon=True)
-    spin_thread.start()
+    spin_thread, spin_error = _spin_in_thread(executor)
     watch = _Watch()
     helper.create_subscription(JointState, graph.JOINT_COMMANDS, watch.seen("command"), qos.JOINT_COMMAND, raw=True)
     helper.create_subscription(JointTrajectory, graph.ACTION_CHUNK, watch.seen("chunk"), qos.ACTION_CHUNK, raw=True)
@@ -653,7 +661,6 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
     """``--single-process``: every node in this process, one rclpy context + executor (debugging)."""
     use_shm_profile()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
@@ -750,18 +757,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
 
         for node in nodes:
             executor.add_node(node)
-        spin_error: list[BaseException] = []
-
-        def spin() -> None:
-            try:
-                executor.spin()
-            except ExternalShutdownException:
-                pass
-            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-                spin_error.append(exc)
-
-        spin_thread = threading.Thread(target=spin, name="t3dp-up-executor", daemon=True)
-        spin_thread.start()
+        spin_thread, spin_error = _spin_in_thread(executor)
 
         text = options.instruction
         if text is None and twin is not None and language is not None:
