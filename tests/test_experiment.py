@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -16,11 +17,19 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 VARIANTS = ("none", "fine", "spec")
 
 
+def toy_budget():
+    """The tiny pipeline at a fraction of its steps: this test checks the driver (runs, reuse, tables), not
+    training; tests/test_train_pipeline.py checks that the losses fall."""
+    cfg = tiny_pipeline()
+    return replace(cfg, behavior=replace(cfg.behavior, steps=20, eval_every=10),
+                   align=replace(cfg.align, steps=8, eval_every=8), policy=replace(cfg.policy, steps=20, eval_every=20))
+
+
 @pytest.mark.slow
 def test_experiment_trains_evaluates_analyses_and_reuses(tmp_path):
     out = tmp_path / "exp"
     write_toy_dataset(out / "data" / "move_pill_bottle_train.zarr")  # stands in for the 20 expert demos
-    kw = dict(task="move_pill_bottle", out=out, budget=tiny_pipeline(), variants=VARIANTS, episodes=1, max_steps=40,
+    kw = dict(task="move_pill_bottle", out=out, budget=toy_budget(), variants=VARIANTS, episodes=1, max_steps=40,
               probe_steps=100, probe_sources=2, demo_starts=1, progress=False)
     summary = run_experiment(eval_train=False, **kw)
     assert summary["budget"] == "custom" and summary["seeds"] == [0]

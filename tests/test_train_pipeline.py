@@ -37,7 +37,7 @@ def tiny_pipeline() -> PipelineConfig:
     return PipelineConfig(
         behavior=BehaviorTrainConfig(window=6, batch_size=16, steps=60, lr=3e-3, eval_every=20, val_windows=32, encoder=enc, decoder=dec),
         align=AlignTrainConfig(batch_size=8, steps=24, lr=1e-3, eval_every=8, text=TextEncoderConfig(proj_dim=32)),
-        policy=PolicyStageConfig(down_dims=(16, 32), batch_size=16, steps=80, eval_every=20, optim=PolicyTrainConfig(lr=1e-3, lr_warmup_steps=5)),
+        policy=PolicyStageConfig(down_dims=(16, 32), batch_size=8, steps=80, eval_every=20, optim=PolicyTrainConfig(lr=1e-3, lr_warmup_steps=5)),
     )
 
 
