@@ -283,6 +283,23 @@ def _spin_in_thread(executor: Any) -> tuple[threading.Thread, list[BaseException
     return thread, errors
 
 
+def _enable_bridge(request: Callable[[], Any] | None, *, timeout_s: float, sim: bool, log: Callable[[str], None]) -> bool:
+    """Call ``/t3dp/enable`` through ``request`` (a function returning the call's future) and wait up to
+    ``timeout_s`` for success (GraphError otherwise); None: leave the bridge disabled and say how to enable it."""
+    if request is None:
+        log("bridge disabled: enable it with ros2 service call /t3dp/enable std_srvs/srv/SetBool '{data: true}'")
+        return False
+    future = request()
+    deadline = time.monotonic() + timeout_s
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    if not future.done() or not future.result().success:
+        why = future.result().message if future.done() else "no response"
+        raise GraphError(f"enabling the bridge failed: {why}")
+    log("bridge enabled (twin)" if sim else "bridge enabled")
+    return True
+
+
 class _Stopped(Exception):
     """``stop`` was set (or the context shut down) during the bring-up."""
 
@@ -525,18 +542,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
             topics = list(options.bag_topics) if options.bag_topics is not None else list(GRAPH_TOPICS)
             recorder = BagRecorder(helper, options.bag, topics=topics, discovery_timeout_s=0.0)
         t_run = time.monotonic()  # --duration counts from here (bring-up excluded)
-        if enable:
-            future = request_enable()
-            deadline = time.monotonic() + 10.0
-            while not future.done() and time.monotonic() < deadline:
-                time.sleep(0.01)
-            if not future.done() or not future.result().success:
-                why = future.result().message if future.done() else "no response"
-                raise GraphError(f"enabling the bridge failed: {why}")
-            enabled = True
-            log("bridge enabled (twin)" if sim else "bridge enabled")
-        else:
-            log("bridge disabled: enable it with ros2 service call /t3dp/enable std_srvs/srv/SetBool '{data: true}'")
+        enabled = _enable_bridge(request_enable if enable else None, timeout_s=10.0, sim=sim, log=log)
 
         while True:
             now = time.monotonic()
@@ -769,21 +775,13 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
         t_run = time.monotonic()  # --duration counts from here (bring-up excluded)
         if twin is not None:
             twin.start()
-        if enable:
+        def request_enable() -> Any:
             client = helper.create_client(SetBool, graph.ENABLE)
             if not client.wait_for_service(timeout_sec=5.0):
                 raise GraphError("the bridge's /t3dp/enable service did not appear")
-            future = client.call_async(SetBool.Request(data=True))
-            deadline = time.monotonic() + 5.0
-            while not future.done() and time.monotonic() < deadline:
-                time.sleep(0.01)
-            if not future.done() or not future.result().success:
-                why = future.result().message if future.done() else "no response"
-                raise GraphError(f"enabling the bridge failed: {why}")
-            enabled = True
-            log("bridge enabled (twin)" if sim else "bridge enabled")
-        else:
-            log("bridge disabled: enable it with ros2 service call /t3dp/enable std_srvs/srv/SetBool '{data: true}'")
+            return client.call_async(SetBool.Request(data=True))
+
+        enabled = _enable_bridge(request_enable if enable else None, timeout_s=5.0, sim=sim, log=log)
 
         try:
             while True:

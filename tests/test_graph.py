@@ -459,7 +459,8 @@ def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
     policy_line = next(line for line in out.splitlines() if line.startswith("policy:"))
     assert " 0 chunks" not in policy_line and "inference p50 n/a" not in policy_line
     bridge_line = next(line for line in out.splitlines() if line.startswith("bridge:"))
-    assert " 0 commands" not in bridge_line and "(duration 7 s)" in bridge_line
+    # the run ends at --duration, or earlier when the reach episode succeeds and settles first
+    assert " 0 commands" not in bridge_line and ("(duration 7 s)" in bridge_line or "(twin episodes done)" in bridge_line)
     assert rrd.is_file() and rrd.stat().st_size > 1000
 
 
