@@ -105,9 +105,12 @@ class PolicyBundle:
         cfg = load_config(DP3Config, meta["policy"])
         policy = DP3Policy(cfg)
         load_weights(policy, read_safetensors(directory / "policy.safetensors"), where=str(directory / "policy.safetensors"))
-        text_meta = read_json(directory / TEXT_META, what="text side metadata") if (directory / TEXT_META).is_file() else {}
-        _check_text_side(directory, cfg, meta, cond_dim=text_meta.get("cond_dim"), fingerprint=text_meta.get("fingerprint"))
-        conditioner = _load_text_side(directory, cfg, meta) if text == "eager" else None
+        conditioner = None
+        if text == "eager":
+            conditioner = _load_text_side(directory, cfg, meta)
+        elif (directory / TEXT_META).is_file():  # lazy: check what text.json declares now, the encoder on first use
+            text_meta = read_json(directory / TEXT_META, what="text side metadata")
+            _check_text_side(directory, cfg, meta, cond_dim=text_meta.get("cond_dim"), fingerprint=text_meta.get("fingerprint"))
         normalizer = MinMaxNormalizer.load(directory / "normalizer.safetensors")
         return cls(meta=meta, conditioner=conditioner, policy=policy, normalizer=normalizer, path=directory)
 

@@ -300,6 +300,25 @@ def _enable_bridge(request: Callable[[], Any] | None, *, timeout_s: float, sim: 
     return True
 
 
+def _stop_reason(spin_error: list[BaseException], ctx: Any, stop: threading.Event | None, *, duration_s: float,
+                 t_run: float, twin_finished: bool, signalled: str | None = None) -> str | None:
+    """Why the running graph should stop now, or None (GraphError when the executor thread failed): a signal, an
+    external shutdown, ``stop``, ``--duration`` since ``t_run`` (monotonic), or the twin's episodes done."""
+    if spin_error:
+        raise GraphError(f"executor failed: {spin_error[0]!r}")
+    if signalled is not None:
+        return signalled
+    if not ctx.ok():
+        return "external shutdown"
+    if stop is not None and stop.is_set():
+        return "stopped"
+    if duration_s and time.monotonic() - t_run >= duration_s:
+        return f"duration {duration_s:g} s"
+    if twin_finished:
+        return "twin episodes done"
+    return None
+
+
 class _Stopped(Exception):
     """``stop`` was set (or the context shut down) during the bring-up."""
 
@@ -607,22 +626,10 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
                     log(f"{name} back in the loop {rec['back_s']:.1f} s after it died ({what})")
                     rec.pop("enable", None)
                     restarts.append(pending.pop(name))
-            if spin_error:
-                raise GraphError(f"executor failed: {spin_error[0]!r}")
-            if signalled:
-                stop_reason = signalled[0]
-                break
-            if not ctx.ok():
-                stop_reason = "external shutdown"
-                break
-            if stop is not None and stop.is_set():
-                stop_reason = "stopped"
-                break
-            if options.duration_s and time.monotonic() - t_run >= options.duration_s:
-                stop_reason = f"duration {options.duration_s:g} s"
-                break
-            if sim and watch.twin_finished:
-                stop_reason = "twin episodes done"
+            why = _stop_reason(spin_error, ctx, stop, duration_s=options.duration_s, t_run=t_run,
+                               twin_finished=sim and watch.twin_finished, signalled=signalled[0] if signalled else None)
+            if why is not None:
+                stop_reason = why
                 break
             time.sleep(0.05)
     except _Stopped:
@@ -785,19 +792,10 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
 
         try:
             while True:
-                if spin_error:
-                    raise GraphError(f"executor failed: {spin_error[0]!r}")
-                if not ctx.ok():
-                    stop_reason = "external shutdown"
-                    break
-                if stop is not None and stop.is_set():
-                    stop_reason = "stopped"
-                    break
-                if options.duration_s and time.monotonic() - t_run >= options.duration_s:
-                    stop_reason = f"duration {options.duration_s:g} s"
-                    break
-                if twin is not None and twin.finished:
-                    stop_reason = "twin episodes done"
+                why = _stop_reason(spin_error, ctx, stop, duration_s=options.duration_s, t_run=t_run,
+                                   twin_finished=twin is not None and twin.finished)
+                if why is not None:
+                    stop_reason = why
                     break
                 time.sleep(0.05)
         except KeyboardInterrupt:

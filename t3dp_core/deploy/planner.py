@@ -36,6 +36,7 @@ History
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections import deque
@@ -221,7 +222,6 @@ class PolicyLogic:
         self.first_point = config.first_point
         self.replan_steps = int(cfg.n_action_steps) if config.replan_every < 0 else max(1, int(config.replan_every))
         self.lead = 0 if config.lead_steps < 0 else min(int(config.lead_steps), self.replan_steps - 1)
-        self.replan_ns = self._replan_ns()
         self._last_planned_ns: int | None = None
         self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
         self.stats = PolicyStats()
@@ -231,7 +231,9 @@ class PolicyLogic:
         self._embedding: InstructionEmbedding | None = None
         self._hold_reason: str | None = None
 
-    def _replan_ns(self) -> int:
+    @property
+    def replan_ns(self) -> int:
+        """The replan gate [ns]: ``replan_steps - lead`` control periods, less half a period."""
         steps = self.replan_steps - self.lead
         # Half a period of slack: camera stamps jitter around the control grid.
         return int(round((steps - 0.5) * self.control_period_s * NS_PER_S)) if steps > 1 else 0
@@ -439,10 +441,9 @@ class PolicyLogic:
             self.stats.chunks += 1
             self.stats.graph_ms.append(float(graph_ms))
             if self.config.lead_steps < 0:
-                recent = list(self.stats.graph_ms)[-LEAD_WINDOW:]
+                recent = list(itertools.islice(reversed(self.stats.graph_ms), LEAD_WINDOW))  # not a copy of all 10,000
                 periods = float(np.percentile(recent, 90)) / (self.control_period_s * 1e3)
                 self.lead = int(min(max(np.ceil(periods - 1e-6), 0), self.replan_steps - 1))
-                self.replan_ns = self._replan_ns()
 
 
 __all__ = [
