@@ -215,8 +215,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             else:
                 align = train_align(dataset=dataset, behavior=behavior / "best", out=run / "align",
                                     config=replace(cfg.align, variant=variant, seed=seed), progress=progress)
-                pol = train_policy(dataset=dataset, text=align["best"], out=run / "policy",
-                                   config=replace(cfg.policy, variant=variant, seed=seed), progress=progress)
+                # the result's dict (its old keys included, e.g. best_val_loss): trained.json of earlier runs has those
+                pol = train_policy(dataset=dataset, text=align.best, out=run / "policy",
+                                   config=replace(cfg.policy, variant=variant, seed=seed), progress=progress).to_dict()
                 pol["train_seconds"] = round(time.time() - t0, 1)
                 _save_json(trained, pol)
             train_s = pol["train_seconds"]

@@ -48,10 +48,10 @@ def tiny_config(**kw) -> BehaviorTrainConfig:
 def test_stage1_loss_falls_and_best_checkpoint_is_kept(spec_dataset, tmp_path):
     out = tmp_path / "run"
     result = train_behavior(dataset=spec_dataset, out=out, config=tiny_config(), progress=False)
-    assert result["final_train_loss"] < 0.7 * result["first_train_loss"]
-    assert result["best_val_loss"] < 1.0
+    assert result.extra["final_train_loss"] < 0.7 * result.extra["first_train_loss"]
+    assert result.best_metric < 1.0
     cfg, tensors, norm, extra = read_checkpoint(out / "best", BehaviorTrainConfig)
-    assert extra["val_loss"] == pytest.approx(result["best_val_loss"])
+    assert extra["val_loss"] == pytest.approx(result.best_metric) and extra["step"] == result.best_step
     assert set(extra["val_episodes"]).isdisjoint(extra["train_episodes"])  # validation from held-back training demos
     assert set(norm.keys()) == {"state", "action", "reward"}
     assert cfg.encoder.d_model == 32
@@ -64,7 +64,7 @@ def test_stage1_resume_continues_from_last(spec_dataset, tmp_path):
     out = tmp_path / "run"
     train_behavior(dataset=spec_dataset, out=out, config=tiny_config(steps=50), progress=False)
     result = train_behavior(dataset=spec_dataset, out=out, config=tiny_config(steps=75), resume=True, progress=False)
-    assert result["steps"] == 75
+    assert result.steps == 75
     steps = [int(line.split(",")[0]) for line in (out / "loss.csv").read_text().splitlines()[1:]]
     assert steps == [25, 50, 75]
 

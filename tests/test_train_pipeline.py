@@ -56,7 +56,7 @@ def fine_run(toy, tmp_path_factory):
 def test_three_stages_each_loss_falls(fine_run):
     _, r = fine_run
     for stage in ("behavior", "align", "policy"):
-        assert r[stage]["final_train_loss"] < r[stage]["first_train_loss"], stage
+        assert r[stage].extra["final_train_loss"] < r[stage].extra["first_train_loss"], stage
 
 
 @pytest.mark.slow
@@ -157,10 +157,10 @@ def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
                     resume=True, progress=False)
     assert [int(l.split(",")[0]) for l in (tmp_path / "a" / "loss.csv").read_text().splitlines()[1:]] == [8, 16, 24]
     p_cfg = dataclasses.replace(cfg.policy, variant="fine", steps=40)
-    train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=p_cfg, progress=False)
-    r = train_policy(dataset=toy, text=r["best"], out=tmp_path / "p", config=dataclasses.replace(p_cfg, steps=60), resume=True, progress=False)
+    train_policy(dataset=toy, text=r.best, out=tmp_path / "p", config=p_cfg, progress=False)
+    r = train_policy(dataset=toy, text=r.best, out=tmp_path / "p", config=dataclasses.replace(p_cfg, steps=60), resume=True, progress=False)
     assert [int(l.split(",")[0]) for l in (tmp_path / "p" / "loss.csv").read_text().splitlines()[1:]] == [20, 40, 60]
-    assert PolicyBundle.load(r["bundle"]).meta["extra"]["step"] in (20, 40, 60)
+    assert PolicyBundle.load(r.extra["bundle"]).meta["extra"]["step"] in (20, 40, 60)
 
 
 @pytest.mark.slow
@@ -175,10 +175,10 @@ def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fin
                     config=dataclasses.replace(cfg.align, steps=16, val_fraction=0.0), progress=False)
     rows = [l.split(",") for l in (tmp_path / "a" / "loss.csv").read_text().splitlines()]
     assert rows[0][-1] == "val" and all(r[-1] == "" for r in rows[1:])  # no validation loss
-    assert a["best_score"] == pytest.approx(min(float(r[1]) for r in rows[1:]), rel=1e-5)  # best = lowest training loss
-    p = train_policy(dataset=toy, text=a["best"], out=tmp_path / "p",
+    assert a.best_metric == pytest.approx(min(float(r[1]) for r in rows[1:]), rel=1e-5)  # best = lowest training loss
+    p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p",
                      config=dataclasses.replace(cfg.policy, variant="fine", steps=20, val_fraction=0.0), progress=False)
-    assert PolicyBundle.load(p["bundle"]).meta["extra"]["train_episodes"] == len(toy.episode_indices(split="train"))
+    assert PolicyBundle.load(p.extra["bundle"]).meta["extra"]["train_episodes"] == len(toy.episode_indices(split="train"))
 
 
 @pytest.mark.slow
@@ -192,14 +192,14 @@ def test_oracle_variant_trains_without_text_and_snapshots_feed_the_curve(toy, tm
     cfg = tiny_pipeline()
     a = train_align(dataset=toy, behavior=tmp_path / "unused", out=tmp_path / "a", config=dataclasses.replace(cfg.align, variant="spec"),
                     progress=False)
-    p = train_policy(dataset=toy, text=a["best"], out=tmp_path / "p", progress=False,
+    p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p", progress=False,
                      config=dataclasses.replace(cfg.policy, variant="spec", steps=30, snapshot_steps=(10, 30)))
     snaps = snapshot_bundles(tmp_path / "p")
-    assert list(snaps) == [10, 30] and p["snapshots"] == [str(snaps[10]), str(snaps[30])]
+    assert list(snaps) == [10, 30] and p.extra["snapshots"] == [str(snaps[10]), str(snaps[30])]
     b = PolicyBundle.load(snaps[10])
     assert b.meta["variant"] == "spec" and b.meta["extra"]["step"] == 10 and b.config.cond_dim == 32
     task = toy.episodes[0]
-    np.testing.assert_array_equal(b.condition(task.instruction), PolicyBundle.load(p["bundle"]).condition(task.instruction))
+    np.testing.assert_array_equal(b.condition(task.instruction), PolicyBundle.load(p.extra["bundle"]).condition(task.instruction))
     with pytest.raises(CurveError, match="never on held-out"):
         training_curve(tmp_path / "p", task="move_pill_bottle", splits=("train", "heldout"))
     with pytest.raises(CurveError, match="no snapshots"):

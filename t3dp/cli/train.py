@@ -6,7 +6,8 @@
     t3dp train all --variant fine --dataset demos.zarr --out runs/pill [--budget cpu_long_stage3 | --config pipeline.yaml] [--resume]
 
 Every stage takes ``--config`` (YAML of its dataclass), ``--seed`` and ``--steps``, shows a progress bar and
-writes config.yaml, loss.csv and loss.png beside its checkpoints. Runs under ``torchrun`` unchanged.
+writes config.yaml, loss.csv and loss.png beside its checkpoints, and prints its result as one JSON line
+(t3dp_core.training.loop.StageResult.to_dict). Runs under ``torchrun`` unchanged.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from t3dp_core.models.condition import VARIANTS
+from t3dp_core.models.variants import VARIANTS
 
 
 def _common(p: argparse.ArgumentParser, *, out_help: str) -> None:
@@ -64,7 +65,7 @@ def _behavior(args: argparse.Namespace) -> int:
     from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
 
     config = load_config(BehaviorTrainConfig, args.config, **_overrides(args))
-    print(json.dumps(train_behavior(dataset=DemoDataset(args.dataset), out=args.out, config=config, resume=args.resume)))
+    print(json.dumps(train_behavior(dataset=DemoDataset(args.dataset), out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
 
@@ -77,7 +78,7 @@ def _align(args: argparse.Namespace) -> int:
     if VARIANTS[args.variant].trains_text and not args.behavior:
         raise CommandError(f"--variant {args.variant} needs --behavior (a stage I checkpoint)")
     config = load_config(AlignTrainConfig, args.config, **_overrides(args, variant=args.variant))
-    print(json.dumps(train_align(dataset=DemoDataset(args.dataset), behavior=args.behavior, out=args.out, config=config, resume=args.resume)))
+    print(json.dumps(train_align(dataset=DemoDataset(args.dataset), behavior=args.behavior, out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
 
@@ -87,7 +88,7 @@ def _policy(args: argparse.Namespace) -> int:
     from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
     config = load_config(PolicyStageConfig, args.config, **_overrides(args, variant=args.variant, preset=args.preset))
-    print(json.dumps(train_policy(dataset=DemoDataset(args.dataset), text=args.text, out=args.out, config=config, resume=args.resume)))
+    print(json.dumps(train_policy(dataset=DemoDataset(args.dataset), text=args.text, out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
 
@@ -111,5 +112,6 @@ def _all(args: argparse.Namespace) -> int:
         raise CommandError(exc.args[0]) from None
     result = train_all(dataset=DemoDataset(args.dataset), out=args.out, config=config, variant=args.variant, seed=args.seed,
                        resume=args.resume)
-    print(json.dumps({"bundle": result["bundle"], "align": result["align"].get("best"), "policy_val": result["policy"]["best_val_loss"]}))
+    align, policy = result["align"], result["policy"]
+    print(json.dumps({"bundle": result["bundle"], "align": str(align.best), "policy_val": policy.best_metric}))
     return 0

@@ -12,7 +12,8 @@ training demos; the best text checkpoint is kept in ``OUT/best``.
 
 from __future__ import annotations
 
-import math
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +31,11 @@ from t3dp_core.models.condition import TextConditioner, build_conditioner, get_v
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
 from t3dp_core.training import distributed
-from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.common import load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.loop import Evaluation, LoopConfig, StageHooks, StageResult, run_loop
+
+#: Stage II's checkpoint metric: the validation loss, or the training loss where nothing is held back (lower is better).
+METRIC = "score"
 
 
 @dataclass
@@ -112,24 +117,29 @@ class AlignmentObjective(torch.nn.Module):
 
 
 def train_align(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, resume: bool = False,
-                progress: bool = True) -> dict:
-    """Run stage II for ``config.variant``; returns a summary with the best validation loss and paths.
+                progress: bool = True) -> StageResult:
+    """Run stage II for ``config.variant`` (metric ``score``: the validation loss, or the training loss where nothing
+    is held back; lower is better). ``extra``: ``variant``, ``fingerprint`` of the best text checkpoint, the
+    first/final training loss and the loss log's paths.
 
-    Under ``torchrun`` only rank 0 trains (stage II is small: 20 instructions); the other ranks wait for it at a
-    barrier and return ``{"variant", "steps", "rank"}``, so no two processes write the same files."""
+    Under ``torchrun`` only rank 0 trains (stage II is small: 20 instructions), as a single process; the other
+    ranks wait for it at a barrier and return a result without a best metric, so no two processes write the same files."""
+    t0 = time.perf_counter()
     ctx = distributed.setup(config.device)
+    out = Path(out)
     if not ctx.is_main:
         ctx.barrier()
-        return {"variant": config.variant, "steps": config.steps, "rank": ctx.rank}
+        return StageResult(stage="align", best=out / "best", last=None if not get_variant(config.variant).trains_text else out / "last",
+                           metric=METRIC, best_metric=None, best_step=None, steps=config.steps, seconds=time.perf_counter() - t0,
+                           rank=ctx.rank, extra={"variant": config.variant})
     try:
-        return _train_align_main(dataset=dataset, behavior=behavior, out=out, config=config, resume=resume, progress=progress)
+        return _train_align_main(dataset=dataset, behavior=behavior, out=out, config=config, resume=resume, progress=progress, t0=t0)
     finally:
         ctx.barrier()
 
 
-def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: str | Path, config: AlignTrainConfig, resume: bool,
-                      progress: bool) -> dict:
-    out = Path(out)
+def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: Path, config: AlignTrainConfig, resume: bool,
+                      progress: bool, t0: float) -> StageResult:
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.yaml")
     seed_everything(config.seed)
@@ -138,7 +148,8 @@ def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: str | 
                                     if variant.reads_spec else None)
     if not variant.trains_text:
         conditioner.save(out / "best")
-        return {"variant": variant.name, "steps": 0, "best": str(out / "best"), "fingerprint": conditioner.fingerprint}
+        return StageResult(stage="align", best=out / "best", last=None, metric=METRIC, best_metric=None, best_step=None, steps=0,
+                           seconds=time.perf_counter() - t0, extra={"variant": variant.name, "fingerprint": conditioner.fingerprint})
 
     train_eps, val_eps = split_validation(dataset.episode_indices(split="train"), fraction=config.val_fraction, seed=config.seed)
     train_feats = encode_demonstrations(dataset, train_eps, behavior, progress=progress)
@@ -146,48 +157,44 @@ def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: str | 
     objective = AlignmentObjective(config)
     params = list(conditioner.encoder.trainable_parameters()) + list(objective.parameters())
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    start, best = 0, math.inf
-    last = out / "last"
-    if resume and (last / "trainer.json").is_file():
-        conditioner.encoder.load_text_state_dict(load_file(str(last / "text.safetensors")))
-        objective.load_state_dict(load_file(str(last / "objective.safetensors")))
-        start, extra = load_trainer_state(last, optimizer=optimizer, scheduler=None)
-        best = float(extra["best_score"])
-    log = LossLog(out, columns=("train", "train_global", "train_local", "val"), resume=resume)
-    rng = np.random.default_rng([config.seed, start])
     batch_size = min(config.batch_size, len(train_feats))
-    running: list[dict[str, float]] = []
-    for step in tqdm(range(start + 1, config.steps + 1), desc=f"stage II ({variant.name})", initial=start, total=config.steps, disable=not progress):
+
+    def step(rng: np.random.Generator) -> dict[str, float]:
         conditioner.encoder.train()
         idx = rng.choice(len(train_feats), size=batch_size, replace=False)
         losses = objective(conditioner, [train_feats[i] for i in idx])
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimizer.step()
-        running.append({k: v.item() for k, v in losses.items()})
-        if step % config.eval_every == 0 or step == config.steps:
-            conditioner.encoder.eval()
-            with torch.no_grad():
-                val = objective(conditioner, val_feats)["total"].item() if val_feats else None
-            mean = {k: float(np.mean([r[k] for r in running])) for k in running[0]}
-            running.clear()
-            log.write(step, train=mean["total"], train_global=mean["global"], train_local=mean.get("local"), val=val)
-            score = val if val is not None else mean["total"]
-            if score < best:
-                best = score
-                conditioner.save(out / "best")
-            conditioner.save(last)
-            save_file({k: v.detach().cpu().contiguous() for k, v in objective.state_dict().items()}, str(last / "objective.safetensors"))
-            save_trainer_state(last, optimizer=optimizer, scheduler=None, step=step, extra={"best_score": best})
-    log.plot(f"stage II: alignment ({variant.name})")
-    series = log.read()
-    return {
-        "variant": variant.name,
-        "steps": config.steps,
-        "best_score": best,
-        "first_train_loss": series["train"][0][1],
-        "final_train_loss": series["train"][-1][1],
-        "best": str(out / "best"),
-        "fingerprint": TextConditioner.load(out / "best").fingerprint,
-        "loss_csv": str(log.csv_path),
-    }
+        return {k: v.item() for k, v in losses.items()}
+
+    def evaluate(_step: int, train: Mapping[str, float]) -> Evaluation:
+        conditioner.encoder.eval()
+        with torch.no_grad():
+            val = objective(conditioner, val_feats)["total"].item() if val_feats else None
+        return Evaluation(metric=val if val is not None else train["total"],
+                          row={"train": train["total"], "train_global": train["global"], "train_local": train.get("local"), "val": val})
+
+    def save_best(directory: Path, _step: int, _evaluation: Evaluation) -> None:
+        conditioner.save(directory)
+
+    def save_last(directory: Path, at: int, extra: dict) -> None:
+        conditioner.save(directory)
+        save_file({k: v.detach().cpu().contiguous() for k, v in objective.state_dict().items()}, str(directory / "objective.safetensors"))
+        save_trainer_state(directory, optimizer=optimizer, scheduler=None, step=at, extra=extra)
+
+    def load_last(directory: Path) -> tuple[int, dict]:
+        conditioner.encoder.load_text_state_dict(load_file(str(directory / "text.safetensors")))
+        objective.load_state_dict(load_file(str(directory / "objective.safetensors")))
+        return load_trainer_state(directory, optimizer=optimizer, scheduler=None)
+
+    loop = LoopConfig(steps=config.steps, eval_every=config.eval_every, metric=METRIC, columns=("train", "train_global", "train_local", "val"),
+                      rng_seed=lambda start: [config.seed, start], desc=f"stage II ({variant.name})",
+                      plot_title=f"stage II: alignment ({variant.name})")
+    # only this rank trains (see train_align): its loop is a single process's
+    outcome = run_loop(out=out, config=loop, hooks=StageHooks(step=step, evaluate=evaluate, save_best=save_best, save_last=save_last,
+                                                              load_last=load_last), ctx=distributed.DistContext(), resume=resume,
+                       progress=progress)
+    return StageResult(stage="align", best=out / "best", last=out / "last", metric=METRIC, best_metric=outcome.best_metric,
+                       best_step=outcome.best_step, steps=outcome.steps, seconds=time.perf_counter() - t0,
+                       extra={"variant": variant.name, "fingerprint": TextConditioner.load(out / "best").fingerprint, **outcome.log_summary()})

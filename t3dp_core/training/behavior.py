@@ -11,13 +11,13 @@ States, actions and rewards are normalised to [-1, 1] with statistics fit on the
 
 from __future__ import annotations
 
-import math
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
 from t3dp_core.config import save_config
@@ -25,7 +25,8 @@ from t3dp_core.data import DemoDataset, MinMaxNormalizer, WindowSampler
 from t3dp_core.models.behavior import BehaviorEncoderConfig, BehaviorModel, RewardDecoderConfig
 from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
-from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.common import load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.loop import Evaluation, LoopConfig, StageHooks, StageResult, run_loop
 
 NORMALIZED_KEYS = ("state", "action", "reward")
 
@@ -75,8 +76,12 @@ def fit_normalizer(dataset: DemoDataset, episodes: list[int]) -> MinMaxNormalize
     return MinMaxNormalizer.fit_dataset(dataset, keys=NORMALIZED_KEYS, episodes=episodes)
 
 
-def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTrainConfig, resume: bool = False, progress: bool = True) -> dict:
-    """Run stage I; returns {"best_val_loss", "final_train_loss", "steps", "best": path}."""
+def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTrainConfig, resume: bool = False,
+                   progress: bool = True) -> StageResult:
+    """Run stage I (metric ``val_loss``, the reward MSE on the validation windows; lower is better).
+
+    ``extra``: the first/final training loss and the loss log's paths (t3dp_core.training.loop.LoopOutcome)."""
+    t0 = time.perf_counter()
     out = Path(out)
     tune_allocator()  # the windows' point-cloud activations are large too (t3dp_core.runtime)
     ctx = distributed.setup(config.device)
@@ -92,54 +97,41 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
 
     model = BehaviorModel(config.encoder, config.decoder).to(config.device)  # same init on every rank (same seed)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    step, best = 0, math.inf
-    if resume and (out / "last" / "trainer.json").is_file():
-        _, tensors, _, extra = read_checkpoint(out / "last", BehaviorTrainConfig)
-        load_weights(model, tensors, where=str(out / "last"))
-        step, extra = load_trainer_state(out / "last", optimizer=optimizer, scheduler=None)
-        best = float(extra.get("best_val_loss", math.inf))
-    log = LossLog(out, columns=("train", "val"), resume=resume) if ctx.is_main else None
-    rng = np.random.default_rng([config.seed, step, ctx.rank])
-    running = []
     ddp = ctx.wrap(model)  # forward == loss(batch)
-    bar = tqdm(total=config.steps, initial=step, desc="stage I (behaviour)", disable=not (progress and ctx.is_main))
-    while step < config.steps:
+    per_rank = config.batch_size // ctx.world_size or 1
+
+    def step(rng: np.random.Generator) -> dict[str, float]:
         model.train()
-        loss = ddp(train.batch(rng, config.batch_size // ctx.world_size or 1, config.device))
+        loss = ddp(train.batch(rng, per_rank, config.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        step += 1
-        running.append(loss.item())
-        bar.update(1)
-        if step % config.eval_every == 0 or step == config.steps:
-            model.eval()
-            with torch.no_grad():
-                val_loss = float(model.loss(val_batch))
-            train_loss = ctx.mean(float(np.mean(running)))
-            running.clear()
-            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
-            if not ctx.is_main:
-                continue
-            log.write(step, train=train_loss, val=val_loss)
-            if val_loss < best:
-                best = val_loss
-                save_checkpoint(out / "best", model=model, config=config, normalizer=normalizer,
-                                extra={"step": step, "val_loss": val_loss, "train_episodes": train_eps, "val_episodes": val_eps})
-            save_checkpoint(out / "last", model=model, config=config, normalizer=normalizer, extra={"step": step})
-            save_trainer_state(out / "last", optimizer=optimizer, scheduler=None, step=step, extra={"best_val_loss": best})
-    bar.close()
-    ctx.barrier()
-    if not ctx.is_main:
-        return {"steps": step, "rank": ctx.rank}
-    log.plot("stage I: reward prediction MSE")
-    series = log.read()
-    return {
-        "steps": step,
-        "best_val_loss": best,
-        "final_train_loss": series["train"][-1][1] if series["train"] else None,
-        "first_train_loss": series["train"][0][1] if series["train"] else None,
-        "best": str(out / "best"),
-        "loss_csv": str(log.csv_path),
-        "loss_png": str(log.png_path),
-    }
+        return {"train": loss.item()}
+
+    def evaluate(_step: int, train_losses: Mapping[str, float]) -> Evaluation:
+        model.eval()
+        with torch.no_grad():
+            val_loss = float(model.loss(val_batch))
+        return Evaluation(metric=val_loss, row={"train": train_losses["train"], "val": val_loss})
+
+    def save_best(directory: Path, at: int, evaluation: Evaluation) -> None:
+        save_checkpoint(directory, model=model, config=config, normalizer=normalizer,
+                        extra={"step": at, "val_loss": evaluation.metric, "train_episodes": train_eps, "val_episodes": val_eps})
+
+    def save_last(directory: Path, at: int, extra: dict) -> None:
+        save_checkpoint(directory, model=model, config=config, normalizer=normalizer, extra={"step": at})
+        save_trainer_state(directory, optimizer=optimizer, scheduler=None, step=at, extra=extra)
+
+    def load_last(directory: Path) -> tuple[int, dict]:
+        _, tensors, _, _ = read_checkpoint(directory, BehaviorTrainConfig)
+        load_weights(model, tensors, where=str(directory))
+        return load_trainer_state(directory, optimizer=optimizer, scheduler=None)
+
+    loop = LoopConfig(steps=config.steps, eval_every=config.eval_every, metric="val_loss", columns=("train", "val"),
+                      rng_seed=lambda start: [config.seed, start, ctx.rank], desc="stage I (behaviour)",
+                      plot_title="stage I: reward prediction MSE")
+    outcome = run_loop(out=out, config=loop, hooks=StageHooks(step=step, evaluate=evaluate, save_best=save_best, save_last=save_last,
+                                                              load_last=load_last), ctx=ctx, resume=resume, progress=progress)
+    return StageResult(stage="behavior", best=out / "best", last=out / "last", metric=loop.metric, best_metric=outcome.best_metric,
+                       best_step=outcome.best_step, steps=outcome.steps, seconds=time.perf_counter() - t0, rank=ctx.rank,
+                       extra=outcome.log_summary() if ctx.is_main else {})

@@ -14,6 +14,7 @@ from t3dp_core.data import DemoDataset
 from t3dp_core.models.condition import get_variant
 from t3dp_core.training.align import AlignTrainConfig, train_align
 from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
+from t3dp_core.training.loop import StageResult
 from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
 
@@ -25,8 +26,11 @@ class PipelineConfig:
 
 
 def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, variant: str, seed: int | None = None,
-              reuse_behavior: bool = True, resume: bool = False, progress: bool = True) -> dict:
+              reuse_behavior: bool = True, resume: bool = False, progress: bool = True) -> dict[str, StageResult | str]:
     """Stages I -> II -> III for ``variant`` in ``out`` (layout in the module doc).
+
+    Returns ``{"behavior" (absent when stage I was reused or not needed), "align", "policy"}``: each stage's
+    :class:`~t3dp_core.training.loop.StageResult`, and ``"bundle"``: the path of the policy's bundle.
 
     ``resume``: each stage continues from its ``last`` checkpoint (weights, optimiser, schedule) where one exists;
     a finished stage I is reused either way (``reuse_behavior``)."""
@@ -35,14 +39,13 @@ def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, 
     if seed is not None:
         b_cfg, a_cfg, p_cfg = replace(b_cfg, seed=seed), replace(a_cfg, seed=seed), replace(p_cfg, seed=seed)
     behavior_dir = out / "behavior"
-    results: dict = {}
+    results: dict[str, StageResult | str] = {}
     needed = get_variant(variant).needs_behavior  # none / raw / spec align nothing to it: no stage I
     if needed and not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
         results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, resume=resume, progress=progress)
-    results["align"] = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg,
-                                   resume=resume, progress=progress)
-    text = out / f"align_{variant}" / "best"
-    results["policy"] = train_policy(dataset=dataset, text=text, out=out / f"policy_{variant}", config=p_cfg, resume=resume,
-                                     progress=progress)
-    results["bundle"] = results["policy"]["bundle"]
+    align = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg, resume=resume,
+                        progress=progress)
+    policy = train_policy(dataset=dataset, text=align.best, out=out / f"policy_{variant}", config=p_cfg, resume=resume, progress=progress)
+    results["align"], results["policy"] = align, policy
+    results["bundle"] = str(out / f"policy_{variant}" / "bundle")
     return results

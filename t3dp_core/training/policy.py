@@ -12,13 +12,13 @@ weights (power 0.75) are validated on held-back training demos; the best ones go
 from __future__ import annotations
 
 import copy
-import math
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from t3dp_core.bundle import write_bundle
 from safetensors.torch import load_file, save_file
@@ -31,7 +31,8 @@ from t3dp_core.models.dp3 import DP3Config, DP3Policy, PolicyTrainConfig, build_
 from t3dp_core.precision import autocast, resolve_precision
 from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
-from t3dp_core.training.common import LossLog, load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.common import load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.training.loop import Evaluation, LoopConfig, StageHooks, StageResult, run_loop
 
 
 @dataclass
@@ -135,25 +136,13 @@ class _LossModule(torch.nn.Module):
         return self.policy.compute_loss(batch)
 
 
-def _save_last(directory: Path, *, policy: DP3Policy, ema, optimizer, scheduler, step: int, best: float, normalizer) -> None:
-    """Online weights, EMA shadow weights, optimiser and schedule: everything ``--resume`` needs."""
-    save_checkpoint(directory, model=policy, config=policy.cfg, normalizer=normalizer, extra={"step": step})
-    sd = ema.state_dict()
-    save_file({f"shadow.{i}": t.detach().cpu().contiguous() for i, t in enumerate(sd.pop("shadow_params"))}, str(directory / "ema.safetensors"))
-    save_trainer_state(directory, optimizer=optimizer, scheduler=scheduler, step=step, extra={"best_val_loss": best, "ema": sd})
-
-
-def _load_last(directory: Path, *, policy: DP3Policy, ema, optimizer, scheduler) -> tuple[int, float]:
-    _, tensors, _, _ = read_checkpoint(directory, DP3Config)
-    load_weights(policy, tensors, where=str(directory))
-    step, extra = load_trainer_state(directory, optimizer=optimizer, scheduler=scheduler)
-    shadow = load_file(str(directory / "ema.safetensors"))
-    ema.load_state_dict({**extra["ema"], "shadow_params": [shadow[f"shadow.{i}"] for i in range(len(shadow))]})
-    return step, float(extra["best_val_loss"])
-
-
 def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Path, config: PolicyStageConfig, resume: bool = False,
-                 progress: bool = True) -> dict:
+                 progress: bool = True) -> StageResult:
+    """Run stage III for ``config.variant`` (metric ``val_loss``: the EMA policy's loss on the validation batch, with
+    the same noise every time; lower is better). ``best`` holds the best EMA weights; ``extra``: ``bundle`` (the
+    deployable bundle of those), ``snapshots`` (the bundles of ``config.snapshot_steps``, in step order),
+    ``variant``, ``fingerprint``, ``params``, ``precision``, the first/final training loss and the loss log's paths."""
+    t0 = time.perf_counter()
     out = Path(out)
     tune_allocator()  # reusable heap blocks for the step's large activations (t3dp_core.runtime)
     ctx = distributed.setup(config.device)
@@ -188,59 +177,60 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     scheduler = build_lr_scheduler(optimizer, config.optim, total_steps=config.steps)
     ema = build_ema(policy, config.optim)
     ema_policy = copy.deepcopy(policy).eval()
-    start, best = 0, math.inf
-    if resume and (out / "last" / "trainer.json").is_file():
-        start, best = _load_last(out / "last", policy=policy, ema=ema, optimizer=optimizer, scheduler=scheduler)
     ddp = ctx.wrap(_LossModule(policy))
-    log = LossLog(out, columns=("train", "val_ema"), resume=resume) if ctx.is_main else None
-    rng = np.random.default_rng([config.seed, ctx.rank, start])
     per_rank = max(1, config.batch_size // ctx.world_size)
     parameters = list(policy.parameters())  # the EMA's list, made once (not per step)
-    running: list[float] = []
-    bar = tqdm(range(start + 1, config.steps + 1), desc=f"stage III ({variant.name})", initial=start, total=config.steps,
-               disable=not (progress and ctx.is_main))
-    for step in bar:
+    task = dataset.episodes[train_eps[0]].task
+
+    def step(rng: np.random.Generator) -> dict[str, float]:
         policy.train()
-        running.append(train_step(ddp, train.batch(rng.integers(len(train.sampler), size=per_rank), config.device), optimizer=optimizer,
-                                  scheduler=scheduler, ema=ema, parameters=parameters, precision=precision,
-                                  device=config.device))
-        if step in config.snapshot_steps and ctx.is_main:
-            ema.copy_to(ema_policy.parameters())
-            write_bundle(out / "snapshots" / f"step{step}" / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
-                         task=dataset.episodes[train_eps[0]].task, control_period_s=config.control_period_s,
-                         extra={"step": step, "train_episodes": len(train_eps), "seed": config.seed, "snapshot": True})
-        if step % config.eval_every == 0 or step == config.steps:
-            ema.copy_to(ema_policy.parameters())
-            with torch.no_grad():
-                torch.manual_seed(config.seed + 99)  # same noise for every validation
-                val_loss = float(ema_policy.compute_loss(val_batch))
-            train_loss = ctx.mean(float(np.mean(running)))
-            running.clear()
-            if not ctx.is_main:
-                continue
-            log.write(step, train=train_loss, val_ema=val_loss)
-            if val_loss < best:
-                best = val_loss
-                save_checkpoint(out / "best", model=ema_policy, config=cfg, normalizer=normalizer,
-                                extra={"step": step, "val_loss": val_loss, "variant": variant.name, "fingerprint": conditioner.fingerprint})
-                write_bundle(out / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
-                             task=dataset.episodes[train_eps[0]].task, control_period_s=config.control_period_s,
-                             extra={"step": step, "val_loss": val_loss, "train_episodes": len(train_eps), "seed": config.seed})
-            _save_last(out / "last", policy=policy, ema=ema, optimizer=optimizer, scheduler=scheduler, step=step, best=best, normalizer=normalizer)
-    ctx.barrier()
-    if not ctx.is_main:
-        return {"steps": config.steps, "rank": ctx.rank}
-    log.plot(f"stage III: DP3 ({variant.name})")
-    series = log.read()
-    return {
-        "variant": variant.name,
-        "steps": config.steps,
-        "best_val_loss": best,
-        "first_train_loss": series["train"][0][1],
-        "final_train_loss": series["train"][-1][1],
-        "bundle": str(out / "bundle"),
-        "fingerprint": conditioner.fingerprint,
-        "params": sum(p.numel() for p in policy.parameters()),
-        "precision": precision,
-        "snapshots": [str(out / "snapshots" / f"step{k}" / "bundle") for k in sorted(config.snapshot_steps)],
-    }
+        return {"train": train_step(ddp, train.batch(rng.integers(len(train.sampler), size=per_rank), config.device), optimizer=optimizer,
+                                    scheduler=scheduler, ema=ema, parameters=parameters, precision=precision, device=config.device)}
+
+    def snapshot(at: int) -> None:
+        ema.copy_to(ema_policy.parameters())
+        write_bundle(out / "snapshots" / f"step{at}" / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
+                     task=task, control_period_s=config.control_period_s,
+                     extra={"step": at, "train_episodes": len(train_eps), "seed": config.seed, "snapshot": True})
+
+    def evaluate(_step: int, train_losses: Mapping[str, float]) -> Evaluation:
+        ema.copy_to(ema_policy.parameters())
+        with torch.no_grad():
+            torch.manual_seed(config.seed + 99)  # same noise for every validation
+            val_loss = float(ema_policy.compute_loss(val_batch))
+        return Evaluation(metric=val_loss, row={"train": train_losses["train"], "val_ema": val_loss})
+
+    def save_best(directory: Path, at: int, evaluation: Evaluation) -> None:
+        save_checkpoint(directory, model=ema_policy, config=cfg, normalizer=normalizer,
+                        extra={"step": at, "val_loss": evaluation.metric, "variant": variant.name, "fingerprint": conditioner.fingerprint})
+        write_bundle(out / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer, task=task,
+                     control_period_s=config.control_period_s,
+                     extra={"step": at, "val_loss": evaluation.metric, "train_episodes": len(train_eps), "seed": config.seed})
+
+    def save_last(directory: Path, at: int, extra: dict) -> None:
+        """Online weights, EMA shadow weights, optimiser and schedule: everything ``--resume`` needs."""
+        save_checkpoint(directory, model=policy, config=policy.cfg, normalizer=normalizer, extra={"step": at})
+        sd = ema.state_dict()
+        save_file({f"shadow.{i}": t.detach().cpu().contiguous() for i, t in enumerate(sd.pop("shadow_params"))}, str(directory / "ema.safetensors"))
+        save_trainer_state(directory, optimizer=optimizer, scheduler=scheduler, step=at, extra={**extra, "ema": sd})
+
+    def load_last(directory: Path) -> tuple[int, dict]:
+        _, tensors, _, _ = read_checkpoint(directory, DP3Config)
+        load_weights(policy, tensors, where=str(directory))
+        at, extra = load_trainer_state(directory, optimizer=optimizer, scheduler=scheduler)
+        shadow = load_file(str(directory / "ema.safetensors"))
+        ema.load_state_dict({**extra["ema"], "shadow_params": [shadow[f"shadow.{i}"] for i in range(len(shadow))]})
+        return at, extra
+
+    loop = LoopConfig(steps=config.steps, eval_every=config.eval_every, metric="val_loss", columns=("train", "val_ema"),
+                      rng_seed=lambda start: [config.seed, ctx.rank, start], desc=f"stage III ({variant.name})",
+                      plot_title=f"stage III: DP3 ({variant.name})", snapshot_steps=frozenset(config.snapshot_steps))
+    outcome = run_loop(out=out, config=loop, hooks=StageHooks(step=step, evaluate=evaluate, save_best=save_best, save_last=save_last,
+                                                              load_last=load_last, snapshot=snapshot), ctx=ctx, resume=resume, progress=progress)
+    extra = {"variant": variant.name, "fingerprint": conditioner.fingerprint}
+    if ctx.is_main:
+        extra.update({"bundle": str(out / "bundle"), "params": sum(p.numel() for p in policy.parameters()), "precision": precision,
+                      "snapshots": [str(out / "snapshots" / f"step{k}" / "bundle") for k in sorted(config.snapshot_steps)],
+                      **outcome.log_summary()})
+    return StageResult(stage="policy", best=out / "best", last=out / "last", metric=loop.metric, best_metric=outcome.best_metric,
+                       best_step=outcome.best_step, steps=outcome.steps, seconds=time.perf_counter() - t0, rank=ctx.rank, extra=extra)
