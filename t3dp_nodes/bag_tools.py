@@ -18,10 +18,10 @@ Playing
     time) before every message and every ``1 / clock_hz`` s in between; run the graph with ``use_sim_time``.
 
     ``--restamp``: every message whose first field is a ``std_msgs/Header`` gets its stamp mapped onto the
-    wall clock, ``stamp' = start + (stamp - t_0) / rate`` (patched in place in the CDR bytes: ``sec`` int32 at
-    byte 4, ``nanosec`` uint32 at byte 8, after the 4-byte encapsulation header), so that nodes on the system
-    clock see fresh data whose relative timing is preserved. Each loop continues the time line (it never goes
-    backwards).
+    wall clock, ``stamp' = start + (stamp - t_0) / rate`` (patched in place in the CDR bytes by
+    :func:`t3dp_nodes.codecs.restamp_cdr`: ``sec`` int32 at byte 4, ``nanosec`` uint32 at byte 8, after the
+    4-byte encapsulation header), so that nodes on the system clock see fresh data whose relative timing is
+    preserved. Each loop continues the time line (it never goes backwards).
 
     Robot commands: topics of :data:`t3dp_core.bags.topics.ROBOT_COMMAND_TOPICS` (``/joint_ctrl_single``, the
     driver's command input: a replay would bypass the bridge's enable, e-stop, clamps and watchdog) are **never
@@ -45,7 +45,6 @@ Recording
 from __future__ import annotations
 
 import importlib
-import struct
 import sys
 import threading
 import time
@@ -61,11 +60,11 @@ from t3dp_core import graph
 from t3dp_core.bags.io import TYPESTORE, BagError, offered_qos
 from t3dp_core.bags.topics import ROBOT_COMMAND_TOPICS
 from t3dp_nodes import qos
+from t3dp_nodes.codecs import NS_PER_S, StampError, cdr_stamp_ns, clock_msg, restamp_cdr
 
 HEADER_TYPE = "std_msgs/msg/Header"
 CLOCK_TOPIC = graph.CLOCK
 CLOCK_TYPE = graph.MESSAGE_TYPES[graph.CLOCK]
-NS_PER_S = 1_000_000_000
 
 #: Types of the graph's topics (:mod:`t3dp_core.graph`), for recording before a publisher is seen.
 KNOWN_TYPES: dict[str, str] = graph.MESSAGE_TYPES
@@ -118,31 +117,6 @@ def has_header(msgtype: str) -> bool:
     except KeyError:
         return False
     return bool(fields) and fields[0][1][1] == HEADER_TYPE
-
-
-def restamp_cdr(raw: bytes | memoryview, stamp_ns: int) -> bytes:
-    """``raw`` (CDR with encapsulation header, first field a Header) with its header stamp set to ``stamp_ns``."""
-    buf = bytearray(raw)
-    if len(buf) < 12:
-        raise BagToolError("CDR message too short to hold a header stamp")
-    endian = "<" if buf[1] & 1 else ">"
-    struct.pack_into(endian + "iI", buf, 4, int(stamp_ns // NS_PER_S), int(stamp_ns % NS_PER_S))
-    return bytes(buf)
-
-
-def cdr_stamp_ns(raw: bytes | memoryview) -> int:
-    """Header stamp [ns] of a CDR message whose first field is a Header."""
-    buf = bytes(raw[:12])
-    endian = "<" if buf[1] & 1 else ">"
-    sec, nsec = struct.unpack_from(endian + "iI", buf, 4)
-    return int(sec) * NS_PER_S + int(nsec)
-
-
-def _clock_msg(ns: int):
-    from builtin_interfaces.msg import Time
-    from rosgraph_msgs.msg import Clock
-
-    return Clock(clock=Time(sec=int(ns // NS_PER_S), nanosec=int(ns % NS_PER_S)))
 
 
 # ------------------------------------------------------------------------------------------------ player
@@ -266,12 +240,15 @@ class BagPlayer:
                     late_ms = (time.monotonic_ns() - due_mono) / 1e6
                     stats.max_late_ms = max(stats.max_late_ms, late_ms)
                     if self.restamp and self._header[conn.topic]:
-                        stamp = cdr_stamp_ns(raw)
-                        data = restamp_cdr(raw, self._to_wall(stamp - self.start_ns + loop * loop_span_ns, wall0))
+                        try:
+                            stamp = cdr_stamp_ns(raw)
+                            data = restamp_cdr(raw, self._to_wall(stamp - self.start_ns + loop * loop_span_ns, wall0))
+                        except StampError as exc:
+                            raise BagToolError(f"{conn.topic}: {exc}") from None
                     else:
                         data = raw if isinstance(raw, bytes) else bytes(raw)
                     if self._clock_pub is not None:
-                        self._clock_pub.publish(_clock_msg(self._clock_time(bag_ns, wall0)))
+                        self._clock_pub.publish(clock_msg(stamp_ns=self._clock_time(bag_ns, wall0)))
                     self._publishers[conn.topic].publish(data)
                     stats.published[conn.topic] += 1
                     if stats.first_stamp_ns is None:
@@ -298,7 +275,7 @@ class BagPlayer:
             if self._clock_pub is not None and left > step_ns:
                 time.sleep(step_ns / 1e9)
                 now_bag = int((time.monotonic_ns() - (due_mono - int(bag_ns / self.rate))) * self.rate)
-                self._clock_pub.publish(_clock_msg(self._clock_time(min(now_bag, bag_ns), wall0)))
+                self._clock_pub.publish(clock_msg(stamp_ns=self._clock_time(min(now_bag, bag_ns), wall0)))
             else:
                 time.sleep(min(left, step_ns) / 1e9)
 
@@ -463,12 +440,10 @@ __all__ = [
     "BagToolError",
     "PlayStats",
     "adapted_qos",
-    "cdr_stamp_ns",
     "has_header",
     "message_class",
     "play_command",
     "publisher_qos",
     "record_command",
     "resolve_type",
-    "restamp_cdr",
 ]

@@ -265,9 +265,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     from trajectory_msgs.msg import JointTrajectory
 
     from t3dp_nodes import qos
-    from t3dp_nodes.conversions import stamp_to_ns
-    from t3dp_nodes.embedding_msg import embedding_to_msg
-    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.codecs import embedding_to_msg, observation_from_msg, stamp_to_ns
     from t3dp_nodes.runner import make_executor
     from t3dp_nodes.supervisor import LifecycleWatch, Supervisor, describe_exit
 

@@ -60,14 +60,13 @@ from t3dp_core.deploy.piper_can import PiperCanArm, PiperCanConfig, PiperCanErro
 from t3dp_core.deploy.bridge import (
     SCHEDULES,
     WATCHDOG_REASONS,
-    ActionChunk,
     BridgeConfig,
     BridgeLogic,
     ChunkRejectedError,
     Command,
     StateRejectedError,
 )
-from t3dp_nodes.conversions import JointStateError, joint_positions_from_msg, joint_state_msg, stamp_to_ns
+from t3dp_nodes.codecs import JointStateError, chunk_from_msg, joint_positions_from_msg, joint_state_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -93,20 +92,6 @@ FORBIDDEN_COMMAND_TOPICS = ("joint_states",)
 BACKENDS = ("piper_ros", "piper_sdk")
 #: piper_sdk backend: feedback read + published at this rate [Hz].
 FEEDBACK_RATE_HZ = 100.0
-
-
-def chunk_from_msg(msg: JointTrajectory) -> ActionChunk:
-    """A JointTrajectory as an :class:`ActionChunk` (ragged points raise :class:`ChunkRejectedError`)."""
-    names = tuple(msg.joint_names)
-    rows = []
-    for k, point in enumerate(msg.points):
-        pos = np.asarray(point.positions, dtype=np.float64)
-        if pos.size != len(names):
-            raise ChunkRejectedError(f"point {k} has {pos.size} positions for {len(names)} joint names")
-        rows.append(pos)
-    positions = np.stack(rows) if rows else np.zeros((0, len(names)))
-    t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points], dtype=np.float64)
-    return ActionChunk(names=names, positions=positions, time_from_start_s=t, stamp_ns=stamp_to_ns(msg.header.stamp))
 
 
 #: The bridge's defaults are the node's (one definition: :class:`BridgeConfig`).
@@ -380,7 +365,7 @@ class BridgeNode(ReleasingNode):
             if self.logic is None:
                 return
             try:
-                q = joint_positions_from_msg(source, self._driver_names) if isinstance(source, JointState) else source
+                q = joint_positions_from_msg(source, names=self._driver_names) if isinstance(source, JointState) else source
                 self.logic.on_joint_state(q, now, steady_ns=time.monotonic_ns() if steady_ns is None else steady_ns)
             except (JointStateError, StateRejectedError) as exc:
                 if self.logic.state_problem is not None:  # an impossible reading: holding, an error
@@ -481,7 +466,7 @@ def main(args: list[str] | None = None) -> int:
     return run_node(BridgeNode, name="bridge", args=args, threads=1, lifecycle=True)
 
 
-__all__ = ["BridgeNode", "chunk_from_msg", "config_from_values", "main"]
+__all__ = ["BridgeNode", "config_from_values", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -8,7 +8,7 @@ the same sample delivered through the second subscription and ignored. Each inst
 Accepted instructions are embedded with the text side named by param ``text_encoder``: a policy bundle folder
 (its trained text side and fingerprint: what the policy accepts) or an encoder (``"minilm"`` by default: the
 projected, LoRA-free c_l of :meth:`TextEncoder.embed`) and published on ``/t3dp/instruction_embedding``
-(std_msgs/Float32MultiArray, reliable, transient local, depth 1; encoding in :mod:`t3dp_nodes.embedding_msg`,
+(std_msgs/Float32MultiArray, reliable, transient local, depth 1; encoding in :mod:`t3dp_nodes.codecs`,
 with the encoder fingerprint and the instruction in the layout labels). A late subscriber (the policy starting
 after the instruction was given) still gets the last embedding.
 
@@ -35,10 +35,11 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float32MultiArray, String
 
 from t3dp_core import graph
+from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
 from t3dp_nodes.runner import ReleasingNode, run_node
-from t3dp_nodes.embedding_msg import InstructionEmbedding, embedding_to_msg, rejection_to_msg
+from t3dp_nodes.codecs import embedding_to_msg, rejection_to_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,

@@ -22,17 +22,9 @@ Outputs
 
     ``/t3dp/observation``: std_msgs/Float32MultiArray, reliable depth 1 (:data:`t3dp_nodes.qos.OBSERVATION`),
     published only when a joint state pairs. One message, so the points and the state can never be mismatched
-    (no message_filters needed on the policy side). Encoding (:func:`observation_to_msg`)::
-
-        data               N*3 point coordinates, row-major (x0, y0, z0, x1, ...) [m, base_link],
-                           then the 7 state values joint1..joint6 [rad], gripper [m]       (float32)
-        layout.dim[0]      label "observation", size N*3 + 7, stride N*3 + 7
-        layout.dim[1..]    size-1 metadata labels (t3dp_nodes.embedding_msg.metadata_dims):
-                           "points=<N>x3", "state=joint1,joint2,...,gripper",
-                           "frame_id=base_link", "stamp_ns=<cloud stamp, int ns>",
-                           "state_stamp_ns=<paired joint state stamp, int ns>"
-
-    Decode with :func:`observation_from_msg` -> :class:`Observation`.
+    (no message_filters needed on the policy side). Encoding: :func:`t3dp_nodes.codecs.observation_to_msg`
+    (the layout is in :mod:`t3dp_nodes.codecs`); decode with :func:`t3dp_nodes.codecs.observation_from_msg`
+    -> :class:`Observation`.
 
     ``/t3dp/status``: ``perception: <level>: <reason>`` for every refused input, throttled per kind of problem
     (:mod:`t3dp_nodes.status`), as is the log.
@@ -51,23 +43,28 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float32MultiArray, String
 
 from t3dp_core import graph
 from t3dp_core.calibration import Calibration, CalibrationError, load_calibration
-from t3dp_core.observation import Observation, ObservationError
+from t3dp_core.observation import Observation
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, CloudPreprocessor, PreprocessConfig
-from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES, STATE_DIM
+from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES
 from t3dp_core.deploy.perception import PerceptionLogic, PerceptionResult, StaleStateError
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
-from t3dp_nodes.conversions import JointStateError, cloud_from_msg, joint_positions_from_msg, points_to_msg, stamp_to_ns
-from t3dp_nodes.embedding_msg import MetadataError, metadata_dims, read_metadata
+from t3dp_nodes.codecs import (
+    JointStateError,
+    cloud_from_msg,
+    joint_positions_from_msg,
+    observation_to_msg,
+    points_to_msg,
+    stamp_to_ns,
+)
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -86,65 +83,6 @@ NODE_NAME = "perception"
 POINTS_TOPIC = graph.POINTS
 OBSERVATION_TOPIC = graph.OBSERVATION
 STATUS_TOPIC = graph.STATUS
-OBSERVATION_LABEL = "observation"
-
-
-# ------------------------------------------------------------------------------------------------ observation
-class ObservationMessageError(ObservationError):
-    """A Float32MultiArray does not follow the observation encoding."""
-
-
-def observation_to_msg(obs: Observation) -> Float32MultiArray:
-    """Encode ``obs`` (see the module docstring for the layout)."""
-    n = int(obs.points.shape[0])
-    total = 3 * n + STATE_DIM
-    msg = Float32MultiArray()
-    msg.layout.data_offset = 0
-    msg.layout.dim = [MultiArrayDimension(label=OBSERVATION_LABEL, size=total, stride=total)] + metadata_dims(
-        {
-            "points": f"{n}x3",
-            "state": ",".join(JOINT_NAMES),
-            "frame_id": obs.frame_id,
-            "stamp_ns": int(obs.stamp_ns),
-            "state_stamp_ns": int(obs.state_stamp_ns),
-        }
-    )
-    msg.data = np.concatenate([obs.points.reshape(-1), obs.state]).astype(np.float32).tolist()
-    return msg
-
-
-def observation_from_msg(msg: Float32MultiArray) -> Observation:
-    """Decode; raises :class:`ObservationMessageError` naming the problem."""
-    dims = list(msg.layout.dim)
-    if not dims or dims[0].label != OBSERVATION_LABEL:
-        raise ObservationMessageError(f"first layout dimension must be labelled {OBSERVATION_LABEL!r}")
-    try:
-        meta = read_metadata(msg.layout)
-    except MetadataError as exc:
-        raise ObservationMessageError(str(exc)) from None
-    for key in ("points", "state", "frame_id", "stamp_ns", "state_stamp_ns"):
-        if key not in meta:
-            raise ObservationMessageError(f"layout has no '{key}=...' label")
-    if meta["state"] != ",".join(JOINT_NAMES):
-        raise ObservationMessageError(f"state order {meta['state']!r} is not {','.join(JOINT_NAMES)!r}")
-    count, sep, three = meta["points"].partition("x")
-    try:
-        n = int(count)
-        stamp_ns, state_stamp_ns = int(meta["stamp_ns"]), int(meta["state_stamp_ns"])
-    except ValueError:
-        raise ObservationMessageError(f"malformed points/stamp labels: {meta}") from None
-    if sep != "x" or three != "3" or n <= 0:
-        raise ObservationMessageError(f"points label must be '<N>x3', got {meta['points']!r}")
-    data = np.asarray(msg.data, dtype=np.float32)
-    if data.size != 3 * n + STATE_DIM or int(dims[0].size) != data.size:
-        raise ObservationMessageError(f"expected {3 * n + STATE_DIM} values for {n} points + state, got {data.size}")
-    return Observation(
-        points=data[: 3 * n].reshape(n, 3),
-        state=data[3 * n :],
-        stamp_ns=stamp_ns,
-        state_stamp_ns=state_stamp_ns,
-        frame_id=meta["frame_id"],
-    )
 
 
 # ------------------------------------------------------------------------------------------------ node
@@ -254,7 +192,7 @@ class PerceptionNode(WorkerNode):
         if self.logic is None or self.status is None:
             return
         try:
-            q = joint_positions_from_msg(msg, self._driver_names)
+            q = joint_positions_from_msg(msg, names=self._driver_names)
             self.logic.on_joint_state(q, stamp_to_ns(msg.header.stamp))
         except (JointStateError, ValueError) as exc:
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")
@@ -298,14 +236,11 @@ def main(args: list[str] | None = None) -> int:
 
 __all__ = [
     "Observation",
-    "ObservationMessageError",
     "PerceptionLogic",
     "PerceptionNode",
     "PerceptionResult",
     "StaleStateError",
     "main",
-    "observation_from_msg",
-    "observation_to_msg",
 ]
 
 if __name__ == "__main__":

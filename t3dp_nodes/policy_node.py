@@ -1,10 +1,11 @@
 """Policy: observation + instruction embedding -> action chunk (lifecycle node ``policy``).
 
 Inputs
-    ``/t3dp/observation`` (std_msgs/Float32MultiArray, reliable depth 1; :mod:`t3dp_nodes.perception_node`):
-    512 points [m, ``base_link``] + the 7-value state, stamped with the cloud's header stamp.
+    ``/t3dp/observation`` (std_msgs/Float32MultiArray, reliable depth 1; the perception node's, decoded by
+    :func:`t3dp_nodes.codecs.observation_from_msg`): 512 points [m, ``base_link``] + the 7-value state, stamped
+    with the cloud's header stamp.
     ``/t3dp/instruction_embedding`` (std_msgs/Float32MultiArray, reliable, transient local;
-    :mod:`t3dp_nodes.embedding_msg`): the condition c_l with the fingerprint of the text side that computed it.
+    :mod:`t3dp_nodes.codecs`): the condition c_l with the fingerprint of the text side that computed it.
 
 Model
     ``bundle``: a :class:`t3dp_core.bundle.PolicyBundle` folder (text side + DP3 policy + normaliser +
@@ -62,11 +63,9 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-from builtin_interfaces.msg import Duration
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
-from std_msgs.msg import Float32, Float32MultiArray, Header, String
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from std_msgs.msg import Float32, Float32MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core import graph
 from t3dp_core.deploy.planner import (
@@ -80,12 +79,16 @@ from t3dp_core.deploy.planner import (
     PolicyLogic,
     StaleObservationError,
 )
-from t3dp_core.robot import BASE_FRAME, JOINT_NAMES
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
-from t3dp_nodes.conversions import ns_to_stamp
-from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_from_msg, rejection_from_msg
+from t3dp_nodes.codecs import (
+    EmbeddingMessageError,
+    chunk_to_msg,
+    embedding_from_msg,
+    observation_from_msg,
+    rejection_from_msg,
+)
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -97,7 +100,6 @@ from t3dp_nodes.params import (
     read_parameters,
     topic_name,
 )
-from t3dp_nodes.perception_node import observation_from_msg
 from t3dp_nodes.status import StatusReporter, ros_reporter
 
 NODE_NAME = "policy"
@@ -108,35 +110,11 @@ POLICY_LATENCY_TOPIC = graph.POLICY_LATENCY
 GRAPH_LATENCY_TOPIC = graph.GRAPH_LATENCY
 STATUS_TOPIC = graph.STATUS
 NS_PER_MS = 1_000_000
-NS_PER_S = 1_000_000_000
 
 
 # ------------------------------------------------------------------------------------------------ errors
 class BundleParamError(ValueError):
     """The ``bundle`` parameter does not name a bundle folder."""
-
-
-
-
-def chunk_to_msg(positions: np.ndarray, *, stamp_ns: int, period_s: float, frame_id: str = BASE_FRAME,
-                 names: tuple[str, ...] = JOINT_NAMES) -> JointTrajectory:
-    """A JointTrajectory: one point per row of ``positions`` [rad, m], ``time_from_start`` = k * ``period_s``."""
-    pos = np.asarray(positions, dtype=np.float64)
-    if pos.ndim != 2 or pos.shape[1] != len(names):
-        raise ValueError(f"positions must be (T, {len(names)}), got {pos.shape}")
-    if not np.all(np.isfinite(pos)):
-        raise ValueError("refusing to build a JointTrajectory with NaN/inf positions")
-    msg = JointTrajectory()
-    msg.header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
-    msg.joint_names = list(names)
-    period_ns = int(round(period_s * NS_PER_S))
-    for k, row in enumerate(pos):
-        t = k * period_ns
-        msg.points.append(JointTrajectoryPoint(
-            positions=[float(v) for v in row],
-            time_from_start=Duration(sec=int(t // NS_PER_S), nanosec=int(t % NS_PER_S)),
-        ))
-    return msg
 
 
 # ------------------------------------------------------------------------------------------------ params
@@ -379,7 +357,7 @@ def main(args: list[str] | None = None) -> int:
     return run_node(PolicyNode, name="policy", args=args, threads=1, lifecycle=True)
 
 
-__all__ = ["PARAMS", "PolicyNode", "chunk_to_msg", "load_bundle", "main"]
+__all__ = ["PARAMS", "PolicyNode", "load_bundle", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -255,13 +255,14 @@ class Heartbeat:
     def publish(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+        from t3dp_nodes.codecs import header_msg
+
         level, reason = self._reporter.summary()
         code = {Level.INFO: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN, Level.ERROR: DiagnosticStatus.ERROR}[level]
         now = self._node.get_clock().now()
         status = DiagnosticStatus(level=code, name=f"t3dp/{self._reporter.node}", message=reason, hardware_id="t3dp",
                                   values=[KeyValue(key="uptime_s", value=f"{(now.nanoseconds - self._t0) / 1e9:.1f}")])
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = now.to_msg()
+        msg = DiagnosticArray(header=header_msg(stamp_ns=now.nanoseconds), status=[status])
         self._pub.publish(msg)
 
     def destroy(self) -> None:

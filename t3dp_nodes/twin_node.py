@@ -58,17 +58,15 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState, PointCloud2
-from sensor_msgs.msg import PointField as PointFieldMsg
-from std_msgs.msg import Header, String
+from std_msgs.msg import String
 
 from t3dp_core import graph
 from t3dp_core.kinematics.piper import READY_Q
-from t3dp_core.pointcloud import CloudBuffer
 from t3dp_core.robot import JOINT_NAMES
 from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
 from t3dp_nodes import qos
 from t3dp_nodes.runner import run_node
-from t3dp_nodes.conversions import JointStateError, joint_positions_from_msg, joint_state_msg, ns_to_stamp
+from t3dp_nodes.codecs import NS_PER_S, JointStateError, clock_msg, cloud_to_msg, joint_positions_from_msg, joint_state_msg
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -85,7 +83,6 @@ from t3dp_nodes.status import StatusReporter, ros_reporter
 NODE_NAME = "twin"
 STATUS_TOPIC = graph.STATUS
 DRIVER_SILENT_RAD = 3.5  # the AgileX driver publishes no joint state beyond this
-NS_PER_S = 1_000_000_000
 
 
 class TwinNodeError(ValueError):
@@ -130,20 +127,6 @@ def resolve_spec(task: TaskSpec, *, spec: str = "", instruction: str = "") -> np
         except InstructionError as exc:
             raise TwinNodeError(str(exc)) from None
     return np.asarray(task.splits()["train"][0], dtype=np.float64)
-
-
-def cloud_to_msg(cloud: CloudBuffer) -> PointCloud2:
-    """A :class:`CloudBuffer` (realsense layout) as a PointCloud2 with the buffer's frame and stamp."""
-    msg = PointCloud2()
-    msg.header = Header(stamp=ns_to_stamp(cloud.stamp_ns), frame_id=cloud.frame_id)
-    msg.height, msg.width = int(cloud.height), int(cloud.width)
-    msg.fields = [PointFieldMsg(name=f.name, offset=int(f.offset), datatype=int(f.datatype), count=int(f.count))
-                  for f in cloud.fields]
-    msg.is_bigendian = bool(cloud.is_bigendian)
-    msg.point_step, msg.row_step = int(cloud.point_step), int(cloud.row_step)
-    msg.is_dense = True
-    msg.data = bytes(cloud.data)
-    return msg
 
 
 PARAMS: tuple[ParamSpec, ...] = (
@@ -376,7 +359,7 @@ class TwinNode(Node):
         self._total_ticks += 1
         self._sim_ns = self._time_base_ns + int(round(self._env.data.time * NS_PER_S))
         if self._clock_pub is not None:
-            self._clock_pub.publish(Clock(clock=ns_to_stamp(self._sim_ns)))
+            self._clock_pub.publish(clock_msg(stamp_ns=self._sim_ns))
         q = self._env.measured_state()
         if np.all(np.abs(q[:6]) <= DRIVER_SILENT_RAD):
             self._js_pub.publish(joint_state_msg(q, stamp_ns=self._sim_ns, names=JOINT_NAMES))
@@ -420,7 +403,7 @@ def main(args: list[str] | None = None) -> int:
     return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False, startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
 
 
-__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "cloud_to_msg", "main", "parse_spec", "resolve_spec"]
+__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "main", "parse_spec", "resolve_spec"]
 
 if __name__ == "__main__":
     sys.exit(main())

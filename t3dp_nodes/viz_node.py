@@ -15,16 +15,18 @@ existing viewer, e.g. ``rerun+http://127.0.0.1:9876/proxy``), with the recorder'
 Rerun time line ``stamp`` is the message header stamp (sensor / sim time); latency values are logged at the
 node clock. At least one output must be set, else construction raises :class:`VizNodeError`.
 
-Run: ``python -m t3dp_nodes.viz_node --ros-args -p rrd:=run.rrd``.
+Run: ``t3dp viz --live [--save run.rrd | --spawn | --connect URL]`` (:func:`run_live`), or
+``python -m t3dp_nodes.viz_node --ros-args -p rrd:=run.rrd``. A recorded bag in the same layout: ``t3dp viz --bag``
+(:mod:`t3dp_core.viz.bag`).
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 from typing import Any
 
-import numpy as np
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
@@ -35,10 +37,10 @@ from t3dp_core import graph
 from t3dp_core.calibration import load_calibration
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, decode_xyz
-from t3dp_core.robot import JOINT_NAMES
+from t3dp_core.viz.messages import LATENCY_SERIES, chunk_rows
 from t3dp_nodes import qos
 from t3dp_nodes.runner import run_node
-from t3dp_nodes.conversions import cloud_from_msg, stamp_to_ns
+from t3dp_nodes.codecs import cloud_from_msg, stamp_to_ns
 from t3dp_nodes.params import ParamSpec, as_bool, as_int, check_values, declare_parameters, existing_file
 
 NODE_NAME = "viz"
@@ -69,7 +71,7 @@ class VizNode(Node):
         values = check_values({s.name: self.get_parameter(s.name).value for s in PARAMS}, PARAMS)
         if not values["rrd"] and not values["spawn"] and not values["connect_url"]:
             raise VizNodeError("viz needs an output: set rrd, spawn or connect_url")
-        from t3dp_core.viz.recorder import RerunRecorder
+        from t3dp_core.viz.recorder import RerunRecorder  # rerun: ~1 s to import
 
         self.values = values
         self.calibration = load_calibration(values["calibration_file"])
@@ -88,9 +90,8 @@ class VizNode(Node):
         self.create_subscription(PointCloud2, graph.POINTS, self._on_points, qos.SENSOR_DATA)
         self.create_subscription(JointTrajectory, graph.ACTION_CHUNK, self._on_chunk, qos.ACTION_CHUNK)
         self.create_subscription(String, graph.INSTRUCTION, self._on_instruction, qos.LATCHED)
-        for name in ("policy_ms", "graph_ms"):
-            self.create_subscription(Float32, f"/t3dp/{name.replace('_ms', '')}_latency_ms",
-                                     lambda m, n=name: self._on_latency(n, m), 10)
+        for topic, name in LATENCY_SERIES.items():
+            self.create_subscription(Float32, topic, lambda m, n=name: self._on_latency(n, m), 10)
 
     def _now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
@@ -122,18 +123,12 @@ class VizNode(Node):
         self._log("points", self.recorder.policy_points, pts, stamp_ns=stamp_to_ns(msg.header.stamp))
 
     def _on_chunk(self, msg: JointTrajectory) -> None:
-        index = {n: i for i, n in enumerate(msg.joint_names)}
-        if any(n not in index for n in JOINT_NAMES) or not msg.points:
+        parsed = chunk_rows(msg)
+        if parsed is None:
             return
-        rows = np.array([[p.positions[index[n]] for n in JOINT_NAMES] for p in msg.points], dtype=np.float64)
-        if not np.all(np.isfinite(rows)):
-            return
-        if len(msg.points) > 1:
-            t1 = msg.points[1].time_from_start
-            t0 = msg.points[0].time_from_start
-            dt = (t1.sec - t0.sec) + (t1.nanosec - t0.nanosec) * 1e-9
-            if dt > 0:
-                self._period_s = dt
+        rows, period_s = parsed
+        if period_s is not None:
+            self._period_s = period_s
         self._log("chunk", self.recorder.chunk, rows, stamp_ns=stamp_to_ns(msg.header.stamp), period_s=self._period_s)
 
     def _on_instruction(self, msg: String) -> None:
@@ -148,7 +143,12 @@ class VizNode(Node):
             if self._closed:
                 return
             self._closed = True
-            self.recorder.close()
+            from t3dp_core.viz.recorder import RecordingError
+
+            try:
+                self.recorder.close()
+            except RecordingError as exc:  # a viewer that went away: the .rrd file, if any, is complete
+                self.get_logger().warning(str(exc))
 
     def destroy_node(self) -> None:
         self.close()
@@ -160,7 +160,20 @@ def main(args: list[str] | None = None) -> int:
     return run_node(VizNode, name="viz", args=args, threads=1, lifecycle=False, startup_errors=(VizNodeError, ValueError, OSError))
 
 
-__all__ = ["VizNode", "VizNodeError", "main"]
+def run_live(*, rrd: str | None = None, spawn: bool = False, connect_url: str | None = None, calibration_file: str | None = None,
+             raw_every: int | None = None, raw_decimation: int | None = None, use_sim_time: bool = False) -> int:
+    """``t3dp viz --live``: the viz node with these parameters (None: the node's default) until Ctrl-C (exit 0);
+    exit 1 with one line when it cannot start (no output, an unreadable calibration, an unwritable ``rrd``)."""
+    from rclpy.parameter import Parameter
+
+    values = {"rrd": rrd or "", "spawn": bool(spawn), "connect_url": connect_url or "", "calibration_file": calibration_file,
+              "raw_every": raw_every, "raw_decimation": raw_decimation, "use_sim_time": bool(use_sim_time)}
+    overrides = [Parameter(name, value=value) for name, value in values.items() if value is not None]
+    return run_node(functools.partial(VizNode, parameter_overrides=overrides), name="viz", args=[], threads=1, lifecycle=False,
+                    startup_errors=(VizNodeError, ValueError, OSError))
+
+
+__all__ = ["VizNode", "VizNodeError", "main", "run_live"]
 
 if __name__ == "__main__":
     sys.exit(main())

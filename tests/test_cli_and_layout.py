@@ -27,6 +27,13 @@ def test_every_subcommand_has_help(capsys):
 
 
 @pytest.mark.slow
+def test_building_the_cli_imports_no_torch():
+    """Every ``t3dp`` command builds the whole parser first: it must not pay torch's import (seconds)."""
+    code = "import sys, t3dp.cli; t3dp.cli.build_parser(); print(sorted(m for m in ('torch', 'transformers', 'mujoco', 'rclpy') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]", out
+
+
 def test_t3dp_core_never_imports_rclpy():
     modules = [m.name for m in pkgutil.walk_packages(t3dp_core.__path__, "t3dp_core.")]
     code = "import sys, importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules) + "print('rclpy' in sys.modules)"

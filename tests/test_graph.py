@@ -25,13 +25,12 @@ REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_shm.xml"))
 
 import rclpy  # noqa: E402
-from builtin_interfaces.msg import Duration  # noqa: E402
 from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 from std_msgs.msg import Float32, Float32MultiArray, String  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from t3dp_core import graph  # noqa: E402
 from t3dp_core.bags import read_messages  # noqa: E402
@@ -39,14 +38,20 @@ from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE  # noqa: E402
 from t3dp_core.kinematics.piper import READY_Q  # noqa: E402
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
-from t3dp_nodes.bag_tools import BagPlayer, BagRecorder, cdr_stamp_ns, restamp_cdr  # noqa: E402
+from t3dp_nodes.bag_tools import BagPlayer, BagRecorder  # noqa: E402
 from t3dp_nodes.bench_graph import make_untrained_bundle, write_twin_bag  # noqa: E402
 from t3dp_nodes.runner import make_executor  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
-from t3dp_nodes.conversions import ns_to_stamp, stamp_to_ns  # noqa: E402
-from t3dp_nodes.embedding_msg import embedding_to_msg  # noqa: E402
+from t3dp_nodes.codecs import (  # noqa: E402
+    cdr_stamp_ns,
+    chunk_to_msg,
+    embedding_to_msg,
+    observation_to_msg,
+    restamp_cdr,
+    stamp_to_ns,
+)
 from t3dp_nodes.language_node import LanguageNode  # noqa: E402
-from t3dp_nodes.perception_node import Observation, PerceptionNode, observation_to_msg  # noqa: E402
+from t3dp_nodes.perception_node import Observation, PerceptionNode  # noqa: E402
 from t3dp_nodes.policy_node import PolicyNode  # noqa: E402
 from t3dp_nodes.status import parse_status  # noqa: E402
 
@@ -273,7 +278,7 @@ def test_policy_refuses_a_foreign_embedding_and_accepts_the_bundles_own(ctx, bun
         wait_until(lambda: chunks, what="a chunk after the bundle's own embedding")
         assert policy.logic.embedding.fingerprint == policy.bundle.fingerprint
         # an instruction rejected later withdraws it: the next observation gets a hold chunk (its own state)
-        from t3dp_nodes.embedding_msg import rejection_to_msg
+        from t3dp_nodes.codecs import rejection_to_msg
 
         emb_pub.publish(rejection_to_msg("outside the feasible range", instruction="x 90 cm"))
         g.wait_status("policy", "holding the arm")
@@ -403,13 +408,7 @@ def test_twin_closed_loop_with_the_bridge(ctx):
         wait_until(lambda: bridge.logic.measured is not None, what="the bridge to see joint states")
         target = READY.copy()
         target[0] += 0.4
-        chunk = JointTrajectory()
-        chunk.header.stamp = ns_to_stamp(twin.sim_time_ns)
-        chunk.joint_names = list(JOINT_NAMES)
-        for k in range(16):
-            t = k * 100_000_000
-            chunk.points.append(JointTrajectoryPoint(positions=[float(v) for v in target],
-                                                     time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9)))
+        chunk = chunk_to_msg(np.tile(target, (16, 1)), stamp_ns=twin.sim_time_ns, period_s=0.1)
         pub = g.publisher(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
         pub.publish(chunk)
 
@@ -544,7 +543,7 @@ def test_ament_package_is_consistent():
 def test_policy_replans_every_n_action_steps_like_dp3(bundles):
     """Observations every control period; a chunk only every 8 (the bridge executes 8 points of each)."""
     from t3dp_core.bundle import PolicyBundle
-    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.codecs import observation_from_msg
     from t3dp_core.deploy.planner import PlannerConfig, PolicyLogic
 
     def obs(stamp_ns: int, seed: int = 0):
@@ -572,7 +571,7 @@ def test_policy_plans_once_for_observations_arriving_during_a_chunk(bundles):
     """Observations that arrive while a chunk is computed do not start a second chunk right after it; an
     inference that publishes nothing (stale) lets the next observation be planned at once."""
     from t3dp_core.bundle import PolicyBundle
-    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.codecs import observation_from_msg
     from t3dp_core.deploy.planner import PlannerConfig, PolicyLogic, StaleObservationError
 
     bundle = PolicyBundle.load(bundles["none"])
@@ -604,7 +603,7 @@ def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundl
     from t3dp_core.bundle import PolicyBundle
     from t3dp_core.deploy.loop import ExecutionLoop
     from t3dp_core.deploy.planner import PlannerConfig
-    from t3dp_nodes.perception_node import observation_from_msg
+    from t3dp_nodes.codecs import observation_from_msg
 
     # lead_steps 0 on both sides: the node's clock is wall time against stamps from 0, so its measured latency
     # (and an automatic lead) would be meaningless here

@@ -7,6 +7,7 @@ input is published, and the node still handles the next good input.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -26,11 +27,9 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
-from sensor_msgs.msg import PointField as PointFieldMsg  # noqa: E402
 from std_msgs.msg import Bool, Float32MultiArray, String  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
-from builtin_interfaces.msg import Duration  # noqa: E402
 
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_calibration  # noqa: E402
 from t3dp_core.deploy.bridge import BridgeConfig  # noqa: E402
@@ -40,10 +39,19 @@ from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa:
 from t3dp_core.tasks import get_task  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
-from t3dp_nodes.conversions import cloud_from_msg, joint_positions_from_msg, joint_state_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
-from t3dp_nodes.embedding_msg import embedding_from_msg  # noqa: E402
+from t3dp_nodes.codecs import (  # noqa: E402
+    cloud_from_msg,
+    cloud_to_msg,
+    embedding_from_msg,
+    joint_positions_from_msg,
+    joint_state_msg,
+    ns_to_duration,
+    ns_to_stamp,
+    observation_from_msg,
+    stamp_to_ns,
+)
 from t3dp_nodes.language_node import Embedder, LanguageNode, build_embedder  # noqa: E402
-from t3dp_nodes.perception_node import PerceptionNode, observation_from_msg  # noqa: E402
+from t3dp_nodes.perception_node import PerceptionNode  # noqa: E402
 from t3dp_nodes.status import Level, parse_status  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
@@ -121,14 +129,7 @@ def configure_activate(node) -> None:
 # ------------------------------------------------------------------------------------------------ perception
 def cloud_msg(buf: CloudBuffer, *, stamp_ns: int = T_CLOUD, frame_id: str | None = None) -> PointCloud2:
     """A PointCloud2 exactly as realsense-ros lays it out (x, y, z, rgb float32; point_step 20)."""
-    msg = PointCloud2()
-    msg.header.frame_id = buf.frame_id if frame_id is None else frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.height, msg.width = buf.height, buf.width
-    msg.fields = [PointFieldMsg(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in buf.fields]
-    msg.is_bigendian, msg.point_step, msg.row_step, msg.is_dense = False, buf.point_step, buf.row_step, True
-    msg.data = bytes(buf.data)
-    return msg
+    return cloud_to_msg(dataclasses.replace(buf, stamp_ns=stamp_ns, frame_id=buf.frame_id if frame_id is None else frame_id))
 
 
 @pytest.fixture(scope="module")
@@ -382,7 +383,7 @@ def test_language_hears_a_default_qos_publisher(language):
 def test_language_rejected_instruction_gives_status_and_no_embedding(language, text, expect):
     """A rejected instruction embeds nothing; the language node withdraws the instruction in force with a
     ``rejected=<reason>`` message on the embedding topic (the policy then holds the arm)."""
-    from t3dp_nodes.embedding_msg import rejection_from_msg
+    from t3dp_nodes.codecs import rejection_from_msg
 
     rig = language
     rig.pub.publish(String(data=text))
@@ -465,7 +466,7 @@ class BridgeRig:
 
     def _follow(self, msg: JointState) -> None:
         if self.follows:
-            self.q = joint_positions_from_msg(msg, self.names)
+            self.q = joint_positions_from_msg(msg, names=self.names)
 
     def _publish_state(self) -> None:
         if self.silent:
@@ -485,7 +486,7 @@ class BridgeRig:
         for k, row in enumerate(targets):
             t = (k + 1) * 100_000_000
             msg.points.append(
-                JointTrajectoryPoint(positions=[float(v) for v in row], time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9))
+                JointTrajectoryPoint(positions=[float(v) for v in row], time_from_start=ns_to_duration(t))
             )
         return msg
 
@@ -625,7 +626,7 @@ def test_bridge_on_sim_time_survives_the_clock_jumping_back(ctx):
     and a fresh chunk stamped on the new clock moves again at once (no silence until the clock catches up)."""
     from rosgraph_msgs.msg import Clock
 
-    from t3dp_nodes.conversions import ns_to_stamp
+    from t3dp_nodes.codecs import clock_msg
 
     rig = BridgeRig(ctx, use_sim_time=True)
     sim = {"ns": 100 * 10**9, "rate": 1.0}
@@ -636,7 +637,7 @@ def test_bridge_on_sim_time_survives_the_clock_jumping_back(ctx):
         now = time.monotonic()
         sim["ns"] += int((now - t_wall[0]) * 1e9)
         t_wall[0] = now
-        clock_pub.publish(Clock(clock=ns_to_stamp(sim["ns"])))
+        clock_pub.publish(clock_msg(stamp_ns=sim["ns"]))
 
     rig.h.node.create_timer(0.01, tick_clock)
     try:
@@ -827,8 +828,8 @@ def test_status_format_parse_and_throttle():
 
 
 def test_observation_and_embedding_messages_round_trip():
-    from t3dp_nodes.embedding_msg import EmbeddingMessageError, embedding_to_msg
-    from t3dp_nodes.perception_node import Observation, ObservationMessageError, observation_to_msg
+    from t3dp_core.observation import Observation
+    from t3dp_nodes.codecs import EmbeddingMessageError, ObservationMessageError, embedding_to_msg, observation_to_msg
 
     rng = np.random.default_rng(0)
     obs = Observation(points=rng.normal(size=(512, 3)), state=HOME, stamp_ns=T_CLOUD, state_stamp_ns=T_CLOUD - 3)

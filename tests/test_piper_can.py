@@ -305,7 +305,6 @@ def test_connect_waits_for_the_arm_and_names_a_silent_one():
 
 # ------------------------------------------------------------------------------------------------ the bridge node
 rclpy = pytest.importorskip("rclpy")
-from builtin_interfaces.msg import Duration  # noqa: E402
 from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -316,7 +315,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E
 from t3dp_core.deploy.bridge import ActionChunk, BridgeConfig, make_chunk  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
-from t3dp_nodes.conversions import ns_to_stamp  # noqa: E402
+from t3dp_nodes.codecs import ns_to_duration, ns_to_stamp  # noqa: E402
 from test_nodes import Harness, configure_activate  # noqa: E402  (the node tests' harness: executor, spin_until)
 
 
@@ -327,7 +326,7 @@ def chunk_msg(chunk: ActionChunk) -> JointTrajectory:
     for row, t in zip(chunk.positions, chunk.time_from_start_s):
         ns = int(round(t * 1e9))
         msg.points.append(JointTrajectoryPoint(positions=[float(v) for v in row],
-                                               time_from_start=Duration(sec=ns // 10**9, nanosec=ns % 10**9)))
+                                               time_from_start=ns_to_duration(ns)))
     return msg
 
 

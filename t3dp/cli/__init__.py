@@ -16,7 +16,7 @@ import importlib
 import sys
 
 #: Subcommand modules, in ``--help`` order. New issues add their module here.
-COMMAND_MODULES: tuple[str, ...] = ("demo", "data", "train", "bundle", "bag", "bench", "calib", "sim", "experiment", "up")
+COMMAND_MODULES: tuple[str, ...] = ("demo", "data", "train", "bundle", "bag", "bench", "calib", "sim", "experiment", "up", "viz")
 
 
 class CommandError(RuntimeError):

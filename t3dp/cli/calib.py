@@ -124,7 +124,7 @@ def _collect_live(args: argparse.Namespace, *, target, prior, fit, still):
     from sensor_msgs.msg import JointState, PointCloud2
 
     from t3dp_core.calibration.collect import PairCollector
-    from t3dp_nodes.conversions import cloud_from_msg, joint_positions_from_msg, stamp_to_ns
+    from t3dp_nodes.codecs import cloud_from_msg, joint_positions_from_msg, stamp_to_ns
 
     collector = PairCollector(target=target, prior=prior, fit=fit, still=still)
     found: list = []

@@ -1,5 +1,5 @@
 """An instruction embedding as the policy receives it: the condition vector, the fingerprint of the text side
-that computed it, and the instruction. The ROS encoding is :mod:`t3dp_nodes.embedding_msg`."""
+that computed it, and the instruction. The ROS encoding is in :mod:`t3dp_nodes.codecs`."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ Per control period the caller passes the measured joint state and, when it rende
     target = out.command.positions if out.command is not None else last_target
 
 Equivalence with the graph: a chunk's ``time_from_start`` is k control periods from 0 (what
-:func:`t3dp_nodes.policy_node.chunk_to_msg` publishes) and its stamp is the observation's, so the bridge
+:func:`t3dp_nodes.codecs.chunk_to_msg` publishes) and its stamp is the observation's, so the bridge
 validates and executes it exactly as the bridge node would. ``latency_steps`` d > 0 hands each chunk to the
 bridge d control periods after its observation instead of at once (the graph's camera-to-chunk latency, which
 the twin's clock otherwise does not see), and tells the planner so (:meth:`PolicyLogic.record_published`, as the

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,33 +33,9 @@ from t3dp_core.checkpoint import read_json, read_safetensors
 
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
+from t3dp_core.models.variants import VARIANTS, Variant
 from t3dp_core.tasks import TaskSpec, get_task
 
-
-@dataclass(frozen=True)
-class Variant:
-    name: str
-    uses_text: bool
-    trains_text: bool
-    local_loss: bool
-    projected: bool
-    #: The condition is the parsed specification (the oracle), not text.
-    reads_spec: bool = False
-
-    @property
-    def needs_behavior(self) -> bool:
-        """Whether stage II needs the stage I behaviour encoder (it aligns the text to it); only these variants
-        train stage I."""
-        return self.trains_text
-
-
-VARIANTS: dict[str, Variant] = {
-    "none": Variant("none", uses_text=False, trains_text=False, local_loss=False, projected=False),
-    "raw": Variant("raw", uses_text=True, trains_text=False, local_loss=False, projected=False),
-    "global": Variant("global", uses_text=True, trains_text=True, local_loss=False, projected=True),
-    "fine": Variant("fine", uses_text=True, trains_text=True, local_loss=True, projected=True),
-    "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
-}
 
 #: Copies of each normalised specification value in the ``spec`` condition (cond_dim = SPEC_TILE * task dim).
 SPEC_TILE = 16

@@ -1,0 +1,36 @@
+"""The variants' registry: what each condition uses and trains (the table in :mod:`t3dp_core.models.condition`).
+
+Kept free of torch and transformers so the CLI can list the variant names without importing them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    uses_text: bool
+    trains_text: bool
+    local_loss: bool
+    projected: bool
+    #: The condition is the parsed specification (the oracle), not text.
+    reads_spec: bool = False
+
+    @property
+    def needs_behavior(self) -> bool:
+        """Whether stage II needs the stage I behaviour encoder (it aligns the text to it); only these variants
+        train stage I."""
+        return self.trains_text
+
+
+VARIANTS: dict[str, Variant] = {
+    "none": Variant("none", uses_text=False, trains_text=False, local_loss=False, projected=False),
+    "raw": Variant("raw", uses_text=True, trains_text=False, local_loss=False, projected=False),
+    "global": Variant("global", uses_text=True, trains_text=True, local_loss=False, projected=True),
+    "fine": Variant("fine", uses_text=True, trains_text=True, local_loss=True, projected=True),
+    "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
+}
+
+__all__ = ["VARIANTS", "Variant"]
