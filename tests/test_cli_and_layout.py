@@ -166,15 +166,22 @@ def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
 
 
 def test_shipped_files_are_where_the_one_path_table_says():
-    """t3dp_core.paths is the one place that locates the checkout's files; each exists, and a missing one is a
-    one-line error naming it and the fix."""
+    """t3dp_core.paths is the one place that locates the shipped files (package data under t3dp_core/_data, whose
+    folders link to the checkout's); each exists at its checkout path, and a missing one is a one-line error naming
+    it and the fix. No module finds files relative to its own (``parents[``): tests/test_install.py checks a wheel."""
     from t3dp_core import paths
 
-    for p in (paths.SHIPPED_BUNDLE, paths.TWIN_CALIBRATION_FILE, paths.FASTDDS_PROFILE, paths.PARAMS_FILE):
-        assert paths.shipped(p) == p
-    with pytest.raises(paths.ShippedFileMissing, match="pip install -e"):
-        paths.shipped(paths.REPO_ROOT / "bundles" / "no_such_bundle")
-    offenders = [str(p) for p in sorted(REPO.glob("t3dp*/**/*.py")) if "parents[" in p.read_text() and p.name != "paths.py"]
+    assert set(paths.SHIPPED_PATHS.values()) == {paths.SHIPPED_BUNDLE, paths.TWIN_CALIBRATION_FILE, paths.FASTDDS_PROFILE,
+                                                 paths.PARAMS_FILE}
+    assert paths.REPO_ROOT == REPO and paths.DATA_DIR == REPO / "t3dp_core" / "_data"
+    for name, p in paths.SHIPPED_PATHS.items():
+        assert paths.shipped(p) == p and p == REPO / name, name
+        assert (paths.DATA_DIR / name).resolve() == p.resolve(), name
+    assert (REPO / "ros2_ws/src/t3dp_ros/config/params.yaml").is_file() and not (REPO / "ros2_ws/src/t3dp_ros/config/params.yaml").is_symlink()
+    assert paths.PARAMS_FILE.resolve() == REPO / "ros2_ws/src/t3dp_ros/config/params.yaml"  # one file, the ament package's
+    with pytest.raises(paths.ShippedFileMissing, match="reinstall t3dp"):
+        paths.shipped(paths.SHIPPED_BUNDLE.parent / "no_such_bundle")
+    offenders = [str(p) for p in sorted(REPO.glob("t3dp*/**/*.py")) if "parents[" in p.read_text()]
     assert not offenders, offenders
 
 
