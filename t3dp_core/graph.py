@@ -15,7 +15,17 @@ QoS rules this table follows (DDS request/offer matching):
   publisher: latched (a late subscriber still gets the last sample), reliable volatile (the tools' default) and,
   for the e-stop, best effort (matches anything). A sample delivered twice is handled idempotently;
 * t3dp's own latched outputs (the embedding) are published transient local: a volatile subscriber still
-  matches them.
+  matches them;
+* a subscription that requests a finite **liveliness lease** does not match a publisher offering the default
+  (infinite) lease. The lease is therefore only on the ``/t3dp/alive/<node>`` topics, which only t3dp nodes
+  publish (never on inputs that tools publish, nor on topics bags replay): each t3dp node offers liveliness
+  ``manual_by_topic`` with a :data:`ALIVE_LEASE_MS` lease there and asserts it at :data:`ALIVE_ASSERT_HZ` from
+  its executor (steady clock), so a watcher learns of a killed or wedged node within about one lease (measured
+  0.4-0.5 s after SIGKILL with a 0.5 s lease). Not ``automatic``: with Fast DDS 2.14 (the Jazzy wheels) an
+  automatic writer's liveliness never reaches a reader in the same process (it is lost one lease after the
+  last write although the node runs: nodes sharing a process, the graph tests), and an automatic writer cannot
+  assert it by hand. A replayed or hand-published ``/t3dp/alive/...`` offers no lease and never matches a
+  watcher: it cannot fake a live node.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from typing import Literal
 
 Reliability = Literal["reliable", "best_effort"]
 Durability = Literal["volatile", "transient_local"]
+Liveliness = Literal["automatic", "manual_by_topic"]
 
 
 @dataclass(frozen=True)
@@ -34,11 +45,17 @@ class Qos:
     reliability: Reliability
     depth: int
     durability: Durability = "volatile"
+    #: Liveliness lease [ms]; None: the DDS default (automatic, infinite lease).
+    lease_ms: float | None = None
+    #: The liveliness kind with a lease: ``manual_by_topic`` publishers assert it themselves (see the module doc).
+    liveliness: Liveliness = "automatic"
 
     def describe(self) -> str:
         rel = "reliable" if self.reliability == "reliable" else "best effort"
         dur = ", transient local" if self.durability == "transient_local" else ""
-        return f"{rel}{dur}, depth {self.depth}"
+        lease = (f", liveliness {self.liveliness.replace('_', ' ')}, lease {self.lease_ms:g} ms"
+                 if self.lease_ms is not None else "")
+        return f"{rel}{dur}, depth {self.depth}{lease}"
 
 
 # The profiles, by role.
@@ -51,6 +68,13 @@ STATUS_QOS = Qos("reliable", 50)
 SERIES = Qos("reliable", 10)
 OPERATOR_RELIABLE = Qos("reliable", 10)
 OPERATOR_BEST_EFFORT = Qos("best_effort", 10)
+#: The liveliness lease of the ``/t3dp/alive/<node>`` topics [ms]: a killed node is known within about this long.
+ALIVE_LEASE_MS = 500.0
+#: How often a node asserts its liveliness [Hz] (a node whose executor stalls for a lease is reported gone).
+ALIVE_ASSERT_HZ = 10.0
+#: ``/t3dp/alive/<node>``: latched (one message: who publishes), liveliness manual by topic with the lease; the
+#: watchers request the same.
+ALIVE = Qos("reliable", 1, "transient_local", lease_ms=ALIVE_LEASE_MS, liveliness="manual_by_topic")
 
 
 @dataclass(frozen=True)
@@ -94,6 +118,24 @@ REWARD = "/t3dp/reward"
 EPISODE = "/t3dp/episode"
 CLOCK = "/clock"
 DIAGNOSTICS = "/diagnostics"
+#: ``/t3dp/alive/<node>``: each t3dp node's liveliness (:func:`alive_topic`).
+ALIVE_PREFIX = "/t3dp/alive/"
+#: The t3dp nodes that offer liveliness, and who watches each.
+ALIVE_WATCHERS: dict[str, str] = {
+    "perception": "policy, bridge",
+    "policy": "bridge",
+    "language": "policy (optional: its watch_nodes)",
+    "bridge": "tools (e.g. `ros2 topic echo`)",
+}
+ALIVE_NODES: tuple[str, ...] = tuple(ALIVE_WATCHERS)
+
+
+def alive_topic(node: str) -> str:
+    """``/t3dp/alive/<node>`` for one of :data:`ALIVE_NODES` (ValueError names them)."""
+    if node not in ALIVE_WATCHERS:
+        raise ValueError(f"{node!r} offers no liveliness topic; the nodes that do: {', '.join(ALIVE_NODES)}")
+    return ALIVE_PREFIX + node
+
 
 TOPICS: tuple[Topic, ...] = (
     Topic(CLOUD, "sensor_msgs/msg/PointCloud2", Qos("reliable", 1), (SENSOR_DATA,),
@@ -132,6 +174,9 @@ TOPICS: tuple[Topic, ...] = (
           "every node, 1 Hz", "rqt_robot_monitor, Foxglove, the aggregator",
           "one status `t3dp/<node>`: the worst level reported in the last status period (OK when none) and its reason; "
           "its arrival is the node's heartbeat"),
+    *(Topic(alive_topic(node), "std_msgs/msg/String", ALIVE, (ALIVE,), node, watchers,
+            "one latched message (the node's name and pid); the DDS liveliness of its publisher says the process lives "
+            "(lost within the lease after a kill)") for node, watchers in ALIVE_WATCHERS.items()),
 )
 
 BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
@@ -175,6 +220,15 @@ def graph_markdown() -> str:
         "Foxglove, a pedal node or a latched publisher all reach them; a sample delivered twice is handled",
         "idempotently. `/joint_ctrl_single` moves the arm: only the bridge publishes it, and `t3dp bag play` never",
         "replays it unless asked (`--allow-command`), and not while a driver listens.",
+        "",
+        f"Liveliness: each t3dp node offers DDS liveliness (manual by topic, lease {ALIVE_LEASE_MS:g} ms, asserted at",
+        f"{ALIVE_ASSERT_HZ:g} Hz from its executor) on its own `/t3dp/alive/<node>` topic, and the watchers (the bridge:",
+        "policy and perception; the policy: perception, optionally language) request the same: a killed or wedged node",
+        "is reported within about one lease (status and `/diagnostics` error naming it; the bridge holds until it is",
+        "back and sends a fresh chunk). A subscription with a finite lease does not match a publisher with the default",
+        "(infinite) one, so the lease is on no other topic: tools and bag replays keep matching everything else, and a",
+        "replayed `/t3dp/alive/...` fakes nothing. (Not automatic liveliness: with Fast DDS 2.14 it never reaches a",
+        "reader in the same process, so nodes sharing a process would see each other gone after one lease.)",
         "",
     ]
     return "\n".join(lines)

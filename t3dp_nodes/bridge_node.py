@@ -19,6 +19,15 @@ A thin wrapper around :class:`t3dp_core.deploy.bridge.BridgeLogic` (every safety
 Never ``/joint_states``: a ``command_topic`` (after remapping) whose last name is ``joint_states`` makes
 configure fail, because the AgileX launch file remaps the driver's command input to ``/joint_states``.
 
+Upstream liveliness (``watch_nodes``, default ``policy,perception``): the bridge watches ``/t3dp/alive/<node>``
+(DDS liveliness, 0.5 s lease: :mod:`t3dp_core.graph`). A watched node that dies (kill -9, a crash), wedges (its
+executor stops for a lease) or leaves is reported within about one lease (measured 0.4-0.5 s after SIGKILL),
+before its silence would trip ``upstream_timeout_ms``: ``bridge: error: policy node is gone (liveliness lost, 0.5 s lease): holding ...`` on
+``/t3dp/status`` and as a standing error in ``/diagnostics`` (sent at once), and the bridge drops its chunk and
+sends no command (:attr:`HoldReason.UPSTREAM_LOST`) until the node is back (said once, info) and a fresh chunk
+arrives. A node never seen alive is not watched (a bridge fed by a bag or by hand). The bridge offers its own
+liveliness on ``/t3dp/alive/bridge``.
+
 Deactivating disables the bridge (a later activate needs a new ``/t3dp/enable``). Refusals, watchdog holds,
 clamps and e-stop events go to ``/t3dp/status`` as ``bridge: <level>: <reason>`` (throttled).
 
@@ -80,7 +89,7 @@ from t3dp_nodes.params import (
     read_parameters,
     topic_name,
 )
-from t3dp_nodes.status import StatusReporter, ros_reporter
+from t3dp_nodes.status import PeerChange, PeerWatcher, StatusReporter, ros_reporter, watch_list
 
 NODE_NAME = "bridge"
 CHUNK_TOPIC = graph.ACTION_CHUNK
@@ -92,6 +101,8 @@ FORBIDDEN_COMMAND_TOPICS = ("joint_states",)
 BACKENDS = ("piper_ros", "piper_sdk")
 #: piper_sdk backend: feedback read + published at this rate [Hz].
 FEEDBACK_RATE_HZ = 100.0
+#: Nodes whose liveliness the bridge can watch (``watch_nodes``).
+WATCHABLE = ("policy", "perception", "language")
 
 
 #: The bridge's defaults are the node's (one definition: :class:`BridgeConfig`).
@@ -140,6 +151,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("driver_speed_percent", 0, "the driver's speed (piper_ros: velocity[6] of each command, 1..100 %); "
               "0 = leave velocity empty (the driver's default); piper_sdk: MotionCtrl_2's speed, 0 = 100 %",
               check=as_int(lo=0, hi=100)),
+    ParamSpec("watch_nodes", "policy,perception", "nodes whose liveliness (/t3dp/alive/<node>) the bridge watches: one "
+              "that dies is reported within ~0.5 s and the bridge holds until it is back and sends a fresh chunk "
+              "(comma-separated; empty: none)", check=watch_list(WATCHABLE)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start (the bridge stays disabled)",
@@ -234,6 +248,7 @@ class BridgeNode(ReleasingNode):
         self._sink: TopicSink | CanSink | None = None
         self._driver_names: tuple[str, ...] = JOINT_NAMES
         self._arm_factory = arm_factory
+        self.peers: PeerWatcher | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -249,7 +264,11 @@ class BridgeNode(ReleasingNode):
             return TransitionCallbackReturn.FAILURE
         self.logic = BridgeLogic(config)
         status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
-        self.status = ros_reporter(self, status_pub, period_s=values["status_period_s"])
+        self.status = ros_reporter(self, status_pub, period_s=values["status_period_s"], alive=NODE_NAME)
+        self.peers = PeerWatcher.watch_nodes(
+            self, self.status, values["watch_nodes"], on_change=self._on_peer,
+            lost_note=": holding, no command until it is back and sends a fresh chunk",
+            back_note=": resuming on its next chunk")
         self._entities = {
             "status_pub": status_pub,
             "chunk_sub": self.create_subscription(JointTrajectory, CHUNK_TOPIC, self._on_chunk, qos.ACTION_CHUNK),
@@ -324,8 +343,9 @@ class BridgeNode(ReleasingNode):
                 self.destroy_publisher(ent)
         self._close_sink()
         if self.status is not None:
-            self.status.close()  # its /diagnostics heartbeat
+            self.status.close()  # its /diagnostics heartbeat, liveliness beacon and peer watcher
         self.status = None
+        self.peers = None
 
     def _close_sink(self) -> None:
         with self._lock:
@@ -384,8 +404,23 @@ class BridgeNode(ReleasingNode):
                 self.status.error(f"chunk rejected: {exc}")
                 return
             if not accepted:
-                why = "e-stop latched" if self.logic.estop_latched else "bridge disabled (call /t3dp/enable)"
+                if self.logic.estop_latched:
+                    why = "e-stop latched"
+                elif not self.logic.enabled:
+                    why = "bridge disabled (call /t3dp/enable)"
+                else:
+                    why = f"holding while {'; '.join(self.logic.lost_upstream.values())}"
                 self.status.info(f"chunk ignored: {why}", key="chunk:ignored")
+
+    def _on_peer(self, change: PeerChange) -> None:
+        """A watched node went or came back (its liveliness; the executor thread): hold at once, or may resume."""
+        with self._lock:
+            if self.logic is None:
+                return
+            if change.alive:
+                self.logic.upstream_back(change.node)
+            else:
+                self.logic.upstream_lost(change.node, change.reason)
 
     def _on_estop(self, msg: Bool) -> None:
         with self._lock:
@@ -430,7 +465,7 @@ class BridgeNode(ReleasingNode):
                 problem = self.logic.follow_problem(steady)
                 if problem:
                     self.status.error(problem, key="cmd:not_followed")
-                silent = self.logic.upstream_problem(now)
+                silent = None if self.logic.lost_upstream else self.logic.upstream_problem(now)  # gone says more
                 if silent:
                     self.status.warn(silent, key="upstream:silent")
             if cmd is None:

@@ -19,6 +19,9 @@ Embeddings are cached per instruction text (LRU, ``cache_size``): repeating an i
 without running the encoder. The encoder is built in ``on_configure`` by :func:`build_embedder` (the one place
 a later checkpoint-bundle loader replaces) and freed in ``on_cleanup``.
 
+From configure to cleanup the node offers its liveliness on ``/t3dp/alive/language`` (DDS liveliness, 0.5 s
+lease; :class:`t3dp_nodes.status.AliveBeacon`), which the policy may watch (its ``watch_nodes``).
+
 Run: ``python -m t3dp_nodes.language_node --ros-args -p task:=move_pill_bottle``.
 """
 
@@ -213,7 +216,7 @@ class LanguageNode(ReleasingNode):
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
         self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
-        self.status = ros_reporter(self, self._status_pub, period_s=values["status_period_s"])
+        self.status = ros_reporter(self, self._status_pub, period_s=values["status_period_s"], alive=NODE_NAME)
         self._emb_pub = self.create_lifecycle_publisher(Float32MultiArray, EMBEDDING_TOPIC, qos.LATCHED)
         self.get_logger().info(
             f"configured: task {values['task']}, encoder {values['text_encoder']} (fingerprint {embedder.fingerprint})"
@@ -244,7 +247,7 @@ class LanguageNode(ReleasingNode):
         self._emb_pub = self._status_pub = None
         self.logic = None  # frees the encoder
         if self.status is not None:
-            self.status.close()  # its /diagnostics heartbeat
+            self.status.close()  # its /diagnostics heartbeat and liveliness beacon
         self.status = None
 
     def _on_instruction(self, msg: String) -> None:

@@ -29,6 +29,9 @@ Outputs
     ``/t3dp/status``: ``perception: <level>: <reason>`` for every refused input, throttled per kind of problem
     (:mod:`t3dp_nodes.status`), as is the log.
 
+    ``/t3dp/alive/perception``: the node's liveliness (DDS liveliness, 0.5 s lease; from configure to cleanup),
+    watched by the policy and the bridge: a killed perception process is known to them within about the lease.
+
 Bad input (no x/y/z field, all NaN, empty cloud, a frame other than the calibration's, too few points in the
 workspace, a joint state lacking a joint or holding NaN, no joint state near the cloud stamp): a status
 message and a throttled log line, nothing derived from it is published, the node keeps running.
@@ -154,7 +157,7 @@ class PerceptionNode(WorkerNode):
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
         self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
-        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"])
+        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"], alive=NODE_NAME)
         self._points_pub = self.create_lifecycle_publisher(PointCloud2, POINTS_TOPIC, qos.SENSOR_DATA)
         self._obs_pub = self.create_lifecycle_publisher(Float32MultiArray, OBSERVATION_TOPIC, qos.OBSERVATION)
         self.get_logger().info(
@@ -184,7 +187,7 @@ class PerceptionNode(WorkerNode):
         self._points_pub = self._obs_pub = self._status_pub = None
         self.logic = None
         if self.status is not None:
-            self.status.close()  # its /diagnostics heartbeat
+            self.status.close()  # its /diagnostics heartbeat and liveliness beacon
         self.status = None
 
     # callbacks ---------------------------------------------------------------------------------------

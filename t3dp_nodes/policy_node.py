@@ -49,6 +49,13 @@ Outputs
     camera stamp -> chunk out (meaningful when the node clock is the sensor clock: the system clock on the
     robot, ``/clock`` with the twin or a bag). Both also appear in :meth:`PolicyNode.stats`.
 
+Liveliness
+    The node offers its liveliness on ``/t3dp/alive/policy`` (the bridge watches it) and watches ``watch_nodes``
+    (default ``perception``; ``perception,language`` adds the language node): one that dies or leaves is reported
+    within about the 0.5 s lease (``policy: error: perception node is gone (liveliness lost, 0.5 s lease) ...`` on
+    ``/t3dp/status``, a standing error in ``/diagnostics``) and once more when it is back. Reporting only: without
+    observations no chunk goes out anyway, and the embedding in force stays valid without the language node.
+
 Refusals (status + throttled log, nothing published): a stale observation (node clock - stamp >
 ``max_observation_age_ms``, checked on arrival and again before inference), an observation that fails to decode,
 no embedding yet, a predict error, and a chunk holding NaN/inf (never published).
@@ -100,7 +107,7 @@ from t3dp_nodes.params import (
     read_parameters,
     topic_name,
 )
-from t3dp_nodes.status import StatusReporter, ros_reporter
+from t3dp_nodes.status import PeerWatcher, StatusReporter, ros_reporter, watch_list
 
 NODE_NAME = "policy"
 OBSERVATION_TOPIC = graph.OBSERVATION
@@ -110,6 +117,8 @@ POLICY_LATENCY_TOPIC = graph.POLICY_LATENCY
 GRAPH_LATENCY_TOPIC = graph.GRAPH_LATENCY
 STATUS_TOPIC = graph.STATUS
 NS_PER_MS = 1_000_000
+#: Nodes whose liveliness the policy can watch (``watch_nodes``).
+WATCHABLE = ("perception", "language")
 
 
 # ------------------------------------------------------------------------------------------------ errors
@@ -156,6 +165,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
+    ParamSpec("watch_nodes", "perception", "nodes whose liveliness (/t3dp/alive/<node>) the policy watches and reports "
+              "when gone (comma-separated, out of perception, language; empty: none)", check=watch_list(WATCHABLE)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
               check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("autostart", True, "main(): configure and activate on start", check=as_bool()),
@@ -198,6 +209,7 @@ class PolicyNode(WorkerNode):
         self.status: StatusReporter | None = None
         self._pubs: dict[str, Any] = {}
         self._status_pub = None
+        self.peers: PeerWatcher | None = None
 
     # lifecycle ---------------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -214,7 +226,9 @@ class PolicyNode(WorkerNode):
         torch.set_num_threads(self.values["torch_threads"])
         self.bundle, self.logic = bundle, logic
         self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
-        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"])
+        self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"], alive=NODE_NAME)
+        self.peers = PeerWatcher.watch_nodes(self, self.status, self.values["watch_nodes"],
+                                             lost_note=": its input to the policy stops until it is back")
         latency_qos = 10
         self._pubs = {
             "chunk": self.create_lifecycle_publisher(JointTrajectory, self.values["chunk_topic"], qos.ACTION_CHUNK),
@@ -252,8 +266,9 @@ class PolicyNode(WorkerNode):
         self.logic = None
         self.bundle = None
         if self.status is not None:
-            self.status.close()  # its /diagnostics heartbeat
+            self.status.close()  # its /diagnostics heartbeat, liveliness beacon and peer watcher
         self.status = None
+        self.peers = None
 
     # API -----------------------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:

@@ -7,18 +7,23 @@ Every node takes its profiles from here so that publishers and subscribers of on
 
 from __future__ import annotations
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from t3dp_core import graph
 
 
 def profile(spec: graph.Qos) -> QoSProfile:
-    """The rclpy profile of a :class:`t3dp_core.graph.Qos`."""
+    """The rclpy profile of a :class:`t3dp_core.graph.Qos` (a finite liveliness lease with its kind)."""
+    lease = {} if spec.lease_ms is None else {
+        "liveliness": LivelinessPolicy.MANUAL_BY_TOPIC if spec.liveliness == "manual_by_topic" else LivelinessPolicy.AUTOMATIC,
+        "liveliness_lease_duration": Duration(nanoseconds=int(round(spec.lease_ms * 1e6)))}
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=spec.depth,
         reliability=ReliabilityPolicy.RELIABLE if spec.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == "transient_local" else DurabilityPolicy.VOLATILE,
+        **lease,
     )
 
 
@@ -53,10 +58,12 @@ OBSERVATION: QoSProfile = publisher(graph.OBSERVATION)
 STATUS: QoSProfile = publisher(graph.STATUS)
 #: Latency series and ``/clock``.
 SERIES: QoSProfile = profile(graph.SERIES)
+#: ``/t3dp/alive/<node>``: latched, liveliness manual by topic with the graph's lease (publisher and watchers alike).
+ALIVE: QoSProfile = profile(graph.ALIVE)
 #: ``/t3dp/estop``: from any publisher, latched ones included (a bridge started after the press still sees it).
 ESTOP_SUBSCRIPTIONS: tuple[QoSProfile, ...] = subscriptions(graph.ESTOP)
 #: ``/t3dp/instruction``: latched publishers and default-QoS ones.
 INSTRUCTION_SUBSCRIPTIONS: tuple[QoSProfile, ...] = subscriptions(graph.INSTRUCTION)
 
-__all__ = ["ACTION_CHUNK", "DRIVER_STATE", "ESTOP_SUBSCRIPTIONS", "INSTRUCTION_SUBSCRIPTIONS", "JOINT_COMMAND", "JOINT_STATES",
+__all__ = ["ACTION_CHUNK", "ALIVE", "DRIVER_STATE", "ESTOP_SUBSCRIPTIONS", "INSTRUCTION_SUBSCRIPTIONS", "JOINT_COMMAND", "JOINT_STATES",
            "LATCHED", "OBSERVATION", "SENSOR_DATA", "SERIES", "STATUS", "profile", "publisher", "subscriptions"]

@@ -17,15 +17,27 @@ Throttling ("log once per burst"): every report carries a *key*, the kind of pro
 during the last ``period_s`` seconds; repeats inside that window are counted and the next report of the key
 says how many were suppressed. A bad camera at 30 Hz therefore produces one log line and one status message
 per ``period_s`` instead of 30 per second, while a new kind of problem is reported at once.
+
+Standing conditions (:meth:`StatusReporter.standing` / :meth:`StatusReporter.clear`): a problem that lasts until
+something ends it (a watched node is gone) stays in the ``/diagnostics`` summary until cleared, however long ago
+it was reported.
+
+Liveliness (``/t3dp/alive/<node>``, :mod:`t3dp_core.graph`): :func:`ros_reporter` with ``alive=<node>`` makes the
+node's :class:`AliveBeacon` (a latched publisher offering DDS liveliness with the graph's lease, asserted at 10 Hz);
+:class:`PeerWatcher` subscribes to other nodes' beacons with the same lease and turns rclpy's liveliness events
+(``alive_count``) into reports: ``<node> node is gone (liveliness lost, 0.5 s lease)`` (an error on
+``/t3dp/status``, a standing error in ``/diagnostics``, published at once) and ``<node> node is back`` (info, once).
+:class:`PeerWatch` is its ROS-free core. A node never seen alive is not reported (it may not run in this graph).
 """
 
 from __future__ import annotations
 
 import enum
+import os
 import re
 import threading
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 
 class StatusFormatError(ValueError):
@@ -151,8 +163,11 @@ class StatusReporter:
         self._clock_s = clock_s
         self.throttle = StatusThrottle(period_s=period_s)
         self._recent: dict[str, tuple[float, Level, str]] = {}  # key -> (time, level, reason), suppressed or not
+        self._standing: dict[str, tuple[Level, str]] = {}  # key -> (level, reason), until cleared
         self._recent_lock = threading.Lock()
         self.heartbeat: Heartbeat | None = None
+        self.beacon: AliveBeacon | None = None
+        self.watchers: list[PeerWatcher] = []
 
     def report(self, level: Level | str, reason: str, *, key: str | None = None) -> bool:
         """Report ``reason`` unless ``key`` (default: :func:`default_key` of the reason) was reported within
@@ -173,20 +188,46 @@ class StatusReporter:
         self._publish(format_status(self.node, lvl, text))
         return True
 
+    def standing(self, key: str, level: Level | str, reason: str) -> None:
+        """Keep ``reason`` in :meth:`summary` until :meth:`clear` (``key``): a condition that lasts (a watched node
+        is gone), not a burst. Report it once with :meth:`report` as well; this does not log or publish."""
+        with self._recent_lock:
+            self._standing[key] = (Level(level), reason)
+
+    def clear(self, key: str) -> None:
+        """End the standing condition ``key`` and forget its recent report: the summary no longer shows it."""
+        with self._recent_lock:
+            self._standing.pop(key, None)
+            self._recent.pop(key, None)
+        self.throttle.reset(key)
+
     def summary(self) -> tuple[Level, str]:
-        """The worst level reported (throttled or not) within the last ``max(2 x period, 2 s)`` and its reason;
-        ``(INFO, "ok")`` when nothing worse than info was: what the node's diagnostics status says."""
+        """The worst level reported (throttled or not) within the last ``max(2 x period, 2 s)``, or standing
+        (:meth:`standing`), and its reason; ``(INFO, "ok")`` when nothing worse than info was: what the node's
+        diagnostics status says."""
         window = max(2.0 * self.throttle.period_s, 2.0)
         now = self._clock_s()
         with self._recent_lock:
             live = [(t, lvl, reason) for t, lvl, reason in self._recent.values() if now - t <= window and lvl is not Level.INFO]
+            live += [(now, lvl, reason) for lvl, reason in self._standing.values() if lvl is not Level.INFO]
         if not live:
             return Level.INFO, "ok"
         _, lvl, reason = max(live, key=lambda e: (e[1] is Level.ERROR, e[0]))  # errors first, then the newest
         return lvl, reason
 
+    def publish_summary(self) -> None:
+        """Send the ``/diagnostics`` status now (ROS side; nothing without a heartbeat), not at the next 1 Hz tick."""
+        if self.heartbeat is not None:
+            self.heartbeat.publish()
+
     def close(self) -> None:
-        """Free the ``/diagnostics`` heartbeat (ROS side), if any."""
+        """Free the ROS side, if any: the peer watchers, the liveliness beacon and the ``/diagnostics`` heartbeat."""
+        watchers, self.watchers = self.watchers, []
+        for watcher in watchers:
+            watcher.destroy()
+        if self.beacon is not None:
+            self.beacon.destroy()
+            self.beacon = None
         if self.heartbeat is not None:
             self.heartbeat.destroy()
             self.heartbeat = None
@@ -201,11 +242,12 @@ class StatusReporter:
         return self.report(Level.ERROR, reason, key=key)
 
 
-def ros_reporter(node, publisher, *, period_s: float = 2.0) -> StatusReporter:
+def ros_reporter(node, publisher, *, period_s: float = 2.0, alive: str | None = None) -> StatusReporter:
     """A :class:`StatusReporter` for an rclpy ``node``: lines go to ``publisher`` (std_msgs/String on
     ``/t3dp/status``) and to the node's logger; the throttle runs on the monotonic clock (not ``/clock``). The
-    node's summary also goes to ``/diagnostics`` at 1 Hz (:class:`Heartbeat`; freed by
-    :meth:`StatusReporter.close`)."""
+    node's summary also goes to ``/diagnostics`` at 1 Hz (:class:`Heartbeat`), and with ``alive`` (one of
+    :data:`t3dp_core.graph.ALIVE_NODES`: the node's role) the node offers its liveliness on
+    ``/t3dp/alive/<alive>`` (:class:`AliveBeacon`); both are freed by :meth:`StatusReporter.close`."""
     import time
 
     from std_msgs.msg import String
@@ -232,6 +274,8 @@ def ros_reporter(node, publisher, *, period_s: float = 2.0) -> StatusReporter:
         period_s=period_s,
     )
     reporter.heartbeat = Heartbeat(node, reporter)
+    if alive is not None:
+        reporter.beacon = AliveBeacon(node, alive)
     return reporter
 
 
@@ -270,9 +314,180 @@ class Heartbeat:
         self._node.destroy_publisher(self._pub)
 
 
+# ------------------------------------------------------------------------------------------------ liveliness
+def watch_list(allowed: Sequence[str]) -> Callable[[Any], tuple[str, ...]]:
+    """Parameter checker: a comma-separated list of node roles out of ``allowed`` (empty: watch none)."""
+
+    def check(value: Any) -> tuple[str, ...]:
+        if not isinstance(value, str):
+            raise ValueError(f"must be a comma-separated list of nodes out of {', '.join(allowed)} (a string)")
+        names = tuple(n.strip() for n in value.split(",") if n.strip())
+        unknown = [n for n in names if n not in allowed]
+        if unknown:
+            raise ValueError(f"{', '.join(unknown)}: not a node this one can watch ({', '.join(allowed)})")
+        if len(set(names)) != len(names):
+            raise ValueError("a node is named twice")
+        return names
+
+    check.__doc__ = f"comma-separated, out of {', '.join(allowed)}; empty: none"
+    return check
+
+
+@dataclass(frozen=True)
+class PeerChange:
+    """A watched node went (``alive`` False) or came back (True); ``reason`` says so for people."""
+
+    node: str
+    alive: bool
+    reason: str
+
+
+class PeerWatch:
+    """Which watched nodes are gone, from liveliness events (ROS-free; :class:`PeerWatcher` feeds it).
+
+    :meth:`on_liveliness` takes a node's ``alive_count`` (its live publishers on ``/t3dp/alive/<node>``) and
+    ``not_alive_count_change`` (> 0: a publisher's lease expired, i.e. its process died or hangs; otherwise a
+    publisher that left went away cleanly). A node is *gone* when its alive count falls to 0 after it had been
+    seen alive, and *back* when it rises again. A node never seen alive is not gone (it may not run here).
+    """
+
+    def __init__(self, nodes: Sequence[str], *, lease_ms: float) -> None:
+        self.nodes = tuple(nodes)
+        self.lease_ms = float(lease_ms)
+        self._seen: set[str] = set()
+        self._lost: dict[str, str] = {}
+        self._lock = threading.Lock()
+
+    def on_liveliness(self, node: str, *, alive_count: int, not_alive_count_change: int = 0) -> PeerChange | None:
+        """The change this event makes, or None."""
+        with self._lock:
+            if alive_count > 0:
+                self._seen.add(node)
+                if self._lost.pop(node, None) is None:
+                    return None
+                return PeerChange(node, True, f"{node} node is back (liveliness regained)")
+            if node not in self._seen or node in self._lost:
+                return None
+            why = (f"liveliness lost, {self.lease_ms / 1000:g} s lease" if not_alive_count_change > 0
+                   else "it left the graph: shut down or cleaned up")
+            reason = f"{node} node is gone ({why})"
+            self._lost[node] = reason
+            return PeerChange(node, False, reason)
+
+    @property
+    def lost(self) -> dict[str, str]:
+        """Gone node -> why (in the order they went)."""
+        with self._lock:
+            return dict(self._lost)
+
+    @property
+    def seen(self) -> frozenset[str]:
+        """The watched nodes seen alive at least once."""
+        with self._lock:
+            return frozenset(self._seen)
+
+
+class AliveBeacon:
+    """The node's liveliness on ``/t3dp/alive/<role>`` (:data:`t3dp_nodes.qos.ALIVE`: latched, liveliness manual
+    by topic with the graph's lease): one message naming the node and its pid, then ``assert_liveliness`` at
+    :data:`t3dp_core.graph.ALIVE_ASSERT_HZ` from a timer of the node's executor on the steady clock (a paused
+    ``/clock`` does not stop it; a dead process or a wedged executor does). Manual, not automatic: with Fast DDS
+    2.14 automatic liveliness never reaches a reader in the same process (:mod:`t3dp_core.graph`). :meth:`destroy`
+    frees the publisher and the timer (a clean leave, told apart from a lost lease)."""
+
+    def __init__(self, node, role: str) -> None:
+        from rclpy.clock import Clock, ClockType
+        from std_msgs.msg import String
+
+        from t3dp_core import graph
+        from t3dp_nodes import qos
+
+        self._node = node
+        self.topic = graph.alive_topic(role)
+        self._pub = node.create_publisher(String, self.topic, qos.ALIVE)
+        self._pub.publish(String(data=f"{node.get_fully_qualified_name()} pid {os.getpid()}"))  # asserts it too
+        self._timer = node.create_timer(1.0 / graph.ALIVE_ASSERT_HZ, self._pub.assert_liveliness,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def destroy(self) -> None:
+        self._node.destroy_timer(self._timer)
+        self._node.destroy_publisher(self._pub)
+
+
+class PeerWatcher:
+    """Watches other nodes' ``/t3dp/alive/<node>`` (the same lease requested) and reports through ``reporter``.
+
+    Either way ``on_change`` runs first (the bridge holds before anything is said). A node gone: an error on
+    ``/t3dp/status`` (``<reason>`` + ``lost_note``) and a standing error in ``/diagnostics`` (sent at once); back:
+    the standing error cleared, one info line (``<reason>`` + ``back_note``) and ``/diagnostics`` at once. The callbacks run in the node's executor. Made
+    by :meth:`watch`; freed by :meth:`StatusReporter.close` (or :meth:`destroy`)."""
+
+    def __init__(self, node, reporter: StatusReporter, nodes: Sequence[str], *,
+                 on_change: Callable[[PeerChange], None] | None = None, lost_note: str = "", back_note: str = "") -> None:
+        from functools import partial
+
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from std_msgs.msg import String
+
+        from t3dp_core import graph
+        from t3dp_nodes import qos
+
+        self._node, self._reporter = node, reporter
+        self._on_change, self._lost_note, self._back_note = on_change, lost_note, back_note
+        self.watch = PeerWatch(nodes, lease_ms=graph.ALIVE_LEASE_MS)
+        self._subs = [
+            node.create_subscription(String, graph.alive_topic(name), lambda _msg: None, qos.ALIVE,
+                                     event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, name)))
+            for name in self.watch.nodes
+        ]
+
+    @classmethod
+    def watch_nodes(cls, node, reporter: StatusReporter, nodes: Sequence[str], **kwargs: Any) -> PeerWatcher | None:
+        """A watcher of ``nodes`` registered with ``reporter`` (freed by its close), or None for no nodes."""
+        if not nodes:
+            return None
+        watcher = cls(node, reporter, nodes, **kwargs)
+        reporter.watchers.append(watcher)
+        return watcher
+
+    @property
+    def lost(self) -> dict[str, str]:
+        return self.watch.lost
+
+    def _on_liveliness(self, name: str, info: Any) -> None:
+        change = self.watch.on_liveliness(name, alive_count=int(info.alive_count),
+                                          not_alive_count_change=int(info.not_alive_count_change))
+        if change is not None:
+            self.apply(change)
+
+    def apply(self, change: PeerChange) -> None:
+        """Report ``change`` and pass it on (what a liveliness event that changes something does)."""
+        rep, key = self._reporter, f"peer:{change.node}"
+        if self._on_change is not None:  # first: the bridge holds before anything is said
+            self._on_change(change)
+        if change.alive:
+            rep.clear(key)
+            rep.throttle.reset(key + ":back")
+            rep.info(change.reason + self._back_note, key=key + ":back")
+        else:
+            rep.throttle.reset(key)
+            rep.standing(key, Level.ERROR, change.reason + self._lost_note)
+            rep.error(change.reason + self._lost_note, key=key)
+        rep.publish_summary()
+
+    def destroy(self) -> None:
+        for sub in self._subs:
+            self._node.destroy_subscription(sub)
+        self._subs = []
+
+
 __all__ = [
+    "AliveBeacon",
     "Heartbeat",
     "Level",
+    "PeerChange",
+    "PeerWatch",
+    "PeerWatcher",
     "StatusFormatError",
     "StatusLine",
     "StatusReporter",
@@ -281,4 +496,5 @@ __all__ = [
     "format_status",
     "parse_status",
     "ros_reporter",
+    "watch_list",
 ]

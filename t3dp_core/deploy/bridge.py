@@ -49,6 +49,13 @@ Impossible states and clock jumps
     motion and the command timing (one tick reports :attr:`HoldReason.CLOCK_JUMPED`); the next fresh chunk
     resumes at once.
 
+Upstream nodes gone
+    :meth:`BridgeLogic.upstream_lost` (the node calls it when a watched node's liveliness is lost: a killed policy
+    or perception process) drops the motion at once and holds (:attr:`HoldReason.UPSTREAM_LOST`) while any watched
+    node is gone; chunks arriving meanwhile are validated and dropped (a chunk of a dead pipeline is not
+    executed). :meth:`BridgeLogic.upstream_back` ends it: the next fresh chunk resumes (from the measured state).
+    Enable and the e-stop are unaffected.
+
 Reports (the bridge keeps its steps bounded either way; these tell the operator why nothing moves)
     :meth:`BridgeLogic.follow_problem`: an arm joint got more than ``follow_tolerance_rad`` from the last command
     and has not caught up for ``follow_timeout_ms`` (the driver is not enabled, listens elsewhere, or the arm is
@@ -111,6 +118,7 @@ class HoldReason(str, enum.Enum):
     STATE_OUT_OF_LIMITS = "the measured joint state lies outside the joint limits"
     CLOCK_JUMPED = "the clock jumped backwards: motion dropped, waiting for a fresh chunk"
     LATE_CHUNK = "the chunk arrived after its executable points were due: dropped (latency above n_execute periods)"
+    UPSTREAM_LOST = "an upstream node is gone: waiting for it to come back and send a fresh chunk"
 
 
 #: Hold reasons that are the watchdog tripping (reported as warnings by the node).
@@ -344,6 +352,7 @@ class BridgeLogic:
         self._lag_since_ns: int | None = None  # steady clock: since when the arm is far from the last command
         self._lag: tuple[str, float] | None = None  # (joint, distance [rad]) of the last reading
         self._heard_ns: int | None = None  # node clock: the last chunk, or enabling (what silence counts from)
+        self._lost: dict[str, str] = {}  # upstream node -> why it is gone (upstream_lost)
         self.hold_reason: HoldReason | None = HoldReason.DISABLED
 
     # ------------------------------------------------------------------------------------------- state
@@ -362,6 +371,11 @@ class BridgeLogic:
     @property
     def has_chunk(self) -> bool:
         return self._chunk is not None
+
+    @property
+    def lost_upstream(self) -> dict[str, str]:
+        """Upstream nodes known to be gone -> why (:meth:`upstream_lost`); empty when none is."""
+        return dict(self._lost)
 
     @property
     def measured(self) -> np.ndarray | None:
@@ -415,6 +429,15 @@ class BridgeLogic:
         if self._estop_latched:
             return "e-stop released: still latched, re-enable via /t3dp/enable"
         return "e-stop released"
+
+    def upstream_lost(self, node: str, reason: str = "") -> None:
+        """``node`` (the policy, perception) is gone: drop the motion now and hold until :meth:`upstream_back`."""
+        self._lost[str(node)] = reason or f"{node} node is gone"
+        self._drop_motion()
+
+    def upstream_back(self, node: str) -> None:
+        """``node`` is alive again: once no watched node is gone, the next fresh chunk resumes."""
+        self._lost.pop(str(node), None)
 
     def on_joint_state(self, positions: np.ndarray, now_ns: int, *, steady_ns: int | None = None) -> None:
         """Measured positions (7,) in JOINT_NAMES order [rad x6, m], received at ``now_ns`` (node clock).
@@ -558,13 +581,14 @@ class BridgeLogic:
     def on_chunk(self, chunk: ActionChunk, now_ns: int) -> bool:
         """Validate ``chunk`` and make it the one executed from the next tick.
 
-        Returns False when it is valid but dropped because the bridge is disabled or e-stopped; raises
-        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
+        Returns False when it is valid but dropped because the bridge is disabled or e-stopped or an upstream node
+        is gone (:meth:`upstream_lost`); raises :class:`ChunkRejectedError` when invalid (the current chunk, if
+        any, continues).
         """
         self._observe_clock(now_ns)
         self._heard_ns = int(now_ns)
         targets = self.validate_chunk(chunk, now_ns)
-        if not self._enabled or self._estop_latched:
+        if not self._enabled or self._estop_latched or self._lost:
             return False
         first_ns = int(chunk.stamp_ns) + int(round(float(np.asarray(chunk.time_from_start_s).reshape(-1)[0]) * NS_PER_S))
         previous = self._executed if self._continuous else None
@@ -597,6 +621,8 @@ class BridgeLogic:
             return self._hold(HoldReason.ESTOP)
         if not self._enabled:
             return self._hold(HoldReason.DISABLED)
+        if self._lost:
+            return self._hold(HoldReason.UPSTREAM_LOST, drop=True)
         if self._state_invalid is not None:
             return self._hold(HoldReason.STATE_OUT_OF_LIMITS, drop=True)
         if self._chunk is None:

@@ -47,6 +47,7 @@
     on_refusal: hold             # rejected instruction / refused embedding: hold the arm | keep the previous one
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
+    watch_nodes: perception      # liveliness watched (/t3dp/alive/<node>, 0.5 s lease): a dead one is reported; perception,language adds the language node
     status_period_s: 2.0
     autostart: true
 
@@ -73,6 +74,7 @@
     can_port: can0               # piper_sdk backend: the arm's CAN interface (sudo ip link set can0 up type can bitrate 1000000)
     driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
     driver_speed_percent: 0      # the driver's speed per command (velocity[6], 1..100 %); 0 = the driver's default
+    watch_nodes: policy,perception  # liveliness watched (/t3dp/alive/<node>, 0.5 s lease): one that dies -> error within ~0.5 s, hold until back + a fresh chunk; "" = none
     status_period_s: 2.0
     autostart: true              # configure + activate; the bridge stays DISABLED until /t3dp/enable
 
