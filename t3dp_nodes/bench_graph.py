@@ -179,15 +179,51 @@ def _cloud_times(bag: Path) -> tuple[float, int]:
     return float(np.median(np.diff(times))) / 1e9, len(times)
 
 
-def _trend(lat: np.ndarray) -> float:
+def trend_ms(lat: np.ndarray) -> float:
     """Median of the second half minus the first [ms] (a queue that grows shows as a large positive value)."""
+    lat = np.asarray(lat, dtype=np.float64)
     half = len(lat) // 2
     return float(np.median(lat[half:]) - np.median(lat[:half])) if half >= 2 else 0.0
+
+
+def latency_stats(lat: np.ndarray) -> dict[str, float | None]:
+    """``p50_ms`` / ``p99_ms`` / ``mean_ms`` / ``max_ms`` of latencies [ms] (rounded to 0.01 ms; None when empty)."""
+    lat = np.asarray(lat, dtype=np.float64)
+    if not lat.size:
+        return {"p50_ms": None, "p99_ms": None, "mean_ms": None, "max_ms": None}
+    return {"p50_ms": round(float(np.percentile(lat, 50)), 2), "p99_ms": round(float(np.percentile(lat, 99)), 2),
+            "mean_ms": round(float(lat.mean()), 2), "max_ms": round(float(lat.max()), 2)}
 
 
 def _cpu_s() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
+
+
+def process_handle(pid: int | None) -> Any:
+    """A ``psutil.Process`` of ``pid`` for :func:`process_cpu_s`; None without psutil (optional), without a pid
+    or when the process is gone."""
+    try:
+        import psutil
+    except ImportError:
+        return None
+    if pid is None:
+        return None
+    try:
+        return psutil.Process(pid)
+    except psutil.Error:
+        return None
+
+
+def process_cpu_s(proc: Any) -> float:
+    """User + system CPU time [s] of a :func:`process_handle` (0 once the process has ended)."""
+    import psutil
+
+    try:
+        ct = proc.cpu_times()
+        return ct.user + ct.system
+    except psutil.Error:  # the process just ended
+        return 0.0
 
 
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
@@ -269,10 +305,6 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     from t3dp_nodes.runner import make_executor
     from t3dp_nodes.supervisor import LifecycleWatch, Supervisor, describe_exit
 
-    try:
-        import psutil
-    except ImportError:  # psutil is optional
-        psutil = None
     SUCCESS = TransitionCallbackReturn.SUCCESS
     meta = json.loads((bundle_path / "bundle.json").read_text())
     needs_condition = int(meta.get("cond_dim", 0) or 0) > 0
@@ -379,38 +411,23 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         if loops > 1:
             cmd += ["--loops", str(loops)]
 
-        def cpu_of(pid: int | None) -> Any:
-            if psutil is None or pid is None:
-                return None
-            try:
-                return psutil.Process(pid)
-            except psutil.Error:
-                return None
-
-        def cpu_s(proc: Any) -> float:
-            try:
-                ct = proc.cpu_times()
-                return ct.user + ct.system
-            except psutil.Error:  # the process just ended
-                return 0.0
-
-        graph_procs = {n: cpu_of(sup.nodes[n].pid) for n in ("perception", "policy")} if sup is not None else {}
-        graph_cpu0 = {n: cpu_s(p) for n, p in graph_procs.items() if p is not None}
+        graph_procs = {n: process_handle(sup.nodes[n].pid) for n in ("perception", "policy")} if sup is not None else {}
+        graph_cpu0 = {n: process_cpu_s(p) for n, p in graph_procs.items() if p is not None}
         cpu0, wall0 = _cpu_s(), time.perf_counter()
         player = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env={**os.environ, "OMP_NUM_THREADS": "1"})
-        proc = cpu_of(player.pid)
+        proc = process_handle(player.pid)
         cpu_player_s = 0.0
         while player.poll() is None:
             if proc is not None:
-                cpu_player_s = max(cpu_player_s, cpu_s(proc))
+                cpu_player_s = max(cpu_player_s, process_cpu_s(proc))
             if sup is not None:
                 for node in sup.poll():
                     player.kill()
                     raise BenchGraphError(f"{node.name} died during the bench ({describe_exit(node.returncode)}):\n"
                                           f"{sup.tail(node.name)}")
             time.sleep(0.05)
-        graph_cpu = {n: cpu_s(p) - graph_cpu0.get(n, 0.0) for n, p in graph_procs.items() if p is not None}
+        graph_cpu = {n: process_cpu_s(p) - graph_cpu0.get(n, 0.0) for n, p in graph_procs.items() if p is not None}
         out, err = player.communicate()
         time.sleep(0.3)  # let the last chunk arrive
         wall = time.perf_counter() - wall0
@@ -430,10 +447,10 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         if not data:
             raise BenchGraphError("no chunk arrived; status: " + " | ".join(status_lines[-5:]))
         lat = np.array([(r - s) / 1e6 for r, s in data])
-        trend = _trend(lat)
+        trend = trend_ms(lat)
         with lock:
             olat = np.asarray(obs_lat)
-        obs_trend = _trend(olat)
+        obs_trend = trend_ms(olat)
         span_s = (data[-1][0] - data[0][0]) / 1e9
         clouds = int(play["published"].get(CLOUD_TOPIC, 0))
         n_action_steps = int(meta.get("policy", {}).get("n_action_steps", 8))
@@ -442,10 +459,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             return None if v is None else round(100.0 * v / wall, 1)
 
         return {
-            "p50_ms": round(float(np.percentile(lat, 50)), 2),
-            "p99_ms": round(float(np.percentile(lat, 99)), 2),
-            "mean_ms": round(float(lat.mean()), 2),
-            "max_ms": round(float(lat.max()), 2),
+            **latency_stats(lat),
             "chunks": len(lat),
             "chunks_per_s": round(len(lat) / span_s, 2) if span_s > 0 else None,
             "chunk_spacing_p50_ms": round(float(np.median(np.diff([st for _, st in data]))) / 1e6, 1) if len(data) > 1 else None,
@@ -482,4 +496,5 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         rclpy.try_shutdown(context=ctx)
 
 
-__all__ = ["BenchGraphError", "bench_graph", "make_untrained_bundle", "write_twin_bag"]
+__all__ = ["BenchGraphError", "bench_graph", "latency_stats", "make_untrained_bundle", "process_cpu_s", "process_handle",
+           "trend_ms", "write_twin_bag"]

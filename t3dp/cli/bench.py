@@ -153,6 +153,33 @@ def _graph(args: argparse.Namespace) -> dict:
                        in_process=args.in_process, progress=not args.json)
 
 
+def _soak_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--minutes", type=float, required=True, help="length of the run [min] after the bring-up (the issue: 30)")
+    p.add_argument("--task", default="move_pill_bottle", choices=tuple(TASKS), help="the twin's task")
+    p.add_argument("--bundle", default=None, help="policy bundle (default: the shipped bundles/move_pill_bottle_fine)")
+    p.add_argument("--sample-s", type=float, default=10.0, help="RSS sampling period [s]")
+    p.add_argument("--window-s", type=float, default=60.0, help="latency / command window [s]")
+    p.add_argument("--warmup-s", type=float, default=None,
+                   help="start RSS = the first sample at or after this [s] (default: min(60 s, 10 %% of the run))")
+    p.add_argument("--config", default=None, help="params file (default: the shipped config/params.yaml)")
+    p.add_argument("--log-dir", default=None, help="the nodes' logs (default: as t3dp up, under ~/.ros/log/t3dp_up)")
+    p.add_argument("--startup-timeout", type=float, default=180.0, help="seconds a node may take to become active")
+
+
+@bench("soak", "the twin graph as t3dp up --twin runs it, for --minutes: RSS growth per process, commands, "
+               "status errors, restarts, latency over time", _soak_args)
+def _soak(args: argparse.Namespace) -> dict:
+    from t3dp_nodes.bench_soak import BenchSoakError, bench_soak
+    from t3dp_nodes.graph import DEFAULT_PARAMS_FILE
+
+    try:
+        return bench_soak(minutes=args.minutes, task=args.task, bundle=args.bundle, sample_s=args.sample_s,
+                          window_s=args.window_s, warmup_s=args.warmup_s, config=args.config or DEFAULT_PARAMS_FILE,
+                          log_dir=args.log_dir, startup_timeout_s=args.startup_timeout, progress=not args.json)
+    except BenchSoakError as exc:
+        raise CommandError(str(exc)) from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")
