@@ -23,7 +23,7 @@ from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.align import AlignTrainConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
 from t3dp_core.training.pipeline import PipelineConfig, train_all
-from t3dp_core.training.policy import PolicyStageConfig
+from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
 from toy_data import write_toy_dataset
 
@@ -206,3 +206,21 @@ def test_oracle_variant_trains_without_text_and_snapshots_feed_the_curve(toy, tm
         snapshot_bundles(tmp_path / "a")
     with pytest.raises(ValueError, match="snapshot_steps must lie in"):
         dataclasses.replace(cfg.policy, steps=30, snapshot_steps=(40,))
+
+
+def test_the_bundle_executes_at_the_period_its_demonstrations_were_recorded_at(tmp_path):
+    """A dataset recorded at 20 Hz gives a 20 Hz bundle (the bridge and the evaluator execute at the bundle's
+    period); a config naming another period, or episodes of two rates, are refused before any training."""
+    from t3dp_core.training.policy import ControlPeriodError, dataset_control_period
+
+    ds = write_toy_dataset(tmp_path / "fast.zarr", episodes=4, length=24, control_period_s=0.05)
+    assert dataset_control_period(ds, list(range(4))) == 0.05
+    cfg = PolicyStageConfig(variant="none", preset="cpu", down_dims=(16, 32, 64), batch_size=4, steps=2, eval_every=2, val_fraction=0.0)
+    result = train_policy(dataset=ds, text=None, out=tmp_path / "run", config=cfg, progress=False)
+    assert PolicyBundle.load(result.extra["bundle"]).control_period_s == 0.05
+    with pytest.raises(ControlPeriodError, match="0.1 s but .* recorded at 0.05 s"):
+        train_policy(dataset=ds, text=None, out=tmp_path / "run2", config=dataclasses.replace(cfg, control_period_s=0.1), progress=False)
+    for e in (0, 1):
+        ds.episodes[e].control_period_s = 0.1
+    with pytest.raises(ControlPeriodError, match="different control periods"):
+        dataset_control_period(ds, list(range(4)))

@@ -10,7 +10,7 @@ from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
 from t3dp_core.tasks import get_task
 
 
-def write_toy_dataset(path: Path, *, episodes: int = 12, length: int = 24, seed: int = 0) -> DemoDataset:
+def write_toy_dataset(path: Path, *, episodes: int = 12, length: int = 24, seed: int = 0, control_period_s: float = 0.1) -> DemoDataset:
     """joint1 and joint2 move from 0 toward the target (x, y) [m]; reward = -distance; clouds carry a blob at the arm."""
     task = get_task("move_pill_bottle")
     rng = np.random.default_rng(seed)
@@ -25,5 +25,6 @@ def write_toy_dataset(path: Path, *, episodes: int = 12, length: int = 24, seed:
             cloud = rng.normal(0, 0.01, (length, 512, 3)).astype(np.float32) + np.array([0.25, 0.0, 0.05], np.float32)
             cloud[:, :64, :2] += state[:, None, :2] * 0.05
             w.add(Episode(point_cloud=cloud, state=state, action=action, reward=reward,
-                          meta=EpisodeMeta(task=task.name, spec=tuple(spec), instruction=task.format_instruction(spec), spec_id=e)))
+                          meta=EpisodeMeta(task=task.name, spec=tuple(spec), instruction=task.format_instruction(spec), spec_id=e,
+                                            control_period_s=control_period_s)))
     return DemoDataset(path)

@@ -138,6 +138,12 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
         if problem is not None:  # an impossible reading (or command) must not become training data
             raise BagError(f"{path}: frame {k} (t={stamps[k]} ns): {problem}")
     ts = (np.asarray(stamps, np.float64) - stamps[0]) / 1e9
+    # the period the frames were taken at: the one asked for, else the camera's (median frame spacing); stage III
+    # writes it into the bundle, and the bridge executes at it
+    if control_period_s is not None:
+        meta.control_period_s = float(control_period_s)
+    elif len(ts) > 1:
+        meta.control_period_s = float(np.median(np.diff(ts)))
     return Episode(point_cloud=np.stack(points), state=np.stack(st), action=np.stack(act), reward=np.asarray(rew), meta=meta, timestamp=ts)
 
 

@@ -49,7 +49,10 @@ class PolicyStageConfig:
     eval_every: int = 100
     seed: int = 0
     device: str = "cpu"
-    control_period_s: float = 0.1
+    #: The control period the bundle executes at [s]: None (default) = the training episodes' own period (every
+    #: episode must agree); a value must equal it (a policy replayed at another rate than its demonstrations
+    #: moves at another speed than it learned).
+    control_period_s: float | None = None
     #: Arithmetic of the forward/backward pass: ``auto`` = bf16 autocast where the device computes bf16
     #: natively (AMX / AVX512-BF16 CPUs, bf16 GPUs), fp32 elsewhere (t3dp_core.precision).
     precision: str = "auto"
@@ -70,6 +73,25 @@ class PolicyStageConfig:
             raise ValueError(f"PolicyStageConfig.action_margin must be in [0, 1], got {self.action_margin}")
         if any(not 1 <= k <= self.steps for k in self.snapshot_steps):
             raise ValueError(f"PolicyStageConfig.snapshot_steps must lie in 1..steps={self.steps}, got {self.snapshot_steps}")
+
+
+class ControlPeriodError(ValueError):
+    """The training episodes disagree on their control period, or the config names another one."""
+
+
+def dataset_control_period(dataset: DemoDataset, episodes: list[int], *, configured: float | None = None) -> float:
+    """The control period [s] the ``episodes`` of ``dataset`` were recorded at (the bundle's ``control_period_s``).
+
+    Raises :class:`ControlPeriodError` when they disagree (by more than 1 us) or ``configured`` differs from it."""
+    periods = sorted({round(float(dataset.episodes[e].control_period_s), 6) for e in episodes})
+    if len(periods) != 1:
+        raise ControlPeriodError(f"{dataset.path}: the training episodes were recorded at different control periods {periods} s; "
+                                 "train on episodes of one rate")
+    period = periods[0]
+    if configured is not None and abs(configured - period) > 1e-6:
+        raise ControlPeriodError(f"policy.control_period_s is {configured} s but {dataset.path}'s episodes were recorded at "
+                                 f"{period} s: leave it unset (the dataset's period is used)")
+    return period
 
 
 class SequenceBatches:
@@ -181,6 +203,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     per_rank = max(1, config.batch_size // ctx.world_size)
     parameters = list(policy.parameters())  # the EMA's list, made once (not per step)
     task = dataset.episodes[train_eps[0]].task
+    period_s = dataset_control_period(dataset, train_eps + val_eps, configured=config.control_period_s)
 
     def step(rng: np.random.Generator) -> dict[str, float]:
         policy.train()
@@ -190,7 +213,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     def snapshot(at: int) -> None:
         ema.copy_to(ema_policy.parameters())
         write_bundle(out / "snapshots" / f"step{at}" / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer,
-                     task=task, control_period_s=config.control_period_s,
+                     task=task, control_period_s=period_s,
                      extra={"step": at, "train_episodes": len(train_eps), "seed": config.seed, "snapshot": True})
 
     def evaluate(_step: int, train_losses: Mapping[str, float]) -> Evaluation:
@@ -204,7 +227,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
         save_checkpoint(directory, model=ema_policy, config=cfg, normalizer=normalizer,
                         extra={"step": at, "val_loss": evaluation.metric, "variant": variant.name, "fingerprint": conditioner.fingerprint})
         write_bundle(out / "bundle", conditioner=conditioner, policy=ema_policy, normalizer=normalizer, task=task,
-                     control_period_s=config.control_period_s,
+                     control_period_s=period_s,
                      extra={"step": at, "val_loss": evaluation.metric, "train_episodes": len(train_eps), "seed": config.seed})
 
     def save_last(directory: Path, at: int, extra: dict) -> None:
