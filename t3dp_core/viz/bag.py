@@ -63,6 +63,7 @@ NOT_SHOWN: dict[str, str] = {
     graph.OBSERVATION: "the policy points and the joint state again",
     graph.CLOCK: "time only",
     graph.DIAGNOSTICS: "heartbeats; /t3dp/status carries the reasons",
+    **{graph.alive_topic(node): "liveliness only (who publishes); a lost node is a /t3dp/status error" for node in graph.ALIVE_NODES},
 }
 #: Topics whose header stamps are sensor time (they define the log-time -> sensor-clock mapping).
 SENSOR_TOPICS: frozenset[str] = frozenset({graph.CLOUD, graph.JOINT_STATES})
