@@ -148,6 +148,10 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         _run_exit_hooks(None, 1)
         rclpy.try_shutdown()
         return 1
+    except KeyboardInterrupt:  # Ctrl-C while the node was still starting (it may already be in the graph): a clean stop
+        _run_exit_hooks(None, 0)
+        rclpy.try_shutdown()
+        return 0
     executor = make_executor(threads)
     executor.add_node(node)
     code = 0

@@ -142,8 +142,8 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
     # writes it into the bundle, and the bridge executes at it
     if control_period_s is not None:
         meta.control_period_s = float(control_period_s)
-    elif len(ts) > 1:
-        meta.control_period_s = float(np.median(np.diff(ts)))
+    elif len(stamps) > 1:  # from the integer stamps, so a 100 ms camera spacing is 0.1 s exactly
+        meta.control_period_s = round(float(np.median(np.diff(np.asarray(stamps, np.int64)))) / 1e9, 9)
     return Episode(point_cloud=np.stack(points), state=np.stack(st), action=np.stack(act), reward=np.asarray(rew), meta=meta, timestamp=ts)
 
 
