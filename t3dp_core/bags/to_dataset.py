@@ -39,13 +39,10 @@ from t3dp_core.data import DemoDataset, DemoWriter, Episode, EpisodeMeta
 from t3dp_core.pointcloud import CloudPreprocessor, cloud_from_message
 from t3dp_core.deploy.bridge import BridgeConfig, out_of_limits
 from t3dp_core.robot import joint_vector
+from t3dp_core.stamps import header_stamp_ns
 from t3dp_core.tasks import get_task
 
 RewardSource = Literal["topic", "tool_distance"]
-
-
-def _stamp(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
 def select_frames(stamps: list[int], control_period_s: float | None) -> list[int]:
@@ -80,9 +77,9 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
         if topic == CLOUD:
             clouds.append(msg)
         elif topic == JOINT_STATES:
-            states.append((_stamp(msg), joint_vector(msg.name, msg.position)))
+            states.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
         elif topic == JOINT_COMMANDS:
-            commands.append((_stamp(msg), joint_vector(msg.name, msg.position)))
+            commands.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
         elif topic == REWARD:
             rewards.append((t, float(msg.data)))
         elif topic == INSTRUCTION and instruction is None:
@@ -99,12 +96,12 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
     commands.sort(key=lambda c: c[0])
     rewards.sort(key=lambda r: r[0])
     s_t, c_t, r_t = [s[0] for s in states], [c[0] for c in commands], [r[0] for r in rewards]
-    clouds.sort(key=_stamp)
-    frames = select_frames([_stamp(c) for c in clouds], control_period_s)
-    clouds = [clouds[f] for f in frames if _stamp(clouds[f]) <= c_t[-1]]  # no command after: no action
+    clouds.sort(key=header_stamp_ns)
+    frames = select_frames([header_stamp_ns(c) for c in clouds], control_period_s)
+    clouds = [clouds[f] for f in frames if header_stamp_ns(clouds[f]) <= c_t[-1]]  # no command after: no action
     if not clouds:
         raise BagError(f"{path}: every cloud comes after the last command on {JOINT_COMMANDS}")
-    stamps = [_stamp(c) for c in clouds]
+    stamps = [header_stamp_ns(c) for c in clouds]
     period_ns = None if control_period_s is None else int(round(control_period_s * 1e9))
     points, st, act, rew = [], [], [], []
     for k, cloud in enumerate(clouds):

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from t3dp_core.stamps import header_stamp_ns
 from t3dp_core.pointcloud.errors import (
     CloudLayoutError,
     EmptyCloudError,
@@ -155,8 +156,7 @@ def cloud_from_message(msg, *, fallback_stamp_ns: int = 0) -> CloudBuffer:
     data = msg.data
     if not isinstance(data, (bytes, bytearray, memoryview, np.ndarray)):
         data = bytes(data)
-    stamp = msg.header.stamp
-    stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    stamp_ns = header_stamp_ns(msg)
     return CloudBuffer(
         data=data,
         width=int(msg.width),

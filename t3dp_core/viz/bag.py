@@ -39,7 +39,8 @@ from t3dp_core.bags.io import BagError, bag_info, read_messages
 from t3dp_core.calibration.file import Calibration
 from t3dp_core.pointcloud import CloudError, cloud_from_message, decode_xyz
 from t3dp_core.robot import JointStateError, joint_vector
-from t3dp_core.viz.messages import LATENCY_SERIES, chunk_rows, stamp_ns
+from t3dp_core.stamps import header_stamp_ns
+from t3dp_core.viz.messages import LATENCY_SERIES, chunk_rows
 from t3dp_core.viz.recorder import RerunRecorder
 
 #: Graph topics the recording shows, and as what (entity paths of :mod:`t3dp_core.viz.recorder`).
@@ -244,7 +245,7 @@ def log_bag(path: str | os.PathLike, recorder: RerunRecorder, *, calibration: Ca
         if not hasattr(msg, "header"):
             deferred.append((topic, log_ns, msg))
             continue
-        stamp = stamp_ns(msg)  # 0 included: the twin's first frame is at sim time 0
+        stamp = header_stamp_ns(msg)  # 0 included: the twin's first frame is at sim time 0
         if topic in SENSOR_TOPICS:
             sensor_log.append(log_ns)
             sensor_offset.append(log_ns - stamp)

@@ -13,12 +13,6 @@ from t3dp_core.robot import JOINT_NAMES
 LATENCY_SERIES: dict[str, str] = {graph.POLICY_LATENCY: "policy_ms", graph.GRAPH_LATENCY: "graph_ms"}
 
 
-def stamp_ns(msg) -> int:
-    """A message's header stamp [ns] (0: unstamped)."""
-    stamp = msg.header.stamp
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def chunk_rows(msg) -> tuple[np.ndarray, float | None] | None:
     """A ``trajectory_msgs/JointTrajectory`` action chunk as (H, 7) targets in JOINT_NAMES order ([rad], gripper [m])
     and its period [s] (point 1's ``time_from_start`` - point 0's; None with one point or a period <= 0).
@@ -39,4 +33,4 @@ def chunk_rows(msg) -> tuple[np.ndarray, float | None] | None:
     return rows, period
 
 
-__all__ = ["LATENCY_SERIES", "chunk_rows", "stamp_ns"]
+__all__ = ["LATENCY_SERIES", "chunk_rows"]
