@@ -196,6 +196,27 @@ def _bundle_meta(path: str | Path) -> dict[str, Any]:
         raise GraphError(f"policy: {meta_path}: not valid JSON ({exc})") from None
 
 
+def _language_overrides(options: GraphOptions, meta: dict[str, Any], bundle: str) -> dict[str, Any] | None:
+    """The language node's overrides for ``bundle`` (its text side, and the task that parses instructions: the
+    twin's, else the bundle's when it names a known task); None when the bundle's variant reads no language."""
+    from t3dp_core.tasks import TASKS
+
+    if meta.get("variant") == "none":
+        return None
+    task = options.twin or (meta.get("task") if meta.get("task") in TASKS else None)
+    return {"text_encoder": bundle, **({"task": task} if task is not None else {})}
+
+
+def _twin_overrides(options: GraphOptions) -> dict[str, Any]:
+    """The twin node's overrides from ``--twin``, ``--instruction`` and ``--episodes``."""
+    over: dict[str, Any] = {"task": options.twin}
+    if options.instruction:
+        over["instruction"] = options.instruction
+    if options.episodes is not None:
+        over["episodes"] = int(options.episodes)
+    return over
+
+
 def _check(options: GraphOptions) -> tuple[Path | None, bool, bool]:
     """(params file, with the twin, enable the bridge) after checking the options."""
     from t3dp_core.tasks import TASKS
@@ -406,7 +427,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     from std_srvs.srv import SetBool
     from trajectory_msgs.msg import JointTrajectory
 
-    from t3dp_core.tasks import TASKS, get_task
+    from t3dp_core.tasks import get_task
     from t3dp_nodes import qos
     from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
     from t3dp_nodes.supervisor import LIFECYCLE_NODES, NODE_MODULES, LifecycleWatch, Supervisor, describe_exit
@@ -429,26 +450,18 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
         raise GraphError("no bundle: pass --bundle or set policy.bundle in the params file")
     meta = _bundle_meta(bundle)
     bundle = str(Path(bundle).expanduser().resolve())
-    task = options.twin or (meta.get("task") if meta.get("task") in TASKS else None)
     params: dict[str, dict[str, Any]] = {"perception": node_params("perception", {}),
                                          "policy": node_params("policy", {"bundle": bundle})}
-    with_language = meta.get("variant") != "none"
+    lang = _language_overrides(options, meta, bundle)
+    with_language = lang is not None
     if with_language:
-        lang: dict[str, Any] = {"text_encoder": bundle}
-        if task is not None:
-            lang["task"] = task
         params["language"] = node_params("language", lang)
     params["bridge"] = node_params("bridge", {})
     if options.rrd is not None:
         params["viz"] = node_params("viz", {"rrd": str(Path(options.rrd).expanduser().resolve())})
     text = options.instruction
     if sim:
-        twin_over: dict[str, Any] = {"task": options.twin}
-        if options.instruction:
-            twin_over["instruction"] = options.instruction
-        if options.episodes is not None:
-            twin_over["episodes"] = int(options.episodes)
-        params["twin"] = node_params("twin", twin_over)
+        params["twin"] = node_params("twin", _twin_overrides(options))
         if text is None and with_language:
             from t3dp_nodes.twin_node import TwinNodeError, resolve_spec
 
@@ -680,7 +693,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
     from std_msgs.msg import String
     from std_srvs.srv import SetBool
 
-    from t3dp_core.tasks import TASKS, get_task
+    from t3dp_core.tasks import get_task
     from t3dp_nodes.supervisor import episode_dict
     from t3dp_nodes import qos
     from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
@@ -717,13 +730,9 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
         bundle_path = policy.get_parameter("bundle").value
         if not bundle_path:
             raise GraphError("no bundle: pass --bundle or set policy.bundle in the params file")
-        meta = _bundle_meta(bundle_path)
-        task = options.twin or (meta.get("task") if meta.get("task") in TASKS else None)
+        lang_over = _language_overrides(options, _bundle_meta(bundle_path), str(bundle_path))
         language = None
-        if meta.get("variant") != "none":
-            lang_over: dict[str, Any] = {"text_encoder": str(bundle_path)}
-            if task is not None:
-                lang_over["task"] = task
+        if lang_over is not None:
             language = LanguageNode(context=ctx, parameter_overrides=params("language", lang_over))
             nodes.append(language)
         bridge = BridgeNode(context=ctx, parameter_overrides=params("bridge", {}))
@@ -731,12 +740,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
         if sim:
             from t3dp_nodes.twin_node import TwinNode
 
-            twin_over: dict[str, Any] = {"task": options.twin}
-            if options.instruction:
-                twin_over["instruction"] = options.instruction
-            if options.episodes is not None:
-                twin_over["episodes"] = int(options.episodes)
-            twin = TwinNode(context=ctx, parameter_overrides=params("twin", {**twin_over, "autostart": False}))
+            twin = TwinNode(context=ctx, parameter_overrides=params("twin", {**_twin_overrides(options), "autostart": False}))
             nodes.append(twin)
         if options.rrd is not None:
             from t3dp_nodes.viz_node import VizNode
