@@ -26,7 +26,7 @@ from t3dp_core.checkpoint import CheckpointError, load_weights, read_json, read_
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TEXT_META, TextConditioner
-from t3dp_core.models.dp3 import DP3Config, DP3Policy
+from t3dp_core.models.dp3 import DP3Config, DP3Policy, point_features
 from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
@@ -151,6 +151,7 @@ class PolicyBundle:
                 raise ValueError(f"condition must be {cfg.cond_dim} finite values, got {c.size}")
             cond = torch.from_numpy(c)[None]
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        points = point_features(points, state, cfg.point_frame)
         norm_state = torch.from_numpy(self.normalizer.normalize("state", state))[None]
         actions = self.policy.sample(torch.from_numpy(points)[None], norm_state, cond, generator=gen)[0].numpy()
         out = self.normalizer.unnormalize("action", actions).astype(np.float64)

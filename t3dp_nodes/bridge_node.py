@@ -11,10 +11,11 @@ A thin wrapper around :class:`t3dp_core.deploy.bridge.BridgeLogic` (every safety
   :data:`t3dp_nodes.qos.ESTOP_SUBSCRIPTIONS`).
 * service ``/t3dp/enable`` (std_srvs/SetBool): the bridge starts **disabled**; enabling is refused while the
   e-stop is pressed or the node is not active, and clears the e-stop latch once the e-stop is released.
-* A timer at ``control_rate_hz`` (10 Hz) calls ``tick`` and publishes the command, if any, on
-  ``command_topic`` (default ``/joint_ctrl_single``; sensor_msgs/JointState, names joint1..joint6 + gripper,
-  positions [rad, m], reliable depth 1, stamp = now). ``velocity``/``effort`` are left empty (the driver's
-  default speed). Holding means publishing nothing.
+* A timer at ``control_rate_hz`` x ``substeps`` (10 Hz x 1; 5 substeps = 50 Hz interpolated commands, for
+  continuous motion on the real arm) calls ``tick`` and publishes the command, if any, on ``command_topic``
+  (default ``/joint_ctrl_single``; sensor_msgs/JointState, names joint1..joint6 + gripper, positions [rad, m],
+  reliable depth 1, stamp = now). ``velocity`` is empty (the driver's default speed) unless
+  ``driver_speed_percent`` is set; ``effort`` is empty. Holding means publishing nothing.
 
 Never ``/joint_states``: a ``command_topic`` (after remapping) whose last name is ``joint_states`` makes
 configure fail, because the AgileX launch file remaps the driver's command input to ``/joint_states``.
@@ -140,6 +141,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "due during inference are skipped) | sequential (DP3: one after the other from arrival)", check=one_of(SCHEDULES)),
     ParamSpec("blend_steps", _BRIDGE.blend_steps, "commands after a chunk switch cross-faded with the previous chunk "
               "(0 = none)", check=as_int(lo=0, hi=63)),
+    ParamSpec("substeps", _BRIDGE.substeps, "commands per control period, interpolated toward the point due next so the "
+              "arm moves continuously (5 = 50 Hz at 10 Hz); 1 = one command per chunk point", check=as_int(lo=1, hi=20)),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver (piper_sdk backend: published by "
@@ -276,11 +279,12 @@ class BridgeNode(ReleasingNode):
             **{f"estop_sub_{k}": self.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, profile)
                for k, profile in enumerate(qos.ESTOP_SUBSCRIPTIONS)},
             "enable_srv": self.create_service(SetBool, ENABLE_SERVICE, self._on_enable),
-            "timer": self.create_timer(1.0 / config.control_rate_hz, self._on_timer),
+            "timer": self.create_timer(1.0 / config.tick_rate_hz, self._on_timer),
         }
         resolved = self._sink.target
         self.get_logger().info(
-            f"configured: {CHUNK_TOPIC} -> {resolved} at {config.control_rate_hz:g} Hz, first {config.n_execute} of "
+            f"configured: {CHUNK_TOPIC} -> {resolved} at {config.tick_rate_hz:g} Hz "
+            f"({config.substeps} per {config.control_rate_hz:g} Hz control period), first {config.n_execute} of "
             f"{config.chunk_length} actions, max step {config.max_step_rad} rad / {config.max_step_gripper_m} m; "
             f"disabled until {ENABLE_SERVICE}"
         )

@@ -10,8 +10,9 @@ Inputs
 Model
     ``bundle``: a :class:`t3dp_core.bundle.PolicyBundle` folder (text side + DP3 policy + normaliser +
     fingerprint). One chunk = one ``bundle.predict`` call (``num_inference_steps`` = 10 DDIM steps) on the last
-    ``n_obs_steps`` (2) observations: the newest one and the one nearest to one control period before it
-    (``obs_spacing_ms``; -1 = the bundle's control period, 0 = simply the previous observation). When no
+    ``n_obs_steps`` (2) observations: the newest one and the one nearest to the bundle's observation spacing
+    before it (its control period times its ``obs_stride``; ``obs_spacing_ms`` overrides it, -1 = the bundle's,
+    0 = simply the previous observation). When no
     observation lies within half a spacing of that time the newest is repeated, as training pads episode
     starts.
 
@@ -153,7 +154,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("max_observation_age_ms", _PLANNER.max_observation_age_ms, "observations older than this on the node clock are refused [ms]; 0 = off",
               check=as_float(lo=0.0, hi=60_000.0)),
-    ParamSpec("obs_spacing_ms", _PLANNER.obs_spacing_ms, "spacing of the observation history [ms]; -1 = the bundle's control period, "
+    ParamSpec("obs_spacing_ms", _PLANNER.obs_spacing_ms, "spacing of the observation history [ms]; -1 = the bundle's (control period x obs_stride), "
               "0 = consecutive observations", check=as_float(lo=-1.0, hi=10_000.0)),
     ParamSpec("first_point", _PLANNER.first_point, "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
               "or 'sequence' (the raw predicted sequence)", check=one_of(FIRST_POINTS)),

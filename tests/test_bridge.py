@@ -89,6 +89,56 @@ def test_ticks_faster_than_half_a_period_do_not_advance():
     assert logic.tick(t0 + 10 * MS + PERIOD).index == 1
 
 
+def test_substeps_interpolate_evenly_and_reach_each_point_when_it_is_due():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(substeps=5)
+    assert cfg.tick_ns == 20 * MS and cfg.tick_rate_hz == 50.0
+    logic = ready(cfg, now=t0)
+    targets = ramp(step=0.05)  # 0.05 rad per point: 0.01 rad per 20 ms tick
+    assert logic.on_chunk(make_chunk(targets, stamp_ns=t0), t0)  # point k due at t0 + (k + 1) periods
+    cmds = []
+    for j in range(1, 45):
+        now = t0 + j * cfg.tick_ns
+        logic.on_joint_state(logic.last_command if logic.last_command is not None else HOME, now)
+        cmds.append(logic.tick(now))
+    sent = [c for c in cmds if c is not None]
+    assert len(sent) == 40 and all(c is None for c in cmds[40:])  # 8 points x 5 ticks, then nothing
+    q = np.stack([HOME] + [c.positions for c in sent])
+    np.testing.assert_allclose(q[5::5], targets[:8], atol=1e-12)  # point k commanded at its due time
+    np.testing.assert_allclose(np.diff(q, axis=0), np.diff(q, axis=0)[0][None].repeat(40, 0), atol=1e-12)  # evenly
+    assert [c.index for c in sent] == [k for k in range(8) for _ in range(5)]
+    assert np.all(np.abs(np.diff(q, axis=0)) <= cfg.max_step / 5 + 1e-12)
+
+
+def test_substeps_carry_on_from_the_last_command_when_a_chunk_replaces_another_mid_way():
+    t0 = 10_000 * MS
+    cfg = BridgeConfig(substeps=5)
+    logic = ready(cfg, now=t0)
+    logic.on_chunk(make_chunk(ramp(step=0.05), stamp_ns=t0), t0)
+    prev = None
+    for j in range(1, 13):  # 2.4 points into the first chunk
+        now = t0 + j * cfg.tick_ns
+        logic.on_joint_state(logic.last_command, now) if logic.last_command is not None else logic.on_joint_state(HOME, now)
+        prev = logic.tick(now).positions
+    now = t0 + 12 * cfg.tick_ns
+    other = np.repeat((HOME - 0.2)[None], 16, axis=0)  # the new chunk wants to go back
+    assert logic.on_chunk(make_chunk(other, stamp_ns=now), now)
+    now += cfg.tick_ns
+    logic.on_joint_state(prev, now)
+    first = logic.tick(now).positions
+    step = first - prev
+    assert np.all(step[:6] < 0) and np.all(np.abs(step) <= cfg.max_step / 5 + 1e-12)  # turns back without a jump
+
+
+def test_substeps_are_checked():
+    with pytest.raises(BridgeConfigError, match="substeps"):
+        BridgeConfig(substeps=0)
+    with pytest.raises(BridgeConfigError, match="200 Hz"):
+        BridgeConfig(substeps=20, control_rate_hz=15.0)
+    with pytest.raises(BridgeConfigError, match="timed"):
+        BridgeConfig(substeps=5, schedule="sequential")
+
+
 def test_new_chunk_replaces_the_rest_of_the_old_one():
     t0 = 10_000 * MS
     logic = ready(now=t0)
@@ -552,16 +602,16 @@ def test_the_state_watchdog_runs_on_the_steady_clock_when_the_node_clock_stalls(
 
 
 # ------------------------------------------------------------------------------------------------ invariants
-def _invariant_run(ops) -> None:
-    cfg = BridgeConfig()
+def _invariant_run(ops, cfg: BridgeConfig) -> None:
     logic = BridgeLogic(cfg)
+    tick, bound = cfg.tick_ns, cfg.max_step / cfg.substeps
     now, steady = 10_000 * MS, 0
     measured, measured_at, enabled, prev_cmd = None, None, False, None
     commands = 0
     for op, value in ops:
-        if op == "period":  # one control period of a driver that follows its commands, then the tick
-            now += PERIOD
-            steady += PERIOD
+        if op == "period":  # one tick of a driver that follows its commands, then the tick
+            now += tick
+            steady += tick
             q = logic.last_command if logic.last_command is not None else HOME
             reading = q + value * np.array([1.0] * 6 + [0.0])
             try:
@@ -603,17 +653,19 @@ def _invariant_run(ops) -> None:
             assert np.all(np.isfinite(q)), "a non-finite command"
             assert np.all(q >= POSITION_LOWER) and np.all(q <= POSITION_UPPER), "a command outside the limits"
             assert measured is not None and steady - measured_at <= cfg.state_timeout_ms * MS, "a command on a stale state"
-            near_prev = prev_cmd is not None and np.all(np.abs(q - prev_cmd) <= cfg.max_step + 1e-9)
-            near_measured = np.all(np.abs(q - np.clip(measured, POSITION_LOWER, POSITION_UPPER)) <= cfg.max_step + 1e-9)
+            near_prev = prev_cmd is not None and np.all(np.abs(q - prev_cmd) <= bound + 1e-9)
+            near_measured = np.all(np.abs(q - np.clip(measured, POSITION_LOWER, POSITION_UPPER)) <= bound + 1e-9)
             assert near_prev or near_measured, "a step larger than the max step from both the last command and the arm"
             prev_cmd = q.copy()
     return commands
 
 
-def test_bridge_invariants_hold_for_any_sequence_of_inputs():
+@pytest.mark.parametrize("substeps", [1, 5])
+def test_bridge_invariants_hold_for_any_sequence_of_inputs(substeps):
     """Property test (hypothesis) over chunks, states, clock and enable/e-stop sequences: every command is finite,
-    within the limits, within the max step of the previous command or of the measured arm, and none is issued
-    while disabled, e-stopped or on a stale (or impossible) joint state."""
+    within the limits, within the max step (per tick: / substeps) of the previous command or of the measured arm,
+    and none is issued while disabled, e-stopped or on a stale (or impossible) joint state."""
+    cfg = BridgeConfig(substeps=substeps)
     from hypothesis import HealthCheck, given, settings
     from hypothesis import strategies as st
 
@@ -640,7 +692,7 @@ def test_bridge_invariants_hold_for_any_sequence_of_inputs():
     @settings(max_examples=150, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow])
     @given(st.lists(op, min_size=10, max_size=60))
     def check(ops):
-        total.append(_invariant_run(start + ops))
+        total.append(_invariant_run(start + ops, cfg))
 
     check()
     assert sum(total) > 100  # the sequences do reach the arm: the invariants are checked on real commands

@@ -202,3 +202,18 @@ def test_a_failed_write_leaves_no_dataset_and_keeps_the_old_one(tmp_path):
         w.add(src.episode(3))
     assert len(DemoDataset(path)) == 1 and [p.name for p in out.iterdir()] == ["d.zarr"]
     assert DemoDataset(path).episode(0).meta.spec == src.episode(3).meta.spec
+
+
+def test_observation_stride_reaches_back_from_the_current_frame_and_pads_at_the_episode_start():
+    s = SequenceSampler(np.array([30, 50]), horizon=16, n_obs_steps=2, n_action_steps=8, obs_stride=8)
+    for i in range(len(s)):
+        seq, obs = s.indices(i), s.obs_indices(i)
+        start = 0 if s.episode_of(i) == 0 else 30
+        assert obs[-1] == seq[1]  # the current frame: index n_obs_steps - 1 of the sequence
+        assert obs[0] == max(seq[1] - 8, start)  # one stride earlier, clipped to the episode's first frame
+    which = np.arange(len(s))
+    assert np.array_equal(s.batch_obs_indices(which), np.stack([s.obs_indices(int(i)) for i in which]))
+    plain = SequenceSampler(np.array([30, 50]), horizon=16, n_obs_steps=2, n_action_steps=8)
+    assert all(np.array_equal(plain.obs_indices(i), plain.indices(i)[:2]) for i in range(len(plain)))
+    with pytest.raises(ValueError, match="obs_stride"):
+        SequenceSampler(np.array([30]), obs_stride=0)

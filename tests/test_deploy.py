@@ -28,8 +28,8 @@ class FakeBundle:
     fingerprint = "0123abcd"
     control_period_s = 0.1
 
-    def __init__(self, *, cond_dim: int = 0, step: np.ndarray = STEP, nan_calls: tuple[int, ...] = ()) -> None:
-        self.config = SimpleNamespace(n_obs_steps=2, horizon=16, n_action_steps=8, cond_dim=cond_dim)
+    def __init__(self, *, cond_dim: int = 0, step: np.ndarray = STEP, nan_calls: tuple[int, ...] = (), obs_stride: int = 1) -> None:
+        self.config = SimpleNamespace(n_obs_steps=2, horizon=16, n_action_steps=8, cond_dim=cond_dim, obs_stride=obs_stride)
         self.step = step
         self.nan_calls = nan_calls
         self.calls: list[tuple[tuple[int, ...], int | None]] = []
@@ -121,6 +121,24 @@ def test_rendering_only_the_observations_the_planner_reads_changes_nothing():
     assert sum(rendered) <= 2 * 4 + 1  # two observations per chunk, not thirty
 
 
+def test_a_strided_bundle_gets_the_observation_a_stride_back_and_sparse_rendering_still_matches():
+    every = FakeBundle(obs_stride=8)
+    a = ExecutionLoop.for_bundle(every)
+    a.start()
+    ra = run(a, 30)
+    # trained on frames 8 control periods apart (DP3Config.obs_stride): the planner pairs the newest observation
+    # with the one 0.8 s before it; at the episode start there is none, and the newest is repeated
+    assert [c[0] for c in every.calls] == [(0, 0), (0, 8 * PERIOD_NS), (8 * PERIOD_NS, 16 * PERIOD_NS),
+                                           (16 * PERIOD_NS, 24 * PERIOD_NS)]
+    sparse = FakeBundle(obs_stride=8)
+    b = ExecutionLoop.for_bundle(sparse)
+    b.start()
+    rb = run(b, 30, render=lambda loop, k: k == 0 or loop.needs_observation(k * PERIOD_NS))
+    assert sparse.calls == every.calls
+    for x, y in zip(ra, rb):
+        np.testing.assert_array_equal(x.command.positions, y.command.positions)
+
+
 def test_a_refused_chunk_publishes_nothing_and_the_next_observation_is_planned():
     bundle = FakeBundle(nan_calls=(1,))  # the second chunk comes back NaN
     loop = ExecutionLoop.for_bundle(bundle)
@@ -144,6 +162,8 @@ def test_a_conditioned_bundle_plans_only_with_its_own_embedding():
 
 
 def test_loop_refuses_a_bridge_that_does_not_fit_the_bundle():
+    with pytest.raises(LoopConfigError, match="substeps"):  # it ticks once per control period
+        ExecutionLoop.for_bundle(FakeBundle(), bridge=BridgeConfig(substeps=5))
     with pytest.raises(LoopConfigError, match="horizon"):
         ExecutionLoop.for_bundle(FakeBundle(), bridge=BridgeConfig(chunk_length=8))
     with pytest.raises(LoopConfigError, match="Hz"):

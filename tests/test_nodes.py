@@ -621,6 +621,31 @@ def test_bridge_talks_to_a_2024_driver_by_its_joint_names_and_sets_its_speed(ctx
         rig.close()
 
 
+def test_bridge_with_substeps_streams_interpolated_commands_at_the_driver_rate(ctx):
+    """substeps 5: the fake driver receives 5 commands per chunk point (50 Hz), evenly spaced in position, the chunk
+    points themselves among them, each step within max_step / 5."""
+    rig = BridgeRig(ctx, substeps=5)
+    try:
+        assert rig.enable().success
+        targets = ramp(step=0.05)
+        rig.h.spin_until(lambda: rig.chunk_pub.get_subscription_count() > 0, what="the bridge's chunk subscription")
+        rig.chunk_pub.publish(rig.chunk(targets))
+        rig.h.spin_until(lambda: len(rig.cmds) >= 38, timeout=5.0, what="the interpolated commands")
+        rig.h.spin_for(0.3)
+        q = np.array([m.position for m in rig.cmds])
+        # 8 points x 5 ticks; the first segment runs from the chunk's arrival to its first point's due time
+        # (100 ms after the stamp, less the delivery), so it takes 4-6 ticks
+        assert 39 <= len(q) <= 41
+        steps = np.abs(np.diff(np.vstack([HOME, q]), axis=0))
+        assert np.all(steps <= BridgeConfig().max_step / 5 + 1e-9)
+        for k in range(8):  # every executed chunk point is commanded exactly (on its due tick)
+            assert np.min(np.max(np.abs(q - targets[k]), axis=1)) < 1e-9
+        stamps = np.array([m.header.stamp.sec * 1e9 + m.header.stamp.nanosec for m in rig.cmds])
+        assert abs(np.median(np.diff(stamps)) / 1e6 - 20.0) < 5.0  # 50 Hz
+    finally:
+        rig.close()
+
+
 def test_bridge_on_sim_time_survives_the_clock_jumping_back(ctx):
     """A twin restart or a looping `bag play --clock`: /clock goes back 20 s. The bridge drops its motion, says so,
     and a fresh chunk stamped on the new clock moves again at once (no silence until the clock catches up)."""

@@ -18,7 +18,7 @@ from t3dp_core.bundle import Observation, PolicyBundle
 from t3dp_core.checkpoint import CheckpointError
 from t3dp_core.config import save_config
 from t3dp_core.models.behavior import BehaviorEncoderConfig, RewardDecoderConfig
-from t3dp_core.models.dp3 import PolicyTrainConfig
+from t3dp_core.models.dp3 import DP3Config, PolicyTrainConfig
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.align import AlignTrainConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
@@ -224,3 +224,28 @@ def test_the_bundle_executes_at_the_period_its_demonstrations_were_recorded_at(t
         ds.episodes[e].control_period_s = 0.1
     with pytest.raises(ControlPeriodError, match="different control periods"):
         dataset_control_period(ds, list(range(4)))
+
+
+def test_a_tool_frame_strided_policy_trains_and_its_bundle_reads_points_relative_to_the_gripper(tmp_path):
+    """point_frame base+tool and obs_stride 8 travel with the bundle: it plans from (N, 3) observations like any
+    other, the tool-relative half of its input comes from the state's forward kinematics, and moving the arm with
+    the cloud fixed changes that half (so the policy can see where the object is relative to the gripper)."""
+    from t3dp_core.kinematics.piper import tool_position
+    from t3dp_core.models.dp3 import point_features
+
+    ds = write_toy_dataset(tmp_path / "toy.zarr", episodes=4, length=24)
+    cfg = PolicyStageConfig(variant="none", preset="cpu", down_dims=(16, 32, 64), batch_size=4, steps=2, eval_every=2,
+                            val_fraction=0.0, point_frame="base+tool", obs_stride=8)
+    bundle = PolicyBundle.load(train_policy(dataset=ds, text=None, out=tmp_path / "run", config=cfg, progress=False).extra["bundle"])
+    assert bundle.config.point_frame == "base+tool" and bundle.config.obs_stride == 8 and bundle.config.point_channels == 6
+    q = ds.array("state")[0].astype(np.float64)
+    obs = Observation(points=ds.array("point_cloud")[0], state=q)
+    assert np.all(np.isfinite(bundle.predict([obs, obs], None, seed=0)))
+    feats = point_features(obs.points, q, "base+tool")
+    np.testing.assert_allclose(feats[:, :3], obs.points)
+    np.testing.assert_allclose(feats[:, 3:], obs.points - tool_position(q)[0].astype(np.float32), atol=1e-6)
+    moved = q.copy()
+    moved[0] += 0.3  # the base joint turns: the tool point moves, the cloud does not
+    assert np.abs(point_features(obs.points, moved, "base+tool")[:, 3:] - feats[:, 3:]).max() > 0.01
+    with pytest.raises(ValueError, match="point_frame"):
+        DP3Config(point_frame="camera")

@@ -2,7 +2,9 @@
 
 - :class:`SequenceSampler` - DP3 / Diffusion Policy sequences: ``horizon`` consecutive frames of one episode,
   starting up to ``n_obs_steps - 1`` frames before the episode start and ending up to ``n_action_steps - 1``
-  frames after its end; out-of-episode frames repeat the first/last frame (edge padding).
+  frames after its end; out-of-episode frames repeat the first/last frame (edge padding). The observations
+  conditioning a sequence are its current frame (index ``n_obs_steps - 1``) and the ``n_obs_steps - 1`` frames
+  ``obs_stride`` apart before it (stride 1: the sequence's first frames, as in DP3).
 - :class:`WindowSampler` - stage I behaviour windows: ``window`` consecutive frames of one episode plus one
   query transition of the same episode outside the window.
 """
@@ -26,7 +28,9 @@ class SequenceSampler:
 
     With horizon H, pad_before = n_obs_steps - 1 and pad_after = n_action_steps - 1, an episode of length T
     yields the start offsets s = -pad_before .. T - H + pad_after; sequence i covers frames
-    clip(s .. s + H - 1, 0, T - 1) of its episode.
+    clip(s .. s + H - 1, 0, T - 1) of its episode. Its observations are frames
+    clip(c - (n_obs_steps - 1 - j) * obs_stride, 0, T - 1), j = 0 .. n_obs_steps - 1, with c = s + n_obs_steps - 1
+    the current frame (equal to the sequence's first ``n_obs_steps`` frames for stride 1).
     """
 
     def __init__(
@@ -36,10 +40,14 @@ class SequenceSampler:
         horizon: int = 16,
         n_obs_steps: int = 2,
         n_action_steps: int = 8,
+        obs_stride: int = 1,
         episodes: list[int] | None = None,
     ) -> None:
         if horizon < 1 or not 1 <= n_obs_steps <= horizon or not 1 <= n_action_steps <= horizon:
             raise ValueError(f"need 1 <= n_obs_steps, n_action_steps <= horizon; got {n_obs_steps}, {n_action_steps}, {horizon}")
+        if obs_stride < 1:
+            raise ValueError(f"obs_stride must be >= 1, got {obs_stride}")
+        self.obs_stride = int(obs_stride)
         ends = _check_ends(episode_ends)
         starts = np.concatenate([[0], ends[:-1]])
         self.horizon, self.n_obs_steps, self.n_action_steps = horizon, n_obs_steps, n_action_steps
@@ -71,9 +79,18 @@ class SequenceSampler:
         idx = np.clip(s[:, None] + np.arange(self.horizon)[None], 0, (end - start - 1)[:, None]) + start[:, None]
         return idx, e
 
+    def batch_obs_indices(self, which: np.ndarray) -> np.ndarray:
+        """(B, n_obs_steps) absolute frame indices of the observations conditioning sequences ``which``."""
+        rows = self._rows[np.asarray(which, np.int64)]
+        _, start, end, s = rows.T
+        last = (end - start - 1)[:, None]
+        current = np.clip(s + self.n_obs_steps - 1, 0, end - start - 1)[:, None]
+        offsets = (np.arange(self.n_obs_steps) - (self.n_obs_steps - 1)) * self.obs_stride
+        return np.clip(current + offsets[None], 0, last) + start[:, None]
+
     def obs_indices(self, i: int) -> np.ndarray:
         """(n_obs_steps,) frame indices of the observations that condition sequence ``i``."""
-        return self.indices(i)[: self.n_obs_steps]
+        return self.batch_obs_indices(np.array([i]))[0]
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,16 @@ Execution (``schedule``)
     one), so a chunk boundary is not a jump. With zero latency and ticks on the observation grid (the twin
     evaluator) both schedules execute the same points. The chunk counts as stale once
     ``now - stamp > chunk_timeout_ms`` (so ``chunk_timeout_ms`` must cover inference latency plus ``n_execute``
-    control periods). Two commands are never issued less than half a period apart, so a burst of timer
+    control periods). Two commands are never issued less than half a tick apart, so a burst of timer
     callbacks cannot speed the arm up.
+
+Interpolation (``substeps``)
+    With ``substeps`` m > 1 (``"timed"`` only) the bridge ticks m times per control period (10 Hz x 5 = 50 Hz)
+    and each tick commands the straight line toward the point due next, so that the point itself is commanded
+    at its due time: from the last command c, ``c + (p_k - c) / n`` with n the ticks left until point k is due.
+    The arm's own controller then sees small, evenly spaced targets (continuous motion) instead of a 0.1 rad jump
+    every 100 ms that it reaches early and waits at. The step limit per tick is ``max_step / m`` (the same speed
+    bound). With m = 1 (the default, and what the twin evaluator runs) every tick commands the point due now.
 
 Clamping (every command)
     First to the PiPer position limits (:data:`t3dp_core.robot.POSITION_LOWER` / ``UPPER``), then to at most
@@ -155,7 +163,9 @@ class BridgeConfig:
         topic, or the arm is blocked): :meth:`BridgeLogic.follow_problem` says so [rad, ms].
     schedule: which chunk point each tick executes: ``"timed"`` (the point due now) or ``"sequential"`` (one
         after the other from arrival); see the module doc.
-    blend_steps: commands after a chunk switch that are cross-faded with the previous chunk [0 .. n_execute - 1].
+    blend_steps: chunk points after a chunk switch that are cross-faded with the previous chunk [0 .. n_execute - 1].
+    substeps: commands per control period (see the module doc's "Interpolation"); the node's timer runs at
+        ``control_rate_hz * substeps`` (at most 200 Hz) [1 .. 20].
     upstream_timeout_ms: while enabled, no chunk for this long (node clock) means the policy side is silent (a dead policy
         or perception node, no instruction): :meth:`BridgeLogic.upstream_problem` says so [ms]; at least
         ``n_execute`` control periods (the policy's replanning interval).
@@ -176,6 +186,7 @@ class BridgeConfig:
     upstream_timeout_ms: float = 1500.0
     schedule: Schedule = "timed"
     blend_steps: int = 0
+    substeps: int = 1
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
@@ -224,12 +235,28 @@ class BridgeConfig:
             bad(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not 0 <= self.blend_steps < self.n_execute:
             bad(f"blend_steps must be in 0 .. n_execute - 1 ({self.n_execute - 1}), got {self.blend_steps}")
+        if not 1 <= self.substeps <= 20:
+            bad(f"substeps must be in 1 .. 20, got {self.substeps}")
+        if self.control_rate_hz * self.substeps > 200.0:
+            bad(f"control_rate_hz x substeps must be <= 200 Hz (the driver's rate), got {self.control_rate_hz * self.substeps:g} Hz")
+        if self.substeps > 1 and self.schedule != "timed":
+            bad(f"substeps > 1 needs schedule 'timed' (interpolation follows the points' due times), got {self.schedule!r}")
         if tuple(self.joint_names) != JOINT_NAMES:
             bad(f"joint_names must be {JOINT_NAMES} (the limits are defined for them)")
 
     @property
     def period_ns(self) -> int:
         return int(round(NS_PER_S / self.control_rate_hz))
+
+    @property
+    def tick_ns(self) -> int:
+        """The command spacing [ns]: one control period / ``substeps``."""
+        return int(round(NS_PER_S / (self.control_rate_hz * self.substeps)))
+
+    @property
+    def tick_rate_hz(self) -> float:
+        """The node's timer rate [Hz]: ``control_rate_hz * substeps``."""
+        return self.control_rate_hz * self.substeps
 
     @property
     def state_tolerance(self) -> np.ndarray:
@@ -239,7 +266,7 @@ class BridgeConfig:
 
     @property
     def max_step(self) -> np.ndarray:
-        """(7,) largest change per command [rad x6, m]."""
+        """(7,) largest change per control period [rad x6, m]; per command it is this / ``substeps``."""
         return np.array([self.max_step_rad] * 6 + [self.max_step_gripper_m], dtype=np.float64)
 
 
@@ -321,10 +348,16 @@ class _Active:
     stamp_ns: int
     first_ns: int  # when point 0 is due: stamp + time_from_start[0]
     next_index: int = 0
+    key_index: int = -1  # the point whose (blended) target is cached in key_target
+    key_target: np.ndarray | None = None
 
-    def index_at(self, t_ns: int, period_ns: int) -> int:
-        """The point due at ``t_ns`` (the nearest; may be negative or past the end)."""
-        return int(np.floor((int(t_ns) - self.first_ns) / period_ns + 0.5))
+    def index_at(self, t_ns: int, period_ns: int, substeps: int = 1) -> int:
+        """The point due at ``t_ns`` (the nearest; may be negative or past the end); with ``substeps`` m > 1 the
+        first point due at or after ``t_ns`` less half a tick (the one the tick at ``t_ns`` moves toward)."""
+        return int(np.floor((int(t_ns) - self.first_ns) / period_ns + 1.0 - 0.5 / substeps))
+
+    def due_ns(self, index: int, period_ns: int) -> int:
+        return self.first_ns + int(index) * period_ns
 
 
 @dataclass
@@ -633,18 +666,25 @@ class BridgeLogic:
             return self._hold(HoldReason.STALE_STATE, drop=True)
         if now_ns - self._chunk.stamp_ns > cfg.chunk_timeout_ms * NS_PER_MS:
             return self._hold(HoldReason.STALE_CHUNK, drop=True)
-        if self._last_cmd_ns is not None and now_ns - self._last_cmd_ns < cfg.period_ns // 2:
+        if self._last_cmd_ns is not None and now_ns - self._last_cmd_ns < cfg.tick_ns // 2:
             return self._hold(HoldReason.TOO_EARLY)
 
         chunk = self._chunk
         index = chunk.next_index
         if cfg.schedule == "timed":
-            index = max(index, chunk.index_at(now_ns, cfg.period_ns))  # skip what fell due meanwhile, never repeat
+            # skip what fell due meanwhile, never repeat
+            index = max(index, chunk.index_at(now_ns, cfg.period_ns, cfg.substeps))
         if index >= cfg.n_execute:
             self._chunk = None
-            return self._hold(HoldReason.LATE_CHUNK if chunk.next_index == 0 else HoldReason.NO_CHUNK)
-        target = self._blended(chunk, index)
-        chunk.next_index = index + 1
+            return self._hold(HoldReason.LATE_CHUNK if chunk.next_index == 0 and chunk.key_index < 0 else HoldReason.NO_CHUNK)
+        if chunk.key_index != index:
+            chunk.key_index, chunk.key_target = index, self._blended(chunk, index)
+        point = chunk.key_target
+        # ticks left until the point is due, this one included (1 = due now; always 1 without substeps)
+        ticks_left = 1
+        if cfg.substeps > 1:
+            ticks_left = max(1, int(np.floor((chunk.due_ns(index, cfg.period_ns) - now_ns) / cfg.tick_ns + 0.5)) + 1)
+        chunk.next_index = index + 1 if ticks_left == 1 else index
         if chunk.next_index >= cfg.n_execute:
             self._chunk = None
 
@@ -655,7 +695,8 @@ class BridgeLogic:
             reference[:6] = np.where(off, measured[:6], reference[:6])
         else:
             reference = measured
-        out, limited, step_limited = clamp_target(target, reference, max_step=cfg.max_step)
+        target = point if ticks_left == 1 else reference + (point - reference) / ticks_left
+        out, limited, step_limited = clamp_target(target, reference, max_step=cfg.max_step / cfg.substeps)
         if not np.all(np.isfinite(out)):  # unreachable by construction; never forward NaN/inf
             return self._hold(HoldReason.NO_STATE, drop=True)
         self._last_cmd = out.copy()

@@ -69,6 +69,9 @@ class ExecutionLoop:
         if abs(period_s - planner.control_period_s) > 1e-6:
             raise LoopConfigError(f"the bridge runs at {bridge.config.control_rate_hz:g} Hz but the bundle's control period "
                                   f"is {planner.control_period_s:g} s")
+        if bridge.config.substeps != 1:
+            raise LoopConfigError(f"the loop steps once per control period; a bridge with substeps {bridge.config.substeps} "
+                                  "would interpolate between ticks that never come (substeps is for the bridge node)")
         if bridge.config.chunk_length != planner.horizon:
             raise LoopConfigError(f"the bridge expects chunks of {bridge.config.chunk_length} points but the bundle's "
                                   f"horizon is {planner.horizon}")

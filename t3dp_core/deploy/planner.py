@@ -29,9 +29,9 @@ Planning ahead (``lead_steps``)
     :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
 History
-    ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = one
-    control period, 0 = simply the previous observation); when none lies within half a spacing of that time
-    the newest is repeated, as training pads episode starts.
+    ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = the
+    bundle's spacing, ``obs_stride`` control periods, as it was trained; 0 = simply the previous observation); when
+    none lies within half a spacing of that time the newest is repeated, as training pads episode starts.
 """
 
 from __future__ import annotations
@@ -65,8 +65,8 @@ class PlannerConfig:
     """Planner settings (the policy node's parameters of the same names; checked on construction).
 
     max_observation_age_ms: observations older than this on the caller's clock are refused [ms]; 0 = off.
-    obs_spacing_ms: wanted spacing of the observation history [ms]; -1 = the bundle's control period, 0 =
-        consecutive observations.
+    obs_spacing_ms: wanted spacing of the observation history [ms]; -1 = the bundle's (its control period times
+        its ``obs_stride``: what it was trained on), 0 = consecutive observations.
     first_point: ``"current"`` (point 0 = the current step's action, DP3 execution) or ``"sequence"``.
     replan_every: plan a new chunk every N control periods; -1 = the bundle's ``n_action_steps``, 1 = every
         observation.
@@ -216,7 +216,7 @@ class PolicyLogic:
         self.cond_dim = int(cfg.cond_dim)
         self.control_period_s = period
         self.max_age_ns = int(config.max_observation_age_ms * NS_PER_MS)
-        spacing_s = period if config.obs_spacing_ms < 0 else config.obs_spacing_ms / 1e3
+        spacing_s = period * int(cfg.obs_stride) if config.obs_spacing_ms < 0 else config.obs_spacing_ms / 1e3
         self.spacing_ns = int(round(spacing_s * NS_PER_S))
         self.seed = None if config.seed < 0 else int(config.seed)
         self.first_point = config.first_point

@@ -35,10 +35,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.ddim import DDIMScheduler
 from t3dp_core.models.ema import EMA
 from t3dp_core.models.unet1d import ConditionalUnet1D
@@ -58,9 +60,29 @@ __all__ = [
     "build_ema",
     "LR_SCHEDULES",
     "lr_lambda",
+    "POINT_FRAMES",
+    "point_features",
 ]
 
 _PREDICTION_TYPES = ("sample", "epsilon", "v_prediction")
+#: :attr:`DP3Config.point_frame` values -> channels per point.
+POINT_FRAMES: dict[str, int] = {"base": 3, "base+tool": 6}
+
+
+def point_features(points: np.ndarray, state: np.ndarray, point_frame: str, *, tool: np.ndarray | None = None) -> np.ndarray:
+    """The point encoder's input for ``point_frame``: (..., N, 3) points [m, base_link] and (..., 7) joint states
+    -> (..., N, 3) for ``"base"``, (..., N, 6) for ``"base+tool"`` (xyz ++ xyz - tool point; ``tool`` (..., 3) [m]
+    may be given precomputed, else it is the forward kinematics of ``state``). float32."""
+    points = np.asarray(points, np.float32)
+    if point_frame == "base":
+        return points
+    if point_frame not in POINT_FRAMES:
+        raise ValueError(f"point_frame must be one of {tuple(POINT_FRAMES)}, got {point_frame!r}")
+    if tool is None:
+        st = np.asarray(state, np.float64)
+        tool = tool_position(st.reshape(-1, st.shape[-1])).reshape(*st.shape[:-1], 3)
+    rel = points - np.asarray(tool, np.float32)[..., None, :]
+    return np.concatenate([points, rel], axis=-1)
 #: The learning-rate schedules :func:`build_lr_scheduler` knows (names and formulas as diffusers' ``get_scheduler``).
 LR_SCHEDULES = ("cosine", "linear", "constant_with_warmup", "constant")
 
@@ -72,9 +94,17 @@ class DP3Config:
     Attributes:
         horizon: length of the predicted action sequence (16 in the paper).
         n_obs_steps: observation steps conditioning the policy (2).
+        obs_stride: control periods between consecutive observation steps (1 = DP3's consecutive frames). A
+            stride that spans a gripper action (8 = 0.8 s at 10 Hz) tells "just closed on the object" (open
+            one stride ago) from "lowered at the target, about to release" (higher one stride ago): states that
+            look the same in two consecutive frames (docs/results.md, session 10).
         n_action_steps: actions executed per chunk (8), starting at index ``n_obs_steps - 1``.
         action_dim / state_dim: 7 each for the PiPer (6 joints [rad] + gripper [m]).
         num_points: points per cloud (512).
+        point_frame: what each point carries into the point encoder: ``"base"`` (xyz [m, base_link], DP3) or
+            ``"base+tool"`` (xyz ++ xyz minus the tool point of the observation's joint state, through the
+            forward kinematics: where things are relative to the gripper, which a grasp has to correct;
+            :func:`point_features`).
         cond_dim: size of the pooled language condition; 0 = language-free DP3 baseline,
             256 = aligned encoders, 384 = raw MiniLM.
         point_feat_dim / state_feat_dim: per-step point and state features (64 each).
@@ -87,10 +117,12 @@ class DP3Config:
 
     horizon: int = 16
     n_obs_steps: int = 2
+    obs_stride: int = 1
     n_action_steps: int = 8
     action_dim: int = ACTION_DIM
     state_dim: int = STATE_DIM
     num_points: int = 512
+    point_frame: str = "base"
     cond_dim: int = 256
     point_feat_dim: int = 64
     state_feat_dim: int = 64
@@ -105,7 +137,7 @@ class DP3Config:
     prediction_type: str = "sample"
 
     def __post_init__(self) -> None:
-        positive = ("horizon", "n_obs_steps", "n_action_steps", "action_dim", "state_dim", "num_points",
+        positive = ("horizon", "n_obs_steps", "obs_stride", "n_action_steps", "action_dim", "state_dim", "num_points",
                     "point_feat_dim", "state_feat_dim", "diffusion_step_embed_dim", "kernel_size", "n_groups",
                     "num_train_timesteps", "num_inference_steps")
         for name in positive:
@@ -129,8 +161,15 @@ class DP3Config:
             )
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("DP3Config.num_inference_steps must not exceed num_train_timesteps")
+        if self.point_frame not in POINT_FRAMES:
+            raise ValueError(f"DP3Config.point_frame must be one of {POINT_FRAMES}, got {self.point_frame!r}")
         if self.prediction_type not in _PREDICTION_TYPES:
             raise ValueError(f"DP3Config.prediction_type must be one of {_PREDICTION_TYPES}, got {self.prediction_type!r}")
+
+    @property
+    def point_channels(self) -> int:
+        """Values per point into the point encoder: 3 (``base``) or 6 (``base+tool``)."""
+        return POINT_FRAMES[self.point_frame]
 
     @property
     def obs_feature_dim(self) -> int:
@@ -249,10 +288,11 @@ class DP3ObsEncoder(nn.Module):
     State MLP: Linear(state_dim, 64) -> ReLU -> Linear(64, 64) (DP3's ``create_mlp``).
     """
 
-    def __init__(self, *, state_dim: int = STATE_DIM, point_feat_dim: int = 64, state_feat_dim: int = 64) -> None:
+    def __init__(self, *, state_dim: int = STATE_DIM, point_feat_dim: int = 64, state_feat_dim: int = 64,
+                 point_channels: int = 3) -> None:
         super().__init__()
         self.state_dim = state_dim
-        self.point_encoder = DP3PointEncoder(out_dim=point_feat_dim)
+        self.point_encoder = DP3PointEncoder(in_channels=point_channels, out_dim=point_feat_dim)
         self.state_mlp = nn.Sequential(
             nn.Linear(state_dim, state_feat_dim), nn.ReLU(), nn.Linear(state_feat_dim, state_feat_dim)
         )
@@ -283,7 +323,8 @@ class DP3Policy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.obs_encoder = DP3ObsEncoder(
-            state_dim=cfg.state_dim, point_feat_dim=cfg.point_feat_dim, state_feat_dim=cfg.state_feat_dim
+            state_dim=cfg.state_dim, point_feat_dim=cfg.point_feat_dim, state_feat_dim=cfg.state_feat_dim,
+            point_channels=cfg.point_channels,
         )
         self.model = ConditionalUnet1D(
             cfg.action_dim,
@@ -306,9 +347,10 @@ class DP3Policy(nn.Module):
 
     def _check_obs(self, point_cloud: Tensor, state: Tensor, cond: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
         cfg = self.cfg
-        if not isinstance(point_cloud, Tensor) or point_cloud.ndim != 4 or point_cloud.shape[2:] != (cfg.num_points, 3):
+        if not isinstance(point_cloud, Tensor) or point_cloud.ndim != 4 or point_cloud.shape[2:] != (cfg.num_points, cfg.point_channels):
             shape = tuple(point_cloud.shape) if isinstance(point_cloud, Tensor) else type(point_cloud).__name__
-            raise ValueError(f"point_cloud must have shape (B, T_obs, {cfg.num_points}, 3), got {shape}")
+            raise ValueError(f"point_cloud must have shape (B, T_obs, {cfg.num_points}, {cfg.point_channels}) "
+                             f"(point_frame {cfg.point_frame!r}: point_features), got {shape}")
         batch, steps = point_cloud.shape[:2]
         if steps < cfg.n_obs_steps:
             raise ValueError(f"point_cloud has {steps} observation steps, need at least n_obs_steps={cfg.n_obs_steps}")

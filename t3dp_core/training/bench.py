@@ -32,7 +32,7 @@ import torch
 from t3dp_core.models.dp3 import DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
 from t3dp_core.precision import cpu_bf16_native, resolve_precision
 from t3dp_core.runtime import tune_allocator
-from t3dp_core.training.policy import SequenceBatches, train_step
+from t3dp_core.training.policy import SequenceBatches, sampler_kwargs, train_step
 
 __all__ = ["bench_train"]
 
@@ -47,14 +47,14 @@ def _synthetic(cfg, *, episodes: int = 20, frames: int = 150, seed: int = 0) -> 
         cloud=torch.rand(n, cfg.num_points, 3, generator=g) * 0.4, state=torch.rand(n, cfg.state_dim, generator=g) * 2 - 1,
         action=torch.rand(n, cfg.action_dim, generator=g) * 2 - 1,
         conditions={e: np.random.default_rng(e).standard_normal(cfg.cond_dim).astype(np.float32) for e in range(episodes)},
-        sampler_kw={"horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps})
+        sampler_kw=sampler_kwargs(cfg))
 
 
 def _loop_batch(data: SequenceBatches, which: np.ndarray) -> dict[str, torch.Tensor]:
     """The gather as stage III did it before: one sampler call per sample."""
     idx = torch.from_numpy(np.stack([data.sampler.indices(int(i)) for i in which]))
     eps = [data.sampler.episode_of(int(i)) for i in which]
-    obs = idx[:, : data.n_obs]
+    obs = torch.from_numpy(np.stack([data.sampler.obs_indices(int(i)) for i in which]))
     return {"point_cloud": data.cloud[obs], "state": data.state[obs], "action": data.action[idx],
             "cond": torch.stack([data._cond[e] for e in eps])}
 

@@ -26,6 +26,7 @@ from safetensors.torch import load_file, save_file
 from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
 from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, SequenceSampler
+from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.condition import TextConditioner, get_variant
 from t3dp_core.models.dp3 import DP3Config, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
 from t3dp_core.precision import autocast, resolve_precision
@@ -43,6 +44,10 @@ class PolicyStageConfig:
     preset: str = "cpu"
     #: Override the preset's U-Net widths (empty: the preset's).
     down_dims: tuple[int, ...] = ()
+    #: Override the preset's observation stride [control periods] (None: the preset's; see DP3Config.obs_stride).
+    obs_stride: int | None = None
+    #: Override the preset's point frame (None: the preset's; see DP3Config.point_frame).
+    point_frame: str | None = None
     batch_size: int = 128
     steps: int = 3000
     val_fraction: float = 0.15
@@ -94,18 +99,24 @@ def dataset_control_period(dataset: DemoDataset, episodes: list[int], *, configu
     return period
 
 
+def sampler_kwargs(cfg: DP3Config) -> dict[str, int]:
+    """The :class:`SequenceSampler` settings of a policy config (horizon, observation steps and stride, actions)."""
+    return {"horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps,
+            "obs_stride": cfg.obs_stride}
+
+
 class SequenceBatches:
     """Normalised training batches of whole sequences, gathered with one vectorised index per array.
 
     ``cloud`` (F, N, 3) [m], ``state`` (F, 7) and ``action`` (F, 7) already normalised, over all F frames;
-    ``conditions``: episode -> (cond_dim,) condition (episodes without one are never sampled).
+    ``conditions``: episode -> (cond_dim,) condition (episodes without one are never sampled); ``tool`` (F, 3) [m]:
+    each frame's tool point, for ``point_frame="base+tool"`` (:func:`t3dp_core.models.dp3.point_features`).
     """
 
     def __init__(self, *, episode_ends: np.ndarray, episodes: list[int], cloud: torch.Tensor, state: torch.Tensor, action: torch.Tensor,
-                 conditions: dict[int, np.ndarray], sampler_kw: dict) -> None:
+                 conditions: dict[int, np.ndarray], sampler_kw: dict, tool: torch.Tensor | None = None) -> None:
         self.sampler = SequenceSampler(episode_ends, episodes=episodes, **sampler_kw)
-        self.n_obs = self.sampler.n_obs_steps
-        self.cloud, self.state, self.action = cloud, state, action
+        self.cloud, self.state, self.action, self.tool = cloud, state, action, tool
         width = next(iter(conditions.values())).size if conditions else 0
         self._cond = torch.zeros(len(episode_ends), width)
         for e, c in conditions.items():
@@ -113,18 +124,23 @@ class SequenceBatches:
 
     @classmethod
     def from_dataset(cls, dataset: DemoDataset, episodes: list[int], *, sampler_kw: dict, normalizer: MinMaxNormalizer,
-                     conditions: dict[int, np.ndarray]) -> SequenceBatches:
+                     conditions: dict[int, np.ndarray], point_frame: str = "base") -> SequenceBatches:
+        state = dataset.array("state")
+        tool = None if point_frame == "base" else torch.from_numpy(tool_position(state).astype(np.float32))
         return cls(episode_ends=dataset.episode_ends, episodes=episodes, cloud=torch.from_numpy(dataset.array("point_cloud")),
-                   state=torch.from_numpy(normalizer.normalize("state", dataset.array("state"))),
+                   state=torch.from_numpy(normalizer.normalize("state", state)),
                    action=torch.from_numpy(normalizer.normalize("action", dataset.array("action"))),
-                   conditions=conditions, sampler_kw=sampler_kw)
+                   conditions=conditions, sampler_kw=sampler_kw, tool=tool)
 
     def batch(self, which: np.ndarray, device: str) -> dict[str, torch.Tensor | None]:
         idx, eps = self.sampler.batch_indices(which)
+        obs = torch.from_numpy(self.sampler.batch_obs_indices(which))
         idx, eps = torch.from_numpy(idx), torch.from_numpy(eps)
-        obs = idx[:, : self.n_obs]
+        points = self.cloud[obs]
+        if self.tool is not None:  # point_frame "base+tool": xyz ++ xyz relative to the tool point (point_features)
+            points = torch.cat([points, points - self.tool[obs][:, :, None, :]], dim=-1)
         return {
-            "point_cloud": self.cloud[obs].to(device),
+            "point_cloud": points.to(device),
             "state": self.state[obs].to(device),
             "action": self.action[idx].to(device),
             "cond": self._cond[eps].to(device) if self._cond.shape[1] else None,
@@ -186,10 +202,16 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     overrides = {"cond_dim": conditioner.cond_dim}
     if config.down_dims:
         overrides["down_dims"] = tuple(config.down_dims)
+    if config.obs_stride is not None:
+        overrides["obs_stride"] = int(config.obs_stride)
+    if config.point_frame is not None:
+        overrides["point_frame"] = str(config.point_frame)
     cfg = make_config(config.preset, **overrides)
-    sampler_kw = {"horizon": cfg.horizon, "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps}
-    train = SequenceBatches.from_dataset(dataset, train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
-    val = SequenceBatches.from_dataset(dataset, val_eps or train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions)
+    sampler_kw = sampler_kwargs(cfg)
+    train = SequenceBatches.from_dataset(dataset, train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions,
+                                         point_frame=cfg.point_frame)
+    val = SequenceBatches.from_dataset(dataset, val_eps or train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions,
+                                       point_frame=cfg.point_frame)
     val_rng = np.random.default_rng(config.seed + 1)
     val_batch = val.batch(val_rng.choice(len(val.sampler), size=min(256, len(val.sampler)), replace=False), config.device)
 

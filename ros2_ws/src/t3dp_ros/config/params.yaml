@@ -40,7 +40,7 @@
     embedding_topic: /t3dp/instruction_embedding
     chunk_topic: /t3dp/action_chunk
     max_observation_age_ms: 500.0  # older observations (node clock - stamp) are refused [ms]; 0 = off
-    obs_spacing_ms: -1.0         # observation history spacing [ms]; -1 = bundle control period, 0 = consecutive
+    obs_spacing_ms: -1.0         # observation history spacing [ms]; -1 = the bundle's (period x obs_stride), 0 = consecutive
     first_point: current         # chunk point 0 = the current step's action (DP3 execution) | sequence
     replan_every: -1             # new chunk every N control periods; -1 = bundle n_action_steps (8), 1 = every observation
     lead_steps: -1               # plan the next chunk N periods early; -1 = from the measured camera-to-chunk latency
@@ -68,6 +68,7 @@
     upstream_timeout_ms: 1500.0  # no chunk this long while enabled: status warning (dead policy / perception) [ms]
     schedule: timed              # tick executes the chunk point due now (timed) | one after the other from arrival (sequential)
     blend_steps: 0               # commands after a chunk switch cross-faded with the previous chunk
+    substeps: 1                  # commands per control period, interpolated (5 = 50 Hz: continuous motion on the real arm)
     command_topic: /joint_ctrl_single    # the AgileX driver's command input; NEVER /joint_states
     joint_state_topic: /joint_states_single  # piper_sdk backend: the bridge publishes the arm's state here
     backend: piper_ros           # piper_ros (AgileX ROS driver on command_topic) | piper_sdk (the bridge drives can_port itself)
