@@ -225,7 +225,9 @@ class PolicyTrainConfig:
 #: traffic and per-op overhead, not FLOPs; ~3 ms of each chunk is the point encoder (2 x 512 points).
 PRESETS: dict[str, DP3Config] = {
     "paper": DP3Config(down_dims=(512, 1024, 2048)),
-    "cpu": DP3Config(down_dims=(32, 64, 128)),
+    # obs_stride 8 chosen on move_pill_bottle's dev split (session 10, docs/results.md): the oracle over three
+    # training seeds 41.1 -> 57.8 %, +16.7 [+1.1, +31.1] points paired per specification; the paper preset keeps DP3's 1.
+    "cpu": DP3Config(down_dims=(32, 64, 128), obs_stride=8),
 }
 
 
