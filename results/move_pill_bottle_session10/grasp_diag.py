@@ -1,11 +1,15 @@
 """python grasp_diag.py BUNDLE SPLIT STARTS OUT.json -> per episode: tool-object offset when the gripper starts closing."""
-import sys, json
+import json
+import sys
+
 import numpy as np
 from t3dp_sim import evaluate as ev
 from t3dp_sim.demos import split_jobs
 from t3dp_core.tasks import get_task
 from t3dp_core.bundle import PolicyBundle
-import torch; torch.set_num_threads(1)
+import torch
+
+torch.set_num_threads(1)
 b, split, starts, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 bundle = PolicyBundle.load(b)
 env, skip = ev._open_env(bundle, "move_pill_bottle", seed=1000, max_steps=None, render_every_step=False)
@@ -26,5 +30,6 @@ for job in split_jobs("move_pill_bottle", split, starts=starts):
         d.update(t_close=close["t"], dxy_cm=((tool[:2] - obj[:2]) * 100).round(2).tolist(), tool_z_cm=round(tool[2] * 100, 2), obj_z_cm=round(obj[2]*100, 2))
     first = rows[0]
     d["obj_start_cm"] = (np.array(first["obj"][:2]) * 100).round(1).tolist()
-    res.append(d); print(json.dumps(d), flush=True)
+    res.append(d)
+    print(json.dumps(d), flush=True)
 json.dump(res, open(out, "w"), indent=1)

@@ -39,5 +39,6 @@ if not (Path(out) / "align" / "best" / "text.json").is_file():
                       progress=False), flush=True)
 pol = train_policy(dataset=ds, text=out + "/align/best", out=out + "/policy", progress=False, resume=True,
                    config=replace(cfg.policy, variant=variant, seed=seed, steps=steps, down_dims=(width, 2 * width, 4 * width),
-                                  eval_every=500, snapshot_steps=snaps, obs_stride=stride, **({"point_frame": os.environ["POINT_FRAME"]} if os.environ.get("POINT_FRAME") else {})))
+                                  eval_every=500, snapshot_steps=snaps, obs_stride=stride,
+                                  **({"point_frame": os.environ["POINT_FRAME"]} if os.environ.get("POINT_FRAME") else {})))
 print(json.dumps(pol.to_dict(), indent=1))

@@ -1,5 +1,7 @@
 """python trace.py BUNDLE SPLIT SPEC REPEAT STARTS -> per-step trace of one episode (robot path)."""
-import sys, json
+import json
+import sys
+
 import numpy as np
 from t3dp_sim import evaluate as ev
 from t3dp_sim.demos import split_jobs
