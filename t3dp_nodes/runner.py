@@ -152,6 +152,13 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         _run_exit_hooks(None, 0)
         rclpy.try_shutdown()
         return 0
+    except RCLError:
+        if rclpy.ok():
+            raise
+        # Ctrl-C reached rclpy's signal handler first: it shut the context down, and creating the node's next
+        # publisher failed with "context is invalid". The same clean stop.
+        _run_exit_hooks(None, 0)
+        return 0
     executor = make_executor(threads)
     executor.add_node(node)
     code = 0
@@ -165,6 +172,10 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        if rclpy.ok():
+            raise
+        # the context was shut down by Ctrl-C while configuring or activating (see above): a clean stop
     finally:
         executor.shutdown()
         _run_exit_hooks(node, code)

@@ -813,6 +813,25 @@ def test_a_broken_params_file_is_one_line_and_exit_code_1(tmp_path):
     assert "bridge: error:" in out.stderr and "Couldn't parse params file" in out.stderr and str(bad) in out.stderr
 
 
+def test_ctrl_c_that_shut_the_context_while_a_node_starts_is_a_clean_exit_0():
+    """Under load Ctrl-C can reach rclpy's signal handler while a node still creates its publishers (the twin
+    building its scene): the context is shut down and rclpy raises "context is invalid". That is a stop, not a crash."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, rclpy\n"
+        "from rclpy._rclpy_pybind11 import RCLError\n"
+        "from t3dp_nodes.runner import run_node\n"
+        "def make():\n"
+        "    rclpy.try_shutdown()  # what rclpy's SIGINT handler does\n"
+        "    raise RCLError(\"Failed to create publisher: rcl node's context is invalid\")\n"
+        "sys.exit(run_node(make, name='twin', args=[]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+
+
 def test_a_misspelled_parameter_is_refused_with_the_nearest_name():
     from t3dp_nodes.bridge_node import PARAMS
     from t3dp_nodes.params import unknown_names
