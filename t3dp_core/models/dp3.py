@@ -83,6 +83,8 @@ def point_features(points: np.ndarray, state: np.ndarray, point_frame: str, *, t
         tool = tool_position(st.reshape(-1, st.shape[-1])).reshape(*st.shape[:-1], 3)
     rel = points - np.asarray(tool, np.float32)[..., None, :]
     return np.concatenate([points, rel], axis=-1)
+
+
 #: The learning-rate schedules :func:`build_lr_scheduler` knows (names and formulas as diffusers' ``get_scheduler``).
 LR_SCHEDULES = ("cosine", "linear", "constant_with_warmup", "constant")
 
@@ -162,7 +164,7 @@ class DP3Config:
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("DP3Config.num_inference_steps must not exceed num_train_timesteps")
         if self.point_frame not in POINT_FRAMES:
-            raise ValueError(f"DP3Config.point_frame must be one of {POINT_FRAMES}, got {self.point_frame!r}")
+            raise ValueError(f"DP3Config.point_frame must be one of {tuple(POINT_FRAMES)}, got {self.point_frame!r}")
         if self.prediction_type not in _PREDICTION_TYPES:
             raise ValueError(f"DP3Config.prediction_type must be one of {_PREDICTION_TYPES}, got {self.prediction_type!r}")
 

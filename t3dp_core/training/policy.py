@@ -28,7 +28,8 @@ from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset, MinMaxNormalizer, SequenceSampler
 from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.condition import TextConditioner, get_variant
-from t3dp_core.models.dp3 import DP3Config, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
+from t3dp_core.models.dp3 import (DP3Config, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config,
+                                  point_features)
 from t3dp_core.precision import autocast, resolve_precision
 from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
@@ -137,8 +138,8 @@ class SequenceBatches:
         obs = torch.from_numpy(self.sampler.batch_obs_indices(which))
         idx, eps = torch.from_numpy(idx), torch.from_numpy(eps)
         points = self.cloud[obs]
-        if self.tool is not None:  # point_frame "base+tool": xyz ++ xyz relative to the tool point (point_features)
-            points = torch.cat([points, points - self.tool[obs][:, :, None, :]], dim=-1)
+        if self.tool is not None:  # point_frame "base+tool": the bundle's own point_features, on the precomputed tool points
+            points = torch.from_numpy(point_features(points.numpy(), None, "base+tool", tool=self.tool[obs].numpy()))
         return {
             "point_cloud": points.to(device),
             "state": self.state[obs].to(device),
