@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
@@ -27,6 +28,8 @@ from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TEXT_META, TextConditioner
 from t3dp_core.models.dp3 import DP3Config, DP3Policy, point_features
+from t3dp_core.models.backend import BACKENDS, Backend
+from t3dp_core.models.inference import make_denoiser
 from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
@@ -73,8 +76,9 @@ class PolicyBundle:
     """A loaded bundle; ``predict`` is what the ROS policy node and the twin's evaluator call."""
 
     def __init__(self, *, meta: dict[str, Any], conditioner: TextConditioner | None, policy: DP3Policy, normalizer: MinMaxNormalizer,
-                 path: Path) -> None:
+                 path: Path, inference: Backend = "traced") -> None:
         self.meta, self._conditioner, self.policy, self.normalizer, self.path = meta, conditioner, policy.eval(), normalizer, path
+        self.inference = inference
 
     @property
     def conditioner(self) -> TextConditioner:
@@ -84,12 +88,14 @@ class PolicyBundle:
         return self._conditioner
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, *, text: Literal["eager", "lazy"] = "eager") -> PolicyBundle:
+    def load(cls, directory: str | os.PathLike, *, text: Literal["eager", "lazy"] = "eager",
+             inference: Backend = "traced") -> PolicyBundle:
         """Load and check a bundle folder (raises :class:`CheckpointError` naming the file and the problem).
 
         ``text="lazy"`` defers loading the text side (MiniLM through transformers: most of the load time) to the
         first :meth:`condition`; its ``text.json`` is still checked against the policy (cond_dim, fingerprint)
-        here. The policy node uses it: it takes embeddings from the language node and never encodes text."""
+        here. The policy node uses it: it takes embeddings from the language node and never encodes text.
+        ``inference``: how :meth:`predict` runs the denoiser (``traced`` or ``eager``, see :attr:`inference`)."""
         if text not in ("eager", "lazy"):
             raise ValueError(f"text must be 'eager' or 'lazy', got {text!r}")
         directory = Path(directory)
@@ -112,7 +118,31 @@ class PolicyBundle:
             text_meta = read_json(directory / TEXT_META, what="text side metadata")
             _check_text_side(directory, cfg, meta, cond_dim=text_meta.get("cond_dim"), fingerprint=text_meta.get("fingerprint"))
         normalizer = MinMaxNormalizer.load(directory / "normalizer.safetensors")
-        return cls(meta=meta, conditioner=conditioner, policy=policy, normalizer=normalizer, path=directory)
+        return cls(meta=meta, conditioner=conditioner, policy=policy, normalizer=normalizer, path=directory, inference=inference)
+
+    @property
+    def inference(self) -> Backend:
+        """How :meth:`predict` runs the denoiser (:mod:`t3dp_core.models.inference`): ``traced`` (the default;
+        the same actions as ``eager``, bit-identical at the ``cpu`` preset's widths, ~2x faster on one core) or
+        ``eager``. Settable; the trace is recorded on the next chunk (see :meth:`warm_up`)."""
+        return self._inference
+
+    @inference.setter
+    def inference(self, backend: Backend) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"inference must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self._inference: Backend = backend
+        self._denoiser = make_denoiser(self.policy.model, backend)
+
+    def warm_up(self) -> float:
+        """Plan one chunk from an all-zero observation, so that one-off costs (the trace of ``traced``
+        inference: ~1 s at the ``cpu`` preset, ~10 s at ``paper``) are paid now and not by the first real
+        chunk. Returns its wall time [s]."""
+        cfg = self.config
+        obs = Observation(points=np.zeros((cfg.num_points, 3), np.float32), state=np.zeros(STATE_DIM, np.float32))
+        t0 = time.perf_counter()
+        self.predict([obs], np.zeros(cfg.cond_dim, np.float32) if cfg.cond_dim > 0 else None, seed=0)
+        return time.perf_counter() - t0
 
     @property
     def fingerprint(self) -> str:
@@ -153,7 +183,8 @@ class PolicyBundle:
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
         points = point_features(points, state, cfg.point_frame)
         norm_state = torch.from_numpy(self.normalizer.normalize("state", state))[None]
-        actions = self.policy.sample(torch.from_numpy(points)[None], norm_state, cond, generator=gen)[0].numpy()
+        actions = self.policy.sample(torch.from_numpy(points)[None], norm_state, cond, generator=gen,
+                                     denoiser=self._denoiser)[0].numpy()
         out = self.normalizer.unnormalize("action", actions).astype(np.float64)
         if out.shape != (cfg.horizon, ACTION_DIM) or not np.all(np.isfinite(out)):
             raise RuntimeError(f"policy produced an invalid chunk of shape {out.shape}")
@@ -169,6 +200,7 @@ class PolicyBundle:
             "cond_dim": cfg.cond_dim,
             "text_encoder": (self.conditioner.encoder.name if self.conditioner.encoder is not None else None),
             "policy_params": sum(p.numel() for p in self.policy.parameters()),
+            "inference": self.inference,
             "down_dims": list(cfg.down_dims),
             "horizon": cfg.horizon,
             "n_obs_steps": cfg.n_obs_steps,

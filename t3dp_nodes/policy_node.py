@@ -76,6 +76,7 @@ from std_msgs.msg import Float32, Float32MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core import graph
+from t3dp_core.models.backend import BACKENDS as INFERENCE_BACKENDS
 from t3dp_core.deploy.planner import (
     FIRST_POINTS,
     ON_REFUSAL,
@@ -166,6 +167,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
+    ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster, the same actions) "
+              "or 'eager' (t3dp_core.models.inference)", check=one_of(INFERENCE_BACKENDS)),
     ParamSpec("watch_nodes", "perception", "nodes whose liveliness (/t3dp/alive/<node>) the policy watches and reports "
               "when gone (comma-separated, out of perception, language; empty: none)", check=watch_list(WATCHABLE)),
     ParamSpec("status_period_s", 2.0, "the same problem is reported at most once per this period [s]",
@@ -225,6 +228,14 @@ class PolicyNode(WorkerNode):
         import torch
 
         torch.set_num_threads(self.values["torch_threads"])
+        if hasattr(type(bundle), "warm_up"):  # a PolicyBundle (tests inject plain fakes)
+            try:
+                bundle.inference = self.values["inference"]
+                warm_s = bundle.warm_up()  # the trace is recorded now, not on the first real chunk
+            except (ValueError, RuntimeError) as exc:
+                self.get_logger().error(f"configure failed: bundle {self.values['bundle']}: warm-up chunk: {exc}")
+                return TransitionCallbackReturn.FAILURE
+            self.get_logger().info(f"inference {bundle.inference}: warm-up chunk {warm_s * 1e3:.0f} ms")
         self.bundle, self.logic = bundle, logic
         self._status_pub = self.create_publisher(String, STATUS_TOPIC, qos.STATUS)
         self.status = ros_reporter(self, self._status_pub, period_s=self.values["status_period_s"], alive=NODE_NAME)

@@ -165,7 +165,8 @@ def _worker_init(bundle_path: str, task: str, kw: dict[str, Any]) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker: workers share the machine's cores
-    bundle = PolicyBundle.load(bundle_path)
+    bundle = PolicyBundle.load(bundle_path, inference=kw["inference"])
+    bundle.warm_up()  # one-off costs (the trace) before the first episode, not in its latencies
     env, skip_unread = _open_env(bundle, task, seed=kw["seed"], max_steps=kw["max_steps"], render_every_step=kw["render_every_step"])
     _WORKER.update(bundle=bundle, env=env, skip_unread=skip_unread, task_spec=get_task(task), kw=kw)
 
@@ -261,13 +262,14 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             from concurrent.futures import ProcessPoolExecutor
 
             kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
-                  "planner": planner, "bridge": bridge, "latency_steps": latency_steps}
+                  "planner": planner, "bridge": bridge, "latency_steps": latency_steps, "inference": bundle.inference}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
                 for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):
                     latencies.extend(lat)
                     done(entry)
         else:
+            bundle.warm_up()
             env, skip_unread = _open_env(bundle, task, seed=seed, max_steps=max_steps, render_every_step=render_every_step)
             with env:
                 period_ns = int(round(env.control_period_s * 1e9))

@@ -293,8 +293,12 @@ def test_ema_moves_toward_online_weights() -> None:
 # ------------------------------------------------------------------------------------------ bench
 def test_bench_policy_smoke() -> None:
     res = bench_policy(preset="cpu", iters=2, warmup=1, threads=1, cond_dim=256)
-    assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "params", "threads", "horizon", "inference_steps", "iters"}
+    assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "baseline_p50_ms", "baseline_p99_ms", "speedup", "max_abs_diff",
+                        "trace_s", "matmul_convs", "params", "threads", "horizon", "inference_steps", "iters"}
     assert res["preset"] == "cpu" and res["iters"] == 2 and res["threads"] == 1
+    # the optimised path gives DP3's actions (batched FiLM: float32 rounding only); no matmul convs at this width
+    assert res["max_abs_diff"] < 1e-4 and res["matmul_convs"] == 0
+    assert res["speedup"] == pytest.approx(res["baseline_p50_ms"] / res["p50_ms"])
     assert res["horizon"] == 16 and res["inference_steps"] == 10
     assert res["params"] == sum(p.numel() for p in DP3Policy(make_config("cpu", cond_dim=256)).parameters())
     assert res["p50_ms"] > 0 and res["mean_ms"] > 0  # timings are measured, not checked against a bar here

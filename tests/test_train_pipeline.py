@@ -79,6 +79,23 @@ def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
 
 
 @pytest.mark.slow
+def test_a_bundle_plans_the_same_chunk_traced_or_eager_and_warms_up_before_the_first(fine_run, toy):
+    _, r = fine_run
+    b = PolicyBundle.load(r["bundle"])
+    assert b.inference == "traced" and b.info()["inference"] == "traced"
+    assert b.warm_up() > 0 and len(b._denoiser._traces) == 1  # the trace exists before the first real chunk
+    ep = toy.episode(0)
+    obs, c = [Observation(ep.point_cloud[i], ep.state[i]) for i in (0, 1)], b.condition(ep.meta.instruction)
+    traced = b.predict(obs, c, seed=3)
+    b.inference = "eager"
+    np.testing.assert_array_equal(traced, b.predict(obs, c, seed=3))
+    with pytest.raises(ValueError, match="traced, eager"):
+        b.inference = "compiled"
+    with pytest.raises(ValueError, match="traced, eager"):
+        PolicyBundle.load(r["bundle"], inference="fast")
+
+
+@pytest.mark.slow
 def test_bundle_info_cli(fine_run, capsys):
     _, r = fine_run
     assert cli(["bundle", "info", r["bundle"], "--json"]) == 0

@@ -18,6 +18,7 @@ import sys
 
 from t3dp.cli import CommandError
 from t3dp_core.deploy.bridge import SCHEDULES
+from t3dp_core.models.backend import BACKENDS
 from t3dp_core.tasks import TASKS
 
 TASK_CHOICES = tuple(TASKS)
@@ -77,6 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--latency-steps", type=int, default=0,
                    help="chunks reach the bridge this many control periods after their observation (the graph's "
                         "latency; default 0: at once)")
+    e.add_argument("--inference", default=BACKENDS[0], choices=BACKENDS,
+                   help="how the denoiser runs (t3dp_core.models.inference; the same actions either way)")
     e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
     e.add_argument("--blend-steps", type=int, default=None, help="the bridge's blend_steps (default: the robot's)")
     e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")
@@ -150,7 +153,7 @@ def _eval(args: argparse.Namespace) -> int:
     from t3dp_core.deploy.planner import PlannerConfig
 
     try:
-        bundle = PolicyBundle.load(args.bundle)
+        bundle = PolicyBundle.load(args.bundle, inference=args.inference)
         bridge = bridge_config_for(bundle)
         bridge = replace(bridge, **{k: v for k, v in (("schedule", args.schedule), ("blend_steps", args.blend_steps))
                                     if v is not None})

@@ -426,12 +426,17 @@ class DP3Policy(nn.Module):
         state: Tensor,
         cond: Tensor | None = None,
         generator: torch.Generator | None = None,
+        *,
+        denoiser: Callable[[Tensor, list[Tensor]], Tensor] | None = None,
     ) -> Tensor:
         """Sample a normalised action sequence (B, horizon, action_dim) by ``num_inference_steps`` DDIM steps.
 
         The initial noise is drawn from ``generator`` (on the generator's device, then moved), so the same
         generator seed gives the same output; DDIM with eta 0 is otherwise deterministic. With clip_sample the
         result lies in [-1, 1]. Un-normalise with the dataset's action normaliser.
+
+        ``denoiser(sample, film)`` runs one U-Net step instead of the eager model (e.g. a
+        :class:`~t3dp_core.models.inference.TracedDenoiser` of ``self.model``; :func:`make_denoiser`).
         """
         cfg = self.cfg
         global_cond = self.global_condition(point_cloud, state, cond)
@@ -447,7 +452,8 @@ class DP3Policy(nn.Module):
         film = self.model.precompute_film(scheduler.timesteps, global_cond if cfg.global_cond_dim > 0 else None,
                                           batch=bsz)
         for i, t in enumerate(scheduler.timesteps):
-            model_output = self.model(trajectory, t, film=[f[i] for f in film])
+            step_film = [f[i] for f in film]
+            model_output = self.model(trajectory, t, film=step_film) if denoiser is None else denoiser(trajectory, step_film)
             trajectory = scheduler.step(model_output, t, trajectory).prev_sample  # eta 0: no noise drawn
         return trajectory
 
