@@ -123,6 +123,19 @@ def calibration_path(value: Path | None, *, sim_time: bool) -> Path:
                            "docs/calibration.md); the twin's is used only with use_sim_time (the twin, a replayed bag)")
 
 
+def camera_tf_arguments(params_file: str | Path, *, calibration_file: str = "", sim_time: bool = False) -> list[str]:
+    """``static_transform_publisher`` arguments of ``base_link -> camera_link`` from the calibration perception
+    uses (``calibration_file`` if given, else the params file's ``perception.calibration_file``, the twin's on
+    sim time; :func:`calibration_path`). The launch file's ``camera_tf:=true`` runs it
+    (:mod:`t3dp_core.calibration.tf`). Raises ``ValueError`` naming what is missing."""
+    from t3dp_core.calibration.tf import camera_static_transform
+    from t3dp_nodes.graph import file_params
+
+    chosen = calibration_file or file_params(Path(params_file), NODE_NAME).get("calibration_file", "")
+    return camera_static_transform(load_calibration(calibration_path(Path(chosen) if chosen else None,
+                                                                     sim_time=sim_time))).publisher_arguments()
+
+
 def build_logic(values: dict[str, Any], *, sim_time: bool = False) -> tuple[PerceptionLogic, Calibration]:
     """Logic from checked parameter values; raises ``ValueError`` (CalibrationError included) naming the problem."""
     calibration = load_calibration(calibration_path(values["calibration_file"], sim_time=sim_time))

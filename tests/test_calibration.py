@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import yaml
@@ -94,3 +96,58 @@ def test_twin_camera_looks_at_the_workspace():
 def test_calib_show_cli(capsys):
     assert cli(["calib", "show", str(TWIN_CALIBRATION_FILE)]) == 0
     assert "base_link <- camera_depth_optical_frame" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------- static TF
+def _chain(tf_args: list[str]) -> np.ndarray:
+    """The 4x4 a static_transform_publisher with these arguments publishes."""
+    from t3dp_core.kinematics.rotation import quat_xyzw_to_matrix
+
+    a = dict(zip(tf_args[::2], tf_args[1::2]))
+    T = np.eye(4)
+    T[:3, :3] = quat_xyzw_to_matrix([float(a[k]) for k in ("--qx", "--qy", "--qz", "--qw")])
+    T[:3, 3] = [float(a[k]) for k in ("--x", "--y", "--z")]
+    return T
+
+
+def test_the_static_tf_under_realsense_frames_reproduces_the_calibration(tmp_path):
+    """base_link -> camera_link (ours) then camera_link -> optical (realsense-ros's) = the calibrated transform."""
+    from t3dp_core.calibration.tf import OPTICAL_IN_LINK_XYZW, camera_static_transform
+    from t3dp_core.kinematics.rotation import quat_xyzw_to_matrix
+
+    calib = load_calibration(TWIN_CALIBRATION_FILE)
+    tf = camera_static_transform(calib)
+    assert (tf.parent, tf.child) == ("base_link", "camera_link")
+    T_link_optical = np.eye(4)
+    T_link_optical[:3, :3] = quat_xyzw_to_matrix(OPTICAL_IN_LINK_XYZW)
+    np.testing.assert_allclose(_chain(tf.publisher_arguments()) @ T_link_optical, calib.T_base_camera, atol=1e-6)
+    # the optical frame of the D435i looks along camera_link's x axis
+    np.testing.assert_allclose(T_link_optical[:3, 2], [1, 0, 0], atol=1e-12)
+    direct = camera_static_transform(calib, child="optical")
+    assert direct.child == "camera_depth_optical_frame"
+    np.testing.assert_allclose(_chain(direct.publisher_arguments()), calib.T_base_camera, atol=1e-6)
+    with pytest.raises(ValueError, match="camera_link"):
+        camera_static_transform(calib, child="world")
+
+
+def test_the_launch_file_takes_the_tf_from_perceptions_calibration_and_refuses_none(tmp_path):
+    pytest.importorskip("rclpy")
+    from t3dp_core.paths import PARAMS_FILE
+    from t3dp_nodes.perception_node import camera_tf_arguments
+
+    calib = load_calibration(TWIN_CALIBRATION_FILE)
+    moved = tmp_path / "mount.yaml"
+    save_calibration(dataclasses.replace(calib, translation=(0.5, 0.1, 0.7)), moved)
+    params = tmp_path / "params.yaml"
+    params.write_text(f"/**/perception:\n  ros__parameters:\n    calibration_file: {moved}\n")
+    assert _chain(camera_tf_arguments(params))[:3, 3] == pytest.approx([0.5, 0.1, 0.7])
+    assert _chain(camera_tf_arguments(PARAMS_FILE, calibration_file=str(moved)))[:3, 3] == pytest.approx([0.5, 0.1, 0.7])
+    assert _chain(camera_tf_arguments(PARAMS_FILE, sim_time=True))[:3, 3] == pytest.approx([0.62, 0.0, 0.6])  # the twin's
+    with pytest.raises(ValueError, match="calibration_file is not set"):
+        camera_tf_arguments(PARAMS_FILE)  # a robot without a calibration: no made-up transform
+
+
+def test_calib_tf_prints_the_publisher_command(capsys):
+    assert cli(["calib", "tf", str(TWIN_CALIBRATION_FILE)]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("ros2 run tf2_ros static_transform_publisher --x 0.620000") and out.endswith("--child-frame-id camera_link")

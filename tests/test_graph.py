@@ -525,17 +525,19 @@ def test_ament_package_is_consistent():
     params = PKG / "config" / "params.yaml"
     assert params.is_file() and not params.is_symlink()
     assert (REPO / "config" / "params.yaml").resolve() == params.resolve()
-    # the launch file only starts those scripts with the params file
+    # the launch file only starts those scripts with the params file (+ tf2_ros's static publisher for camera_tf)
     launch = ast.parse((PKG / "launch" / "t3dp.launch.py").read_text())
-    executables, strings = [], []
+    nodes, strings = [], []
     for node in ast.walk(launch):
-        if isinstance(node, ast.keyword) and node.arg == "executable":
-            executables.append(ast.literal_eval(node.value))
-        if isinstance(node, ast.keyword) and node.arg == "package":
-            assert ast.literal_eval(node.value) == "t3dp_ros"
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Node":
+            kw = {k.arg: k.value for k in node.keywords}
+            nodes.append((ast.literal_eval(kw["package"]), ast.literal_eval(kw["executable"])))
         if isinstance(node, ast.Constant) and isinstance(node.value, str):
             strings.append(node.value)
-    assert executables and set(executables) <= set(scripts)
+    ours = {e for p, e in nodes if p == "t3dp_ros"}
+    assert ours and ours <= set(scripts)
+    assert {(p, e) for p, e in nodes if p != "t3dp_ros"} == {("tf2_ros", "static_transform_publisher")}
+    assert "tf2_ros" in deps
     files = [s for s in strings if s.endswith((".yaml", ".yml", ".py", ".xml", ".json"))]
     assert files == ["params.yaml"], files
 

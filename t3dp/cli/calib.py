@@ -1,6 +1,7 @@
 """``t3dp calib``: camera-to-robot calibration files (see docs/calibration.md).
 
     t3dp calib show calibration/twin_d435i.yaml
+    t3dp calib tf calibration/twin_d435i.yaml      # ros2 run tf2_ros static_transform_publisher ... (base_link -> camera_link)
     t3dp calib collect --bag bags/calib --prior calibration/rough.yaml --out pairs.yaml   # or --live
     t3dp calib solve pairs.yaml --out calibration/my_mount.yaml --workspace-from calibration/twin_d435i.yaml
     t3dp calib check calibration/my_mount.yaml --pairs pairs.yaml --rrd outputs/calib_check.rrd
@@ -27,6 +28,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("file")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=_show)
+    tf = csub.add_parser("tf", help="the static TF transform of a calibration (base_link -> camera_link) as a "
+                                    "static_transform_publisher command")
+    tf.add_argument("file")
+    tf.add_argument("--child", default="camera_link", choices=("camera_link", "optical"),
+                    help="camera_link (under realsense-ros's own TF, the default) or the optical frame itself "
+                         "(a camera driver that publishes no TF)")
+    tf.add_argument("--camera-link", default="camera_link", help="realsense-ros's root frame (<camera_name>_link)")
+    tf.add_argument("--json", action="store_true")
+    tf.set_defaults(func=_tf)
     solve = csub.add_parser("solve", help="fit the camera -> base extrinsic from collected point pairs")
     solve.add_argument("pairs", help="pairs YAML (pairs: [{base: [x,y,z], camera: [x,y,z]}, ...])")
     solve.add_argument("--out", required=True, help="calibration YAML to write")
@@ -226,4 +236,19 @@ def _show(args: argparse.Namespace) -> int:
     print(f"{args.file}: {c.parent_frame} <- {c.child_frame} ({c.provenance.method}, {c.provenance.date or 'undated'})")
     print(np.array2string(c.T_base_camera, precision=4, suppress_small=True))
     print(f"workspace min {list(c.workspace.min)} max {list(c.workspace.max)} [m, {c.parent_frame}]")
+    return 0
+
+
+def _tf(args: argparse.Namespace) -> int:
+    import shlex
+
+    from t3dp_core.calibration import load_calibration
+    from t3dp_core.calibration.tf import camera_static_transform
+
+    tf = camera_static_transform(load_calibration(args.file), child=args.child, camera_link=args.camera_link)
+    if args.json:
+        print(json.dumps({"parent": tf.parent, "child": tf.child, "translation": list(tf.translation),
+                          "rotation_xyzw": list(tf.rotation_xyzw), "arguments": tf.publisher_arguments()}))
+        return 0
+    print(shlex.join(["ros2", "run", "tf2_ros", "static_transform_publisher", *tf.publisher_arguments()]))
     return 0
