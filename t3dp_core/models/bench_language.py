@@ -10,6 +10,9 @@ import torch
 
 from t3dp_core.pointcloud.bench import percentiles_ms, time_calls
 
+#: Issue "Speed where users feel it": a new instruction's embedding on one core (a repeated one is cached by the
+#: language node, ~0 ms).
+TARGET_P50_MS = 10.0
 INSTRUCTION = "Pick up the pill bottle and place it at x 31 cm, y -4 cm."
 
 
@@ -33,6 +36,6 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         "lora": lora,
         "embedding_dim": int(enc.embed([INSTRUCTION]).shape[-1]),
         "fingerprint": enc.fingerprint(),
-        "target_p50_ms": 15.0,
-        "meets_target": bool(percentiles_ms(times)["p50_ms"] <= 15.0),
+        "target_p50_ms": TARGET_P50_MS,
+        "meets_target": bool(percentiles_ms(times)["p50_ms"] <= TARGET_P50_MS),
     }

@@ -404,7 +404,12 @@ class TextEncoder(nn.Module):
     def encode(self, texts: Sequence[str]) -> TextEncoding:
         """Encode B instructions; see :class:`TextEncoding` for the shapes."""
         batch = self.tokenize(texts)
-        out = self.hf_model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
+        model = self.hf_model
+        if getattr(self, "_lora_merged", False):
+            # merged adapters: PEFT's wrapper only forwards to the base model (the same modules and output);
+            # calling that directly saves ~15 % of a deployed embedding on one core (t3dp bench language)
+            model = model.get_base_model()
+        out = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
         hidden = out.last_hidden_state if hasattr(out, "last_hidden_state") else out[0]
         mask = batch["attention_mask"].bool()
         mf = mask.unsqueeze(-1).to(hidden.dtype)
