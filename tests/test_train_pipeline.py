@@ -266,3 +266,30 @@ def test_a_tool_frame_strided_policy_trains_and_its_bundle_reads_points_relative
     assert np.abs(point_features(obs.points, moved, "base+tool")[:, 3:] - feats[:, 3:]).max() > 0.01
     with pytest.raises(ValueError, match="point_frame"):
         DP3Config(point_frame="camera")
+
+
+def test_condition_noise_is_scaled_to_the_nearest_instruction_and_reproducible(toy, tmp_path):
+    """cond_noise 1: per-dimension std = the median nearest-neighbour distance / sqrt(dim); the noise reaches the
+    training batches (other weights than without it) and is drawn from the run's seed (the same weights twice)."""
+    from safetensors.numpy import load_file
+
+    from t3dp_core.training.align import train_align
+    from t3dp_core.training.policy import condition_noise_std
+
+    pts = [np.array([0.0, 0.0]), np.array([3.0, 4.0]), np.array([3.0, 4.0]), np.array([0.0, 1.0])]  # distinct: 3
+    assert condition_noise_std(pts, 1.0) == pytest.approx(np.median([1.0, np.hypot(3, 3), 1.0]) / np.sqrt(2))
+    assert condition_noise_std(pts, 0.0) == 0.0 and condition_noise_std(pts[1:3], 1.0) == 0.0
+    with pytest.raises(ValueError, match="cond_noise"):
+        PolicyStageConfig(cond_noise=-0.5)
+
+    cfg = tiny_pipeline()
+    a = train_align(dataset=toy, behavior=tmp_path / "unused", out=tmp_path / "a", config=dataclasses.replace(cfg.align, variant="spec"),
+                    progress=False)
+    weights = {}
+    for name, noise in (("plain", 0.0), ("noisy", 1.0), ("noisy_again", 1.0)):
+        r = train_policy(dataset=toy, text=a.best, out=tmp_path / name, progress=False,
+                         config=dataclasses.replace(cfg.policy, variant="spec", steps=3, eval_every=3, cond_noise=noise))
+        assert (r.extra["cond_noise_std"] > 0) == (noise > 0)
+        weights[name] = load_file(str(Path(r.extra["bundle"]) / "policy.safetensors"))
+    differs = lambda x, y: any(not np.array_equal(x[k], y[k]) for k in x)  # noqa: E731
+    assert differs(weights["plain"], weights["noisy"]) and not differs(weights["noisy"], weights["noisy_again"])

@@ -68,6 +68,12 @@ class PolicyStageConfig:
     #: Also write the EMA policy as a bundle at these steps (``OUT/snapshots/step<k>/bundle``): the
     #: success-against-training-length curve from one run.
     snapshot_steps: tuple[int, ...] = ()
+    #: Gaussian noise on the condition of every training sample, its expected norm this fraction of the median
+    #: distance between a training instruction's condition and its nearest other one (0: none). With 1 the
+    #: policy sees each instruction blurred as far as its neighbours, so a condition between training
+    #: instructions (a held-out one) is one it was trained near, and what does not depend on the instruction
+    #: (the grasp) cannot be keyed on it. Scale-free across text sides (:func:`condition_noise_std`).
+    cond_noise: float = 0.0
     optim: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
 
     def __post_init__(self) -> None:
@@ -77,6 +83,8 @@ class PolicyStageConfig:
             raise ValueError(f"PolicyStageConfig.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if not (0.0 <= self.action_margin <= 1.0):
             raise ValueError(f"PolicyStageConfig.action_margin must be in [0, 1], got {self.action_margin}")
+        if not (0.0 <= self.cond_noise <= 10.0):
+            raise ValueError(f"PolicyStageConfig.cond_noise must be in [0, 10], got {self.cond_noise}")
         if any(not 1 <= k <= self.steps for k in self.snapshot_steps):
             raise ValueError(f"PolicyStageConfig.snapshot_steps must lie in 1..steps={self.steps}, got {self.snapshot_steps}")
 
@@ -98,6 +106,18 @@ def dataset_control_period(dataset: DemoDataset, episodes: list[int], *, configu
         raise ControlPeriodError(f"policy.control_period_s is {configured} s but {dataset.path}'s episodes were recorded at "
                                  f"{period} s: leave it unset (the dataset's period is used)")
     return period
+
+
+def condition_noise_std(conditions: list[np.ndarray], fraction: float) -> float:
+    """Per-dimension std of :attr:`PolicyStageConfig.cond_noise`: ``fraction`` x the median nearest-neighbour
+    distance between the distinct ``conditions`` / sqrt(cond_dim) (an isotropic Gaussian's expected norm is
+    ~ std x sqrt(dim)). 0 when ``fraction`` is 0 or fewer than two distinct conditions exist."""
+    unique = np.unique(np.stack([np.asarray(c, np.float64).reshape(-1) for c in conditions]), axis=0) if conditions else np.zeros((0, 0))
+    if fraction == 0.0 or len(unique) < 2 or unique.shape[1] == 0:
+        return 0.0
+    dist = np.linalg.norm(unique[:, None] - unique[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    return float(fraction * np.median(dist.min(axis=1)) / np.sqrt(unique.shape[1]))
 
 
 def sampler_kwargs(cfg: DP3Config) -> dict[str, int]:
@@ -228,10 +248,15 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     task = dataset.episodes[train_eps[0]].task
     period_s = dataset_control_period(dataset, train_eps + val_eps, configured=config.control_period_s)
 
+    noise_std = condition_noise_std([conditions[e] for e in train_eps], config.cond_noise) if cfg.cond_dim > 0 else 0.0
+
     def step(rng: np.random.Generator) -> dict[str, float]:
         policy.train()
-        return {"train": train_step(ddp, train.batch(rng.integers(len(train.sampler), size=per_rank), config.device), optimizer=optimizer,
-                                    scheduler=scheduler, ema=ema, parameters=parameters, precision=precision, device=config.device)}
+        batch = train.batch(rng.integers(len(train.sampler), size=per_rank), config.device)
+        if noise_std > 0.0:  # torch's global RNG, seeded and checkpointed with the run
+            batch["cond"] = batch["cond"] + noise_std * torch.randn_like(batch["cond"])
+        return {"train": train_step(ddp, batch, optimizer=optimizer, scheduler=scheduler, ema=ema, parameters=parameters,
+                                    precision=precision, device=config.device)}
 
     def snapshot(at: int) -> None:
         ema.copy_to(ema_policy.parameters())
@@ -273,7 +298,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
                       plot_title=f"stage III: DP3 ({variant.name})", snapshot_steps=frozenset(config.snapshot_steps))
     outcome = run_loop(out=out, config=loop, hooks=StageHooks(step=step, evaluate=evaluate, save_best=save_best, save_last=save_last,
                                                               load_last=load_last, snapshot=snapshot), ctx=ctx, resume=resume, progress=progress)
-    extra = {"variant": variant.name, "fingerprint": conditioner.fingerprint}
+    extra = {"variant": variant.name, "fingerprint": conditioner.fingerprint, "cond_noise_std": noise_std}
     if ctx.is_main:
         extra.update({"bundle": str(out / "bundle"), "params": sum(p.numel() for p in policy.parameters()), "precision": precision,
                       "snapshots": [str(out / "snapshots" / f"step{k}" / "bundle") for k in sorted(config.snapshot_steps)],
