@@ -131,6 +131,8 @@ class PolicyBundle:
     def inference(self, backend: Backend) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"inference must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if getattr(self, "_inference", None) == backend:
+            return  # keep the recorded trace
         self._inference: Backend = backend
         self._denoiser = make_denoiser(self.policy.model, backend)
 

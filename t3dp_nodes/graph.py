@@ -104,6 +104,7 @@ class GraphOptions:
     single_process: every node in this process (debugging) instead of a process per node.
     log_dir: per-node logs, parameter files and exit reports (None: a new folder under ``~/.ros/log/t3dp_up``).
     max_restarts / restart_window_s: a node that dies is restarted at most this often within this window [s].
+    standby: a spare process per node waits, imports done and (policy) bundle loaded, and replaces a node that dies.
     startup_timeout_s: longest wait for a node to become active (model loading on a loaded machine) [s].
     stop_grace_s: SIGINT -> SIGTERM wait when stopping the children [s] (then SIGKILL after 5 s more).
     echo_node_logs: copy every child's log lines to stderr, prefixed ``[NODE]``.
@@ -126,6 +127,10 @@ class GraphOptions:
     log_dir: str | Path | None = None
     max_restarts: int = 3
     restart_window_s: float = 60.0
+    #: Keep a spare process of every node, promoted when the node dies (:mod:`t3dp_nodes.supervisor`, "Standby").
+    standby: bool = False
+    #: A spare starts this long after its node's process [s] (not during the bring-up).
+    standby_delay_s: float = 10.0
     startup_timeout_s: float = 180.0
     stop_grace_s: float = 10.0
     echo_node_logs: bool = True
@@ -173,7 +178,7 @@ class GraphResult:
         for r in self.restarts:
             back = "not back before the end" if r.get("back_s") is None else f"back in the loop after {r['back_s']:.1f} s"
             active = "" if r.get("active_s") is None else f", active after {r['active_s']:.1f} s"
-            lines.append(f"restart: {r['node']} ({r['exit']}) {back}{active}")
+            lines.append(f"restart: {r['node']} ({r['exit']}) {back}{active}" + (", from standby" if r.get("from") == "standby" else ""))
         if self.bag_counts is not None:
             lines.append("bag: " + json.dumps(self.bag_counts))
         if self.error:
@@ -499,7 +504,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     enable_client = helper.create_client(SetBool, graph.ENABLE)
     sup = Supervisor(log_dir, params_file=config, log=log, echo=options.echo_node_logs,
                      sigint_grace_s=options.stop_grace_s, max_restarts=options.max_restarts,
-                     window_s=options.restart_window_s)
+                     window_s=options.restart_window_s, standby=options.standby, standby_delay_s=options.standby_delay_s)
     recorder = None
     t_start = time.monotonic()
     stop_reason = "finished"
@@ -598,7 +603,8 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
                 if name in pending:  # died again before it was back: one entry per death
                     restarts.append(pending.pop(name))
                 pending[name] = {"node": name, "exit": describe_exit(code), "exit_code": code, "died_s": now,
-                                 "active_s": None, "back_s": None, "enable": None}
+                                 "active_s": None, "back_s": None, "enable": None, "from": sup.nodes[name].started_from}
+            sup.keep_spares(now)
             if error is not None:
                 stop_reason = "gave up"
                 break

@@ -77,7 +77,35 @@ class Embedder:
     name: str = ""
 
 
+#: Embedders a spare built before it was promoted (:func:`standby`), by ``text_encoder`` value.
+_PRELOADED: dict[str, Embedder] = {}
+
+
+def standby(ros_args: list[str]) -> None:
+    """A spare language process before its promotion (:mod:`t3dp_nodes.supervisor`, "Standby"): build the
+    embedder its params files name (transformers and MiniLM: most of a language node's start-up), so the
+    promoted node configures at once. Later ``--params-file`` entries win, as in rclpy."""
+    from pathlib import Path
+
+    from t3dp_nodes.graph import file_params
+
+    values: dict = {}
+    for flag, arg in zip(ros_args, ros_args[1:]):
+        if flag == "--params-file":
+            values.update(file_params(Path(arg), NODE_NAME))
+    default = next(spec.default for spec in PARAMS if spec.name == "text_encoder")
+    name = str(values.get("text_encoder") or default)
+    _PRELOADED[name] = _build_embedder(name)
+
+
 def build_embedder(name: str) -> Embedder:
+    """The text side named by param ``text_encoder`` (see :func:`_build_embedder`); one a spare preloaded
+    (:func:`standby`) is taken instead, once."""
+    preloaded = _PRELOADED.pop(name, None)
+    return preloaded if preloaded is not None else _build_embedder(name)
+
+
+def _build_embedder(name: str) -> Embedder:
     """The text side named by param ``text_encoder``, loaded offline.
 
     * A bundle (or text checkpoint) folder - one holding ``text.json`` - gives its trained text side

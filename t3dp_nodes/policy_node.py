@@ -186,13 +186,39 @@ def planner_config_from_values(values: dict[str, Any]) -> PlannerConfig:
     return PlannerConfig(**{k: values[k] for k in PLANNER_PARAMS})
 
 
+#: Bundles a spare loaded before it was promoted (:func:`standby`), by resolved path.
+_PRELOADED: dict[str, Any] = {}
+
+
 def load_bundle(path: Path) -> Any:
     """Default bundle loader (:meth:`PolicyBundle.load`); tests inject their own. The text side is loaded only
     if something asks for it (the node takes embeddings from the language node), so a (re)started policy node
-    does not import transformers."""
+    does not import transformers. A bundle a spare preloaded (:func:`standby`) is taken instead, once."""
     from t3dp_core.bundle import PolicyBundle
 
-    return PolicyBundle.load(path, text="lazy")
+    preloaded = _PRELOADED.pop(str(Path(path).expanduser().resolve()), None)
+    return preloaded if preloaded is not None else PolicyBundle.load(path, text="lazy")
+
+
+def standby(ros_args: list[str]) -> None:
+    """A spare policy process before its promotion (:mod:`t3dp_nodes.supervisor`, "Standby"): load the bundle
+    its params files name, set its inference backend and warm it up (the trace), and import torch, so the
+    promoted node configures in well under a second. Later ``--params-file`` entries win, as in rclpy."""
+    from t3dp_nodes.graph import file_params
+
+    values: dict[str, Any] = {}
+    for flag, arg in zip(ros_args, ros_args[1:]):
+        if flag == "--params-file":
+            values.update(file_params(Path(arg), NODE_NAME))
+    if not values.get("bundle"):
+        return
+    import torch
+
+    torch.set_num_threads(int(values.get("torch_threads", 1)))
+    bundle = load_bundle(Path(str(values["bundle"])))
+    bundle.inference = values.get("inference", "traced")
+    bundle.warm_up()
+    _PRELOADED[str(Path(str(values["bundle"])).expanduser().resolve())] = bundle
 
 
 # ------------------------------------------------------------------------------------------------ node

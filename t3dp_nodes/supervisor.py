@@ -38,6 +38,17 @@ Stopping (:meth:`Supervisor.stop`): SIGINT to each child's process group, SIGTER
 
 Restarts: :class:`RestartBudget` allows ``max_restarts`` deaths of one node within ``window_s``; one more and the
 caller gives up (``t3dp up`` stops the graph and exits non-zero).
+
+Standby (``standby=True``, ``t3dp up --standby``): what bounds a restart is a fresh interpreter's imports (rclpy,
+torch, transformers: seconds) and the node's own loading (the policy's bundle and its trace), not the node. So
+``standby_delay_s`` after a node's process started, a **spare** of it is started with ``--standby``
+(``python -m t3dp_nodes.supervisor NODE --standby --ros-args ...``): it imports the node's module, calls the
+module's ``standby(ros_args)`` hook where there is one (the policy loads and warms up its bundle there), and waits
+on its stdin. When the node dies, :meth:`Supervisor.restart` promotes the spare (one line ``go REPORT_PATH`` on
+its stdin: it then runs ``main()`` as a cold child does) and a new spare follows ``standby_delay_s`` later; a
+spare that exits on its own is reported once and not replaced (restarts are then cold). A spare creates no
+rclpy context before it is promoted: nothing of it is in the ROS graph. It costs its imports' memory (the
+policy's: torch and the model, ~0.3-0.5 GB) while it waits.
 """
 
 from __future__ import annotations
@@ -128,17 +139,51 @@ def _die_with_parent() -> None:
         sys.exit(1)
 
 
+#: The flag that makes a child a spare (module doc, "Standby").
+STANDBY_FLAG = "--standby"
+
+
+def _wait_for_go(module: Any, args: list[str]) -> str | None:
+    """A spare's life before promotion: the module's ``standby(ros_args)`` hook, then block on stdin for
+    ``go REPORT_PATH``. Returns the report path ('' for none), or None when stdin closed (the supervisor stops it)."""
+    t0 = time.monotonic()
+    hook = getattr(module, "standby", None)
+    if callable(hook):
+        try:
+            hook(args)
+        except Exception as exc:  # noqa: BLE001 - the promoted node loads for itself; say why here
+            print(f"standby: preparing failed ({exc!r}); the node will load at promotion", flush=True)
+    print(f"standby ready ({time.monotonic() - t0:.1f} s to prepare)", flush=True)
+    line = sys.stdin.readline()
+    if not line.startswith("go"):
+        return None
+    return line[2:].strip()
+
+
 def child_main(argv: list[str] | None = None) -> int:
-    """``python -m t3dp_nodes.supervisor NODE [--ros-args ...]``: run NODE's ``main()`` (see the module doc)."""
+    """``python -m t3dp_nodes.supervisor NODE [--standby] [--ros-args ...]``: run NODE's ``main()`` (see the module
+    doc); with ``--standby`` only once promoted."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in NODE_MODULES:
-        print(f"usage: python -m t3dp_nodes.supervisor {{{','.join(NODE_MODULES)}}} [--ros-args ...]", file=sys.stderr)
+        print(f"usage: python -m t3dp_nodes.supervisor {{{','.join(NODE_MODULES)}}} [{STANDBY_FLAG}] [--ros-args ...]",
+              file=sys.stderr)
         return 2
     name, args = argv[0], argv[1:]
+    standby = bool(args) and args[0] == STANDBY_FLAG
+    if standby:
+        args = args[1:]
     _die_with_parent()
     try:
         from t3dp_nodes import runner
 
+        module = importlib.import_module(NODE_MODULES[name])
+        if standby:
+            report = _wait_for_go(module, args)
+            if report is None:
+                return 0
+            if report:
+                os.environ[REPORT_ENV] = report
+            print("standby promoted", flush=True)
         report_path = os.environ.get(REPORT_ENV)
         if report_path:
             def write_report(node: Any, code: int) -> None:
@@ -151,7 +196,6 @@ def child_main(argv: list[str] | None = None) -> int:
                 write_json_atomic(report_path, report)
 
             runner.EXIT_HOOKS.append(write_report)
-        module = importlib.import_module(NODE_MODULES[name])
         sys.argv = [str(module.__file__), *args]  # what `python -m t3dp_nodes.<node>_node ...` would see
         return int(module.main() or 0)
     except KeyboardInterrupt:  # Ctrl-C before rclpy took over the signal (imports)
@@ -208,6 +252,12 @@ class NodeProcess:
     report_paths: list[Path] = field(default_factory=list)
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
     reader: threading.Thread | None = None
+    #: The waiting spare (standby) and its log reader; ``spare_failed`` once one exited on its own.
+    spare: subprocess.Popen | None = None
+    spare_reader: threading.Thread | None = None
+    spare_failed: bool = False
+    #: How the current process started: ``cold`` (a new interpreter) or ``standby`` (a promoted spare).
+    started_from: str = "cold"
 
     @property
     def pid(self) -> int | None:
@@ -230,12 +280,18 @@ class Supervisor:
         log: the supervisor's own lines (started, died, escalations).
         echo: also write each child line, prefixed ``[NODE]``, to stderr.
         env: extra environment of every child (``OMP_NUM_THREADS`` defaults to 1).
+        standby: keep a spare of every node, promoted on its death (module doc, "Standby").
+        standby_delay_s: a spare starts this long after its node's process did (so it does not compete with the
+            bring-up for the CPU) [s].
     """
 
     def __init__(self, log_dir: str | os.PathLike, *, params_file: str | os.PathLike | None = None,
                  log: Callable[[str], None] = print, echo: bool = True, env: dict[str, str] | None = None,
                  sigint_grace_s: float = 10.0, sigterm_grace_s: float = 5.0, max_restarts: int = 3,
-                 window_s: float = 60.0) -> None:
+                 window_s: float = 60.0, standby: bool = False, standby_delay_s: float = 10.0) -> None:
+        if standby_delay_s < 0:
+            raise ValueError(f"standby_delay_s must be >= 0 [s], got {standby_delay_s}")
+        self.standby, self.standby_delay_s = bool(standby), float(standby_delay_s)
         self.log_dir = Path(log_dir)
         (self.log_dir / "params").mkdir(parents=True, exist_ok=True)
         self.params_file = Path(params_file) if params_file is not None else None
@@ -248,8 +304,8 @@ class Supervisor:
         self._echo_lock = threading.Lock()
 
     # -------------------------------------------------------------------------------------- start
-    def command(self, node: NodeProcess) -> list[str]:
-        cmd = [sys.executable, "-m", "t3dp_nodes.supervisor", node.name, "--ros-args"]
+    def command(self, node: NodeProcess, *, standby: bool = False) -> list[str]:
+        cmd = [sys.executable, "-m", "t3dp_nodes.supervisor", node.name, *([STANDBY_FLAG] if standby else []), "--ros-args"]
         if self.params_file is not None:
             cmd += ["--params-file", str(self.params_file)]
         return cmd + ["--params-file", str(node.params_path)]
@@ -275,30 +331,110 @@ class Supervisor:
         node = self.nodes[name]
         if node.alive:
             raise RuntimeError(f"{name} is still running (pid {node.pid})")
-        self._spawn(node)
+        if not self._promote(node):
+            self._spawn(node)
         return node
 
-    def _spawn(self, node: NodeProcess) -> None:
+    def _child_env(self, report: Path | None) -> dict[str, str]:
+        env = {**os.environ, **self.env, "PYTHONUNBUFFERED": "1", "RCUTILS_LOGGING_BUFFERED_STREAM": "1",
+               "RCUTILS_COLORIZED_OUTPUT": "0", PARENT_ENV: str(os.getpid())}
+        env.pop(REPORT_ENV, None)
+        if report is not None:
+            env[REPORT_ENV] = str(report)
+        env.setdefault("OMP_NUM_THREADS", "1")
+        return env
+
+    def _next_report(self, node: NodeProcess) -> Path:
         node.incarnation += 1
         report = self.log_dir / f"{node.name}.{node.incarnation}.json"
         report.unlink(missing_ok=True)
         node.report_paths.append(report)
-        env = {**os.environ, **self.env, "PYTHONUNBUFFERED": "1", "RCUTILS_LOGGING_BUFFERED_STREAM": "1",
-               "RCUTILS_COLORIZED_OUTPUT": "0", REPORT_ENV: str(report), PARENT_ENV: str(os.getpid())}
-        env.setdefault("OMP_NUM_THREADS", "1")
+        return report
+
+    def _popen(self, cmd: list[str], env: dict[str, str], *, stdin: int) -> subprocess.Popen:
+        return subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True, text=True, bufsize=1, errors="replace")
+
+    def _spawn(self, node: NodeProcess) -> None:
+        report = self._next_report(node)
         cmd = self.command(node)
         with open(node.log_path, "a") as f:
             what = "started" if node.incarnation == 0 else f"restart {node.incarnation}"
             f.write(f"--- t3dp up: {node.name} {what} at {time.strftime('%H:%M:%S')}: {' '.join(cmd)}\n")
-        node.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     env=env, start_new_session=True, text=True, bufsize=1, errors="replace")
+        node.proc = self._popen(cmd, self._child_env(report), stdin=subprocess.DEVNULL)
         node.returncode = None
         node.started_s = time.monotonic()
+        node.started_from = "cold"
         node.reader = threading.Thread(target=self._read, args=(node, node.proc), name=f"t3dp-up-log-{node.name}",
                                        daemon=True)
         node.reader.start()
         self._log(f"{'started' if node.incarnation == 0 else 'restarted'} {node.name} (pid {node.proc.pid}, "
                   f"log {node.log_path})")
+
+    # -------------------------------------------------------------------------------------- standby
+    def _spawn_spare(self, node: NodeProcess) -> None:
+        cmd = self.command(node, standby=True)
+        node.spare = self._popen(cmd, self._child_env(None), stdin=subprocess.PIPE)
+        node.spare_reader = threading.Thread(target=self._read, args=(node, node.spare),
+                                             name=f"t3dp-up-log-{node.name}-standby", daemon=True)
+        node.spare_reader.start()
+        self._log(f"standby {node.name} (pid {node.spare.pid}) waiting")
+
+    def _promote(self, node: NodeProcess) -> bool:
+        """Make ``node``'s spare its process (True), or False when it has no live spare."""
+        spare, node.spare = node.spare, None
+        if spare is None or spare.poll() is not None or spare.stdin is None:
+            return False
+        report = self._next_report(node)
+        try:
+            spare.stdin.write(f"go {report}\n")
+            spare.stdin.flush()
+        except (BrokenPipeError, OSError):
+            node.incarnation -= 1
+            node.report_paths.pop()
+            return False
+        with open(node.log_path, "a") as f:
+            f.write(f"--- t3dp up: {node.name} restart {node.incarnation} at {time.strftime('%H:%M:%S')}: "
+                    f"standby pid {spare.pid} promoted\n")
+        node.proc, node.reader, node.spare_reader = spare, node.spare_reader, None
+        node.returncode = None
+        node.started_s = time.monotonic()
+        node.started_from = "standby"
+        self._log(f"restarted {node.name} (pid {spare.pid}, from standby, log {node.log_path})")
+        return True
+
+    def keep_spares(self, now_s: float | None = None) -> None:
+        """Start the spares that are due (``standby``: a live node without one, ``standby_delay_s`` after its
+        process started) and report spares that exited on their own (once; that node's restarts are then cold)."""
+        if not self.standby:
+            return
+        now = time.monotonic() if now_s is None else now_s
+        for node in self.nodes.values():
+            if node.spare is not None and node.spare.poll() is not None:
+                self._log(f"standby {node.name} exited on its own ({describe_exit(node.spare.returncode)}); "
+                          f"its restarts are cold from now on; last lines:\n{self.tail(node.name)}")
+                node.spare, node.spare_failed = None, True
+            if (node.alive and node.spare is None and not node.spare_failed
+                    and now - node.started_s >= self.standby_delay_s):
+                self._spawn_spare(node)
+
+    def _stop_spares(self) -> None:
+        for node in self.nodes.values():
+            spare, node.spare = node.spare, None
+            if spare is None:
+                continue
+            try:
+                if spare.stdin is not None:
+                    spare.stdin.close()  # its readline ends: it exits 0
+            except OSError:
+                pass
+            try:
+                spare.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                spare.kill()
+                spare.wait(timeout=5.0)
+            if node.spare_reader is not None:
+                node.spare_reader.join(timeout=2.0)
 
     def _read(self, node: NodeProcess, proc: subprocess.Popen) -> None:
         assert proc.stdout is not None
@@ -367,6 +503,8 @@ class Supervisor:
     def stop(self, names: list[str] | None = None) -> dict[str, int | None]:
         """Stop the running nodes (all, or ``names``): SIGINT, SIGTERM after the grace period, then SIGKILL.
         Returns node -> exit code."""
+        if names is None:
+            self._stop_spares()
         nodes = [self.nodes[n] for n in (names if names is not None else list(self.nodes)) if n in self.nodes]
         running = [n for n in nodes if n.alive]
         for node in running:
@@ -437,7 +575,7 @@ class LifecycleWatch:
             future.cancel()
 
 
-__all__ = ["LIFECYCLE_NODES", "NODE_MODULES", "LifecycleWatch", "NodeProcess", "RestartBudget", "Supervisor",
+__all__ = ["LIFECYCLE_NODES", "NODE_MODULES", "STANDBY_FLAG", "LifecycleWatch", "NodeProcess", "RestartBudget", "Supervisor",
            "child_main", "describe_exit", "episode_dict", "node_report"]
 
 if __name__ == "__main__":

@@ -265,3 +265,75 @@ def test_a_restarted_bridge_stays_disabled_on_the_robot(bundle, robot_params, tm
     assert next(line for line in up.lines if line.startswith("bridge: ")).startswith("bridge: disabled, ")
     bridge_log = (up.log_dir / "bridge.log").read_text().split("--- t3dp up: bridge restart 1", 1)[1]
     assert "enabled" not in bridge_log.replace("disabled", "")  # the new process was never enabled
+
+
+def test_with_standby_a_killed_policy_is_replaced_by_its_waiting_spare(bundle, tmp_path):
+    """--standby: a spare policy waits (imports done, bundle loaded) outside the ROS graph; after kill -9 it is the
+    new policy (the same pid), chunks come again, and a new spare follows; Ctrl-C leaves no process behind."""
+    up = Up(["--twin", "reach", "--bundle", str(bundle), "--episodes", "0", "--duration", "120", "--standby",
+             "--standby-delay", "1"], tmp_path)
+    try:
+        up.wait_line("bridge enabled (twin)")
+        up.wait_file_line(up.log_dir / "policy.log", "first chunk published")
+        spare = int(up.wait_line("standby policy (pid ").split("(pid ", 1)[1].split(")", 1)[0])
+        first = up.pids()["policy"][0]
+        assert spare != first and alive(spare)
+        up.wait_file_line(up.log_dir / "policy.log", "standby ready")  # its bundle loaded and warmed up
+        os.kill(first, signal.SIGKILL)
+        restarted = up.wait_line("restarted policy", timeout=10.0)
+        assert f"(pid {spare}, from standby" in restarted
+        back = up.wait_line("policy back in the loop", timeout=60.0)
+        assert "(first chunk)" in back
+        again = [line for line in up.lines if line.startswith("standby policy (pid ")]
+        end = time.monotonic() + 30.0
+        while len(again) < 2 and time.monotonic() < end:  # the next spare
+            time.sleep(0.2)
+            again = [line for line in up.lines if line.startswith("standby policy (pid ")]
+        assert len(again) >= 2, up.lines
+        spares = [int(line.split("(pid ", 1)[1].split(")", 1)[0]) for line in again]
+        up.proc.send_signal(signal.SIGINT)
+        code = up.finish()
+    finally:
+        up.kill()
+    assert code == 0, "\n".join(up.lines) + up.stderr()[-3000:]
+    assert_no_child_alive({**up.pids(), "spares": spares})
+    report = json.loads((up.log_dir / "policy.1.json").read_text())  # the promoted spare's exit report
+    assert report["pid"] == spare and report["policy"]["chunks"] >= 1, report
+    assert any(line.startswith("restart: policy") and line.endswith("from standby") for line in up.lines)
+    print(back)
+
+
+def test_a_spare_prepares_what_its_params_files_name_and_the_promoted_node_takes_it_once(tmp_path, monkeypatch):
+    """The standby hooks read the node's section of each --params-file (later files win) and leave one prepared
+    object for the node's own loader, which builds afresh after that (a second restart of a cold process)."""
+    from t3dp_nodes import language_node, policy_node
+
+    built: list[str] = []
+    monkeypatch.setattr(language_node, "_build_embedder", lambda name: built.append(name) or object())
+    first, second = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    first.write_text("/**/language:\n  ros__parameters:\n    text_encoder: minilm\n")
+    second.write_text("/**/language:\n  ros__parameters:\n    text_encoder: /bundles/pill\n")
+    language_node.standby(["--params-file", str(first), "--params-file", str(second)])
+    assert built == ["/bundles/pill"]
+    prepared = language_node._PRELOADED["/bundles/pill"]
+    assert language_node.build_embedder("/bundles/pill") is prepared and built == ["/bundles/pill"]
+    assert language_node.build_embedder("/bundles/pill") is not prepared and built == ["/bundles/pill"] * 2
+
+    class FakeBundle:
+        inference, warmed = "eager", 0
+
+        def warm_up(self) -> float:
+            self.warmed += 1
+            return 0.0
+
+    loads: list[Path] = []
+    monkeypatch.setattr("t3dp_core.bundle.PolicyBundle.load", lambda path, text: loads.append(path) or FakeBundle())
+    bundle_dir = tmp_path / "bundle"
+    (tmp_path / "p.yaml").write_text(f"/**/policy:\n  ros__parameters:\n    bundle: {bundle_dir}\n    inference: traced\n")
+    policy_node.standby(["--params-file", str(tmp_path / "p.yaml")])
+    assert len(loads) == 1
+    taken = policy_node.load_bundle(bundle_dir)
+    assert taken.inference == "traced" and taken.warmed == 1 and len(loads) == 1
+    assert policy_node.load_bundle(bundle_dir) is not taken and len(loads) == 2
+    policy_node.standby(["--params-file", str(first)])  # no policy bundle named: nothing to prepare
+    assert len(loads) == 2

@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-dir", default=None, help="per-node logs (default: a new folder under ~/.ros/log/t3dp_up)")
     p.add_argument("--max-restarts", type=int, default=3, help="restarts of one node per --restart-window (default 3)")
     p.add_argument("--restart-window", type=float, default=60.0, help="seconds (default 60)")
+    p.add_argument("--standby", action="store_true",
+                   help="keep a spare of every node (imports done, the policy's bundle loaded) that replaces it when it "
+                        "dies: restarts in about a second instead of the interpreter's start-up (more memory)")
+    p.add_argument("--standby-delay", type=float, default=10.0,
+                   help="seconds after a node's process starts before its spare does (default 10: after the bring-up)")
     p.add_argument("--startup-timeout", type=float, default=180.0,
                    help="seconds a node may take to become active (default 180)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -69,7 +74,7 @@ def _up(args: argparse.Namespace) -> int:
         num_threads=args.threads,
         single_process=args.single_process,
         log_dir=args.log_dir,
-        max_restarts=args.max_restarts,
+        max_restarts=args.max_restarts, standby=args.standby, standby_delay_s=args.standby_delay,
         restart_window_s=args.restart_window,
         startup_timeout_s=args.startup_timeout,
     )
