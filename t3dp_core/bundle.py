@@ -123,7 +123,7 @@ class PolicyBundle:
     @property
     def inference(self) -> Backend:
         """How :meth:`predict` runs the denoiser (:mod:`t3dp_core.models.inference`): ``traced`` (the default;
-        the same actions as ``eager``, bit-identical at the ``cpu`` preset's widths, ~2x faster on one core) or
+        bit-identical to ``eager`` at the ``cpu`` preset's widths, float32 rounding at ``paper``; ~2x faster) or
         ``eager``. Settable; the trace is recorded on the next chunk (see :meth:`warm_up`)."""
         return self._inference
 

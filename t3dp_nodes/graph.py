@@ -604,10 +604,10 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
                     restarts.append(pending.pop(name))
                 pending[name] = {"node": name, "exit": describe_exit(code), "exit_code": code, "died_s": now,
                                  "active_s": None, "back_s": None, "enable": None, "from": sup.nodes[name].started_from}
-            sup.keep_spares(now)
             if error is not None:
                 stop_reason = "gave up"
                 break
+            sup.keep_spares(now)
             for name, rec in list(pending.items()):
                 t0 = rec["died_s"]
                 if name in LIFECYCLE_NODES and rec["active_s"] is None and lifecycle.state(name) == "active":

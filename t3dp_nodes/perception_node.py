@@ -131,9 +131,9 @@ def camera_tf_arguments(params_file: str | Path, *, calibration_file: str = "", 
     from t3dp_core.calibration.tf import camera_static_transform
     from t3dp_nodes.graph import file_params
 
-    chosen = calibration_file or file_params(Path(params_file), NODE_NAME).get("calibration_file", "")
-    return camera_static_transform(load_calibration(calibration_path(Path(chosen) if chosen else None,
-                                                                     sim_time=sim_time))).publisher_arguments()
+    chosen = calibration_file or file_params(Path(params_file).expanduser(), NODE_NAME).get("calibration_file", "")
+    path = calibration_path(Path(str(chosen)).expanduser() if chosen else None, sim_time=sim_time)
+    return camera_static_transform(load_calibration(path)).publisher_arguments()
 
 
 def build_logic(values: dict[str, Any], *, sim_time: bool = False) -> tuple[PerceptionLogic, Calibration]:

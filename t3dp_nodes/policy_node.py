@@ -167,7 +167,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
-    ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster, the same actions) "
+    ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "
               "or 'eager' (t3dp_core.models.inference)", check=one_of(INFERENCE_BACKENDS)),
     ParamSpec("watch_nodes", "perception", "nodes whose liveliness (/t3dp/alive/<node>) the policy watches and reports "
               "when gone (comma-separated, out of perception, language; empty: none)", check=watch_list(WATCHABLE)),
@@ -186,7 +186,7 @@ def planner_config_from_values(values: dict[str, Any]) -> PlannerConfig:
     return PlannerConfig(**{k: values[k] for k in PLANNER_PARAMS})
 
 
-#: Bundles a spare loaded before it was promoted (:func:`standby`), by resolved path.
+#: Bundles a spare loaded before it was promoted (:func:`standby`), by resolved path: (bundle, file stamps).
 _PRELOADED: dict[str, Any] = {}
 
 
@@ -196,8 +196,23 @@ def load_bundle(path: Path) -> Any:
     does not import transformers. A bundle a spare preloaded (:func:`standby`) is taken instead, once."""
     from t3dp_core.bundle import PolicyBundle
 
-    preloaded = _PRELOADED.pop(str(Path(path).expanduser().resolve()), None)
-    return preloaded if preloaded is not None else PolicyBundle.load(path, text="lazy")
+    key = str(Path(path).expanduser().resolve())
+    preloaded = _PRELOADED.pop(key, None)
+    if preloaded is not None and preloaded[1] == _bundle_stamp(key):
+        return preloaded[0]
+    return PolicyBundle.load(path, text="lazy")  # none prepared, or the folder was rewritten since (new weights)
+
+
+def _bundle_stamp(folder: str) -> tuple:
+    """(mtime_ns, size) of the bundle's files: a spare's bundle is used only if the folder is unchanged."""
+    out = []
+    for name in ("bundle.json", "policy.safetensors", "normalizer.safetensors"):
+        try:
+            st = (Path(folder) / name).stat()
+            out.append((st.st_mtime_ns, st.st_size))
+        except OSError:
+            out.append(None)
+    return tuple(out)
 
 
 def standby(ros_args: list[str]) -> None:
@@ -215,10 +230,12 @@ def standby(ros_args: list[str]) -> None:
     import torch
 
     torch.set_num_threads(int(values.get("torch_threads", 1)))
-    bundle = load_bundle(Path(str(values["bundle"])))
+    key = str(Path(str(values["bundle"])).expanduser().resolve())
+    stamp = _bundle_stamp(key)
+    bundle = load_bundle(Path(key))
     bundle.inference = values.get("inference", "traced")
     bundle.warm_up()
-    _PRELOADED[str(Path(str(values["bundle"])).expanduser().resolve())] = bundle
+    _PRELOADED[key] = (bundle, stamp)
 
 
 # ------------------------------------------------------------------------------------------------ node

@@ -256,6 +256,7 @@ class NodeProcess:
     spare: subprocess.Popen | None = None
     spare_reader: threading.Thread | None = None
     spare_failed: bool = False
+    spare_recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
     #: How the current process started: ``cold`` (a new interpreter) or ``standby`` (a promoted spare).
     started_from: str = "cold"
 
@@ -375,7 +376,8 @@ class Supervisor:
     def _spawn_spare(self, node: NodeProcess) -> None:
         cmd = self.command(node, standby=True)
         node.spare = self._popen(cmd, self._child_env(None), stdin=subprocess.PIPE)
-        node.spare_reader = threading.Thread(target=self._read, args=(node, node.spare),
+        node.spare_recent = collections.deque(maxlen=200)
+        node.spare_reader = threading.Thread(target=self._read, args=(node, node.spare, node.spare_recent),
                                              name=f"t3dp-up-log-{node.name}-standby", daemon=True)
         node.spare_reader.start()
         self._log(f"standby {node.name} (pid {node.spare.pid}) waiting")
@@ -383,7 +385,10 @@ class Supervisor:
     def _promote(self, node: NodeProcess) -> bool:
         """Make ``node``'s spare its process (True), or False when it has no live spare."""
         spare, node.spare = node.spare, None
-        if spare is None or spare.poll() is not None or spare.stdin is None:
+        if spare is None:
+            return False
+        if spare.poll() is not None or spare.stdin is None:
+            self._spare_gone(node, spare)
             return False
         report = self._next_report(node)
         try:
@@ -397,6 +402,7 @@ class Supervisor:
             f.write(f"--- t3dp up: {node.name} restart {node.incarnation} at {time.strftime('%H:%M:%S')}: "
                     f"standby pid {spare.pid} promoted\n")
         node.proc, node.reader, node.spare_reader = spare, node.spare_reader, None
+        node.recent, node.spare_recent = node.spare_recent, collections.deque(maxlen=200)
         node.returncode = None
         node.started_s = time.monotonic()
         node.started_from = "standby"
@@ -411,39 +417,58 @@ class Supervisor:
         now = time.monotonic() if now_s is None else now_s
         for node in self.nodes.values():
             if node.spare is not None and node.spare.poll() is not None:
-                self._log(f"standby {node.name} exited on its own ({describe_exit(node.spare.returncode)}); "
-                          f"its restarts are cold from now on; last lines:\n{self.tail(node.name)}")
-                node.spare, node.spare_failed = None, True
+                spare, node.spare = node.spare, None
+                self._spare_gone(node, spare)
             if (node.alive and node.spare is None and not node.spare_failed
                     and now - node.started_s >= self.standby_delay_s):
                 self._spawn_spare(node)
 
+    def _spare_gone(self, node: NodeProcess, spare: subprocess.Popen) -> None:
+        """A spare that exited on its own: one line with its last output; that node's restarts are cold now."""
+        if node.spare_reader is not None:
+            node.spare_reader.join(timeout=1.0)
+            node.spare_reader = None
+        lines = "\n".join("    " + t for t in list(node.spare_recent)[-12:]) or "    (nothing)"
+        self._log(f"standby {node.name} (pid {spare.pid}) exited on its own ({describe_exit(spare.poll())}); "
+                  f"its restarts are cold from now on; last lines:\n{lines}")
+        node.spare_failed = True
+
     def _stop_spares(self) -> None:
+        """SIGKILL every spare at once (they hold nothing: no ROS context, no state) and reap them."""
+        spares = []
         for node in self.nodes.values():
             spare, node.spare = node.spare, None
-            if spare is None:
-                continue
+            if spare is not None:
+                spares.append((node, spare))
+                if spare.poll() is None:
+                    try:
+                        spare.kill()
+                    except ProcessLookupError:
+                        pass
+        for node, spare in spares:
             try:
-                if spare.stdin is not None:
-                    spare.stdin.close()  # its readline ends: it exits 0
-            except OSError:
-                pass
-            try:
-                spare.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                spare.kill()
                 spare.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._log(f"standby {node.name} (pid {spare.pid}) did not exit after SIGKILL")
+            if spare.stdin is not None:
+                try:
+                    spare.stdin.close()
+                except OSError:
+                    pass
             if node.spare_reader is not None:
                 node.spare_reader.join(timeout=2.0)
+                node.spare_reader = None
 
-    def _read(self, node: NodeProcess, proc: subprocess.Popen) -> None:
+    def _read(self, node: NodeProcess, proc: subprocess.Popen, recent: collections.deque | None = None) -> None:
+        """Copy ``proc``'s lines to the node's log, ``recent`` (default the node's) and, with ``echo``, stderr."""
         assert proc.stdout is not None
+        recent = node.recent if recent is None else recent
         with open(node.log_path, "a") as f:
             for line in proc.stdout:
                 line = line.rstrip("\n")
                 f.write(line + "\n")
                 f.flush()
-                node.recent.append(line)
+                recent.append(line)
                 if self.echo:
                     with self._echo_lock:
                         print(f"[{node.name}] {line}", file=sys.stderr, flush=True)

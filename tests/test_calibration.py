@@ -128,6 +128,13 @@ def test_the_static_tf_under_realsense_frames_reproduces_the_calibration(tmp_pat
     np.testing.assert_allclose(_chain(direct.publisher_arguments()), calib.T_base_camera, atol=1e-6)
     with pytest.raises(ValueError, match="camera_link"):
         camera_static_transform(calib, child="world")
+    # another camera name follows its frames; a calibration of another frame is refused, not mis-published
+    import dataclasses as dc
+
+    other = camera_static_transform(dc.replace(calib, child_frame="wrist_depth_optical_frame"))
+    assert other.child == "wrist_link" and other.translation == tf.translation
+    with pytest.raises(ValueError, match="depth optical frame"):
+        camera_static_transform(dc.replace(calib, child_frame="camera_color_optical_frame"))
 
 
 def test_the_launch_file_takes_the_tf_from_perceptions_calibration_and_refuses_none(tmp_path):

@@ -329,11 +329,16 @@ def test_a_spare_prepares_what_its_params_files_name_and_the_promoted_node_takes
     loads: list[Path] = []
     monkeypatch.setattr("t3dp_core.bundle.PolicyBundle.load", lambda path, text: loads.append(path) or FakeBundle())
     bundle_dir = tmp_path / "bundle"
+    bundle_dir.mkdir()
+    (bundle_dir / "policy.safetensors").write_bytes(b"weights")
     (tmp_path / "p.yaml").write_text(f"/**/policy:\n  ros__parameters:\n    bundle: {bundle_dir}\n    inference: traced\n")
     policy_node.standby(["--params-file", str(tmp_path / "p.yaml")])
     assert len(loads) == 1
     taken = policy_node.load_bundle(bundle_dir)
     assert taken.inference == "traced" and taken.warmed == 1 and len(loads) == 1
     assert policy_node.load_bundle(bundle_dir) is not taken and len(loads) == 2
+    policy_node.standby(["--params-file", str(tmp_path / "p.yaml")])
+    (bundle_dir / "policy.safetensors").write_bytes(b"retrained weights")  # the folder rewritten after the spare loaded it
+    assert policy_node.load_bundle(bundle_dir).warmed == 0 and len(loads) == 4  # loaded afresh, not the spare's
     policy_node.standby(["--params-file", str(first)])  # no policy bundle named: nothing to prepare
-    assert len(loads) == 2
+    assert len(loads) == 4

@@ -1,4 +1,4 @@
-"""Session 11 runs (session 10's script + COND_NOISE); session 10 runs, move_pill_bottle (3 demos per training specification, as sessions 7-9).
+"""Session 11 runs, move_pill_bottle: session 10's script + COND_NOISE=F (PolicyStageConfig.cond_noise).
 
     python run.py DATA.zarr VARIANT WIDTH STEPS SEED OUT OBS_STRIDE [ALIGN_DIR] [--snap K ...]
 

@@ -77,7 +77,8 @@ def _policy(args: argparse.Namespace) -> dict:
         raise CommandError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
     cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
     iters = args.iters if args.preset != "paper" else min(args.iters, 10)
-    return {**bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim), "cpu": cpu, "target_speedup": 1.5}
+    result = bench_policy(preset=args.preset, iters=iters, threads=args.threads, cond_dim=args.cond_dim)
+    return {**result, "cpu": cpu, "target_speedup": 1.5, "meets_target": bool(result["speedup"] >= 1.5)}
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:

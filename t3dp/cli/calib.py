@@ -34,7 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tf.add_argument("--child", default="camera_link", choices=("camera_link", "optical"),
                     help="camera_link (under realsense-ros's own TF, the default) or the optical frame itself "
                          "(a camera driver that publishes no TF)")
-    tf.add_argument("--camera-link", default="camera_link", help="realsense-ros's root frame (<camera_name>_link)")
+    tf.add_argument("--camera-link", default=None,
+                    help="realsense-ros's root frame (default <camera_name>_link from the file's <camera_name>_depth_optical_frame)")
     tf.add_argument("--json", action="store_true")
     tf.set_defaults(func=_tf)
     solve = csub.add_parser("solve", help="fit the camera -> base extrinsic from collected point pairs")
@@ -242,10 +243,14 @@ def _show(args: argparse.Namespace) -> int:
 def _tf(args: argparse.Namespace) -> int:
     import shlex
 
+    from t3dp.cli import CommandError
     from t3dp_core.calibration import load_calibration
     from t3dp_core.calibration.tf import camera_static_transform
 
-    tf = camera_static_transform(load_calibration(args.file), child=args.child, camera_link=args.camera_link)
+    try:
+        tf = camera_static_transform(load_calibration(args.file), child=args.child, camera_link=args.camera_link)
+    except ValueError as exc:
+        raise CommandError(f"{args.file}: {exc}") from None
     if args.json:
         print(json.dumps({"parent": tf.parent, "child": tf.child, "translation": list(tf.translation),
                           "rotation_xyzw": list(tf.rotation_xyzw), "arguments": tf.publisher_arguments()}))

@@ -79,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="chunks reach the bridge this many control periods after their observation (the graph's "
                         "latency; default 0: at once)")
     e.add_argument("--inference", default=BACKENDS[0], choices=BACKENDS,
-                   help="how the denoiser runs (t3dp_core.models.inference; the same actions either way)")
+                   help="how the denoiser runs (t3dp_core.models.inference; bit-identical actions at the cpu widths, float32 rounding at paper)")
     e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
     e.add_argument("--blend-steps", type=int, default=None, help="the bridge's blend_steps (default: the robot's)")
     e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")

@@ -1,7 +1,7 @@
 """The calibration as a static TF transform, so RViz / Foxglove draw the camera's cloud in ``base_link``.
 
 realsense-ros publishes its own frames under ``camera_link`` (x forward, y left, z up, at the depth module):
-``camera_link -> camera_depth_frame`` (identity) ``-> camera_depth_optical_frame`` (the optical rotation, x right,
+``camera_link -> camera_depth_frame`` (identity) ``-> camera_depth_optical_frame`` (for ``camera_name`` camera) (the optical rotation, x right,
 y down, z forward). A calibration maps ``camera_depth_optical_frame`` into ``base_link``. Publishing that
 transform directly would give the optical frame a second parent, which TF refuses; the transform to publish is
 ``base_link -> camera_link`` = T(base <- optical) * T(camera_link <- optical)^-1::
@@ -23,10 +23,7 @@ import numpy as np
 from t3dp_core.calibration.file import Calibration
 from t3dp_core.kinematics.rotation import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
-__all__ = ["CAMERA_LINK", "OPTICAL_IN_LINK_XYZW", "StaticTransform", "camera_static_transform"]
-
-#: realsense-ros's root frame of the camera (``<camera_name>_link``; ``camera_link`` by default).
-CAMERA_LINK = "camera_link"
+__all__ = ["DEPTH_OPTICAL_SUFFIX", "OPTICAL_IN_LINK_XYZW", "StaticTransform", "camera_static_transform"]
 #: Rotation of ``camera_depth_optical_frame`` in ``camera_link`` (x, y, z, w): the ROS optical convention
 #: (REP 103), with no translation (the depth frame is realsense-ros's reference).
 OPTICAL_IN_LINK_XYZW = (-0.5, 0.5, -0.5, 0.5)
@@ -56,16 +53,30 @@ class StaticTransform:
                 "--frame-id", self.parent, "--child-frame-id", self.child]
 
 
+#: The frame a calibration's ``child_frame`` must be for ``child="camera_link"``: realsense-ros's depth optical
+#: frame, ``<camera_name>_depth_optical_frame`` (its ``<camera_name>_link`` is the root published).
+DEPTH_OPTICAL_SUFFIX = "_depth_optical_frame"
+
+
 def camera_static_transform(calibration: Calibration, *, child: Literal["camera_link", "optical"] = "camera_link",
-                            camera_link: str = CAMERA_LINK) -> StaticTransform:
-    """The static transform that puts the calibrated camera into the calibration's parent frame (see module)."""
+                            camera_link: str | None = None) -> StaticTransform:
+    """The static transform that puts the calibrated camera into the calibration's parent frame (see module).
+
+    ``child="camera_link"`` needs the calibration to be of realsense-ros's depth optical frame
+    (``<name>_depth_optical_frame``; the colour optical frame sits elsewhere in its tree); ``camera_link``
+    defaults to ``<name>_link``. Raises ``ValueError`` for another frame."""
     T_base_optical = calibration.T_base_camera
     if child == "optical":
         T, name = T_base_optical, calibration.child_frame
     elif child == "camera_link":
+        if not calibration.child_frame.endswith(DEPTH_OPTICAL_SUFFIX):
+            raise ValueError(f"calibration child_frame is {calibration.child_frame!r}: base_link -> camera_link needs a "
+                             f"calibration of realsense-ros's depth optical frame (*{DEPTH_OPTICAL_SUFFIX}); use "
+                             "child='optical' to publish that frame itself")
+        name = camera_link or calibration.child_frame.removesuffix(DEPTH_OPTICAL_SUFFIX) + "_link"
         T_link_optical = np.eye(4)
         T_link_optical[:3, :3] = quat_xyzw_to_matrix(OPTICAL_IN_LINK_XYZW)
-        T, name = T_base_optical @ np.linalg.inv(T_link_optical), camera_link
+        T = T_base_optical @ np.linalg.inv(T_link_optical)
     else:
         raise ValueError(f"child must be 'camera_link' or 'optical', got {child!r}")
     q = matrix_to_quat_xyzw(T[:3, :3])

@@ -32,6 +32,7 @@ checks that both give the same actions.
 from __future__ import annotations
 
 import contextlib
+import threading
 import types
 from collections.abc import Iterator
 import torch
@@ -113,7 +114,9 @@ class TracedDenoiser:
     ``denoiser(sample, film)`` equals ``model(sample, t, film=film)`` (the step is in the FiLM); a trace is
     recorded on the first call of each input shape and reused. The trace shares the model's parameters
     (not frozen), so loading new weights into the model in place is seen by the next call; a change of
-    architecture needs a new denoiser. Call it under ``torch.no_grad()`` or ``torch.inference_mode()``.
+    architecture needs a new denoiser. Call it under ``torch.no_grad()`` or ``torch.inference_mode()``. While a
+    trace is recorded (first call of a shape) the model's wide convolutions are patched: do not run the model
+    eagerly from another thread then (the bundle traces in :meth:`~t3dp_core.bundle.PolicyBundle.warm_up`).
     """
 
     def __init__(self, model: nn.Module, *, matmul_min_inner: int = MATMUL_CONV_MIN_INNER) -> None:
@@ -122,6 +125,7 @@ class TracedDenoiser:
         self.model = model
         self.matmul_min_inner = matmul_min_inner
         self._traces: dict[tuple, torch.jit.ScriptModule] = {}
+        self._lock = threading.Lock()  # tracing patches the shared model's convolutions for its duration
         #: How many convolutions the traces run as matrix products (set by the first trace).
         self.matmul_convs = 0
 
@@ -129,8 +133,10 @@ class TracedDenoiser:
         key = (tuple(sample.shape), sample.dtype, tuple(tuple(f.shape) for f in film))
         trace = self._traces.get(key)
         if trace is None:
-            trace = self._trace(sample, film)
-            self._traces[key] = trace
+            with self._lock:
+                trace = self._traces.get(key)
+                if trace is None:
+                    trace = self._traces[key] = self._trace(sample, film)
         return trace(sample, film)
 
     def _trace(self, sample: Tensor, film: list[Tensor]) -> torch.jit.ScriptModule:

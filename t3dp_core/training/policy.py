@@ -253,7 +253,7 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     def step(rng: np.random.Generator) -> dict[str, float]:
         policy.train()
         batch = train.batch(rng.integers(len(train.sampler), size=per_rank), config.device)
-        if noise_std > 0.0:  # torch's global RNG, seeded and checkpointed with the run
+        if noise_std > 0.0:  # torch's global RNG (seeded with the run, its state in the checkpoint; validation forks it)
             batch["cond"] = batch["cond"] + noise_std * torch.randn_like(batch["cond"])
         return {"train": train_step(ddp, batch, optimizer=optimizer, scheduler=scheduler, ema=ema, parameters=parameters,
                                     precision=precision, device=config.device)}
@@ -266,8 +266,11 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
 
     def evaluate(_step: int, train_losses: Mapping[str, float]) -> Evaluation:
         ema.copy_to(ema_policy.parameters())
-        with torch.no_grad():
-            torch.manual_seed(config.seed + 99)  # same noise for every validation
+        cuda = [torch.device(config.device)] if torch.device(config.device).type == "cuda" else []
+        # the same noise for every validation, on a forked RNG: training's noise sequence goes on undisturbed
+        # (reseeding the global RNG here restarted the training's diffusion noise after every evaluation)
+        with torch.no_grad(), torch.random.fork_rng(devices=cuda):
+            torch.manual_seed(config.seed + 99)
             val_loss = float(ema_policy.compute_loss(val_batch))
         return Evaluation(metric=val_loss, row={"train": train_losses["train"], "val_ema": val_loss})
 
