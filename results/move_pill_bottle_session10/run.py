@@ -40,5 +40,7 @@ if not (Path(out) / "align" / "best" / "text.json").is_file():
 pol = train_policy(dataset=ds, text=out + "/align/best", out=out + "/policy", progress=False, resume=True,
                    config=replace(cfg.policy, variant=variant, seed=seed, steps=steps, down_dims=(width, 2 * width, 4 * width),
                                   eval_every=500, snapshot_steps=snaps, obs_stride=stride,
-                                  **({"point_frame": os.environ["POINT_FRAME"]} if os.environ.get("POINT_FRAME") else {})))
+                                  **({"point_frame": os.environ["POINT_FRAME"]} if os.environ.get("POINT_FRAME") else {}),
+                                  # added in session 11 (unset: as session 10 ran)
+                                  **({"cond_noise": float(os.environ["COND_NOISE"])} if os.environ.get("COND_NOISE") else {})))
 print(json.dumps(pol.to_dict(), indent=1))
