@@ -170,38 +170,6 @@ def test_params_file_sections_are_merged_per_node(tmp_path):
 
 # ------------------------------------------------------------------------------------------------ graph
 @pytest.mark.slow
-def test_a_policy_killed_with_sigkill_is_restarted_and_chunks_come_again(bundle, tmp_path):
-    up = Up(["--twin", "reach", "--bundle", str(bundle), "--episodes", "0", "--duration", "120"], tmp_path)
-    try:
-        up.wait_line("bridge enabled (twin)")
-        policy_log = up.log_dir / "policy.log"
-        up.wait_file_line(policy_log, "first chunk published")
-        first = up.pids()["policy"][0]
-        os.kill(first, signal.SIGKILL)
-        died = up.wait_line("policy died", timeout=10.0)
-        assert "exit code -9 (SIGKILL)" in died and "restarting it" in died
-        back = up.wait_line("policy back in the loop", timeout=90.0)
-        assert "(first chunk)" in back
-        second = up.pids()["policy"][-1]
-        assert second != first and alive(second)
-        time.sleep(2.0)  # chunks keep coming from the new process
-        pids = up.pids()
-        up.proc.send_signal(signal.SIGINT)
-        code = up.finish()
-    finally:
-        up.kill()
-    out = "\n".join(up.lines)
-    assert code == 0, out + up.stderr()[-3000:]
-    assert_no_child_alive(pids)
-    report = json.loads((up.log_dir / "policy.1.json").read_text())  # the restarted process's exit report
-    assert report["pid"] == second and report["policy"]["chunks"] >= 2, report
-    assert not (up.log_dir / "policy.0.json").exists()  # SIGKILL: the first process wrote none
-    restart = next(line for line in up.lines if line.startswith("restart: policy"))
-    assert "exit code -9" in restart and "back in the loop after" in restart
-    assert "(interrupted)" in next(line for line in up.lines if line.startswith("bridge: enabled, "))
-    print(back)
-
-
 @pytest.mark.slow
 def test_ctrl_c_during_the_bring_up_leaves_no_child_alive(bundle, robot_params, tmp_path):
     up = Up(["--config", str(robot_params), "--bundle", str(bundle)], tmp_path)
@@ -267,39 +235,52 @@ def test_a_restarted_bridge_stays_disabled_on_the_robot(bundle, robot_params, tm
     assert "enabled" not in bridge_log.replace("disabled", "")  # the new process was never enabled
 
 
-def test_with_standby_a_killed_policy_is_replaced_by_its_waiting_spare(bundle, tmp_path):
-    """--standby: a spare policy waits (imports done, bundle loaded) outside the ROS graph; after kill -9 it is the
-    new policy (the same pid), chunks come again, and a new spare follows; Ctrl-C leaves no process behind."""
-    up = Up(["--twin", "reach", "--bundle", str(bundle), "--episodes", "0", "--duration", "120", "--standby",
-             "--standby-delay", "1"], tmp_path)
+def test_a_killed_policy_is_replaced_by_its_spare_then_restarted_cold_and_chunks_come_again(bundle, tmp_path):
+    """kill -9 of the policy under --standby: its waiting spare (imports done, bundle loaded, outside the ROS
+    graph) becomes the policy (the same pid) and chunks come again; killed again before the next spare is due,
+    it is restarted cold (a new interpreter). Exit reports: none from a SIGKILLed process; Ctrl-C leaves no
+    process behind, spares included."""
+    delay = 20.0
+    up = Up(["--twin", "reach", "--bundle", str(bundle), "--episodes", "0", "--duration", "150", "--standby",
+             "--standby-delay", str(delay)], tmp_path)
+    policy_log = up.log_dir / "policy.log"
     try:
         up.wait_line("bridge enabled (twin)")
-        up.wait_file_line(up.log_dir / "policy.log", "first chunk published")
-        spare = int(up.wait_line("standby policy (pid ").split("(pid ", 1)[1].split(")", 1)[0])
+        up.wait_file_line(policy_log, "first chunk published")
+        spare = int(up.wait_line("standby policy (pid ", timeout=60.0).split("(pid ", 1)[1].split(")", 1)[0])
         first = up.pids()["policy"][0]
         assert spare != first and alive(spare)
-        up.wait_file_line(up.log_dir / "policy.log", "standby ready")  # its bundle loaded and warmed up
+        up.wait_file_line(policy_log, "standby ready")  # its bundle loaded and warmed up
         os.kill(first, signal.SIGKILL)
-        restarted = up.wait_line("restarted policy", timeout=10.0)
-        assert f"(pid {spare}, from standby" in restarted
+        died = up.wait_line("policy died", timeout=10.0)
+        assert "exit code -9 (SIGKILL)" in died and "restarting it" in died
+        assert f"(pid {spare}, from standby" in up.wait_line("restarted policy", timeout=10.0)
         back = up.wait_line("policy back in the loop", timeout=60.0)
         assert "(first chunk)" in back
-        again = [line for line in up.lines if line.startswith("standby policy (pid ")]
-        end = time.monotonic() + 30.0
-        while len(again) < 2 and time.monotonic() < end:  # the next spare
-            time.sleep(0.2)
-            again = [line for line in up.lines if line.startswith("standby policy (pid ")]
-        assert len(again) >= 2, up.lines
-        spares = [int(line.split("(pid ", 1)[1].split(")", 1)[0]) for line in again]
+        os.kill(spare, signal.SIGKILL)  # the promoted one, before its own spare is due: a cold restart
+        end = time.monotonic() + 90.0
+        while sum("policy back in the loop" in line for line in up.lines) < 2 and time.monotonic() < end:
+            time.sleep(0.1)
+        cold = up.pids()["policy"][-1]
+        assert cold not in (first, spare) and alive(cold)
+        assert sum(line.startswith("restarted policy") and "from standby" not in line for line in up.lines) == 1
+        time.sleep(2.0)  # chunks keep coming from the new process
+        spares = [int(line.split("(pid ", 1)[1].split(")", 1)[0]) for line in up.lines if line.startswith("standby policy (pid ")]
+        pids = {**up.pids(), "spares": spares}
         up.proc.send_signal(signal.SIGINT)
         code = up.finish()
     finally:
         up.kill()
-    assert code == 0, "\n".join(up.lines) + up.stderr()[-3000:]
-    assert_no_child_alive({**up.pids(), "spares": spares})
-    report = json.loads((up.log_dir / "policy.1.json").read_text())  # the promoted spare's exit report
-    assert report["pid"] == spare and report["policy"]["chunks"] >= 1, report
-    assert any(line.startswith("restart: policy") and line.endswith("from standby") for line in up.lines)
+    out = "\n".join(up.lines)
+    assert code == 0, out + up.stderr()[-3000:]
+    assert_no_child_alive(pids)
+    report = json.loads((up.log_dir / "policy.2.json").read_text())  # the cold process's exit report
+    assert report["pid"] == cold and report["policy"]["chunks"] >= 2, report
+    assert not (up.log_dir / "policy.0.json").exists() and not (up.log_dir / "policy.1.json").exists()  # SIGKILLed
+    restarts = [line for line in up.lines if line.startswith("restart: policy")]
+    assert len(restarts) == 2 and restarts[0].endswith("from standby") and "back in the loop after" in restarts[0]
+    assert "exit code -9" in restarts[1] and not restarts[1].endswith("from standby")
+    assert "(interrupted)" in next(line for line in up.lines if line.startswith("bridge: enabled, "))
     print(back)
 
 
