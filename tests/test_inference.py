@@ -49,10 +49,10 @@ def test_the_optimised_sample_equals_dp3s_plain_loop_within_rounding():
 
 def test_convolutions_as_one_matrix_product_equal_conv1d_and_leave_eager_calls_untouched():
     torch.manual_seed(0)
-    conv = torch.nn.Conv1d(24, 40, 5, padding=2)
     x = torch.randn(3, 24, 8)
-    with torch.no_grad():
-        assert torch.allclose(conv1d_as_matmul(x, conv), conv(x), atol=1e-5)
+    for conv in (torch.nn.Conv1d(24, 40, 5, padding=2), torch.nn.Conv1d(24, 24, 3, stride=2, padding=1)):  # block, downsample
+        with torch.no_grad():
+            assert torch.allclose(conv1d_as_matmul(x, conv), conv(x), atol=1e-5)
     policy = _policy()
     denoiser = TracedDenoiser(policy.model, matmul_min_inner=1)  # every eligible convolution as a product
     obs = _obs(policy.cfg)

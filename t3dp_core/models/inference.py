@@ -11,7 +11,7 @@ depends on the width (measured with ``t3dp bench policy``, one thread):
   in the same order: the output is bit-identical to the eager step.
 * wide U-Nets (the ``paper`` preset, 512-1024-2048, 255 M parameters): a step reads ~1 GB of weights, and
   PyTorch's CPU ``conv1d`` on 4-16 time steps takes an im2col path that reads them slowly. Convolutions with
-  ``in_channels * kernel_size >= MATMUL_CONV_MIN_INNER`` are traced as one matrix product over the unfolded
+  ``in_channels * kernel_size >= MATMUL_CONV_MIN_INNER`` (the blocks' and the stride-2 downsamples) are traced as one matrix product over the unfolded
   input (:func:`conv1d_as_matmul`; same arithmetic, another summation order: equal within float32 rounding).
 
 TorchScript is in maintenance in torch 2.13 (``torch.jit.trace`` warns that it is deprecated; the warning is
@@ -60,12 +60,12 @@ MATMUL_CONV_MIN_INNER = 4096
 
 
 def conv1d_as_matmul(x: Tensor, conv: nn.Conv1d) -> Tensor:
-    """``conv(x)`` for a stride-1, undilated, ungrouped, zero-padded :class:`torch.nn.Conv1d` as one matrix
+    """``conv(x)`` for an undilated, ungrouped, zero-padded :class:`torch.nn.Conv1d` (any stride) as one matrix
     product: x (B, C_in, T) -> (B, C_out, T_out). Equal to ``conv(x)`` within float32 rounding."""
-    k = conv.kernel_size[0]
+    k, stride = conv.kernel_size[0], conv.stride[0]
     pad = conv.padding[0]
     assert isinstance(pad, int)
-    cols = F.pad(x, (pad, pad)).unfold(2, k, 1)  # (B, C_in, T_out, k)
+    cols = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C_in, T_out, k)
     cols = cols.permute(0, 1, 3, 2).reshape(x.shape[0], conv.in_channels * k, -1)  # (B, C_in * k, T_out)
     out = torch.matmul(conv.weight.reshape(conv.out_channels, -1), cols)
     if conv.bias is not None:
@@ -74,7 +74,7 @@ def conv1d_as_matmul(x: Tensor, conv: nn.Conv1d) -> Tensor:
 
 
 def _matmul_eligible(conv: nn.Module, min_inner: int) -> bool:
-    return (type(conv) is nn.Conv1d and conv.stride == (1,) and conv.dilation == (1,) and conv.groups == 1
+    return (type(conv) is nn.Conv1d and conv.dilation == (1,) and conv.groups == 1
             and conv.padding_mode == "zeros" and isinstance(conv.padding, tuple)
             and conv.in_channels * conv.kernel_size[0] >= min_inner)
 
