@@ -70,8 +70,10 @@ def stage2_losses(run: Path) -> dict[str, list[float]] | None:
 
 #: Demonstrations per training specification, each from another object start: chosen on the dev split in
 #: session 6 (move_pill_bottle oracle, 3000 stage III steps: dev success 23 % with 1 start, 60 % with 3; paired
-#: difference +37 points [+20, +57]; docs/results.md).
-DEMO_STARTS = 3
+#: difference +37 points [+20, +57]) and session 11 (5 starts with stage III 5000 steps at obs_stride 8, the
+#: ``cpu_5demo`` budget: oracle 80.0 % against 63.3 % with 3 starts over two training seeds, paired +16.7
+#: [+3.3, +30.0]; docs/results.md). Use it with ``--budget cpu_5demo`` (5/3 the steps: the same epochs).
+DEMO_STARTS = 5
 
 
 def demonstrations(task: str, out: Path, *, starts: int = DEMO_STARTS, progress: bool = True) -> DemoDataset:

@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
     run.add_argument("--starts", type=int, default=1, help="evaluation start configurations per specification (3: the powered tables)")
     run.add_argument("--demo-starts", type=int, default=None,
-                     help="training demonstrations per specification (default t3dp_sim.experiment.DEMO_STARTS = 3, chosen "
+                     help="training demonstrations per specification (default t3dp_sim.experiment.DEMO_STARTS = 5, chosen "
                           "on dev; 1: the earlier tables)")
     run.add_argument("--workers", type=int, default=1, help="evaluation episodes in this many processes at once (2: both cores)")
     run.add_argument("--out", default=None, help="default results/<task>")

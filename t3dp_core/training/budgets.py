@@ -37,6 +37,10 @@ BUDGETS: dict[str, PipelineConfig] = {
     # and fine's training-specification success peaked on the session-5 curve (1500 / 3000 / 4500 / 6000 steps,
     # train and dev splits only; docs/results.md). Longer did not help: the oracle's dev success stayed at 40 %.
     "cpu_long_stage3": replace(_CPU, policy=replace(_CPU.policy, steps=3000, eval_every=500)),
+    # stage III 5000 steps: 5 demonstrations per specification (~15,000 move_pill_bottle frames) seen as often as
+    # 3 per specification at 3000 steps. With obs_stride 8 the oracle's dev success rose from 63.3 % (3 demos,
+    # 3000 steps) to 80.0 % over two training seeds, paired +16.7 [+3.3, +30.0] (session 11, docs/results.md).
+    "cpu_5demo": replace(_CPU, policy=replace(_CPU.policy, steps=5000, eval_every=500)),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
