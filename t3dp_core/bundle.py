@@ -72,6 +72,10 @@ def _load_text_side(directory: Path, cfg: DP3Config, meta: dict[str, Any]) -> Te
     return conditioner
 
 
+class InvalidChunkError(RuntimeError):
+    """The policy produced a chunk of the wrong shape or with non-finite values (never executed)."""
+
+
 class PolicyBundle:
     """A loaded bundle; ``predict`` is what the ROS policy node and the twin's evaluator call."""
 
@@ -139,11 +143,15 @@ class PolicyBundle:
     def warm_up(self) -> float:
         """Plan one chunk from an all-zero observation, so that one-off costs (the trace of ``traced``
         inference: ~1 s at the ``cpu`` preset, ~10 s at ``paper``) are paid now and not by the first real
-        chunk. Returns its wall time [s]."""
+        chunk. Returns its wall time [s]. The chunk is discarded, so an invalid one is not an error here: the
+        planner refuses such chunks one by one where they would run."""
         cfg = self.config
         obs = Observation(points=np.zeros((cfg.num_points, 3), np.float32), state=np.zeros(STATE_DIM, np.float32))
         t0 = time.perf_counter()
-        self.predict([obs], np.zeros(cfg.cond_dim, np.float32) if cfg.cond_dim > 0 else None, seed=0)
+        try:
+            self.predict([obs], np.zeros(cfg.cond_dim, np.float32) if cfg.cond_dim > 0 else None, seed=0)
+        except InvalidChunkError:
+            pass
         return time.perf_counter() - t0
 
     @property
@@ -189,7 +197,7 @@ class PolicyBundle:
                                      denoiser=self._denoiser)[0].numpy()
         out = self.normalizer.unnormalize("action", actions).astype(np.float64)
         if out.shape != (cfg.horizon, ACTION_DIM) or not np.all(np.isfinite(out)):
-            raise RuntimeError(f"policy produced an invalid chunk of shape {out.shape}")
+            raise InvalidChunkError(f"policy produced an invalid chunk of shape {out.shape}")
         return out
 
     def info(self) -> dict[str, Any]:

@@ -36,11 +36,11 @@ from t3dp_core.training.common import read_loss_csv
 from t3dp_core.training.budgets import BUDGETS
 from t3dp_core.training.pipeline import PipelineConfig
 
-VARIANT_ORDER = ("none", "raw", "global", "fine", "spec")
+VARIANT_ORDER = ("none", "raw", "global", "fine", "soft", "spec")
 VARIANT_NAMES = {"none": "DP3 (none)", "raw": "raw language", "global": "global (T2DA)", "fine": "fine (T3DP)",
-                 "spec": "oracle (spec)"}
+                 "soft": "soft (outcome targets)", "spec": "oracle (spec)"}
 #: Paired held-out differences every table reports (a - b per specification, pooled over seeds).
-PAIRED = (("fine", "global"), ("fine", "raw"), ("global", "raw"), ("spec", "fine"))
+PAIRED = (("fine", "global"), ("fine", "raw"), ("global", "raw"), ("soft", "fine"), ("spec", "fine"))
 #: Evaluation seed of training seed k: EVAL_SEED_OFFSET + k, so no evaluation seed is a training seed.
 EVAL_SEED_OFFSET = 1000
 
@@ -239,7 +239,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             _save_json(result_path, record)
             runs[variant].append(record)
     probe_conditions: dict[str, np.ndarray | None] = {"state_only": None}
-    for variant in ("raw", "global", "fine", "spec"):
+    for variant in VARIANT_ORDER[1:]:
         if runs.get(variant):
             probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
     probe = same_state_probe(probe_states, probe_targets, probe_conditions, steps=probe_steps)
@@ -379,7 +379,7 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     bar_groups = [("heldout", "held-out", 0.0, None), ("train", "train (reference)", 0.4, "//")]
     shown = [g for g in bar_groups if all(g[0] in summary["variants"][v] for v in vs)]
     width = 0.8 / len(shown)
-    palette = {"none": "0.6", "raw": "tab:gray", "global": "tab:blue", "fine": "tab:orange", "spec": "tab:green"}
+    palette = {"none": "0.6", "raw": "tab:gray", "global": "tab:blue", "fine": "tab:orange", "soft": "tab:red", "spec": "tab:green"}
     colours = [palette[v] for v in vs]
     for k, (split, label, alpha_drop, hatch) in enumerate(shown):
         means = [summary["variants"][v][split]["success_rate"]["mean"] * 100 for v in vs]

@@ -15,6 +15,7 @@ from t3dp_core.models.alignment_losses import (
     global_infonce,
     late_interaction_scores,
     lme,
+    outcome_targets,
     local_alignment_loss,
 )
 
@@ -147,6 +148,61 @@ def test_global_infonce_same_spec_items_are_not_negatives() -> None:
     assert abs(masked.item() - plain.item()) > 1e-3
     # all-distinct ids are the same as no ids
     assert global_infonce(c_tau, c_l, math.log(0.2), torch.arange(4)).item() == pytest.approx(plain.item(), abs=1e-9)
+
+
+def test_outcome_targets_weigh_neighbours_by_distance_and_rows_sum_to_one() -> None:
+    # three demos ending on a line 1 cm and 10 cm apart, and a duplicate of the first
+    o = torch.tensor([[0.30, 0.00, 0.1], [0.31, 0.00, 0.1], [0.40, 0.00, 0.1], [0.30, 0.00, 0.1]])
+    p = outcome_targets(o, 0.03)
+    assert torch.allclose(p.sum(1), torch.ones(4))
+    assert p[0, 0] == pytest.approx(p[0, 3].item())  # a duplicate specification is a positive, not removed
+    assert p[0, 1] > 0.3 * p[0, 0] and p[0, 2] < 0.01 * p[0, 0]  # 1 cm: near-positive, 10 cm: negative
+    # sigma -> 0 gives the one-hot targets of the paper's loss (duplicates shared)
+    sharp = outcome_targets(o, 1e-4)
+    assert torch.allclose(sharp[1], torch.tensor([0.0, 1.0, 0.0, 0.0]), atol=1e-6)
+    with pytest.raises(ValueError, match="sigma"):
+        outcome_targets(o, 0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        outcome_targets(torch.tensor([[float("nan"), 0.0]]), 0.03)
+
+
+def test_soft_global_infonce_matches_hand_computation_and_one_hot_targets_give_the_plain_loss() -> None:
+    g = torch.Generator().manual_seed(3)
+    c_tau = torch.randn(4, 5, generator=g, dtype=torch.float64)
+    c_l = torch.randn(4, 5, generator=g, dtype=torch.float64)
+    t = 0.1
+    targets = outcome_targets(torch.tensor([[0.0], [0.02], [0.5], [0.52]], dtype=torch.float64), 0.02)
+    logits = torch.nn.functional.normalize(c_tau, dim=-1) @ torch.nn.functional.normalize(c_l, dim=-1).t() / t
+    ref = 0.0
+    for b in range(4):
+        for q in range(4):
+            ref -= targets[b, q].item() * (math.log(math.exp(logits[b, q]) / sum(math.exp(logits[b, k]) for k in range(4)))
+                                           + math.log(math.exp(logits[q, b]) / sum(math.exp(logits[k, b]) for k in range(4))))
+    got = global_infonce(c_tau, c_l, math.log(t), targets=targets)
+    assert got.item() == pytest.approx(ref / 8, abs=1e-6)
+    assert global_infonce(c_tau, c_l, math.log(t), targets=torch.eye(4, dtype=torch.float64)).item() == pytest.approx(
+        global_infonce(c_tau, c_l, math.log(t)).item(), abs=1e-9)
+    with pytest.raises(ValueError, match="targets must have shape"):
+        global_infonce(c_tau, c_l, math.log(t), targets=torch.eye(3, dtype=torch.float64))
+
+
+def test_soft_targets_pull_neighbouring_instructions_together() -> None:
+    """Optimising the soft loss from random instruction embeddings makes instructions whose demos ended near each
+    other closer than under the one-hot loss (what lets the text space interpolate)."""
+    c_tau = torch.nn.functional.normalize(torch.randn(6, 8, generator=torch.Generator().manual_seed(0)), dim=-1)
+    outcomes = torch.tensor([[0.0], [0.01], [0.2], [0.21], [0.4], [0.41]])
+
+    def fit(targets):
+        c_l = torch.randn(6, 8, generator=torch.Generator().manual_seed(1)).requires_grad_()
+        opt = torch.optim.Adam([c_l], lr=0.05)
+        for _ in range(300):
+            opt.zero_grad()
+            global_infonce(c_tau, c_l, math.log(0.1), targets=targets).backward()
+            opt.step()
+        e = torch.nn.functional.normalize(c_l.detach(), dim=-1)
+        return float((e[0] @ e[1] + e[2] @ e[3] + e[4] @ e[5]) / 3)
+
+    assert fit(outcome_targets(outcomes, 0.02)) > fit(torch.eye(6)) + 0.2
 
 
 def test_learnable_temperature_gets_gradient_and_is_clamped() -> None:

@@ -116,7 +116,7 @@ def test_refused_policy_output_holds_the_arm_and_is_counted_as_on_the_robot(bund
     bundle = PolicyBundle.load(bundle_path)
     horizon = bundle.config.horizon
 
-    def nan_sample(points, state, cond, generator=None):
+    def nan_sample(points, state, cond, generator=None, denoiser=None):
         return torch.full((points.shape[0], horizon, 7), float("nan"))
 
     monkeypatch.setattr(bundle.policy, "sample", nan_sample)

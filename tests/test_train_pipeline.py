@@ -181,6 +181,30 @@ def test_stage2_and_stage3_resume_continue_from_last(fine_run, toy, tmp_path):
 
 
 @pytest.mark.slow
+def test_soft_stage2_trains_on_the_demos_outcomes_and_its_text_side_conditions_a_policy(fine_run, toy, tmp_path):
+    """The ``soft`` variant (outcome targets): its stage II loss falls from the same stage I, its checkpoint says
+    ``soft`` and differs from ``fine``'s, and stage III trains on it."""
+    from t3dp_core.models.condition import TextConditioner
+    from t3dp_core.training.align import encode_demonstrations, train_align
+
+    out, r = fine_run
+    cfg = tiny_pipeline()
+    feats = encode_demonstrations(toy, toy.episode_indices(split="train")[:2], out / "behavior" / "best")
+    from t3dp_core.kinematics.piper import tool_position
+
+    ep0 = toy.episode(toy.episode_indices(split="train")[0])
+    np.testing.assert_allclose(feats[0].outcome.numpy(), tool_position(ep0.state[-1])[0], atol=1e-6)  # where the demo's tool ended [m]
+    a = train_align(dataset=toy, behavior=out / "behavior" / "best", out=tmp_path / "a",
+                    config=dataclasses.replace(cfg.align, variant="soft"), progress=False)
+    assert a.extra["variant"] == "soft" and a.extra["final_train_loss"] < a.extra["first_train_loss"]
+    text = TextConditioner.load(a.best)
+    assert text.variant.name == "soft" and text.fingerprint != r["align"].extra["fingerprint"]
+    p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p", config=dataclasses.replace(cfg.policy, variant="soft", steps=20),
+                     progress=False)
+    assert PolicyBundle.load(p.extra["bundle"]).meta["variant"] == "soft"
+
+
+@pytest.mark.slow
 def test_no_validation_fraction_trains_stages_2_and_3_on_every_training_demo(fine_run, toy, tmp_path):
     """The ``cpu_all_demos`` budget: nothing held back, the checkpoint is chosen on the training loss."""
     from t3dp_core.training.align import train_align

@@ -10,6 +10,10 @@ Pure torch, no model code. With B paired (trajectory, instruction) items in a ba
   ``lme`` (LME_beta, beta = 1 / match temperature = 1 / 0.05 = 20).
 * ``local_alignment_loss``: the same bidirectional contrastive construction over those scores (temperature 0.07).
 * ``alignment_loss``: L_align = L_global + lambda * L_local with lambda = 0.25.
+* ``outcome_targets``: soft targets for L_global from what the demonstrations did (the ``soft`` variant, not in the
+  paper): item q is a positive of item b in proportion to exp(-|o_b - o_q|^2 / 2 sigma^2), o the demonstration's
+  outcome (where its tool ended, [m]), so the instruction space inherits the distances between behaviours
+  instead of one-hot separation.
 
 Items that share a specification id (``spec_ids``) are duplicates, not negatives: off-diagonal logits between
 them are removed from every softmax denominator, only the diagonal positive is kept.
@@ -47,6 +51,7 @@ __all__ = [
     "late_interaction_scores",
     "local_alignment_loss",
     "alignment_loss",
+    "outcome_targets",
 ]
 
 _DEFAULT_MIN_TEMPERATURE = 0.005
@@ -72,9 +77,11 @@ class AlignmentLossConfig:
     max_temperature: float = _DEFAULT_MAX_TEMPERATURE
     learnable_temperature: bool = True
     chunk_elements: int = _DEFAULT_CHUNK_ELEMENTS
+    #: ``soft`` variant: width sigma of the outcome kernel of :func:`outcome_targets` [m].
+    outcome_sigma_m: float = 0.03
 
     def __post_init__(self) -> None:
-        for name in ("init_temperature", "match_temperature", "local_temperature", "min_temperature"):
+        for name in ("init_temperature", "match_temperature", "local_temperature", "min_temperature", "outcome_sigma_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"AlignmentLossConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.min_temperature <= self.init_temperature <= self.max_temperature:
@@ -246,6 +253,32 @@ def _bidirectional_ce(logits_rows: Tensor, logits_cols: Tensor, dup: Tensor | No
     return 0.5 * (F.cross_entropy(logits_rows, target) + F.cross_entropy(logits_cols.t(), target))
 
 
+def _soft_bidirectional_ce(logits: Tensor, targets: Tensor) -> Tensor:
+    """-(1/2B) sum_b sum_q P[b, q] [log softmax_q(logits[b, :])[q] + log softmax_q(logits[:, b])[q]], P symmetric."""
+    return 0.5 * (-(targets * F.log_softmax(logits, dim=1)).sum(1).mean() - (targets * F.log_softmax(logits.t(), dim=1)).sum(1).mean())
+
+
+def outcome_targets(outcomes: Tensor, sigma: float) -> Tensor:
+    """(B, B) soft targets: row b is softmax_q(-|o_b - o_q|^2 / (2 sigma^2)) over the batch.
+
+    Args:
+        outcomes: (B, K) what each demonstration did (the ``soft`` variant: its tool's final position [m], in
+            ``base_link``); items with the same outcome share their weight, so duplicates of a specification
+            are positives of each other instead of being removed.
+        sigma: kernel width, in the unit of ``outcomes`` (> 0).
+
+    Returns:
+        symmetric-kernel, row-normalised float tensor (each row sums to 1; the diagonal is the largest entry).
+    """
+    _check_batch("outcomes", outcomes, 2)
+    if not sigma > 0.0:
+        raise ValueError(f"outcome_targets: sigma must be > 0, got {sigma}")
+    if not bool(torch.isfinite(outcomes).all()):
+        raise ValueError("outcome_targets: outcomes contain non-finite values")
+    d2 = torch.cdist(outcomes, outcomes).square()
+    return torch.softmax(-d2 / (2.0 * sigma * sigma), dim=1)
+
+
 def _check_batch(name: str, x: Tensor, ndim: int) -> None:
     if x.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dims, got shape {tuple(x.shape)}")
@@ -265,6 +298,7 @@ def global_infonce(
     *,
     min_temperature: float = _DEFAULT_MIN_TEMPERATURE,
     max_temperature: float = _DEFAULT_MAX_TEMPERATURE,
+    targets: Tensor | None = None,
 ) -> Tensor:
     """Bidirectional in-batch InfoNCE over L2-normalised pooled embeddings (paper's L_global).
 
@@ -277,6 +311,8 @@ def global_infonce(
         log_temperature: log(gamma) as a 0-d tensor / float, or a :class:`LearnableTemperature`;
             gamma is clamped to [min_temperature, max_temperature].
         spec_ids: optional (B,) integer specification ids; q != b with the same id are not negatives.
+        targets: optional (B, B) soft targets (:func:`outcome_targets`) replacing the one-hot diagonal; then
+            ``spec_ids`` is not used (duplicates carry their share of the target).
 
     Returns:
         0-d loss tensor.
@@ -288,6 +324,10 @@ def global_infonce(
     gamma = _resolve_temperature(log_temperature, is_log=True, min_t=min_temperature, max_t=max_temperature)
     gamma = gamma.to(device=c_tau.device, dtype=c_tau.dtype)
     logits = F.normalize(c_tau, dim=-1, eps=1e-8) @ F.normalize(c_l, dim=-1, eps=1e-8).t() / gamma
+    if targets is not None:
+        if targets.shape != logits.shape:
+            raise ValueError(f"targets must have shape {tuple(logits.shape)}, got {tuple(targets.shape)}")
+        return _soft_bidirectional_ce(logits, targets.to(device=logits.device, dtype=logits.dtype))
     return _bidirectional_ce(logits, logits, _duplicate_mask(spec_ids, c_tau.shape[0], c_tau.device))
 
 
@@ -435,12 +475,15 @@ def alignment_loss(
     min_temperature: float = _DEFAULT_MIN_TEMPERATURE,
     max_temperature: float = _DEFAULT_MAX_TEMPERATURE,
     chunk_elements: int = _DEFAULT_CHUNK_ELEMENTS,
+    targets: Tensor | None = None,
 ) -> AlignmentLossOutput:
     """L_align = L_global + local_weight * L_local (shapes as in :func:`global_infonce` and
-    :func:`late_interaction_scores`)."""
+    :func:`late_interaction_scores`); ``targets`` (soft, see :func:`outcome_targets`) act on L_global only: the
+    local term stays the paper's."""
     gamma = _resolve_temperature(log_temperature, is_log=True, min_t=min_temperature, max_t=max_temperature)
     g = global_infonce(
-        c_tau, c_l, gamma.log(), spec_ids, min_temperature=min_temperature, max_temperature=max_temperature
+        c_tau, c_l, gamma.log(), spec_ids, min_temperature=min_temperature, max_temperature=max_temperature,
+        targets=targets,
     )
     loc = local_alignment_loss(
         Z, z_mask, E, e_mask, beta=beta, temperature=local_temperature, spec_ids=spec_ids,
@@ -452,7 +495,7 @@ def alignment_loss(
 class AlignmentLoss(nn.Module):
     """The alignment objective with its learnable global temperature (a module so the optimiser sees gamma).
 
-    ``forward(c_tau, c_l, Z, z_mask, E, e_mask, *, spec_ids=None) -> AlignmentLossOutput``; shapes as in
+    ``forward(c_tau, c_l, Z, z_mask, E, e_mask, *, spec_ids=None, targets=None) -> AlignmentLossOutput``; shapes as in
     :func:`alignment_loss`.
     """
 
@@ -476,10 +519,11 @@ class AlignmentLoss(nn.Module):
         e_mask: Tensor | None,
         *,
         spec_ids: Tensor | None = None,
+        targets: Tensor | None = None,
     ) -> AlignmentLossOutput:
         cfg = self.config
         return alignment_loss(
-            c_tau, c_l, Z, z_mask, E, e_mask, self.temperature,
+            c_tau, c_l, Z, z_mask, E, e_mask, self.temperature, targets=targets,
             spec_ids=spec_ids, beta=cfg.beta, local_temperature=cfg.local_temperature,
             local_weight=cfg.local_weight, min_temperature=cfg.min_temperature,
             max_temperature=cfg.max_temperature, chunk_elements=cfg.chunk_elements,

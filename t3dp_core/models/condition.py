@@ -8,6 +8,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``raw``    | pretrained            | nothing                           | masked-mean pooled tokens (D_enc, 384 for MiniLM) |
 | ``global`` | pretrained + LoRA     | LoRA + projection, L_global       | projected pooled tokens (256) |
 | ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
+| ``soft``   | pretrained + LoRA     | as ``fine``, L_global with soft targets from the demos' outcomes | projected pooled tokens (256) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -15,6 +16,11 @@ parser (:meth:`t3dp_core.tasks.TaskSpec.parse_instruction`) and hands the policy
 linearly, hence smoothly, with the target. Every results table reports it beside the language variants so that
 execution failures (the oracle fails too) and representation failures (only language fails) are told apart.
 The tiling only gives the few numbers the weight of a wide condition in the FiLM layers.
+
+``soft`` is a method beyond the paper aimed at interpolation: one-hot contrastive targets push every training
+instruction away from every other (the text space then separates the 17 training targets but does not order
+them, and an unseen instruction lands anywhere between); soft targets from where the demonstrations ended make
+neighbouring instructions neighbouring conditions. It still reads only language at run time.
 
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
 variants, ``text.safetensors`` (LoRA + projection tensors).

@@ -17,6 +17,8 @@ class Variant:
     projected: bool
     #: The condition is the parsed specification (the oracle), not text.
     reads_spec: bool = False
+    #: Stage II's L_global uses soft targets from the demonstrations' outcomes (``soft``; not in the paper).
+    soft_targets: bool = False
 
     @property
     def needs_behavior(self) -> bool:
@@ -30,6 +32,9 @@ VARIANTS: dict[str, Variant] = {
     "raw": Variant("raw", uses_text=True, trains_text=False, local_loss=False, projected=False),
     "global": Variant("global", uses_text=True, trains_text=True, local_loss=False, projected=True),
     "fine": Variant("fine", uses_text=True, trains_text=True, local_loss=True, projected=True),
+    # beyond the paper: fine whose global term pulls together instructions whose demonstrations ended near each
+    # other (the text space inherits the distances between behaviours, so it can interpolate between them)
+    "soft": Variant("soft", uses_text=True, trains_text=True, local_loss=True, projected=True, soft_targets=True),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 

@@ -5,7 +5,9 @@
 Each training demonstration is encoded ONCE by the frozen stage I encoder (full trajectory): its pooled
 embedding c_tau and its state + action hidden states Z (reward tokens excluded). A step draws a batch of
 (trajectory, instruction) pairs; two demos of the same specification are not negatives of each other.
-``global`` optimises L_global; ``fine`` optimises L_global + 0.25 L_local. ``raw`` and ``none`` train nothing
+``global`` optimises L_global; ``fine`` optimises L_global + 0.25 L_local; ``soft`` (not in the paper) is ``fine``
+with soft L_global targets from the demonstrations' outcomes (where each one's tool ended: two demos that end
+2 cm apart are near-positives, 20 cm apart negatives; see ``outcome_targets``). ``raw`` and ``none`` train nothing
 and just write their text checkpoint, so every variant has one. Validation: the same loss on held-back
 training demos; the best text checkpoint is kept in ``OUT/best``.
 """
@@ -25,7 +27,8 @@ from tqdm import tqdm
 from t3dp_core.checkpoint import load_weights, read_checkpoint
 from t3dp_core.config import save_config
 from t3dp_core.data import DemoDataset
-from t3dp_core.models.alignment_losses import AlignmentLoss, AlignmentLossConfig, global_infonce
+from t3dp_core.kinematics.piper import tool_position
+from t3dp_core.models.alignment_losses import AlignmentLoss, AlignmentLossConfig, global_infonce, outcome_targets
 from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
 from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
 from t3dp_core.models.text_encoder import TextEncoderConfig
@@ -63,6 +66,7 @@ class BehaviorFeatures:
     Z: torch.Tensor  # (2T, 256) state + action hidden states, temporal order
     instruction: str
     spec_id: int
+    outcome: torch.Tensor  # (3,) the tool point at the demonstration's last frame [m], in base_link
 
 
 def encode_demonstrations(dataset: DemoDataset, episodes: list[int], behavior_dir: str | Path, *, progress: bool = False) -> list[BehaviorFeatures]:
@@ -83,7 +87,9 @@ def encode_demonstrations(dataset: DemoDataset, episodes: list[int], behavior_di
             normalizer.normalize("reward", ep.reward[:, None])[:, 0],
         )
         spec_id = ep.meta.spec_id if ep.meta.spec_id >= 0 else specs.setdefault((ep.meta.task, ep.meta.spec), len(specs))
-        feats.append(BehaviorFeatures(out.embedding[0], out.state_action_hidden[0][out.state_action_mask[0]], ep.meta.instruction, int(spec_id)))
+        outcome = torch.as_tensor(tool_position(ep.state[-1])[0], dtype=torch.float32)
+        feats.append(BehaviorFeatures(out.embedding[0], out.state_action_hidden[0][out.state_action_mask[0]], ep.meta.instruction, int(spec_id),
+                                      outcome))
     return feats
 
 
@@ -98,21 +104,26 @@ def _batch(feats: list[BehaviorFeatures]) -> tuple[torch.Tensor, torch.Tensor, t
 
 
 class AlignmentObjective(torch.nn.Module):
-    """L_global (``global``) or L_global + w L_local (``fine``) over a batch of frozen features."""
+    """L_global (``global``) or L_global + w L_local (``fine``; ``soft``: with outcome targets on L_global) over a
+    batch of frozen features."""
 
     def __init__(self, config: AlignTrainConfig) -> None:
         super().__init__()
-        self.local = get_variant(config.variant).local_loss
+        variant = get_variant(config.variant)
+        self.local = variant.local_loss
+        self.soft = variant.soft_targets
         self.loss = AlignmentLoss(config.loss)
 
     def forward(self, conditioner: TextConditioner, feats: list[BehaviorFeatures]) -> dict[str, torch.Tensor]:
         c_tau, Z, z_mask, spec_ids = _batch(feats)
+        cfg = self.loss.config
+        targets = outcome_targets(torch.stack([f.outcome for f in feats]), cfg.outcome_sigma_m) if self.soft else None
         text = conditioner.encoder.encode([f.instruction for f in feats])
         if self.local:
-            out = self.loss(c_tau, text.pooled_proj, Z, z_mask, text.tokens_proj, text.mask, spec_ids=spec_ids)
+            out = self.loss(c_tau, text.pooled_proj, Z, z_mask, text.tokens_proj, text.mask, spec_ids=spec_ids, targets=targets)
             return {"total": out.total, "global": out.global_loss, "local": out.local_loss}
-        cfg = self.loss.config
-        g = global_infonce(c_tau, text.pooled_proj, self.loss.temperature, spec_ids, min_temperature=cfg.min_temperature, max_temperature=cfg.max_temperature)
+        g = global_infonce(c_tau, text.pooled_proj, self.loss.temperature, spec_ids, min_temperature=cfg.min_temperature,
+                           max_temperature=cfg.max_temperature, targets=targets)
         return {"total": g, "global": g}
 
 
