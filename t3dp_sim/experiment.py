@@ -144,7 +144,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     Finished runs (``result.json``) and finished training (``trained.json``) are reused, so an interrupted
     call resumes, and a call with more seeds only runs the new ones.
     """
-    from t3dp_core.analysis.geometry import specification_geometry
+    from t3dp_core.analysis.geometry import condition_geometry
     from t3dp_core.analysis.probe import same_state_probe
     from t3dp_core.models.condition import TextConditioner, get_variant
     from t3dp_core.training.align import train_align
@@ -231,11 +231,8 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
                                       "stage2_loss": stage2_losses(run)}
             if variant != "none":
                 cond = TextConditioner.load(run / "align" / "best")
-                emb = np.stack([cond.embed(i) for i in instructions])
-                train_specs = get_task(task).splits()["train"]
-                train_emb = np.stack([cond.embed(get_task(task).format_instruction(s)) for s in train_specs])
-                record["geometry"] = specification_geometry(heldout, emb, train_specs=train_specs, train_embeddings=train_emb)
-                record["probe_condition"] = emb.tolist()
+                record["geometry"] = condition_geometry(cond.embed, task=task, split="heldout")
+                record["probe_condition"] = np.stack([cond.embed(i) for i in instructions]).tolist()
             _save_json(result_path, record)
             runs[variant].append(record)
     probe_conditions: dict[str, np.ndarray | None] = {"state_only": None}

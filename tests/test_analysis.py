@@ -127,3 +127,22 @@ def test_sim_compare_reads_reports_and_pairs_them_per_specification(tmp_path, ca
     (tmp_path / "junk.json").write_text("{}")
     assert cli(["sim", "compare", str(tmp_path / "junk.json")]) == 1
     assert "not a t3dp sim eval --json report" in capsys.readouterr().err
+
+
+def test_bundle_geometry_reads_a_text_side_on_a_split_and_refuses_what_it_cannot_embed(tmp_path, capsys):
+    """``t3dp bundle geometry``: the oracle's text side (the parsed numbers, linear in the target) reads the dev
+    targets back almost exactly; a folder without a text side or a task is a one-line error with exit 1."""
+    import json
+
+    from t3dp.cli import main as cli
+    from t3dp_core.models.condition import build_conditioner
+
+    build_conditioner("spec", task="move_pill_bottle").save(tmp_path / "text")
+    assert cli(["bundle", "geometry", str(tmp_path / "text"), "--task", "move_pill_bottle", "--split", "dev", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["variant"] == "spec" and report["split"] == "dev" and report["specifications"] == 10
+    assert report["readout_cm"] < 0.1 and report["spearman"] > 0.5  # cosine distances of a linear code: ordered, not equal
+    assert cli(["bundle", "geometry", str(tmp_path / "text")]) == 1  # no bundle.json: the task must be named
+    assert "--task" in capsys.readouterr().out
+    assert cli(["bundle", "geometry", str(tmp_path), "--task", "move_pill_bottle"]) == 1
+    assert "text.json" in capsys.readouterr().err

@@ -1,6 +1,8 @@
-"""``t3dp bundle info B``: what a deployable bundle holds (task, variant, fingerprint, sizes).
+"""``t3dp bundle info B``: what a deployable bundle holds (task, variant, fingerprint, sizes);
+``t3dp bundle geometry B``: how its text side lays out a split's specifications.
 
     t3dp bundle info runs/pill/policy_fine/bundle [--json]
+    t3dp bundle geometry runs/pill/align_fine/best --task move_pill_bottle --split dev [--json]
 """
 
 from __future__ import annotations
@@ -17,6 +19,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("path")
     info.add_argument("--json", action="store_true")
     info.set_defaults(func=_info)
+    geo = bsub.add_parser("geometry", help="Spearman, kNN@3 and the read-out error [cm] of a text side's conditions on a split",
+                          description="The conditions a bundle's (or a stage II checkpoint's) text side gives the instructions "
+                                      "of a split: Spearman between specification and condition distances, kNN@3, and the "
+                                      "read-out error (a ridge fit on the training instructions, scored on the split) [cm].")
+    geo.add_argument("path", help="a bundle folder or a text checkpoint folder (text.json)")
+    geo.add_argument("--task", default=None, help="the task whose instructions are embedded (default: the bundle's)")
+    geo.add_argument("--split", default="dev", choices=("train", "dev", "heldout"))
+    geo.add_argument("--json", action="store_true")
+    geo.set_defaults(func=_geometry)
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -28,4 +39,34 @@ def _info(args: argparse.Namespace) -> int:
         return 0
     for k, v in info.items():
         print(f"{k:>16}: {v}")
+    return 0
+
+
+def _geometry(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from t3dp_core.analysis.geometry import condition_geometry
+    from t3dp_core.checkpoint import read_json
+    from t3dp_core.models.condition import TextConditioner
+    from t3dp_core.tasks import TASKS
+
+    path = Path(args.path)
+    task = args.task
+    if task is None and (path / "bundle.json").is_file():
+        task = read_json(path / "bundle.json").get("task")
+    if task not in TASKS:
+        print(f"error: {path}: name the task with --task ({', '.join(TASKS)})" if task is None else
+              f"error: unknown task {task!r}; choose from {', '.join(TASKS)}")
+        return 1
+    cond = TextConditioner.load(path)
+    if cond.cond_dim == 0:
+        print(f"error: {path}: variant {cond.variant.name!r} gives no condition")
+        return 1
+    report = {"path": str(path), "variant": cond.variant.name, "fingerprint": cond.fingerprint, "task": task, "split": args.split,
+              **condition_geometry(cond.embed, task=task, split=args.split)}
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    for k, v in report.items():
+        print(f"{k:>16}: {v:.3f}" if isinstance(v, float) else f"{k:>16}: {v}")
     return 0

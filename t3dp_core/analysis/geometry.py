@@ -12,9 +12,15 @@
   kNN only ask whether distances are ordered alike.
 
     report = specification_geometry(specs (K, d), embeddings (K, D), train_specs=(N, d), train_embeddings=(N, D))
+    report = condition_geometry(embed, task="move_pill_bottle", split="dev")   # embed: instruction -> condition
+
+``t3dp bundle geometry BUNDLE_OR_TEXT_DIR --split dev`` prints the same for a bundle's (or a stage II checkpoint's)
+text side, so a representation can be judged minutes after stage II, before stage III is trained.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import numpy as np
 from scipy.stats import spearmanr
@@ -61,3 +67,22 @@ def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int 
     if train_specs is not None and train_embeddings is not None:
         out["readout_cm"] = specification_readout_cm(train_specs, train_embeddings, specs, embeddings)
     return out
+
+
+def condition_geometry(embed: Callable[[str], np.ndarray], *, task: str, split: str, k: int = 3) -> dict[str, float]:
+    """:func:`specification_geometry` of the conditions ``embed`` gives the task's instructions of ``split`` (the
+    read-out fitted on the training split's instructions). ``embed``: instruction -> condition vector, e.g.
+    :meth:`t3dp_core.models.condition.TextConditioner.embed`."""
+    from t3dp_core.tasks import get_task
+
+    spec = get_task(task)
+    splits = spec.splits()
+    if split not in splits:
+        raise ValueError(f"unknown split {split!r}; choose from {', '.join(splits)}")
+
+    def conditions(specs: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(embed(spec.format_instruction(s)), float).reshape(-1) for s in specs])
+
+    train = splits["train"]
+    return specification_geometry(splits[split], conditions(splits[split]), k=k, train_specs=train,
+                                  train_embeddings=conditions(train))
