@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from t3dp_core.paths import PARAMS_FILE
-from t3dp_nodes.bench_soak import (
+from t3dp_nodes.bench.soak import (
     SUPERVISOR,
     SimWallClock,
     StatusCounter,
@@ -139,7 +139,7 @@ def test_rss_and_the_node_of_a_process_come_from_proc():
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_a_short_soak_reports_memory_commands_errors_and_latency(tmp_path):
-    from t3dp_nodes.bench_graph import make_untrained_bundle
+    from t3dp_nodes.bench.graph import make_untrained_bundle
 
     bundle = make_untrained_bundle(tmp_path / "none", task="move_pill_bottle", variant="none", down_dims=(16, 32))
     doc = yaml.safe_load(PARAMS_FILE.read_text())

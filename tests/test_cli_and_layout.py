@@ -144,7 +144,7 @@ def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
     import shutil
 
     from t3dp.cli import main
-    from t3dp_nodes.bench_graph import make_untrained_bundle
+    from t3dp_nodes.bench.graph import make_untrained_bundle
 
     good = make_untrained_bundle(tmp_path / "good", task="reach", variant="none", down_dims=(16, 32))
     cases = {}

@@ -266,7 +266,7 @@ def test_runtime_imports_no_diffusers_and_the_policy_node_no_transformers() -> N
     """Loading (bundle) and training (stage III, its bench) a policy imports neither diffusers nor torch._dynamo
     (which diffusers pulled in); the policy node's bundle load (text side deferred) imports no transformers either,
     so a restarted policy node is back quickly. The text side still loads when asked for."""
-    code = ("import sys; import t3dp_core.bundle, t3dp_core.training.policy, t3dp_core.training.bench, t3dp_core.models.dp3; "
+    code = ("import sys; import t3dp_core.bundle, t3dp_core.training.policy, t3dp_core.bench.training, t3dp_core.models.dp3; "
             "from t3dp_nodes.policy_node import load_bundle; b = load_bundle(t3dp_core.paths.SHIPPED_BUNDLE); "
             "bad = [m for m in ('diffusers', 'torch._dynamo', 'transformers') if m in sys.modules]; print(bad); "
             "assert b.config.cond_dim == 256 and b.condition('move the pill bottle to x 30 cm, y 5 cm').shape == (256,); "

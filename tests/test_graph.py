@@ -2,7 +2,7 @@
 
 In-process rclpy on a random localhost domain (tests/conftest.py). One rclpy context per module; each test
 builds its nodes, spins a SingleThreadedExecutor (what the nodes run under) in a background thread and tears everything down. Bundles are
-untrained (``t3dp_nodes.bench_graph.make_untrained_bundle``): the graph's plumbing does not depend on weights.
+untrained (``t3dp_nodes.bench.graph.make_untrained_bundle``): the graph's plumbing does not depend on weights.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from t3dp_core.kinematics.piper import READY_Q  # noqa: E402
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER  # noqa: E402
 from t3dp_nodes import qos  # noqa: E402
 from t3dp_nodes.bag_tools import BagPlayer, BagRecorder  # noqa: E402
-from t3dp_nodes.bench_graph import make_untrained_bundle, write_twin_bag  # noqa: E402
+from t3dp_nodes.bench.graph import make_untrained_bundle, write_twin_bag  # noqa: E402
 from t3dp_nodes.runner import make_executor  # noqa: E402
 from t3dp_nodes.bridge_node import BridgeNode  # noqa: E402
 from t3dp_nodes.codecs import (  # noqa: E402

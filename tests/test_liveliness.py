@@ -271,7 +271,7 @@ def test_bridge_says_when_a_node_leaves_cleanly_and_watches_only_what_it_is_told
 # ------------------------------------------------------------------------------------------------ policy
 @pytest.mark.slow
 def test_policy_reports_a_killed_perception_within_1_s(ctx, tmp_path, torch_one_thread):
-    from t3dp_nodes.bench_graph import make_untrained_bundle
+    from t3dp_nodes.bench.graph import make_untrained_bundle
     from t3dp_nodes.policy_node import PolicyNode
 
     bundle = make_untrained_bundle(tmp_path / "none", task="reach", variant="none", down_dims=(16, 32))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from t3dp_core.bench_policy import bench_policy
+from t3dp_core.bench.policy import bench_policy
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.models.dp3 import (
     PRESETS,

@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from t3dp_core.paths import PARAMS_FILE, TWIN_CALIBRATION_FILE
-from t3dp_nodes.bench_graph import make_untrained_bundle
+from t3dp_nodes.bench.graph import make_untrained_bundle
 from t3dp_nodes.graph import episode_from_status, file_params
 from t3dp_nodes.supervisor import RestartBudget, describe_exit
 

@@ -34,7 +34,7 @@ def _preprocess_args(p: argparse.ArgumentParser) -> None:
 def _preprocess(args: argparse.Namespace) -> dict:
     from t3dp_core.calibration import load_calibration
     from t3dp_core.calibration.defaults import twin_calibration
-    from t3dp_core.pointcloud.bench import bench_preprocess, pin_to_one_core
+    from t3dp_core.bench.preprocess import bench_preprocess, pin_to_one_core
 
     if args.iters < 100:
         raise CommandError("--iters must be >= 100")
@@ -53,8 +53,8 @@ def _language_args(p: argparse.ArgumentParser) -> None:
 
 @bench("language", "one instruction through the (LoRA) text encoder", _language_args)
 def _language(args: argparse.Namespace) -> dict:
-    from t3dp_core.models.bench_language import bench_language
-    from t3dp_core.pointcloud.bench import pin_to_one_core
+    from t3dp_core.bench.language import bench_language
+    from t3dp_core.bench.preprocess import pin_to_one_core
 
     cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
     return {**bench_language(model=args.model, iters=args.iters, threads=args.threads), "cpu": cpu}
@@ -69,9 +69,9 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
 
 @bench("policy", "one 10-step DDIM action chunk of the DP3 policy", _policy_args)
 def _policy(args: argparse.Namespace) -> dict:
-    from t3dp_core.bench_policy import bench_policy
+    from t3dp_core.bench.policy import bench_policy
     from t3dp_core.models.dp3 import PRESETS
-    from t3dp_core.pointcloud.bench import pin_to_one_core
+    from t3dp_core.bench.preprocess import pin_to_one_core
 
     if args.preset not in PRESETS:
         raise CommandError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
@@ -93,8 +93,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
 @bench("train", "stage III training throughput [samples/s]: the optimised step against the plain one", _train_args)
 def _train(args: argparse.Namespace) -> dict:
     from t3dp_core.models.dp3 import PRESETS
-    from t3dp_core.pointcloud.bench import pin_to_one_core
-    from t3dp_core.training.bench import bench_train
+    from t3dp_core.bench.preprocess import pin_to_one_core
+    from t3dp_core.bench.training import bench_train
 
     if args.preset not in PRESETS:
         raise CommandError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
@@ -139,7 +139,7 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
 
 @bench("graph", "a bag replayed at 30 Hz through perception + policy: cloud stamp -> chunk latency", _graph_args)
 def _graph(args: argparse.Namespace) -> dict:
-    from t3dp_nodes.bench_graph import bench_graph
+    from t3dp_nodes.bench.graph import bench_graph
 
     if args.rate_hz <= 0 or args.frames < 3 or (args.loops is not None and args.loops < 1) or args.duration_s <= 0:
         raise CommandError("--rate-hz and --duration-s must be > 0, --frames >= 3 and --loops >= 1")
@@ -170,7 +170,7 @@ def _soak_args(p: argparse.ArgumentParser) -> None:
 @bench("soak", "the twin graph as t3dp up --twin runs it, for --minutes: RSS growth per process, commands, "
                "status errors, restarts, latency over time", _soak_args)
 def _soak(args: argparse.Namespace) -> dict:
-    from t3dp_nodes.bench_soak import BenchSoakError, bench_soak
+    from t3dp_nodes.bench.soak import BenchSoakError, bench_soak
     from t3dp_nodes.graph import DEFAULT_PARAMS_FILE
 
     try:

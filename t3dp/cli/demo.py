@@ -71,8 +71,8 @@ def _prepare_out(out: Path) -> None:
 def _preprocessing(out: Path) -> None:
     from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE, twin_calibration
     from t3dp_core.pointcloud import CloudPreprocessor, xyz_view
-    from t3dp_core.pointcloud.bench import ARM_PROXY, bench_preprocess
-    from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, scene_cloud
+    from t3dp_core.bench.preprocess import bench_preprocess
+    from t3dp_core.pointcloud.synthetic import ARM_PROXY, DEFAULT_OBJECTS, scene_cloud
     from t3dp_core.viz import RerunRecorder
 
     calib = twin_calibration()

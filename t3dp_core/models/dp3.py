@@ -221,7 +221,7 @@ class PolicyTrainConfig:
 
 #: Named architecture presets. ``paper``: DP3's U-Net widths (262 M parameters with cond_dim 256).
 #: ``cpu``: sized so one 10-step DDIM chunk (batch 1) runs in <= 30 ms p50 on one CPU core
-#: (``t3dp_core.bench_policy``; 2.3 M parameters). Measured with torch.set_num_threads(1) on the 2-core
+#: (``t3dp_core.bench.policy``; 2.3 M parameters). Measured with torch.set_num_threads(1) on the 2-core
 #: Xeon dev VM (AVX-512, load ~0.7), p50 / p99: (32, 64, 128) 21.7 / 22.3 ms, (48, 96, 192) 28.5 / 29.3 ms
 #: (no margin), (64, 128, 256) 37.3 / 38.9 ms, (128, 256, 512) ~134 ms; paper preset ~1.45 s. At batch 1 and horizon 16 the step is bound by weight
 #: traffic and per-op overhead, not FLOPs; ~3 ms of each chunk is the point encoder (2 x 512 points).

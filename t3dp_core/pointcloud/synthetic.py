@@ -71,6 +71,14 @@ DEFAULT_OBJECTS: tuple[Cylinder | Box, ...] = (
     Box(lo=(0.22, -0.12, 0.0), hi=(0.30, -0.09, 0.03)),
 )
 
+#: A coarse arm above the workspace (upper arm, forearm, wrist and gripper boxes) [m, base_link], so the crop
+#: holds what it holds on the robot: the objects plus the arm.
+ARM_PROXY: tuple[Box, ...] = (
+    Box(lo=(0.10, -0.035, 0.20), hi=(0.30, 0.035, 0.26)),
+    Box(lo=(0.27, -0.03, 0.12), hi=(0.31, 0.03, 0.22)),
+    Box(lo=(0.26, -0.07, 0.06), hi=(0.32, 0.07, 0.12)),
+)
+
 TABLE_HALF_EXTENT = (0.2, 0.8, -0.6, 0.6)  # x_min, x_max, y_min, y_max [m] of the table top
 FLOOR_Z = -0.75
 

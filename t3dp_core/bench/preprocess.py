@@ -15,15 +15,7 @@ import numpy as np
 from t3dp_core.calibration import Calibration
 from t3dp_core.pointcloud.layout import xyz_view
 from t3dp_core.pointcloud.preprocess import CloudPreprocessor, PreprocessConfig
-from t3dp_core.pointcloud.synthetic import DEFAULT_OBJECTS, Box, scene_cloud
-
-#: A coarse arm above the workspace (upper arm, forearm, wrist and gripper boxes) [m, base_link], so the crop
-#: holds what it holds on the robot: the objects plus the arm.
-ARM_PROXY: tuple[Box, ...] = (
-    Box(lo=(0.10, -0.035, 0.20), hi=(0.30, 0.035, 0.26)),
-    Box(lo=(0.27, -0.03, 0.12), hi=(0.31, 0.03, 0.22)),
-    Box(lo=(0.26, -0.07, 0.06), hi=(0.32, 0.07, 0.12)),
-)
+from t3dp_core.pointcloud.synthetic import ARM_PROXY, DEFAULT_OBJECTS, scene_cloud
 
 
 def percentiles_ms(samples_s: list[float]) -> dict[str, float]:

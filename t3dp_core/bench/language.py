@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from t3dp_core.pointcloud.bench import percentiles_ms, time_calls
+from t3dp_core.bench.preprocess import percentiles_ms, time_calls
 
 #: Issue "Speed where users feel it": a new instruction's embedding on one core (a repeated one is cached by the
 #: language node, ~0 ms).

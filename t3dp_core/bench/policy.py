@@ -1,7 +1,7 @@
 """Latency of one policy inference (a full ``num_inference_steps`` DDIM sample on batch 1): the optimised
 path the robot runs against DP3's plain one, in the same run.
 
-    >>> from t3dp_core.bench_policy import bench_policy
+    >>> from t3dp_core.bench.policy import bench_policy
     >>> bench_policy(preset="cpu", iters=20)  # doctest: +SKIP
     {'preset': 'cpu', 'p50_ms': ..., 'baseline_p50_ms': ..., 'speedup': ..., ...}
 

@@ -100,7 +100,7 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
         for path in rates:
             kw = {"path": path, "preset": preset, "batch_size": batch_size, "steps": steps, "warmup": warmup,
                   "threads": threads, "precision": precision, "seed": r}
-            out = subprocess.run([sys.executable, "-m", "t3dp_core.training.bench", json.dumps(kw)], check=True,
+            out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
                                  capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
             rates[path].append(float(out.stdout.strip().splitlines()[-1]))
     base, opt = float(np.median(rates["baseline"])), float(np.median(rates["optimised"]))

@@ -115,7 +115,7 @@ def make_untrained_bundle(directory: str | os.PathLike, *, task: str = "move_pil
     normalizer = MinMaxNormalizer({"state": (lo, hi), "action": (lo, hi)})
     return write_bundle(directory, conditioner=conditioner, policy=policy, normalizer=normalizer, task=task,
                         control_period_s=control_period_s,
-                        extra={"untrained": True, "preset": preset, "made_by": "t3dp_nodes.bench_graph"})
+                        extra={"untrained": True, "preset": preset, "made_by": "t3dp_nodes.bench.graph"})
 
 
 # ------------------------------------------------------------------------------------------------ bag

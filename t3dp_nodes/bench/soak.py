@@ -69,7 +69,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from t3dp_core.paths import PARAMS_FILE, SHIPPED_BUNDLE
-from t3dp_nodes.bench_graph import latency_stats, process_cpu_s, process_handle, trend_ms
+from t3dp_nodes.bench.graph import latency_stats, process_cpu_s, process_handle, trend_ms
 from t3dp_nodes.status import StatusFormatError, default_key, parse_status
 from t3dp_nodes.transport import use_shm_profile
 
