@@ -90,7 +90,8 @@ class GraphOptions:
     """What ``t3dp up`` takes (see the module doc).
 
     config: params file (``/**/<node>:`` sections); None = node defaults only.
-    bundle: policy bundle folder; None = the params file's ``policy.bundle``.
+    bundle: policy bundle folder; None = the params file's ``policy.bundle`` (with the twin and none named there: the
+        shipped bundle when it was trained on the twin's task).
     twin: task of the twin to run (None: real sensors / driver).
     instruction: published on ``/t3dp/instruction`` (and the twin's target when given).
     duration_s: wall-time limit of the run after bring-up [s]; 0 = none.
@@ -258,9 +259,33 @@ def file_params(config: Path | None, node: str) -> dict[str, Any]:
 def run_graph(options: GraphOptions, *, log: Callable[[str], None] = print,
               stop: threading.Event | None = None) -> GraphResult:
     """Bring the graph up, run it, take it down (see the module doc). ``stop`` ends the run when set."""
+    options = _with_default_bundle(options, log=log)
     if options.single_process:
         return _run_single_process(options, log=log, stop=stop)
     return _run_processes(options, log=log, stop=stop)
+
+
+def _with_default_bundle(options: GraphOptions, *, log: Callable[[str], None]) -> GraphOptions:
+    """With the twin and no bundle named anywhere (``--bundle``, an override, the params file): the shipped bundle
+    when it was trained on the twin's task (said in one line); otherwise ``options`` unchanged (the bring-up
+    then refuses with "no bundle")."""
+    from dataclasses import replace
+
+    from t3dp_core.paths import SHIPPED_BUNDLE
+
+    if options.twin is None or options.bundle or options.overrides.get("policy", {}).get("bundle"):
+        return options
+    config = Path(options.config) if options.config is not None else None
+    if config is not None and config.is_file() and file_params(config, "policy").get("bundle"):
+        return options
+    try:
+        shipped_task = json.loads((SHIPPED_BUNDLE / "bundle.json").read_text()).get("task")
+    except (OSError, ValueError):
+        return options
+    if shipped_task != options.twin:
+        return options
+    log(f"no bundle named: the shipped one for {options.twin} ({SHIPPED_BUNDLE})")
+    return replace(options, bundle=str(SHIPPED_BUNDLE))
 
 
 # ------------------------------------------------------------------------------------------------ processes

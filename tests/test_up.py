@@ -323,3 +323,21 @@ def test_a_spare_prepares_what_its_params_files_name_and_the_promoted_node_takes
     assert policy_node.load_bundle(bundle_dir).warmed == 0 and len(loads) == 4  # loaded afresh, not the spare's
     policy_node.standby(["--params-file", str(first)])  # no policy bundle named: nothing to prepare
     assert len(loads) == 4
+
+
+def test_up_with_the_twin_and_no_bundle_runs_the_shipped_one_for_its_task_only(tmp_path):
+    """``t3dp up --twin move_pill_bottle`` needs no --bundle: the shipped bundle was trained on that task; for another
+    task, or where a bundle is named (--bundle, an override, the params file), nothing is chosen for the user."""
+    from t3dp_core.paths import SHIPPED_BUNDLE
+    from t3dp_nodes.graph import GraphOptions, _with_default_bundle
+
+    said: list[str] = []
+    got = _with_default_bundle(GraphOptions(twin="move_pill_bottle"), log=said.append)
+    assert Path(got.bundle) == SHIPPED_BUNDLE and len(said) == 1 and "shipped" in said[0]
+    for options in (GraphOptions(twin="reach"), GraphOptions(), GraphOptions(twin="move_pill_bottle", bundle="mine"),
+                    GraphOptions(twin="move_pill_bottle", overrides={"policy": {"bundle": "mine"}})):
+        assert _with_default_bundle(options, log=said.append) == options
+    params = tmp_path / "params.yaml"
+    params.write_text("/**/policy:\n  ros__parameters:\n    bundle: mine\n")
+    options = GraphOptions(twin="move_pill_bottle", config=params)
+    assert _with_default_bundle(options, log=said.append) == options and len(said) == 1

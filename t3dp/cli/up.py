@@ -31,7 +31,8 @@ from t3dp.cli import CommandError
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="bring up the ROS 2 graph, a supervised process per node (optionally with the twin)")
     p.add_argument("--config", default=None, help="params file (default: the shipped config/params.yaml, t3dp_core.paths.PARAMS_FILE)")
-    p.add_argument("--bundle", default=None, help="policy bundle folder (default: policy.bundle of the params file)")
+    p.add_argument("--bundle", default=None, help="policy bundle folder (default: policy.bundle of the params file; with "
+                   "--twin move_pill_bottle and none named, the shipped bundle)")
     p.add_argument("--twin", default=None, metavar="TASK", help="run the MuJoCo twin of TASK instead of the robot")
     p.add_argument("--instruction", default=None, help="instruction to publish (and the twin's target)")
     p.add_argument("--duration", type=float, default=0.0, help="wall seconds to run (default: until the twin's "
