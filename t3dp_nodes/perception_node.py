@@ -56,7 +56,7 @@ from t3dp_core.observation import Observation
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, CloudPreprocessor, PreprocessConfig
 from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES
-from t3dp_core.deploy.perception import PerceptionLogic, PerceptionResult, StaleStateError
+from t3dp_core.deploy.perception import DEFAULT_MAX_STATE_AGE_MS, PerceptionLogic, PerceptionResult, StaleStateError
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
@@ -97,9 +97,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     DRIVER_JOINT_NAMES_PARAM,
     ParamSpec("calibration_file", "", "calibration YAML: base_link <- camera + workspace (t3dp calib); "
               "unset: refused, except with use_sim_time (the twin's camera)", check=existing_file(allow_empty=True)),
-    ParamSpec("max_state_age_ms", 100.0, "largest |joint state stamp - cloud stamp| paired [ms]",
+    ParamSpec("max_state_age_ms", DEFAULT_MAX_STATE_AGE_MS, "largest |joint state stamp - cloud stamp| paired [ms]",
               check=as_float(lo=0.0, hi=10_000.0, lo_open=True)),
-    ParamSpec("num_points", 512, "points per observation (must match the policy)", check=as_int(lo=1, hi=65536)),
+    ParamSpec("num_points", PreprocessConfig.num_points, "points per observation (must match the policy)", check=as_int(lo=1, hi=65536)),
     ParamSpec("min_points", PreprocessConfig.min_points, "fewer points in the workspace is a rejected cloud",
               check=as_int(lo=1, hi=65536)),
     ParamSpec("voxel_size", PreprocessConfig.voxel_size, "voxel pre-filter edge [m], 0 = off",

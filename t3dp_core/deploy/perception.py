@@ -34,6 +34,10 @@ class PerceptionResult:
     state_problem: StaleStateError | None
 
 
+#: Largest |joint state stamp - cloud stamp| paired by default [ms] (the perception node's ``max_state_age_ms``).
+DEFAULT_MAX_STATE_AGE_MS = 100.0
+
+
 class PerceptionLogic:
     """Pairs clouds with joint states and runs the preprocessor; ROS-free.
 
@@ -46,7 +50,7 @@ class PerceptionLogic:
         self,
         preprocessor: CloudPreprocessor,
         *,
-        max_state_age_ms: float = 100.0,
+        max_state_age_ms: float = DEFAULT_MAX_STATE_AGE_MS,
         history_s: float = 2.0,
         seed: int = 0,
     ) -> None:
