@@ -279,8 +279,8 @@ def _with_default_bundle(options: GraphOptions, *, log: Callable[[str], None]) -
     if config is not None and config.is_file() and file_params(config, "policy").get("bundle"):
         return options
     try:
-        shipped_task = json.loads((SHIPPED_BUNDLE / "bundle.json").read_text()).get("task")
-    except (OSError, ValueError):
+        shipped_task = _bundle_meta(SHIPPED_BUNDLE).get("task")
+    except GraphError:  # an install without the shipped bundle: the bring-up refuses with "no bundle"
         return options
     if shipped_task != options.twin:
         return options

@@ -236,7 +236,7 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             _save_json(result_path, record)
             runs[variant].append(record)
     probe_conditions: dict[str, np.ndarray | None] = {"state_only": None}
-    for variant in VARIANT_ORDER[1:]:
+    for variant in (v for v in VARIANT_ORDER if v != "none"):  # every variant with a condition
         if runs.get(variant):
             probe_conditions[variant] = np.asarray(runs[variant][0]["probe_condition"])
     probe = same_state_probe(probe_states, probe_targets, probe_conditions, steps=probe_steps)

@@ -143,6 +143,6 @@ def test_bundle_geometry_reads_a_text_side_on_a_split_and_refuses_what_it_cannot
     assert report["variant"] == "spec" and report["split"] == "dev" and report["specifications"] == 10
     assert report["readout_cm"] < 0.1 and report["spearman"] > 0.5  # cosine distances of a linear code: ordered, not equal
     assert cli(["bundle", "geometry", str(tmp_path / "text")]) == 1  # no bundle.json: the task must be named
-    assert "--task" in capsys.readouterr().out
+    assert "--task" in capsys.readouterr().err
     assert cli(["bundle", "geometry", str(tmp_path), "--task", "move_pill_bottle"]) == 1
     assert "text.json" in capsys.readouterr().err

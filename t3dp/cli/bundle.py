@@ -45,6 +45,7 @@ def _info(args: argparse.Namespace) -> int:
 def _geometry(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from t3dp.cli import CommandError
     from t3dp_core.analysis.geometry import condition_geometry
     from t3dp_core.checkpoint import read_json
     from t3dp_core.models.condition import TextConditioner
@@ -55,13 +56,11 @@ def _geometry(args: argparse.Namespace) -> int:
     if task is None and (path / "bundle.json").is_file():
         task = read_json(path / "bundle.json").get("task")
     if task not in TASKS:
-        print(f"error: {path}: name the task with --task ({', '.join(TASKS)})" if task is None else
-              f"error: unknown task {task!r}; choose from {', '.join(TASKS)}")
-        return 1
+        raise CommandError(f"{path}: name the task with --task ({', '.join(TASKS)})" if task is None else
+                           f"unknown task {task!r}; choose from {', '.join(TASKS)}")
     cond = TextConditioner.load(path)
     if cond.cond_dim == 0:
-        print(f"error: {path}: variant {cond.variant.name!r} gives no condition")
-        return 1
+        raise CommandError(f"{path}: variant {cond.variant.name!r} gives no condition")
     report = {"path": str(path), "variant": cond.variant.name, "fingerprint": cond.fingerprint, "task": task, "split": args.split,
               **condition_geometry(cond.embed, task=task, split=args.split)}
     if args.json:
