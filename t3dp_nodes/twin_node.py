@@ -79,6 +79,10 @@ from t3dp_nodes.params import (
     topic_name,
 )
 from t3dp_nodes.status import StatusReporter, ros_reporter
+# MuJoCo and the renderer load here, before the node exists: a Ctrl-C that comes once the node is in the ROS graph
+# can no longer land inside MuJoCo's module initialisation (ImportError: initialization failed, exit 1)
+from t3dp_sim.camera import DepthCamera, DepthNoise
+from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING, ActionError, TwinEnv
 
 NODE_NAME = "twin"
 STATUS_TOPIC = graph.STATUS
@@ -185,8 +189,6 @@ class TwinNode(Node):
         if ticks_per_frame < 1 or abs(ticks_per_frame - round(ticks_per_frame)) > 1e-6:
             raise TwinNodeError("joint_state_rate_hz must be a whole multiple of camera_rate_hz")
         self.ticks_per_frame = int(round(ticks_per_frame))
-        from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING
-
         episode_s = values["episode_s"] or DEFAULT_MAX_STEPS[self.task.name] * 0.1
         self.episode_ticks = max(1, int(round(episode_s * NS_PER_S / self.tick_ns)))
         self.hold_target = np.r_[np.asarray(READY_Q[:6], np.float64), READY_OPENING]
@@ -261,7 +263,14 @@ class TwinNode(Node):
         self._ready.clear()
         self._thread = threading.Thread(target=self._run, name="t3dp-twin", daemon=True)
         self._thread.start()
-        if not self._ready.wait(timeout=60.0) or self._error is not None:
+        try:
+            ready = self._ready.wait(timeout=60.0)
+        except BaseException:
+            # Ctrl-C while the thread builds the scene and the EGL context: stop it before the process exits (a
+            # daemon thread inside MuJoCo / EGL at interpreter exit is a SIGSEGV), then let the interrupt go on
+            self.stop()
+            raise
+        if not ready or self._error is not None:
             self.stop()
             raise TwinNodeError(f"twin failed to start: {self._error!r}")
 
@@ -297,9 +306,6 @@ class TwinNode(Node):
             self._commands += 1
 
     def _run(self) -> None:
-        from t3dp_sim.camera import DepthCamera, DepthNoise
-        from t3dp_sim.env import TwinEnv
-
         try:
             self._env = TwinEnv(self.task.name, control_period_s=self.tick_ns / NS_PER_S, render=False,
                                 max_steps=10**9, seed=self.values["seed"])
@@ -347,8 +353,6 @@ class TwinNode(Node):
             self._env.close()
 
     def _tick(self) -> None:
-        from t3dp_sim.env import ActionError
-
         target = self.target
         try:
             self._env.step(target)

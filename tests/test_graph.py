@@ -435,6 +435,46 @@ def test_twin_closed_loop_with_the_bridge(ctx):
         g.close()
 
 
+#: A twin whose scene takes a second to build (the EGL context on a loaded machine): it says "building" when the
+#: sim thread is inside it, and after ``main()`` returns it says which of its threads are still running.
+_SLOW_TWIN = """
+import sys, threading, time
+from t3dp_nodes import twin_node
+from t3dp_sim.env import TwinEnv
+
+class SlowEnv(TwinEnv):
+    def __init__(self, *args, **kwargs):
+        print("building", flush=True)
+        time.sleep(1.5)
+        super().__init__(*args, **kwargs)
+
+twin_node.TwinEnv = SlowEnv
+code = twin_node.main(["--ros-args", "-r", "__node:=slow_twin", "-p", "task:=reach", "-p", "instruction:=%s"])
+print("alive:", sorted(t.name for t in threading.enumerate() if t.name.startswith("t3dp")), flush=True)
+sys.exit(code)
+"""
+
+
+def test_ctrl_c_while_the_twin_builds_its_scene_stops_its_sim_thread_and_exits_0():
+    """Ctrl-C during the twin's start-up (the node is already in the ROS graph: ``ros2 launch`` or a test may
+    interrupt it then) stops the sim thread before the process exits. A daemon thread left inside MuJoCo / EGL at
+    interpreter exit is a SIGSEGV (exit -11)."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_TWIN % REACH], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "building"
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out
+    assert "alive: []" in out and "Traceback" not in out, out
+
+
 # ------------------------------------------------------------------------------------------------ t3dp up
 @pytest.mark.slow
 def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
