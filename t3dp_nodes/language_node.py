@@ -127,12 +127,15 @@ def _build_embedder(name: str) -> Embedder:
             raise EmbedderError(f"cannot load the text side of {name!r}: {exc}") from exc
         if conditioner.cond_dim == 0:
             raise EmbedderError(f"{name!r} is a variant {conditioner.variant.name!r} bundle: it takes no instruction")
+        if conditioner.encoder is not None:
+            conditioner.encoder.warm_up()  # the trace of a new instruction's encoding, made at start-up
         return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name)
 
     try:
         encoder = TextEncoder.from_config(TextEncoderConfig(model=name))
     except (TextEncoderNotFoundError, OSError, ValueError) as exc:
         raise EmbedderError(f"cannot load text encoder {name!r}: {exc}") from exc
+    encoder.warm_up()
 
     def embed(text: str) -> np.ndarray:
         return encoder.embed([text], projected=True)[0].detach().cpu().numpy().astype(np.float32)

@@ -274,3 +274,46 @@ def test_merge_lora_keeps_outputs_and_fingerprint() -> None:
     enc.merge_lora()
     torch.testing.assert_close(enc.embed([SHORT]), before, atol=1e-5, rtol=1e-4)
     assert enc.fingerprint() == fp
+
+
+def _embed_with(enc: TextEncoder, backend: str, text: str) -> torch.Tensor:
+    enc.inference = backend
+    try:
+        return enc.embed([text])
+    finally:
+        enc.inference = "traced"
+
+
+def test_traced_embedding_is_the_eager_one_at_every_length_and_sees_weights_loaded_in_place(minilm_lora: TextEncoder) -> None:
+    """The deployed single-instruction path (a TorchScript trace of the transformer, recorded on the first
+    instruction) gives the eager forward's embedding bit for bit: for instructions shorter and longer than the
+    one it was traced on, one truncated at max_length, after new adapter weights are copied in, and merged."""
+    enc = minilm_lora
+    texts = [SHORT, LONG, "Pick up the pill bottle and place it at x 31 cm, y -4 cm.", "left " * 120]
+    with torch.no_grad():
+        for _, p in enc._lora_named_parameters():
+            p.normal_(0.0, 0.05)
+    for text in texts:
+        torch.testing.assert_close(_embed_with(enc, "traced", text), _embed_with(enc, "eager", text), atol=0, rtol=0)
+    before = _embed_with(enc, "traced", SHORT)
+    with torch.no_grad():
+        for _, p in enc._lora_named_parameters():
+            p.normal_(0.0, 0.05)  # in place, as load_text_state_dict does
+    after = _embed_with(enc, "traced", SHORT)
+    assert not torch.equal(after, before)
+    torch.testing.assert_close(after, _embed_with(enc, "eager", SHORT), atol=0, rtol=0)
+    enc.merge_lora()
+    for text in texts:
+        torch.testing.assert_close(_embed_with(enc, "traced", text), _embed_with(enc, "eager", text), atol=0, rtol=0)
+
+
+def test_training_and_batches_never_run_the_trace(minilm_lora: TextEncoder) -> None:
+    enc = minilm_lora
+    enc.train()
+    out = enc.encode([SHORT])  # gradients flow through the eager modules into the adapters
+    out.pooled_proj.sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for _, p in enc._lora_named_parameters())
+    enc.eval()
+    with torch.inference_mode():
+        batched = enc.encode([SHORT, LONG]).pooled_proj  # padded: the eager path, which honours the mask
+    torch.testing.assert_close(batched[0], enc.embed([SHORT])[0], atol=1e-5, rtol=1e-4)

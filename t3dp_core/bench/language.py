@@ -1,14 +1,20 @@
-"""Language benchmark: one instruction through the text encoder (tokenise + encode + project + pool).
+"""Language benchmark: one new instruction through the text encoder (tokenise + encode + project + pool).
 
     t3dp bench language --json
+
+The deployed path (``TextEncoder.inference = "traced"``: the transformer as a TorchScript trace) and the
+plain eager one (``baseline_p50_ms``) alternate call by call on the same instructions, so load on the machine
+hits both alike; ``speedup`` is their p50 ratio and ``max_abs_diff`` the largest difference of their embeddings.
 """
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
-from t3dp_core.bench.preprocess import percentiles_ms, time_calls
+from t3dp_core.bench.preprocess import percentiles_ms
 
 #: Issue "Speed where users feel it": a new instruction's embedding on one core (a repeated one is cached by the
 #: language node, ~0 ms).
@@ -26,10 +32,33 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         enc.merge_lora()
     rng = np.random.default_rng(0)
     texts = [f"Pick up the pill bottle and place it at x {rng.integers(20, 41)} cm, y {rng.integers(-18, 19)} cm." for _ in range(iters + 5)]
-    times = time_calls(lambda i: enc.embed([texts[i]]), iters, warmup=5)
+    def timed(backend: str, text: str) -> tuple[float, torch.Tensor]:
+        enc.inference = backend
+        t0 = time.perf_counter()
+        emb = enc.embed([text])
+        return time.perf_counter() - t0, emb
+
+    t0 = time.perf_counter()
+    enc.embed([INSTRUCTION])  # records the trace (once per encoder)
+    trace_s = time.perf_counter() - t0
+    times: dict[str, list[float]] = {"traced": [], "eager": []}
+    diff = 0.0
+    for i in range(-5, iters):  # 5 untimed calls of each first
+        order = ("traced", "eager") if i % 2 == 0 else ("eager", "traced")
+        runs = {backend: timed(backend, texts[i + 5]) for backend in order}
+        diff = max(diff, float((runs["traced"][1] - runs["eager"][1]).abs().max()))
+        if i >= 0:
+            for backend, (dt, _) in runs.items():
+                times[backend].append(dt)
+    traced, eager = percentiles_ms(times["traced"]), percentiles_ms(times["eager"])
     return {
         "benchmark": "language",
-        **percentiles_ms(times),
+        **traced,
+        "baseline_p50_ms": eager["p50_ms"],
+        "baseline_p99_ms": eager["p99_ms"],
+        "speedup": round(eager["p50_ms"] / traced["p50_ms"], 3),
+        "max_abs_diff": diff,
+        "trace_s": round(trace_s, 3),
         "iters": iters,
         "threads": threads,
         "model": model,
@@ -37,5 +66,5 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         "embedding_dim": int(enc.embed([INSTRUCTION]).shape[-1]),
         "fingerprint": enc.fingerprint(),
         "target_p50_ms": TARGET_P50_MS,
-        "meets_target": bool(percentiles_ms(times)["p50_ms"] <= TARGET_P50_MS),
+        "meets_target": bool(traced["p50_ms"] <= TARGET_P50_MS),
     }

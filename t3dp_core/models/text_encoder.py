@@ -39,6 +39,8 @@ import importlib.util
 import json
 import os
 import re
+import threading
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -48,6 +50,8 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 import torch
 from torch import Tensor, nn
+
+from t3dp_core.models.backend import Backend
 
 __all__ = [
     "TextEncoderConfig",
@@ -311,6 +315,9 @@ class TextEncoder(nn.Module):
             self.proj.to(dtype)
         self._base_digest: str | None = None
         self.has_lora = False
+        #: How a single instruction is encoded without gradients (see :meth:`encode`): ``traced`` (default) runs
+        #: the transformer as a TorchScript trace, ``eager`` its modules as written; training never uses the trace.
+        self.inference: Backend = "traced"
 
     # ------------------------------------------------------------------------------------------------ build
     @classmethod
@@ -409,8 +416,10 @@ class TextEncoder(nn.Module):
             # merged adapters: PEFT's wrapper only forwards to the base model (the same modules and output);
             # calling that directly saves ~15 % of a deployed embedding on one core (t3dp bench language)
             model = model.get_base_model()
-        out = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
-        hidden = out.last_hidden_state if hasattr(out, "last_hidden_state") else out[0]
+        if self._traceable(batch["input_ids"]):
+            hidden = self._traced(model, batch)(batch["input_ids"], batch["attention_mask"])
+        else:
+            hidden = _last_hidden(model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]))
         mask = batch["attention_mask"].bool()
         mf = mask.unsqueeze(-1).to(hidden.dtype)
         count = mf.sum(1).clamp_min(1.0)
@@ -426,6 +435,30 @@ class TextEncoder(nn.Module):
 
     def forward(self, texts: Sequence[str]) -> TextEncoding:
         return self.encode(texts)
+
+    def warm_up(self) -> None:
+        """Record the single-instruction trace now (~1 s) so that the first real instruction does not pay it."""
+        self.embed(["Move the gripper to x 30 cm, y 0 cm."])
+
+    def _traceable(self, input_ids: Tensor) -> bool:
+        """One instruction, no gradients, eval mode, ``inference`` traced: the deployed embedding. A batch of one
+        has no padding (its attention mask is all ones), so the transformers code's mask branches are the same
+        for every instruction the trace sees; its sequence length is an input of the trace, not a constant."""
+        return (self.inference == "traced" and input_ids.shape[0] == 1 and not self.training
+                and not torch.is_grad_enabled())
+
+    def _traced(self, model: nn.Module, batch: dict[str, Tensor]) -> torch.jit.ScriptModule:
+        """The trace of ``model`` (recorded on its first instruction, ~1 s; a new module after :meth:`add_lora` or
+        :meth:`merge_lora` gets its own). It shares the module's parameters, so weights loaded in place are seen.
+        The same aten operators in the same order as the eager forward: the output is bit-identical (tested), and
+        ~25-40 % faster on one core (Python's per-module overhead paid once; ``t3dp bench language``)."""
+        trace = _TRACES.get(model)
+        if trace is None:
+            with _TRACE_LOCK:
+                trace = _TRACES.get(model)
+                if trace is None:
+                    trace = _TRACES[model] = _trace_transformer(model, batch)
+        return trace
 
     def embed(self, texts: Sequence[str], *, projected: bool = True) -> Tensor:
         """Policy condition c_l under ``torch.inference_mode`` in eval mode: (B, proj_dim) ``pooled_proj`` or,
@@ -528,6 +561,39 @@ class TextEncoder(nn.Module):
             f"name={self.name!r}, model_type={self.model_type!r}, hidden={self.hidden_size}, "
             f"proj_dim={self.config.proj_dim}, lora={self.has_lora}"
         )
+
+
+#: Traces of the transformers modules :meth:`TextEncoder.encode` ran traced, by module (a copied or dropped encoder
+#: leaves no trace behind; a trace holds the module's parameters, not the module).
+_TRACES: "weakref.WeakKeyDictionary[nn.Module, torch.jit.ScriptModule]" = weakref.WeakKeyDictionary()
+_TRACE_LOCK = threading.Lock()
+
+
+class _LastHidden(nn.Module):
+    """``model(input_ids, attention_mask)`` -> its last hidden state (B, M, D): the traceable form."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, input_ids: Tensor, attention_mask: Tensor) -> Tensor:
+        return _last_hidden(self.model(input_ids=input_ids, attention_mask=attention_mask))
+
+
+def _last_hidden(out: Any) -> Tensor:
+    return out.last_hidden_state if hasattr(out, "last_hidden_state") else out[0]
+
+
+def _trace_transformer(model: nn.Module, batch: dict[str, Tensor]) -> torch.jit.ScriptModule:
+    import warnings
+
+    example = (batch["input_ids"].clone(), batch["attention_mask"].clone())
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        # shape checks of the transformers code become constants (TracerWarning); torch 2.13 marks TorchScript
+        # deprecated (see t3dp_core.models.inference for why it is used anyway)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", message=r".*torch\.jit.*deprecated", category=DeprecationWarning)
+        return torch.jit.trace(_LastHidden(model), example, check_trace=False)
 
 
 def _identity_name(model: str) -> str:
