@@ -448,16 +448,18 @@ class TextEncoder(nn.Module):
                 and not torch.is_grad_enabled())
 
     def _traced(self, model: nn.Module, batch: dict[str, Tensor]) -> torch.jit.ScriptModule:
-        """The trace of ``model`` (recorded on its first instruction, ~1 s; a new module after :meth:`add_lora` or
-        :meth:`merge_lora` gets its own). It shares the module's parameters, so weights loaded in place are seen.
+        """The trace of ``model`` on the inputs' device (recorded on its first instruction, ~1 s; a new module
+        after :meth:`add_lora` or :meth:`merge_lora` gets its own). It shares the module's parameters, so weights loaded in place are seen.
         The same aten operators in the same order as the eager forward: the output is bit-identical (tested), and
         ~25-40 % faster on one core (Python's per-module overhead paid once; ``t3dp bench language``)."""
-        trace = _TRACES.get(model)
+        device = batch["input_ids"].device  # a trace may hold tensors made on the device it was recorded on
+        trace = _TRACES.get(model, {}).get(device)
         if trace is None:
             with _TRACE_LOCK:
-                trace = _TRACES.get(model)
+                per_device = _TRACES.setdefault(model, {})
+                trace = per_device.get(device)
                 if trace is None:
-                    trace = _TRACES[model] = _trace_transformer(model, batch)
+                    trace = per_device[device] = _trace_transformer(model, batch)
         return trace
 
     def embed(self, texts: Sequence[str], *, projected: bool = True) -> Tensor:
@@ -565,7 +567,7 @@ class TextEncoder(nn.Module):
 
 #: Traces of the transformers modules :meth:`TextEncoder.encode` ran traced, by module (a copied or dropped encoder
 #: leaves no trace behind; a trace holds the module's parameters, not the module).
-_TRACES: "weakref.WeakKeyDictionary[nn.Module, torch.jit.ScriptModule]" = weakref.WeakKeyDictionary()
+_TRACES: "weakref.WeakKeyDictionary[nn.Module, dict[torch.device, torch.jit.ScriptModule]]" = weakref.WeakKeyDictionary()
 _TRACE_LOCK = threading.Lock()
 
 
