@@ -85,6 +85,36 @@ def _episode_seed(seed: int, job: Job) -> int:
     return seed + job.spec_id + REPEAT_SEED_STRIDE * job.repeat
 
 
+class PlacementWatch:
+    """Whether the object was lifted, and how far from the target it first came to rest after a lift [m].
+
+    The first placement is where the policy put the object; what it did afterwards is kept apart. (The language
+    variants' episodes classed ``toppled`` were mostly objects set down 3.5-7 cm off the target and then knocked
+    over by the arm moving on after the release: ``results/move_pill_bottle_session13``.) Fed once per control
+    step with the env (anything with ``is_lifted``, ``is_resting`` and ``final_error``)."""
+
+    def __init__(self) -> None:
+        self.lifted = False
+        self.first_error_m: float | None = None
+
+    def update(self, env) -> None:
+        if env.is_lifted():
+            self.lifted = True
+        elif self.lifted and self.first_error_m is None and env.is_resting():
+            self.first_error_m = float(env.final_error())
+
+
+def _first_placement(per_spec: list[dict[str, Any]], threshold_m: float) -> dict[str, Any]:
+    """Episodes whose object was placed (came to rest after a lift), how many of those first placements were
+    within the success threshold, how many episodes failed after such a placement (an execution failure after a
+    right placement), and the median first-placement error [cm]."""
+    placed = [e for e in per_spec if e.get("first_place_error_cm") is not None]
+    within = [e for e in placed if e["first_place_error_cm"] <= threshold_m * 100.0]
+    return {"placed": len(placed), "within_threshold": len(within),
+            "failed_after_placing_within": sum(not e["success"] for e in within),
+            "median_error_cm": float(np.median([e["first_place_error_cm"] for e in placed])) if placed else None}
+
+
 def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
                  skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0,
                  planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
@@ -104,7 +134,8 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
         recorder.target(target, stamp_ns=offset_ns, label=instruction)
     period_ns = int(round(env.control_period_s * 1e9))
-    streak, lifted, refusals, holds, first_refusal = 0, False, 0, 0, None
+    streak, refusals, holds, first_refusal = 0, 0, 0, None
+    placement = PlacementWatch()
     idle, boundary_step, prev = 0, 0.0, None  # holds between the first and the last command; arm step at chunk switches
     while env.steps < env.max_steps and streak < settle_steps:
         out = loop.step(state=obs.state, now_ns=obs.stamp_ns,
@@ -136,15 +167,16 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         action = out.command.positions if out.command is not None else env.target
         read = not skip_unread or loop.needs_observation(obs.stamp_ns + period_ns)
         obs, _, done, info = env.step(action, observe=read)
-        lifted = lifted or env.is_lifted()
+        placement.update(env)
         streak = streak + 1 if info["success"] else 0
         if done:
             break
     entry: dict[str, Any] = {
         "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
         "success": bool(env.success()), "final_error_cm": env.final_error() * 100.0,
-        "length": env.steps, "outcome": env.outcome(lifted=lifted), "holds": holds, "refusals": refusals,
+        "length": env.steps, "outcome": env.outcome(lifted=placement.lifted), "holds": holds, "refusals": refusals,
         "idle_ticks": idle, "boundary_step_rad": boundary_step,
+        "first_place_error_cm": None if placement.first_error_m is None else placement.first_error_m * 100.0,
     }
     if first_refusal is not None:
         entry["error"] = first_refusal
@@ -213,8 +245,10 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
         "mean_final_error_cm", "mean_episode_length", "per_spec": [{"spec_id", "repeat", "spec", "instruction",
-        "success", "final_error_cm", "length", "error"?}], "policy_ms_p50", "policy_ms_p90", "policy_calls",
-        "errors", "start_seed", "max_steps", "bundle", "fingerprint"}``; final errors in cm, lengths in control
+        "success", "final_error_cm", "length", "outcome", "first_place_error_cm", "error"?}], "policy_ms_p50",
+        "policy_ms_p90", "policy_calls", "errors", "outcomes", "first_placement", "start_seed", "max_steps",
+        "bundle", "fingerprint"}``; ``first_place_error_cm`` is where the object first came to rest after a lift
+        (None: never placed; :class:`PlacementWatch`), ``first_placement`` its summary; final errors in cm, lengths in control
         steps, latency in ms (``bundle.predict`` wall time on this machine); ``success_ci95`` is the
         specification-bootstrap interval of :func:`t3dp_core.analysis.stats.success_interval`.
 
@@ -304,6 +338,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "policy_calls": int(lat.size),
         "errors": sum("error" in e for e in per_spec),
         "outcomes": {k: n for k in OUTCOMES if (n := sum(e["outcome"] == k for e in per_spec))},
+        "first_placement": _first_placement(per_spec, task_spec.success_threshold),
         "start_seed": START_SEEDS[split],
         "max_steps": used_max_steps,
         "execution": {"planner": {k: v for k, v in asdict(planner or PlannerConfig()).items() if k != "seed"},
@@ -323,7 +358,10 @@ def format_report(report: dict[str, Any]) -> str:
                 if "success_ci95" in report else "") + ", "
              f"mean final error {report['mean_final_error_cm']:.2f} cm, mean length {report['mean_episode_length']:.1f} "
              f"steps, policy p50 {report['policy_ms_p50']:.1f} ms"
-             + ("; outcomes " + ", ".join(f"{k} {n}" for k, n in report["outcomes"].items()) if report.get("outcomes") else "")]
+             + ("; outcomes " + ", ".join(f"{k} {n}" for k, n in report["outcomes"].items()) if report.get("outcomes") else "")
+             + (f"; first placement within the threshold {fp['within_threshold']}/{fp['placed']} placed "
+                f"({fp['failed_after_placing_within']} failed after it)"
+                if (fp := report.get("first_placement")) and fp["placed"] else "")]
     for e in report["per_spec"]:
         spec = ", ".join(f"{v * 100:.0f}" for v in e["spec"])
         note = f"  [{e['error']}]" if "error" in e else ""

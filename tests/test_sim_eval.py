@@ -175,3 +175,47 @@ def test_with_graph_latency_the_robots_scheduler_never_idles_and_dp3s_waits_for_
     assert 0.0 < robot["max_boundary_step_rad"] <= 0.1 + 1e-9  # the bridge's max step bounds every jump
     sequential = evaluate_bundle(bundle_path, planner=PlannerConfig(lead_steps=0), bridge=BridgeConfig(schedule="sequential"), **kw)
     assert sequential["mean_idle_ticks"] == 0.0  # DP3's execution does not idle: it executes every point 2 periods late
+
+
+class _ScriptedEnv:
+    """The object's story step by step: (lifted, resting, distance to the target [m])."""
+
+    def __init__(self, story):
+        self.story, self.t = story, -1
+
+    def advance(self):
+        self.t += 1
+
+    def is_lifted(self):
+        return self.story[self.t][0]
+
+    def is_resting(self):
+        return self.story[self.t][1]
+
+    def final_error(self):
+        return self.story[self.t][2]
+
+
+def test_first_placement_is_where_the_object_first_rests_after_a_lift_whatever_the_arm_does_next():
+    from t3dp_sim.evaluate import PlacementWatch, _first_placement
+
+    story = [(False, True, 0.20),  # resting at its start: not a placement
+             (True, False, 0.10), (True, False, 0.05),  # carried
+             (False, False, 0.04),  # released, still settling
+             (False, True, 0.045),  # at rest 4.5 cm off: the placement
+             (False, False, 0.02), (False, True, 0.01)]  # then pushed by the arm to 1 cm: not the placement
+    env, watch = _ScriptedEnv(story), PlacementWatch()
+    for _ in story:
+        env.advance()
+        watch.update(env)
+    assert watch.lifted and watch.first_error_m == pytest.approx(0.045)
+    never = PlacementWatch()
+    env = _ScriptedEnv([(False, True, 0.2)] * 3)
+    for _ in range(3):
+        env.advance()
+        never.update(env)
+    assert not never.lifted and never.first_error_m is None
+    episodes = [{"success": False, "first_place_error_cm": 2.0}, {"success": True, "first_place_error_cm": 1.0},
+                {"success": False, "first_place_error_cm": 4.5}, {"success": False, "first_place_error_cm": None}]
+    assert _first_placement(episodes, 0.03) == {"placed": 3, "within_threshold": 2, "failed_after_placing_within": 1,
+                                                "median_error_cm": 2.0}
