@@ -1,8 +1,9 @@
 """python topple.py BUNDLE EVAL.json SPLIT STARTS OUT.jsonl: for each toppled episode of EVAL.json, replay it on
 the robot path (same seed) and record when the object first tilts past 15 deg: the step, whether it had been
-lifted, the gripper opening, the tool's height and its horizontal offset from the object, and the tool's
-distance to the commanded target."""
-import json, sys
+lifted, the gripper opening, the tool's and the object's height, the tool's horizontal offset from the object,
+and the object's distance to the target."""
+import json
+import sys
 import numpy as np
 from t3dp_sim import evaluate as ev
 from t3dp_sim.demos import split_jobs
