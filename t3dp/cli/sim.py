@@ -195,7 +195,8 @@ def _compare(args: argparse.Namespace) -> int:
         if key != first[3]:
             raise CommandError(f"{path} covers (task, split, starts, episodes) {key}, {first[0]} {first[3]}: not paired")
     out = {"reports": [{"report": path, "success": success_interval(eps), "outcomes": r.get("outcomes", {}),
-                        "execution": r.get("execution")} for path, r, eps, _ in reports],
+                        "first_placement": r.get("first_placement"), "execution": r.get("execution")}
+                       for path, r, eps, _ in reports],
            "differences": [{"report": path, "minus": first[0], **paired_difference(eps, first[2])}
                            for path, _, eps, _ in reports[1:]]}
     if args.json:
@@ -204,8 +205,11 @@ def _compare(args: argparse.Namespace) -> int:
     for item in out["reports"]:
         s = item["success"]
         outcomes = ", ".join(f"{k} {v}" for k, v in item["outcomes"].items())
+        fp = item["first_placement"]
+        placed = (f"; first placement within the threshold {fp['within_threshold']}/{fp['placed']} placed, median "
+                  f"{fp['median_error_cm']:.2f} cm" if fp and fp["placed"] else "")
         print(f"{item['report']}: {100 * s['rate']:.1f} % [{100 * s['low']:.1f}, {100 * s['high']:.1f}] of {s['episodes']} "
-              f"episodes ({outcomes})")
+              f"episodes ({outcomes}{placed})")
     for d in out["differences"]:
         mark = " (significant)" if d["significant"] else ""
         print(f"{d['report']} - {d['minus']}: {100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] "
