@@ -493,8 +493,16 @@ class BridgeNode(ReleasingNode):
             self.status.error(f"command not sent: {exc}", key="cmd:send")
             return
         if cmd.limited.any():
-            joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited) if f)
-            self.status.warn(f"target clamped to the position limits for {joints}", key="clamp:limits")
+            # beyond the reading tolerance: the policy asked for a pose the arm cannot take (a warning); within
+            # it: the routine overshoot of a target at an end stop (the gripper fully open or closed), info
+            far = cmd.limit_excess > self.logic.config.state_tolerance
+            joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited & far if far.any() else cmd.limited) if f)
+            if far.any():
+                self.status.warn(f"target clamped to the position limits for {joints} (beyond the tolerance, by up "
+                                 f"to {float(np.max(cmd.limit_excess[far])):.3g} rad or m)", key="clamp:limits")
+            else:
+                self.status.info(f"target clamped to the position limits for {joints} (within "
+                                 f"state_limit_tolerance_rad)", key="clamp:limits-small")
         if cmd.step_limited.any():
             joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.step_limited) if f)
             self.status.info(f"target change clamped to the max step for {joints}", key="clamp:step")

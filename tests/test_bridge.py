@@ -255,6 +255,20 @@ def test_time_from_start_may_begin_at_zero_or_one_period():
 
 
 # ------------------------------------------------------------------------------------------------ clamping
+def test_a_gripper_target_a_hair_past_its_end_stop_is_clamped_within_the_tolerance():
+    """A policy commanding the gripper fully open overshoots 0.07 m by a fraction of a millimetre: clamped, and
+    its excess is within the reading tolerance (the node reports it as info, not as a warning)."""
+    t0 = 10_000 * MS
+    cfg = BridgeConfig()
+    start = np.r_[HOME[:6], 0.069]
+    logic = ready(cfg, now=t0, state=start)
+    targets = np.tile(np.r_[HOME[:6], 0.0702], (16, 1))
+    logic.on_chunk(make_chunk(targets, stamp_ns=t0), t0)
+    cmd = logic.tick(t0 + PERIOD)
+    assert cmd.positions[6] == POSITION_UPPER[6] and cmd.limited[6] and not cmd.limited[:6].any()
+    assert cmd.limit_excess[6] == pytest.approx(0.0002) and np.all(cmd.limit_excess <= cfg.state_tolerance)
+
+
 def test_targets_are_clamped_to_the_piper_limits():
     t0 = 10_000 * MS
     big = BridgeConfig(max_step_rad=0.3, max_step_gripper_m=0.2)
@@ -265,6 +279,8 @@ def test_targets_are_clamped_to_the_piper_limits():
     cmd = logic.tick(t0 + PERIOD)
     np.testing.assert_allclose(cmd.positions, POSITION_UPPER)
     assert cmd.limited.all()
+    np.testing.assert_allclose(cmd.limit_excess, 9.0 - POSITION_UPPER)
+    assert np.all(cmd.limit_excess > big.state_tolerance)
     low = np.tile(np.full(7, -9.0), (16, 1))
     logic.on_chunk(make_chunk(low, stamp_ns=t0 + PERIOD), t0 + PERIOD)
     for k in range(2, 40):

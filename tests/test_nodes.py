@@ -529,6 +529,8 @@ def test_bridge_executes_chunks_within_limits_and_never_on_joint_states(bridge):
         prev = q
     np.testing.assert_allclose(np.array(rig.cmds[0].position)[[0, 2, 3, 4, 5, 6]], targets[0, [0, 2, 3, 4, 5, 6]])
     assert not rig.on_joint_states
+    line = rig.h.wait_status("bridge", "target clamped to the position limits for joint2")
+    assert line.level == "warn" and "beyond the tolerance" in line.reason  # 5 rad too far: the operator is told
 
     def bridge_publishes(topic: str) -> bool:
         return any(i.node_name == "bridge" for i in rig.h.node.get_publishers_info_by_topic(topic))

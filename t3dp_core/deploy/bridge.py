@@ -299,6 +299,10 @@ class Command:
     limited: np.ndarray
     #: Entries moved by the max-step clamp.
     step_limited: np.ndarray
+    #: How far beyond the position limits each entry of the target was before the clamp (7,) [rad x6, m]: a
+    #: policy's gripper targets overshoot its end stops by a fraction of a millimetre routinely; a larger excess
+    #: (beyond :attr:`BridgeConfig.state_tolerance`) means the policy asked for a pose the arm cannot take.
+    limit_excess: np.ndarray = field(default_factory=lambda: np.zeros(7))
 
 
 def out_of_limits(q: np.ndarray, *, tolerance: np.ndarray, what: str = "measured at") -> str | None:
@@ -704,8 +708,10 @@ class BridgeLogic:
         self._continuous = True
         self._executed = chunk
         self.hold_reason = None
+        excess = np.abs(target - np.clip(target, POSITION_LOWER, POSITION_UPPER))
         return Command(
-            positions=out, index=index, chunk_stamp_ns=chunk.stamp_ns, limited=limited, step_limited=step_limited
+            positions=out, index=index, chunk_stamp_ns=chunk.stamp_ns, limited=limited, step_limited=step_limited,
+            limit_excess=excess,
         )
 
 
