@@ -496,7 +496,7 @@ class BridgeNode(ReleasingNode):
             # beyond the reading tolerance: the policy asked for a pose the arm cannot take (a warning); within
             # it: the routine overshoot of a target at an end stop (the gripper fully open or closed), info
             far = cmd.limit_excess > self.logic.config.state_tolerance
-            joints = ", ".join(n for n, f in zip(JOINT_NAMES, cmd.limited & far if far.any() else cmd.limited) if f)
+            joints = ", ".join(n for n, f in zip(JOINT_NAMES, far if far.any() else cmd.limited) if f)
             if far.any():
                 self.status.warn(f"target clamped to the position limits for {joints} (beyond the tolerance, by up "
                                  f"to {float(np.max(cmd.limit_excess[far])):.3g} rad or m)", key="clamp:limits")

@@ -79,10 +79,6 @@ from t3dp_nodes.params import (
     topic_name,
 )
 from t3dp_nodes.status import StatusReporter, ros_reporter
-# MuJoCo and the renderer load here, before the node exists: a Ctrl-C that comes once the node is in the ROS graph
-# can no longer land inside MuJoCo's module initialisation (ImportError: initialization failed, exit 1)
-from t3dp_sim.camera import DepthCamera, DepthNoise
-from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING, ActionError, TwinEnv
 
 NODE_NAME = "twin"
 STATUS_TOPIC = graph.STATUS
@@ -189,6 +185,8 @@ class TwinNode(Node):
         if ticks_per_frame < 1 or abs(ticks_per_frame - round(ticks_per_frame)) > 1e-6:
             raise TwinNodeError("joint_state_rate_hz must be a whole multiple of camera_rate_hz")
         self.ticks_per_frame = int(round(ticks_per_frame))
+        from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING
+
         episode_s = values["episode_s"] or DEFAULT_MAX_STEPS[self.task.name] * 0.1
         self.episode_ticks = max(1, int(round(episode_s * NS_PER_S / self.tick_ns)))
         self.hold_target = np.r_[np.asarray(READY_Q[:6], np.float64), READY_OPENING]
@@ -306,6 +304,9 @@ class TwinNode(Node):
             self._commands += 1
 
     def _run(self) -> None:
+        from t3dp_sim.camera import DepthCamera, DepthNoise
+        from t3dp_sim.env import TwinEnv
+
         try:
             self._env = TwinEnv(self.task.name, control_period_s=self.tick_ns / NS_PER_S, render=False,
                                 max_steps=10**9, seed=self.values["seed"])
@@ -353,6 +354,8 @@ class TwinNode(Node):
             self._env.close()
 
     def _tick(self) -> None:
+        from t3dp_sim.env import ActionError
+
         target = self.target
         try:
             self._env.step(target)
@@ -404,6 +407,12 @@ class TwinNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the twin alone (the rest of the graph elsewhere) until Ctrl-C; exit 1 on invalid parameters."""
+    # MuJoCo and the renderer load before the node exists: a Ctrl-C that comes once the node is in the ROS graph
+    # cannot land inside MuJoCo's module initialisation (ImportError: initialization failed, exit 1). Here, not at
+    # module import: t3dp up imports this module for resolve_spec, and MuJoCo costs ~0.9 s and ~55 MB there.
+    import t3dp_sim.camera  # noqa: F401
+    import t3dp_sim.env  # noqa: F401
+
     return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False, startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
 
 

@@ -440,15 +440,15 @@ def test_twin_closed_loop_with_the_bridge(ctx):
 _SLOW_TWIN = """
 import sys, threading, time
 from t3dp_nodes import twin_node
-from t3dp_sim.env import TwinEnv
+from t3dp_sim import env
 
-class SlowEnv(TwinEnv):
+class SlowEnv(env.TwinEnv):
     def __init__(self, *args, **kwargs):
         print("building", flush=True)
         time.sleep(1.5)
         super().__init__(*args, **kwargs)
 
-twin_node.TwinEnv = SlowEnv
+env.TwinEnv = SlowEnv
 code = twin_node.main(["--ros-args", "-r", "__node:=slow_twin", "-p", "task:=reach", "-p", "instruction:=%s"])
 print("alive:", sorted(t.name for t in threading.enumerate() if t.name.startswith("t3dp")), flush=True)
 sys.exit(code)
