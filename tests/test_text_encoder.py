@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -16,6 +17,7 @@ from t3dp_core.models.text_encoder import (
     TextEncoderNotFoundError,
     minilm_path,
     resolve_model_path,
+    split_numerals,
 )
 
 SHORT = "open the drawer"
@@ -317,3 +319,80 @@ def test_training_and_batches_never_run_the_trace(minilm_lora: TextEncoder) -> N
     with torch.inference_mode():
         batched = enc.encode([SHORT, LONG]).pooled_proj  # padded: the eager path, which honours the mask
     torch.testing.assert_close(batched[0], enc.embed([SHORT])[0], atol=1e-5, rtol=1e-4)
+
+
+# ------------------------------------------------------------------------------------ numbers: value (fine_num)
+PLACE = "Pick up the pill bottle and place it at x {} cm, y -4 cm."
+
+
+@pytest.fixture(scope="module")
+def minilm_value() -> TextEncoder:
+    enc = TextEncoder.from_config(TextEncoderConfig(numbers="value"))
+    enc.add_lora()
+    enc.eval()
+    return enc
+
+
+def test_split_numerals_reads_signs_and_decimals_and_leaves_words_alone() -> None:
+    assert split_numerals("to x 31 cm, y -4.5 cm; then +2", "#") == ("to x # cm, y # cm; then #", [31.0, -4.5, 2.0])
+    assert split_numerals("use arm v1.2 on bin x2", "#") == ("use arm v1.2 on bin x2", [])
+
+
+def test_config_refuses_an_unknown_number_mode() -> None:
+    with pytest.raises(ValueError, match="numbers must be one of"):
+        TextEncoderConfig(numbers="digits")
+    with pytest.raises(ValueError, match="number_scale"):
+        TextEncoderConfig(numbers="value", number_scale=0.0)
+
+
+def test_value_mode_reads_a_number_by_its_value_so_an_unseen_one_lies_between_its_neighbours(minilm_value: TextEncoder,
+                                                                                              minilm: TextEncoder) -> None:
+    """With words as tokens, 31 and 32 are unrelated tokens; by value the condition is a continuous function of
+    the number: "31" and "31.0" are the same instruction, and 31.5 sits between 31 and 32."""
+    enc = minilm_value
+    e = {v: enc.embed([PLACE.format(v)])[0] for v in ("31", "31.0", "31.001", "31.5", "32", "12")}
+    assert torch.equal(e["31"], e["31.0"])
+    step = (e["32"] - e["31"]).norm()
+    assert 0 < (e["31.001"] - e["31"]).norm() < 0.01 * step
+    assert (e["31.5"] - (e["31"] + e["32"]) / 2).norm() < 0.25 * step
+    assert (e["12"] - e["31"]).norm() > step
+    assert not torch.equal(minilm.embed([PLACE.format("31")])[0], minilm.embed([PLACE.format("31.0")])[0])
+
+
+def test_value_mode_trains_its_number_direction_and_round_trips_it(minilm_value: TextEncoder) -> None:
+    enc = copy.deepcopy(minilm_value)
+    enc.train()
+    enc.encode([PLACE.format(31), PLACE.format(-12)]).pooled_proj.pow(2).sum().backward()
+    assert enc.number_embed is not None and enc.number_embed.grad is not None and enc.number_embed.grad.abs().sum() > 0
+    assert any(p is enc.number_embed for p in enc.trainable_parameters())
+    enc.eval()
+    with torch.no_grad():
+        enc.number_embed.mul_(1.5)
+    sd = enc.text_state_dict()
+    assert "number.embed" in sd
+    fresh = TextEncoder.from_config(TextEncoderConfig(numbers="value"))
+    fresh.load_text_state_dict(sd)
+    assert fresh.fingerprint() == enc.fingerprint() != minilm_value.fingerprint()
+    torch.testing.assert_close(fresh.embed([PLACE.format(7)]), enc.embed([PLACE.format(7)]), atol=0, rtol=0)
+    with pytest.raises(ValueError, match="unexpected"):
+        TextEncoder.from_config(TextEncoderConfig()).load_text_state_dict(sd)
+
+
+def test_value_mode_traced_embedding_is_the_eager_one(minilm_value: TextEncoder) -> None:
+    enc = copy.deepcopy(minilm_value)
+    for text in (PLACE.format(31), PLACE.format(-7.5), SHORT, "left " * 120 + " x 3"):
+        torch.testing.assert_close(_embed_with(enc, "traced", text), _embed_with(enc, "eager", text), atol=0, rtol=0)
+    enc.merge_lora()
+    torch.testing.assert_close(_embed_with(enc, "traced", PLACE.format(3)), _embed_with(enc, "eager", PLACE.format(3)),
+                               atol=0, rtol=0)
+
+
+def test_fine_num_variant_saves_and_loads_its_value_encoder(tmp_path: Path) -> None:
+    from t3dp_core.models.condition import TextConditioner, build_conditioner
+
+    cond = build_conditioner("fine_num")
+    assert cond.encoder is not None and cond.encoder.config.numbers == "value"
+    loaded = TextConditioner.load(cond.save(tmp_path / "text"))
+    assert loaded.encoder is not None and loaded.encoder.config.numbers == "value"
+    assert loaded.fingerprint == cond.fingerprint
+    np.testing.assert_allclose(loaded.embed(PLACE.format(31)), cond.embed(PLACE.format(31)), atol=1e-5)

@@ -9,6 +9,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``global`` | pretrained + LoRA     | LoRA + projection, L_global       | projected pooled tokens (256) |
 | ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
 | ``soft``   | pretrained + LoRA     | as ``fine``, L_global with soft targets from the demos' outcomes | projected pooled tokens (256) |
+| ``fine_num`` | as ``fine``, numerals read by value | as ``fine`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -22,12 +23,19 @@ instruction away from every other (the text space then separates the 17 training
 them, and an unseen instruction lands anywhere between); soft targets from where the demonstrations ended make
 neighbouring instructions neighbouring conditions. It still reads only language at run time.
 
+``fine_num`` (beyond the paper) is ``fine`` with ``TextEncoderConfig.numbers: value``: every numeral is one
+placeholder token whose embedding moves along a learned direction by its value (xVal's idea). With words as
+tokens an unseen number is an unseen token, and alignment learns 17-20 training numbers apart; by value the
+condition is a smooth function of the number, which is what the oracle shows a policy needs to interpolate. It
+needs no task parser: any numeral in any instruction is read the same way, and the template decides what it means.
+
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
 variants, ``text.safetensors`` (LoRA + projection tensors).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -161,7 +169,10 @@ def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None
     v = get_variant(variant)
     if not v.uses_text:
         return TextConditioner(v, None, task=task)
-    enc = TextEncoder.from_config(text_config or TextEncoderConfig())
+    text_config = text_config or TextEncoderConfig()
+    if text_config.numbers != v.numbers:
+        text_config = dataclasses.replace(text_config, numbers=v.numbers)
+    enc = TextEncoder.from_config(text_config)
     if v.trains_text:
         enc.add_lora()
     return TextConditioner(v, enc)

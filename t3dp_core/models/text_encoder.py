@@ -43,7 +43,7 @@ import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Literal, Sequence, get_args
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never touch the network (also pass local_files_only everywhere)
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -63,11 +63,31 @@ __all__ = [
     "TextEncoderNotFoundError",
     "resolve_model_path",
     "minilm_path",
+    "split_numerals",
+    "Numbers",
+    "NUMBER_EMBED_KEY",
 ]
 
 
 class TextEncoderNotFoundError(FileNotFoundError):
     """The requested text-encoder weights are not available locally."""
+
+
+#: How numerals in an instruction reach the transformer (:attr:`TextEncoderConfig.numbers`).
+Numbers = Literal["tokens", "value"]
+
+#: A numeral as users write one: optional sign, digits, optional decimals; not part of a word ("x2", "v1.2").
+_NUMERAL = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?![\w])")
+
+
+def split_numerals(text: str, placeholder: str) -> tuple[str, list[float]]:
+    """``text`` with every numeral replaced by ``placeholder``, and the numerals' values in reading order.
+
+    >>> split_numerals("Move it to x 31 cm, y -4.5 cm.", "[MASK]")
+    ('Move it to x [MASK] cm, y [MASK] cm.', [31.0, -4.5])
+    """
+    values = [float(m.group()) for m in _NUMERAL.finditer(text)]
+    return _NUMERAL.sub(placeholder, text), values
 
 
 @dataclass
@@ -81,6 +101,11 @@ class TextEncoderConfig:
     lora_r / lora_alpha / lora_dropout: LoRA on the attention query/key/value projections.
     cache_dir: Hugging Face hub cache used for repo ids ("" = the default cache).
     init_seed: seed of the projection and LoRA initialisation, so identical configs build identical encoders.
+    numbers: ``tokens`` (default, the paper): numerals are tokenised like words, so an unseen number is an unseen
+        token. ``value`` (not in the paper; after xVal, Golkar et al. 2023): each numeral becomes one placeholder
+        token (the tokenizer's mask token) whose input embedding is shifted by ``value / number_scale`` times a
+        learned vector, so the encoding varies smoothly with the number and an unseen number lies between seen ones.
+    number_scale: the numbers' scale in ``value`` mode (50: instructions in cm span about +-50).
     """
 
     model: str = "minilm"
@@ -91,10 +116,16 @@ class TextEncoderConfig:
     lora_dropout: float = 0.1
     cache_dir: str = ""
     init_seed: int = 0
+    numbers: Numbers = "tokens"
+    number_scale: float = 50.0
 
     def __post_init__(self) -> None:
         if not self.model:
             raise ValueError("TextEncoderConfig.model must be a non-empty name or path")
+        if self.numbers not in get_args(Numbers):
+            raise ValueError(f"TextEncoderConfig.numbers must be one of {get_args(Numbers)}, got {self.numbers!r}")
+        if not self.number_scale > 0.0:
+            raise ValueError(f"TextEncoderConfig.number_scale must be > 0, got {self.number_scale}")
         for name in ("max_length", "proj_dim", "lora_r", "lora_alpha"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TextEncoderConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -165,6 +196,9 @@ MODEL_ALIASES: dict[str, Any] = {
     "clip": "openai/clip-vit-base-patch32",
     "clip-vit-base-patch32": "openai/clip-vit-base-patch32",
 }
+
+#: The numbers' direction in :meth:`TextEncoder.text_state_dict` (``numbers: value``).
+NUMBER_EMBED_KEY = "number.embed"
 
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*(/[\w.-]+)?$")
 
@@ -313,11 +347,33 @@ class TextEncoder(nn.Module):
             self.proj.weight.copy_(torch.empty_like(self.proj.weight).uniform_(-bound, bound, generator=gen))
             self.proj.bias.copy_(torch.empty_like(self.proj.bias).uniform_(-bound, bound, generator=gen))
             self.proj.to(dtype)
+        #: ``numbers: value``: the placeholder token's id and the learned direction its embedding moves along with
+        #: the numeral's value (initialised at the mean norm of the word embeddings, seeded by ``init_seed``).
+        self.number_token_id: int | None = None
+        self.number_embed: nn.Parameter | None = None
+        if self.config.numbers == "value":
+            self.number_token_id = self._placeholder_id(tokenizer)
+            with torch.no_grad():
+                words = self.hf_model.get_input_embeddings().weight
+                direction = torch.randn(self.hidden_size, generator=gen)
+                direction *= words.norm(dim=1).mean().item() / direction.norm()
+            self.number_embed = nn.Parameter(direction.to(words.dtype))
         self._base_digest: str | None = None
         self.has_lora = False
         #: How a single instruction is encoded without gradients (see :meth:`encode`): ``traced`` (default) runs
         #: the transformer as a TorchScript trace, ``eager`` its modules as written; training never uses the trace.
         self.inference: Backend = "traced"
+
+    @staticmethod
+    def _placeholder_id(tokenizer: Any) -> int:
+        token = getattr(tokenizer, "mask_token", None)
+        if token is None:
+            raise ValueError("TextEncoderConfig.numbers='value' needs a tokenizer with a mask token (BERT-like); "
+                             "this one has none")
+        ids = tokenizer(token, add_special_tokens=False)["input_ids"]
+        if len(ids) != 1:
+            raise ValueError(f"the tokenizer splits its mask token {token!r} into {len(ids)} tokens")
+        return int(ids[0])
 
     # ------------------------------------------------------------------------------------------------ build
     @classmethod
@@ -369,10 +425,13 @@ class TextEncoder(nn.Module):
         self.eval()
 
     def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        """LoRA adapter parameters (after :meth:`add_lora`) followed by the projection parameters."""
+        """LoRA adapter parameters (after :meth:`add_lora`), the projection parameters and, with ``numbers:
+        value``, the numbers' direction."""
         for _, p in self._lora_named_parameters():
             yield p
         yield from self.proj.parameters()
+        if self.number_embed is not None:
+            yield self.number_embed
 
     def _lora_named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
         if not self.has_lora:
@@ -396,6 +455,10 @@ class TextEncoder(nn.Module):
         bad = [i for i, t in enumerate(texts) if not isinstance(t, str)]
         if bad:
             raise TypeError(f"texts[{bad[0]}] is {type(texts[bad[0]]).__name__}, expected str")
+        values: list[list[float]] = []
+        if self.number_token_id is not None:
+            split = [split_numerals(t, self.tokenizer.mask_token) for t in texts]
+            texts, values = [t for t, _ in split], [v for _, v in split]
         batch = self.tokenizer(
             list(texts),
             max_length=self.config.max_length,
@@ -403,10 +466,21 @@ class TextEncoder(nn.Module):
             padding="longest",
             return_tensors="pt",
         )
-        return {
+        out = {
             "input_ids": batch["input_ids"].to(self.device),
             "attention_mask": batch["attention_mask"].to(self.device),
         }
+        if self.number_token_id is not None:
+            out["number_values"] = self._number_values(out["input_ids"], values)
+        return out
+
+    def _number_values(self, input_ids: Tensor, values: list[list[float]]) -> Tensor:
+        """(B, M) each numeral's value at its placeholder token, 0 elsewhere (a numeral truncated away is dropped)."""
+        dense = torch.zeros(input_ids.shape, dtype=torch.float32)
+        for row, (ids, vals) in enumerate(zip(input_ids.cpu(), values)):
+            where = (ids == self.number_token_id).nonzero().flatten()[: len(vals)]
+            dense[row, where] = torch.tensor(vals[: len(where)], dtype=torch.float32)
+        return dense.to(self.device)
 
     def encode(self, texts: Sequence[str]) -> TextEncoding:
         """Encode B instructions; see :class:`TextEncoding` for the shapes."""
@@ -416,10 +490,19 @@ class TextEncoder(nn.Module):
             # merged adapters: PEFT's wrapper only forwards to the base model (the same modules and output);
             # calling that directly saves ~15 % of a deployed embedding on one core (t3dp bench language)
             model = model.get_base_model()
-        if self._traceable(batch["input_ids"]):
-            hidden = self._traced(model, batch)(batch["input_ids"], batch["attention_mask"])
+        if self.number_embed is not None:
+            # numbers: value: the transformer reads input embeddings, the placeholders moved along number_embed
+            words = model.get_input_embeddings()(batch["input_ids"])
+            shift = (batch["number_values"] / self.config.number_scale).to(words.dtype)
+            inputs: Tensor = words + shift.unsqueeze(-1) * self.number_embed
         else:
-            hidden = _last_hidden(model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]))
+            inputs = batch["input_ids"]
+        if self._traceable(batch["input_ids"]):
+            hidden = self._traced(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
+        elif self.number_embed is not None:
+            hidden = _last_hidden(model(inputs_embeds=inputs, attention_mask=batch["attention_mask"]))
+        else:
+            hidden = _last_hidden(model(input_ids=inputs, attention_mask=batch["attention_mask"]))
         mask = batch["attention_mask"].bool()
         mf = mask.unsqueeze(-1).to(hidden.dtype)
         count = mf.sum(1).clamp_min(1.0)
@@ -447,19 +530,21 @@ class TextEncoder(nn.Module):
         return (self.inference == "traced" and input_ids.shape[0] == 1 and not self.training
                 and not torch.is_grad_enabled())
 
-    def _traced(self, model: nn.Module, batch: dict[str, Tensor]) -> torch.jit.ScriptModule:
+    def _traced(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> torch.jit.ScriptModule:
         """The trace of ``model`` on the inputs' device (recorded on its first instruction, ~1 s; a new module
         after :meth:`add_lora` or :meth:`merge_lora` gets its own). It shares the module's parameters, so weights loaded in place are seen.
         The same aten operators in the same order as the eager forward: the output is bit-identical (tested), and
         ~25-40 % faster on one core (Python's per-module overhead paid once; ``t3dp bench language``)."""
-        device = batch["input_ids"].device  # a trace may hold tensors made on the device it was recorded on
-        trace = _TRACES.get(model, {}).get(device)
+        # a trace may hold tensors made on the device it was recorded on; token ids and input embeddings
+        # (numbers: value) are two signatures of the same module
+        key = (inputs.device, inputs.is_floating_point())
+        trace = _TRACES.get(model, {}).get(key)
         if trace is None:
             with _TRACE_LOCK:
-                per_device = _TRACES.setdefault(model, {})
-                trace = per_device.get(device)
+                per_key = _TRACES.setdefault(model, {})
+                trace = per_key.get(key)
                 if trace is None:
-                    trace = per_device[device] = _trace_transformer(model, batch)
+                    trace = per_key[key] = _trace_transformer(model, inputs, attention_mask)
         return trace
 
     def embed(self, texts: Sequence[str], *, projected: bool = True) -> Tensor:
@@ -476,16 +561,20 @@ class TextEncoder(nn.Module):
 
     # ------------------------------------------------------------------------------------------------ state
     def text_state_dict(self) -> dict[str, Tensor]:
-        """Flat dict of the LoRA (``lora.<name>``) and projection (``proj.weight``, ``proj.bias``) tensors,
-        detached, contiguous CPU copies (safetensors-compatible)."""
+        """Flat dict of the LoRA (``lora.<name>``), projection (``proj.weight``, ``proj.bias``) and, with ``numbers:
+        value``, number (``number.embed``) tensors, detached, contiguous CPU copies (safetensors-compatible)."""
         sd = {f"lora.{n}": p.detach().to("cpu").clone().contiguous() for n, p in self._lora_named_parameters()}
         for n, p in self.proj.named_parameters():
             sd[f"proj.{n}"] = p.detach().to("cpu").clone().contiguous()
+        if self.number_embed is not None:
+            sd[NUMBER_EMBED_KEY] = self.number_embed.detach().to("cpu").clone().contiguous()
         return sd
 
     def _text_tensors(self) -> dict[str, Tensor]:
         named = {f"lora.{n}": p for n, p in self._lora_named_parameters()}
         named.update({f"proj.{n}": p for n, p in self.proj.named_parameters()})
+        if self.number_embed is not None:
+            named[NUMBER_EMBED_KEY] = self.number_embed
         return named
 
     def load_text_state_dict(self, state_dict: dict[str, Tensor]) -> None:
@@ -531,7 +620,8 @@ class TextEncoder(nn.Module):
         return self._base_digest
 
     def identity(self) -> dict[str, Any]:
-        """Encoder identity entering :meth:`fingerprint` (JSON-serialisable)."""
+        """Encoder identity entering :meth:`fingerprint` (JSON-serialisable; ``numbers`` only in ``value`` mode, so
+        the fingerprints of encoders made before that option stay what they were)."""
         return {
             "name": self.name,
             "model_type": self.model_type,
@@ -541,7 +631,7 @@ class TextEncoder(nn.Module):
             "proj_dim": self.config.proj_dim,
             "lora": [self.config.lora_r, self.config.lora_alpha] if self.has_lora else None,
             "base_weights_sha256": self._ensure_base_digest(),
-        }
+        } | ({"numbers": ["value", self.config.number_scale]} if self.number_embed is not None else {})
 
     def fingerprint(self) -> str:
         """16-hex-digit sha256 over :meth:`identity` and the exact LoRA and projection tensor values.
@@ -567,7 +657,8 @@ class TextEncoder(nn.Module):
 
 #: Traces of the transformers modules :meth:`TextEncoder.encode` ran traced, by module (a copied or dropped encoder
 #: leaves no trace behind; a trace holds the module's parameters, not the module).
-_TRACES: "weakref.WeakKeyDictionary[nn.Module, dict[torch.device, torch.jit.ScriptModule]]" = weakref.WeakKeyDictionary()
+_TRACES: "weakref.WeakKeyDictionary[nn.Module, dict[tuple[torch.device, bool], torch.jit.ScriptModule]]" = (
+    weakref.WeakKeyDictionary())
 _TRACE_LOCK = threading.Lock()
 
 
@@ -582,20 +673,28 @@ class _LastHidden(nn.Module):
         return _last_hidden(self.model(input_ids=input_ids, attention_mask=attention_mask))
 
 
+class _LastHiddenFromEmbeddings(_LastHidden):
+    """``model(inputs_embeds, attention_mask)`` -> its last hidden state (``numbers: value``)."""
+
+    def forward(self, inputs_embeds: Tensor, attention_mask: Tensor) -> Tensor:  # type: ignore[override]
+        return _last_hidden(self.model(inputs_embeds=inputs_embeds, attention_mask=attention_mask))
+
+
 def _last_hidden(out: Any) -> Tensor:
     return out.last_hidden_state if hasattr(out, "last_hidden_state") else out[0]
 
 
-def _trace_transformer(model: nn.Module, batch: dict[str, Tensor]) -> torch.jit.ScriptModule:
+def _trace_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> torch.jit.ScriptModule:
     import warnings
 
-    example = (batch["input_ids"].clone(), batch["attention_mask"].clone())
+    wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
+    example = (inputs.detach().clone(), attention_mask.clone())
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         # shape checks of the transformers code become constants (TracerWarning); torch 2.13 marks TorchScript
         # deprecated (see t3dp_core.models.inference for why it is used anyway)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message=r".*torch\.jit.*deprecated", category=DeprecationWarning)
-        return torch.jit.trace(_LastHidden(model), example, check_trace=False)
+        return torch.jit.trace(wrapper, example, check_trace=False)
 
 
 def _identity_name(model: str) -> str:

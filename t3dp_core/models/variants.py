@@ -19,6 +19,9 @@ class Variant:
     reads_spec: bool = False
     #: Stage II's L_global uses soft targets from the demonstrations' outcomes (``soft``; not in the paper).
     soft_targets: bool = False
+    #: How the text encoder reads numerals (``TextEncoderConfig.numbers``; ``value`` for ``fine_num``, not in the
+    #: paper); the variant's choice overrides the text config's.
+    numbers: str = "tokens"
 
     @property
     def needs_behavior(self) -> bool:
@@ -35,6 +38,9 @@ VARIANTS: dict[str, Variant] = {
     # beyond the paper: fine whose global term pulls together instructions whose demonstrations ended near each
     # other (the text space inherits the distances between behaviours, so it can interpolate between them)
     "soft": Variant("soft", uses_text=True, trains_text=True, local_loss=True, projected=True, soft_targets=True),
+    # beyond the paper: fine whose encoder reads each numeral as one placeholder token shifted by its value (after
+    # xVal), so an unseen number is not an unseen token and the condition moves smoothly with it
+    "fine_num": Variant("fine_num", uses_text=True, trains_text=True, local_loss=True, projected=True, numbers="value"),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 
