@@ -83,6 +83,27 @@ class TaskSpec:
             self.check_feasible(spec)
         return spec
 
+    def parse_spec(self, text: str) -> np.ndarray:
+        """``"x,y[,z]"`` [m, base_link] -> the specification (feasibility checked); InstructionError otherwise."""
+        try:
+            values = np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
+        except ValueError:
+            raise InstructionError(f"spec {text!r} is not comma-separated numbers [m]") from None
+        if values.size != self.dim:
+            raise InstructionError(f"{self.name}: spec needs {self.dim} values ({', '.join(self.spec_names)}) [m], "
+                                   f"got {text!r}")
+        self.check_feasible(values)
+        return values
+
+    def resolve_target(self, *, spec: str = "", instruction: str = "") -> np.ndarray:
+        """An episode's target [m]: from ``spec`` (``"x,y[,z]"``), else ``instruction``, else the first training
+        specification; InstructionError when the one given is bad."""
+        if spec.strip():
+            return self.parse_spec(spec)
+        if instruction.strip():
+            return self.parse_instruction(" ".join(instruction.split()))
+        return np.asarray(self.splits()["train"][0], dtype=np.float64)
+
     def feasible(self, spec) -> bool:
         try:
             self.check_feasible(spec)

@@ -457,7 +457,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     from std_srvs.srv import SetBool
     from trajectory_msgs.msg import JointTrajectory
 
-    from t3dp_core.tasks import get_task
+    from t3dp_core.tasks import InstructionError, get_task
     from t3dp_nodes import qos
     from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
     from t3dp_nodes.supervisor import LIFECYCLE_NODES, NODE_MODULES, LifecycleWatch, Supervisor, describe_exit
@@ -493,13 +493,11 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     if sim:
         params["twin"] = node_params("twin", _twin_overrides(options))
         if text is None and with_language:
-            from t3dp_nodes.twin_node import TwinNodeError, resolve_spec
-
             values = {**in_file["twin"], **params["twin"]}
             try:
-                spec = resolve_spec(get_task(options.twin), spec=str(values.get("spec") or ""),
-                                    instruction=str(values.get("instruction") or ""))
-            except TwinNodeError as exc:
+                spec = get_task(options.twin).resolve_target(spec=str(values.get("spec") or ""),
+                                                             instruction=str(values.get("instruction") or ""))
+            except InstructionError as exc:
                 raise GraphError(f"twin: {exc}") from None
             text = get_task(options.twin).format_instruction(spec)
     period = float(meta.get("control_period_s", 0.1))

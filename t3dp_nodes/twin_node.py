@@ -63,7 +63,7 @@ from std_msgs.msg import String
 from t3dp_core import graph
 from t3dp_core.kinematics.piper import READY_Q
 from t3dp_core.robot import JOINT_NAMES
-from t3dp_core.tasks import TASKS, InstructionError, TaskSpec, get_task
+from t3dp_core.tasks import TASKS, InstructionError, get_task
 from t3dp_nodes import qos
 from t3dp_nodes.runner import run_node
 from t3dp_nodes.codecs import NS_PER_S, JointStateError, clock_msg, cloud_to_msg, joint_positions_from_msg, joint_state_msg
@@ -100,33 +100,6 @@ class EpisodeResult:
     spec: tuple[float, ...]
     duration_s: float
     commands: int
-
-
-def parse_spec(text: str, task: TaskSpec) -> np.ndarray:
-    """``"x,y[,z]"`` [m] -> the task's specification (feasibility checked); raises :class:`TwinNodeError`."""
-    try:
-        values = np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
-    except ValueError:
-        raise TwinNodeError(f"spec {text!r} is not comma-separated numbers [m]") from None
-    if values.size != task.dim:
-        raise TwinNodeError(f"{task.name}: spec needs {task.dim} values ({', '.join(task.spec_names)}) [m], got {text!r}")
-    try:
-        task.check_feasible(values)
-    except InstructionError as exc:
-        raise TwinNodeError(str(exc)) from None
-    return values
-
-
-def resolve_spec(task: TaskSpec, *, spec: str = "", instruction: str = "") -> np.ndarray:
-    """The episode target from ``spec``, else ``instruction``, else the task's first training specification."""
-    if spec.strip():
-        return parse_spec(spec, task)
-    if instruction.strip():
-        try:
-            return task.parse_instruction(" ".join(instruction.split()))
-        except InstructionError as exc:
-            raise TwinNodeError(str(exc)) from None
-    return np.asarray(task.splits()["train"][0], dtype=np.float64)
 
 
 PARAMS: tuple[ParamSpec, ...] = (
@@ -174,7 +147,10 @@ class TwinNode(Node):
         values = check_values({s.name: self.get_parameter(s.name).value for s in PARAMS}, PARAMS)
         self.values = values
         self.task = get_task(values["task"])
-        self.spec = resolve_spec(self.task, spec=values["spec"], instruction=values["instruction"])
+        try:
+            self.spec = self.task.resolve_target(spec=values["spec"], instruction=values["instruction"])
+        except InstructionError as exc:
+            raise TwinNodeError(str(exc)) from None
         tick_s = 1.0 / values["joint_state_rate_hz"]
         steps = int(round(tick_s / 0.002))
         if steps < 1 or abs(steps * 0.002 - tick_s) > 1e-9:
@@ -409,14 +385,14 @@ def main(args: list[str] | None = None) -> int:
     """Run the twin alone (the rest of the graph elsewhere) until Ctrl-C; exit 1 on invalid parameters."""
     # MuJoCo and the renderer load before the node exists: a Ctrl-C that comes once the node is in the ROS graph
     # cannot land inside MuJoCo's module initialisation (ImportError: initialization failed, exit 1). Here, not at
-    # module import: t3dp up imports this module for resolve_spec, and MuJoCo costs ~0.9 s and ~55 MB there.
+    # module import: t3dp up imports this module to run the twin in-process, and MuJoCo costs ~0.9 s and ~55 MB there.
     import t3dp_sim.camera  # noqa: F401
     import t3dp_sim.env  # noqa: F401
 
     return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False, startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
 
 
-__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "main", "parse_spec", "resolve_spec"]
+__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

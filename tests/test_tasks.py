@@ -76,3 +76,15 @@ def test_start_configurations_reproducible_and_near_nominal():
 def test_split_plot(tmp_path):
     plot_splits(get_task("move_pill_bottle"), tmp_path / "targets.png")
     assert (tmp_path / "targets.png").stat().st_size > 5000
+
+
+def test_an_episode_target_comes_from_the_spec_else_the_instruction_else_the_first_training_one():
+    task = get_task("move_pill_bottle")
+    np.testing.assert_allclose(task.resolve_target(spec=" 0.31, -0.04", instruction="ignored"), [0.31, -0.04])
+    np.testing.assert_allclose(task.resolve_target(instruction=task.format_instruction([0.25, 0.1])), [0.25, 0.1])
+    np.testing.assert_allclose(task.resolve_target(), task.splits()["train"][0])
+    for spec, problem in (("0.3;0.1", "comma-separated"), ("0.3", "needs 2 values"), ("0.9,0.0", "outside")):
+        with pytest.raises(InstructionError, match=problem):
+            task.resolve_target(spec=spec)
+    with pytest.raises(InstructionError, match="template"):
+        task.resolve_target(instruction="go somewhere")
