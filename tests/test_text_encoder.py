@@ -279,11 +279,12 @@ def test_merge_lora_keeps_outputs_and_fingerprint() -> None:
 
 
 def _embed_with(enc: TextEncoder, backend: str, text: str) -> torch.Tensor:
+    default = enc.inference
     enc.inference = backend
     try:
         return enc.embed([text])
     finally:
-        enc.inference = "traced"
+        enc.inference = default
 
 
 def test_traced_embedding_is_the_eager_one_at_every_length_and_sees_weights_loaded_in_place(minilm_lora: TextEncoder) -> None:
@@ -307,6 +308,37 @@ def test_traced_embedding_is_the_eager_one_at_every_length_and_sees_weights_load
     enc.merge_lora()
     for text in texts:
         torch.testing.assert_close(_embed_with(enc, "traced", text), _embed_with(enc, "eager", text), atol=0, rtol=0)
+
+
+def test_onnx_embedding_is_the_eager_one_within_rounding_and_follows_new_weights(minilm_lora: TextEncoder) -> None:
+    """The default deployed path (ONNX Runtime, exported on the first instruction) gives the eager embedding
+    within float32 rounding at every length, is exported again when weights are written in place, and leaves
+    the encoder in eval mode (the exporter restores its wrapper's mode on every module it holds)."""
+    enc = minilm_lora
+    assert enc.inference == "onnx" and not enc.training
+    texts = [SHORT, LONG, "Pick up the pill bottle and place it at x 31 cm, y -4 cm.", "left " * 120]
+    for text in texts:
+        torch.testing.assert_close(_embed_with(enc, "onnx", text), _embed_with(enc, "eager", text), atol=1e-5, rtol=1e-5)
+    assert not any(m.training for m in enc.modules())  # no dropout left on by the export
+    eager = _embed_with(enc, "eager", SHORT)
+    torch.testing.assert_close(_embed_with(enc, "eager", SHORT), eager, atol=0, rtol=0)
+    before = _embed_with(enc, "onnx", SHORT)
+    with torch.no_grad():
+        for _, p in enc._lora_named_parameters():
+            p.normal_(0.0, 0.05)  # in place, as load_text_state_dict does
+    after = _embed_with(enc, "onnx", SHORT)
+    assert (after - before).abs().max() > 1e-3
+    torch.testing.assert_close(after, _embed_with(enc, "eager", SHORT), atol=1e-5, rtol=1e-5)
+
+
+def test_a_loaded_encoder_is_in_eval_mode_and_adding_lora_keeps_it() -> None:
+    enc = TextEncoder.from_config(TextEncoderConfig())
+    assert not enc.training
+    enc.add_lora()  # new adapter modules would start in training mode, with dropout
+    assert not any(m.training for m in enc.modules())
+    torch.testing.assert_close(_embed_with(enc, "eager", SHORT), _embed_with(enc, "eager", SHORT), atol=0, rtol=0)
+    enc.train()
+    assert all(m.training for m in enc.modules())
 
 
 def test_training_and_batches_never_run_the_trace(minilm_lora: TextEncoder) -> None:

@@ -2,9 +2,10 @@
 
     t3dp bench language --json
 
-The deployed path (``TextEncoder.inference = "traced"``: the transformer as a TorchScript trace) and the
-plain eager one (``baseline_p50_ms``) alternate call by call on the same instructions, so load on the machine
-hits both alike; ``speedup`` is their p50 ratio and ``max_abs_diff`` the largest difference of their embeddings.
+The deployed path (``TextEncoder.inference``'s default: ``onnx``, the transformer in ONNX Runtime, where it is
+installed), the TorchScript trace (``traced_p50_ms``) and the plain eager forward (``baseline_p50_ms``)
+alternate call by call on the same instructions, so load on the machine hits them alike; ``speedup`` is the
+eager p50 over the deployed one, ``max_abs_diff`` the largest difference between their embeddings.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ INSTRUCTION = "Pick up the pill bottle and place it at x 31 cm, y -4 cm."
 
 
 def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1, lora: bool = True) -> dict:
-    from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
+    from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig, default_text_inference
 
     torch.set_num_threads(threads)
     enc = TextEncoder.from_config(TextEncoderConfig(model=model))
+    deployed = default_text_inference()
     if lora:
         enc.add_lora()  # the deployed (aligned) encoder carries LoRA adapters, merged for inference
         enc.merge_lora()
@@ -38,27 +40,32 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         emb = enc.embed([text])
         return time.perf_counter() - t0, emb
 
-    t0 = time.perf_counter()
-    enc.embed([INSTRUCTION])  # records the trace (once per encoder)
-    trace_s = time.perf_counter() - t0
-    times: dict[str, list[float]] = {"traced": [], "eager": []}
+    backends = tuple(dict.fromkeys((deployed, "traced", "eager")))
+    prepare_s = {}
+    for backend in backends[:-1]:
+        t0 = time.perf_counter()
+        timed(backend, INSTRUCTION)  # exports (onnx) or records the trace (once per encoder)
+        prepare_s[backend] = round(time.perf_counter() - t0, 3)
+    times: dict[str, list[float]] = {b: [] for b in backends}
     diff = 0.0
     for i in range(-5, iters):  # 5 untimed calls of each first
-        order = ("traced", "eager") if i % 2 == 0 else ("eager", "traced")
+        order = backends if i % 2 == 0 else backends[::-1]
         runs = {backend: timed(backend, texts[i + 5]) for backend in order}
-        diff = max(diff, float((runs["traced"][1] - runs["eager"][1]).abs().max()))
+        diff = max(diff, float((runs[deployed][1] - runs["eager"][1]).abs().max()))
         if i >= 0:
             for backend, (dt, _) in runs.items():
                 times[backend].append(dt)
-    traced, eager = percentiles_ms(times["traced"]), percentiles_ms(times["eager"])
+    fast, eager = percentiles_ms(times[deployed]), percentiles_ms(times["eager"])
     return {
         "benchmark": "language",
-        **traced,
+        "inference": deployed,
+        **fast,
+        "traced_p50_ms": percentiles_ms(times["traced"])["p50_ms"],
         "baseline_p50_ms": eager["p50_ms"],
         "baseline_p99_ms": eager["p99_ms"],
-        "speedup": round(eager["p50_ms"] / traced["p50_ms"], 3),
+        "speedup": round(eager["p50_ms"] / fast["p50_ms"], 3),
         "max_abs_diff": diff,
-        "trace_s": round(trace_s, 3),
+        "prepare_s": prepare_s,
         "iters": iters,
         "threads": threads,
         "model": model,
@@ -66,5 +73,5 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         "embedding_dim": int(enc.embed([INSTRUCTION]).shape[-1]),
         "fingerprint": enc.fingerprint(),
         "target_p50_ms": TARGET_P50_MS,
-        "meets_target": bool(traced["p50_ms"] <= TARGET_P50_MS),
+        "meets_target": bool(fast["p50_ms"] <= TARGET_P50_MS),
     }

@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import importlib.util
+import io
 import json
 import os
 import re
@@ -51,7 +52,6 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 import torch
 from torch import Tensor, nn
 
-from t3dp_core.models.backend import Backend
 
 __all__ = [
     "TextEncoderConfig",
@@ -64,6 +64,9 @@ __all__ = [
     "resolve_model_path",
     "minilm_path",
     "split_numerals",
+    "TextInference",
+    "TEXT_INFERENCES",
+    "default_text_inference",
     "Numbers",
     "NUMBER_EMBED_KEY",
 ]
@@ -71,6 +74,20 @@ __all__ = [
 
 class TextEncoderNotFoundError(FileNotFoundError):
     """The requested text-encoder weights are not available locally."""
+
+
+#: How one instruction is encoded without gradients (the deployed embedding, :attr:`TextEncoder.inference`):
+#: ``onnx`` runs the transformer in ONNX Runtime (exported once from the module, re-exported when its weights
+#: change), ``traced`` as a TorchScript trace, ``eager`` as its modules are written. Batches and training are eager.
+TextInference = Literal["onnx", "traced", "eager"]
+TEXT_INFERENCES: tuple[str, ...] = get_args(TextInference)
+
+
+def default_text_inference() -> TextInference:
+    """``onnx`` where ONNX Runtime and the ``onnx`` exporter package are installed (the project's dependencies),
+    else ``traced``."""
+    found = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
+    return "onnx" if found else "traced"
 
 
 #: How numerals in an instruction reach the transformer (:attr:`TextEncoderConfig.numbers`).
@@ -360,9 +377,9 @@ class TextEncoder(nn.Module):
             self.number_embed = nn.Parameter(direction.to(words.dtype))
         self._base_digest: str | None = None
         self.has_lora = False
-        #: How a single instruction is encoded without gradients (see :meth:`encode`): ``traced`` (default) runs
-        #: the transformer as a TorchScript trace, ``eager`` its modules as written; training never uses the trace.
-        self.inference: Backend = "traced"
+        #: How a single instruction is encoded without gradients (:data:`TextInference`); training and batches never
+        #: use ``onnx`` or ``traced``.
+        self.inference: TextInference = default_text_inference()
 
     @staticmethod
     def _placeholder_id(tokenizer: Any) -> int:
@@ -378,11 +395,11 @@ class TextEncoder(nn.Module):
     # ------------------------------------------------------------------------------------------------ build
     @classmethod
     def from_config(cls, config: TextEncoderConfig) -> "TextEncoder":
-        """Load the weights named by ``config.model`` offline (see :func:`resolve_model_path`)."""
+        """Load the weights named by ``config.model`` offline (see :func:`resolve_model_path`), in eval mode
+        (training calls ``train()`` itself, as stage II does each step)."""
         path = resolve_model_path(config.model, cache_dir=config.cache_dir)
         model, tokenizer = _load_pretrained(path)
-        model.eval()
-        return cls(model, tokenizer, config=config)
+        return cls(model, tokenizer, config=config).eval()
 
     def add_lora(self) -> None:
         """Wrap the encoder with peft LoRA on the registry's query/key/value modules; base weights stay frozen."""
@@ -402,6 +419,7 @@ class TextEncoder(nn.Module):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.init_seed + 1)
             self.hf_model = get_peft_model(self.hf_model, lora_cfg)
+        self.hf_model.train(self.training)  # new adapter modules start in training mode (dropout): keep ours
         for n, p in self.hf_model.named_parameters():
             p.requires_grad_("lora_" in n)
         self.has_lora = True
@@ -497,7 +515,10 @@ class TextEncoder(nn.Module):
             inputs: Tensor = words + shift.unsqueeze(-1) * self.number_embed
         else:
             inputs = batch["input_ids"]
-        if self._traceable(batch["input_ids"]):
+        single = self._single_inference(batch["input_ids"])
+        if single and self.inference == "onnx" and inputs.device.type == "cpu":
+            hidden = _onnx_transformer(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
+        elif single and self.inference != "eager":
             hidden = self._traced(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
         elif self.number_embed is not None:
             hidden = _last_hidden(model(inputs_embeds=inputs, attention_mask=batch["attention_mask"]))
@@ -520,15 +541,16 @@ class TextEncoder(nn.Module):
         return self.encode(texts)
 
     def warm_up(self) -> None:
-        """Record the single-instruction trace now (~1 s) so that the first real instruction does not pay it."""
+        """Export (``onnx``, ~2 s) or trace (``traced``, ~1 s) the single-instruction path now, so that the first
+        real instruction does not pay it."""
         self.embed(["Move the gripper to x 30 cm, y 0 cm."])
 
-    def _traceable(self, input_ids: Tensor) -> bool:
-        """One instruction, no gradients, eval mode, ``inference`` traced: the deployed embedding. A batch of one
-        has no padding (its attention mask is all ones), so the transformers code's mask branches are the same
-        for every instruction the trace sees; its sequence length is an input of the trace, not a constant."""
-        return (self.inference == "traced" and input_ids.shape[0] == 1 and not self.training
-                and not torch.is_grad_enabled())
+    def _single_inference(self, input_ids: Tensor) -> bool:
+        """One instruction, no gradients, eval mode: the deployed embedding, which ``inference`` may run exported
+        or traced. A batch of one has no padding (its attention mask is all ones), so the transformers code's mask
+        branches are the same for every instruction the export sees; its sequence length is an input, not a
+        constant."""
+        return input_ids.shape[0] == 1 and not self.training and not torch.is_grad_enabled()
 
     def _traced(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> torch.jit.ScriptModule:
         """The trace of ``model`` on the inputs' device (recorded on its first instruction, ~1 s; a new module
@@ -549,14 +571,19 @@ class TextEncoder(nn.Module):
 
     def embed(self, texts: Sequence[str], *, projected: bool = True) -> Tensor:
         """Policy condition c_l under ``torch.inference_mode`` in eval mode: (B, proj_dim) ``pooled_proj`` or,
-        with ``projected=False``, (B, D_enc) ``pooled``."""
+        with ``projected=False``, (B, D_enc) ``pooled``.
+
+        Switches the mode only when the encoder is training: transformers' ``train()``/``eval()`` walk every module
+        and its kernel registry, ~5-15 ms per call on one core, more than ONNX Runtime's whole forward."""
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             with torch.inference_mode():
                 enc = self.encode(texts)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train(True)
         return enc.pooled_proj if projected else enc.pooled
 
     # ------------------------------------------------------------------------------------------------ state
@@ -695,6 +722,62 @@ def _trace_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message=r".*torch\.jit.*deprecated", category=DeprecationWarning)
         return torch.jit.trace(wrapper, example, check_trace=False)
+
+
+#: ONNX Runtime sessions of the transformers modules :meth:`TextEncoder.encode` ran with ``inference: onnx``, by
+#: module and by input kind (token ids, or input embeddings for ``numbers: value``).
+_ONNX: "weakref.WeakKeyDictionary[nn.Module, dict[bool, _OnnxTransformer]]" = weakref.WeakKeyDictionary()
+
+
+def _weights_version(model: nn.Module) -> tuple[int, ...]:
+    """Changes whenever a parameter is written in place (``load_text_state_dict``, ``merge_lora``): the exported
+    graph holds a copy of the weights, so a new version means a new export."""
+    return tuple(p._version for p in model.parameters())
+
+
+class _OnnxTransformer:
+    """``model`` exported to ONNX (opset 17, the sequence length dynamic) and run by ONNX Runtime on the CPU with
+    torch's thread count. Why: ONNX Runtime fuses attention, layer norm and GELU into single kernels; on a 2-core
+    AVX2 machine MiniLM's embedding runs ~2-3x faster than the TorchScript trace (``t3dp bench language``),
+    equal to the eager forward within float32 rounding (tested: 1e-5)."""
+
+    def __init__(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> None:
+        import warnings
+
+        import onnxruntime as ort
+
+        wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
+        # a new wrapper is in training mode, and the exporter restores the wrapper's mode on every module it holds
+        # after exporting: without this the encoder would come back with its dropout on
+        wrapper.train(model.training)
+        buffer = io.BytesIO()
+        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the tracer's constant shape checks; torch's deprecation of this exporter
+            torch.onnx.export(wrapper, (inputs.detach().clone(), attention_mask.clone()), buffer, dynamo=False,
+                              input_names=["inputs", "attention_mask"], output_names=["hidden"], opset_version=17,
+                              dynamic_axes={"inputs": {1: "tokens"}, "attention_mask": {1: "tokens"},
+                                            "hidden": {1: "tokens"}})
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3  # errors only
+        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+        self.version = _weights_version(model)
+
+    def __call__(self, inputs: Tensor, attention_mask: Tensor) -> Tensor:
+        out = self.session.run(None, {"inputs": inputs.cpu().numpy(), "attention_mask": attention_mask.cpu().numpy()})[0]
+        return torch.from_numpy(out)
+
+
+def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> _OnnxTransformer:
+    kind = inputs.is_floating_point()
+    with _TRACE_LOCK:
+        per_kind = _ONNX.setdefault(model, {})
+        session = per_kind.get(kind)
+        if session is None or session.version != _weights_version(model):
+            session = per_kind[kind] = _OnnxTransformer(model, inputs, attention_mask)
+    return session
 
 
 def _identity_name(model: str) -> str:
