@@ -2,7 +2,7 @@
 
 1. Preprocessing: the twin camera's 640x480 realsense-layout cloud -> the policy's 512 points in base_link
    (the function the perception node and the dataset builder share), with its latency.
-2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_fine``) drives the MuJoCo twin through the
+2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_fine_num``) drives the MuJoCo twin through the
    full ROS 2 graph (twin node -> perception -> policy <- language; policy -> bridge -> twin) on held-out
    instructions it never saw in training. Per episode it prints the final error and success, and the graph
    latency; it records an MCAP bag (the graph's topics without the raw cloud) and a Rerun ``.rrd``.
