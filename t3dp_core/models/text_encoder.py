@@ -52,7 +52,6 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 import torch
 from torch import Tensor, nn
 
-
 __all__ = [
     "TextEncoderConfig",
     "TextEncoding",
