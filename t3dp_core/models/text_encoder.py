@@ -728,10 +728,11 @@ def _trace_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor)
 _ONNX: "weakref.WeakKeyDictionary[nn.Module, dict[bool, _OnnxTransformer]]" = weakref.WeakKeyDictionary()
 
 
-def _weights_version(model: nn.Module) -> tuple[int, ...]:
-    """Changes whenever a parameter is written in place (``load_text_state_dict``, ``merge_lora``): the exported
-    graph holds a copy of the weights, so a new version means a new export."""
-    return tuple(p._version for p in model.parameters())
+def _weights_version(params: Sequence[Tensor]) -> tuple[int, ...]:
+    """Changes whenever one of ``params`` is written in place (``load_text_state_dict``, ``merge_lora``): the
+    exported graph holds a copy of the weights, so a new version means a new export. (Over a list kept from the
+    export: walking the module tree for its parameters costs ~4 ms a call.)"""
+    return tuple(p._version for p in params)
 
 
 class _OnnxTransformer:
@@ -762,7 +763,8 @@ class _OnnxTransformer:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3  # errors only
         self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
-        self.version = _weights_version(model)
+        self.params = list(model.parameters())
+        self.version = _weights_version(self.params)
 
     def __call__(self, inputs: Tensor, attention_mask: Tensor) -> Tensor:
         out = self.session.run(None, {"inputs": inputs.cpu().numpy(), "attention_mask": attention_mask.cpu().numpy()})[0]
@@ -774,7 +776,7 @@ def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor) 
     with _TRACE_LOCK:
         per_kind = _ONNX.setdefault(model, {})
         session = per_kind.get(kind)
-        if session is None or session.version != _weights_version(model):
+        if session is None or session.version != _weights_version(session.params):
             session = per_kind[kind] = _OnnxTransformer(model, inputs, attention_mask)
     return session
 
