@@ -159,8 +159,18 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         # publisher failed with "context is invalid". The same clean stop.
         _run_exit_hooks(None, 0)
         return 0
-    executor = make_executor(threads)
-    executor.add_node(node)
+    try:
+        executor = make_executor(threads)
+        executor.add_node(node)
+    except (KeyboardInterrupt, RCLError) as exc:
+        if isinstance(exc, RCLError) and rclpy.ok():
+            raise
+        # Ctrl-C after the node was made, before it spins (the executor's guard condition needs the context that
+        # the signal handler just shut down): the same clean stop
+        _run_exit_hooks(node, 0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 0
     code = 0
     try:
         if lifecycle and node.get_parameter("autostart").value:

@@ -11,6 +11,10 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# text encoders' ONNX exports (t3dp_core.models.text_encoder): shared by the workers and every node process a test
+# starts, kept in the checkout (gitignored), not in the user's cache
+os.environ.setdefault("T3DP_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                                     ".pytest_cache", "t3dp"))
 # A ROS domain of its own per test run, and per pytest-xdist worker (``make test`` runs one per core): the node
 # tests of two workers never hear each other. The run's base is drawn once (the workers inherit it through the
 # environment, as they inherit everything the controller set) and each worker adds its index.

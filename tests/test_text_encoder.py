@@ -331,6 +331,31 @@ def test_onnx_embedding_is_the_eager_one_within_rounding_and_follows_new_weights
     torch.testing.assert_close(after, _embed_with(enc, "eager", SHORT), atol=1e-5, rtol=1e-5)
 
 
+def test_an_encoder_with_the_same_weights_loads_the_export_from_disk(minilm_lora: TextEncoder, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """The export (~2 s) is made once per encoder identity: a second process with the same bundle, here a fresh
+    copy of the encoder, reads it from the cache; new weights are a new identity, so a new export."""
+    from t3dp_core.models import text_encoder
+
+    monkeypatch.setenv("T3DP_CACHE_DIR", str(tmp_path))
+    with torch.no_grad():
+        for _, p in minilm_lora._lora_named_parameters():
+            p.normal_(0.0, 0.05)
+    first = copy.deepcopy(minilm_lora)
+    before = text_encoder._OnnxTransformer.exports
+    expected = _embed_with(first, "onnx", SHORT)
+    assert text_encoder._OnnxTransformer.exports == before + 1 and len(list((tmp_path / "onnx").glob("*.onnx"))) == 1
+    second = copy.deepcopy(minilm_lora)
+    torch.testing.assert_close(_embed_with(second, "onnx", SHORT), expected, atol=0, rtol=0)
+    assert text_encoder._OnnxTransformer.exports == before + 1  # read from disk, not exported again
+    with torch.no_grad():
+        for _, p in second._lora_named_parameters():
+            p.add_(0.01)
+    torch.testing.assert_close(_embed_with(second, "onnx", SHORT), _embed_with(second, "eager", SHORT), atol=1e-5, rtol=1e-5)
+    assert text_encoder._OnnxTransformer.exports == before + 2
+    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 2
+
+
 def test_a_loaded_encoder_is_in_eval_mode_and_adding_lora_keeps_it() -> None:
     enc = TextEncoder.from_config(TextEncoderConfig())
     assert not enc.training

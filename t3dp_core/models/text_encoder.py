@@ -44,7 +44,7 @@ import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Literal, Sequence, get_args
+from typing import Any, Callable, Iterator, Literal, Sequence, get_args
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never touch the network (also pass local_files_only everywhere)
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -516,7 +516,8 @@ class TextEncoder(nn.Module):
             inputs = batch["input_ids"]
         single = self._single_inference(batch["input_ids"])
         if single and self.inference == "onnx" and inputs.device.type == "cpu":
-            hidden = _onnx_transformer(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
+            hidden = _onnx_transformer(model, inputs, batch["attention_mask"], self._onnx_cache_key)(
+                inputs, batch["attention_mask"])
         elif single and self.inference != "eager":
             hidden = self._traced(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
         elif self.number_embed is not None:
@@ -543,6 +544,17 @@ class TextEncoder(nn.Module):
         """Export (``onnx``, ~2 s) or trace (``traced``, ~1 s) the single-instruction path now, so that the first
         real instruction does not pay it."""
         self.embed(["Move the gripper to x 30 cm, y 0 cm."])
+
+    def _onnx_cache_key(self) -> str:
+        """The on-disk name of this encoder's export: its :meth:`fingerprint` (base weights, LoRA, projection,
+        numbers), whether LoRA is merged, and the exporter's versions."""
+        import onnx
+        import onnxruntime
+
+        merged = bool(getattr(self, "_lora_merged", False))
+        ident = f"{self.fingerprint()}:{merged}:{self.number_embed is not None}:{torch.__version__}:{onnx.__version__}:" \
+                f"{onnxruntime.__version__}:17"
+        return hashlib.sha256(ident.encode()).hexdigest()[:24]
 
     def _single_inference(self, input_ids: Tensor) -> bool:
         """One instruction, no gradients, eval mode: the deployed embedding, which ``inference`` may run exported
@@ -741,11 +753,31 @@ class _OnnxTransformer:
     AVX2 machine MiniLM's embedding runs ~2-3x faster than the TorchScript trace (``t3dp bench language``),
     equal to the eager forward within float32 rounding (tested: 1e-5)."""
 
-    def __init__(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> None:
-        import warnings
+    #: Exports made in this process (tests read it: a cached export is loaded, not made again).
+    exports = 0
 
+    def __init__(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor, *, cache_key: str | None) -> None:
         import onnxruntime as ort
 
+        self.params = list(model.parameters())
+        self.version = _weights_version(self.params)
+        path = _onnx_cache_dir() / f"{cache_key}.onnx" if cache_key is not None else None
+        graph = _read_cached(path)
+        if graph is None:
+            graph = self._export(model, inputs, attention_mask)
+            _write_cached(path, graph)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3  # errors only
+        self.session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+
+    @classmethod
+    def _export(cls, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> bytes:
+        import warnings
+
+        cls.exports += 1
         wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
         # a new wrapper is in training mode, and the exporter restores the wrapper's mode on every module it holds
         # after exporting: without this the encoder would come back with its dropout on
@@ -757,28 +789,59 @@ class _OnnxTransformer:
                               input_names=["inputs", "attention_mask"], output_names=["hidden"], opset_version=17,
                               dynamic_axes={"inputs": {1: "tokens"}, "attention_mask": {1: "tokens"},
                                             "hidden": {1: "tokens"}})
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # errors only
-        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
-        self.params = list(model.parameters())
-        self.version = _weights_version(self.params)
+        return buffer.getvalue()
 
     def __call__(self, inputs: Tensor, attention_mask: Tensor) -> Tensor:
         out = self.session.run(None, {"inputs": inputs.cpu().numpy(), "attention_mask": attention_mask.cpu().numpy()})[0]
         return torch.from_numpy(out)
 
 
-def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> _OnnxTransformer:
+def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor,
+                      cache_key: Callable[[], str | None]) -> _OnnxTransformer:
     kind = inputs.is_floating_point()
     with _TRACE_LOCK:
         per_kind = _ONNX.setdefault(model, {})
         session = per_kind.get(kind)
         if session is None or session.version != _weights_version(session.params):
-            session = per_kind[kind] = _OnnxTransformer(model, inputs, attention_mask)
+            session = per_kind[kind] = _OnnxTransformer(model, inputs, attention_mask, cache_key=cache_key())
     return session
+
+
+#: Exports kept on disk (each ~90 MB for MiniLM); the oldest beyond this many are deleted.
+ONNX_CACHE_FILES = 8
+
+
+def _onnx_cache_dir() -> Path:
+    """``$T3DP_CACHE_DIR/onnx`` or ``~/.cache/t3dp/onnx``: exports of text encoders, by the encoder's identity."""
+    root = os.environ.get("T3DP_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "t3dp")
+    return Path(root) / "onnx"
+
+
+def _read_cached(path: Path | None) -> bytes | None:
+    if path is None or not path.is_file():
+        return None
+    try:
+        graph = path.read_bytes()
+        os.utime(path)  # most recently used: kept longest
+        return graph
+    except OSError:
+        return None
+
+
+def _write_cached(path: Path | None, graph: bytes) -> None:
+    """Atomically (a temporary file renamed), best effort: a read-only or full disk only costs the next export."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(graph)
+        os.replace(tmp, path)
+        kept = sorted(path.parent.glob("*.onnx"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in kept[ONNX_CACHE_FILES:]:
+            old.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def _identity_name(model: str) -> str:
