@@ -159,14 +159,17 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         # publisher failed with "context is invalid". The same clean stop.
         _run_exit_hooks(None, 0)
         return 0
+    # Ctrl-C after the node was made, before it spins: rclpy's signal handler shut the context down, and an
+    # executor cannot be made on it (its guard condition fails, and rclpy's half-made executor prints a traceback
+    # when collected). The same clean stop, checked first and, for a Ctrl-C in between, caught.
     try:
+        if not rclpy.ok():
+            raise KeyboardInterrupt
         executor = make_executor(threads)
         executor.add_node(node)
     except (KeyboardInterrupt, RCLError) as exc:
         if isinstance(exc, RCLError) and rclpy.ok():
             raise
-        # Ctrl-C after the node was made, before it spins (the executor's guard condition needs the context that
-        # the signal handler just shut down): the same clean stop
         _run_exit_hooks(node, 0)
         node.destroy_node()
         rclpy.try_shutdown()

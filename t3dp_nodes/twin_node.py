@@ -48,6 +48,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -236,6 +237,7 @@ class TwinNode(Node):
         self._stop.clear()
         self._ready.clear()
         self._thread = threading.Thread(target=self._run, name="t3dp-twin", daemon=True)
+        _STARTED.add(self)
         self._thread.start()
         try:
             ready = self._ready.wait(timeout=60.0)
@@ -381,6 +383,10 @@ class TwinNode(Node):
         self._reset_episode()
 
 
+#: Twin nodes whose sim thread was started in this process (:func:`main` stops them all on its way out).
+_STARTED: "weakref.WeakSet[TwinNode]" = weakref.WeakSet()
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the twin alone (the rest of the graph elsewhere) until Ctrl-C; exit 1 on invalid parameters."""
     # MuJoCo and the renderer load before the node exists: a Ctrl-C that comes once the node is in the ROS graph
@@ -389,7 +395,15 @@ def main(args: list[str] | None = None) -> int:
     import t3dp_sim.camera  # noqa: F401
     import t3dp_sim.env  # noqa: F401
 
-    return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False, startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
+    try:
+        return run_node(TwinNode, name="twin", args=args, threads=2, lifecycle=False,
+                        startup_errors=(ParameterValidationError, TwinNodeError, ValueError))
+    finally:
+        # a Ctrl-C that shut the context while the node was still being made leaves run_node without the node
+        # to destroy: stop every sim thread started here before the interpreter exits (a daemon thread inside
+        # MuJoCo / EGL at exit is a SIGSEGV)
+        for node in list(_STARTED):
+            node.stop()
 
 
 __all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "main"]
