@@ -127,6 +127,15 @@ def _run_exit_hooks(node: Node | None, code: int) -> None:
             print(f"exit hook {getattr(hook, '__name__', hook)!r} failed: {exc!r}", file=sys.stderr)
 
 
+def _clean_stop(node: Node | None) -> int:
+    """Ctrl-C during start-up: exit hooks with code 0, the node (if made) destroyed, rclpy shut down; exit 0."""
+    _run_exit_hooks(node, 0)
+    if node is not None:
+        node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
 def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None = None, threads: int = 1,
              lifecycle: bool = True, startup_errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> int:
     """Run one node under :func:`make_executor` (``threads``).
@@ -149,31 +158,27 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
         rclpy.try_shutdown()
         return 1
     except KeyboardInterrupt:  # Ctrl-C while the node was still starting (it may already be in the graph): a clean stop
-        _run_exit_hooks(None, 0)
-        rclpy.try_shutdown()
-        return 0
+        return _clean_stop(None)
     except RCLError:
         if rclpy.ok():
             raise
         # Ctrl-C reached rclpy's signal handler first: it shut the context down, and creating the node's next
         # publisher failed with "context is invalid". The same clean stop.
-        _run_exit_hooks(None, 0)
-        return 0
+        return _clean_stop(None)
     # Ctrl-C after the node was made, before it spins: rclpy's signal handler shut the context down, and an
     # executor cannot be made on it (its guard condition fails, and rclpy's half-made executor prints a traceback
     # when collected). The same clean stop, checked first and, for a Ctrl-C in between, caught.
+    if not rclpy.ok():
+        return _clean_stop(node)
     try:
-        if not rclpy.ok():
-            raise KeyboardInterrupt
         executor = make_executor(threads)
         executor.add_node(node)
-    except (KeyboardInterrupt, RCLError) as exc:
-        if isinstance(exc, RCLError) and rclpy.ok():
+    except KeyboardInterrupt:
+        return _clean_stop(node)
+    except RCLError:
+        if rclpy.ok():
             raise
-        _run_exit_hooks(node, 0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 0
+        return _clean_stop(node)
     code = 0
     try:
         if lifecycle and node.get_parameter("autostart").value:

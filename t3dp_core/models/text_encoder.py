@@ -64,7 +64,6 @@ __all__ = [
     "minilm_path",
     "split_numerals",
     "TextInference",
-    "TEXT_INFERENCES",
     "default_text_inference",
     "Numbers",
     "NUMBER_EMBED_KEY",
@@ -79,7 +78,6 @@ class TextEncoderNotFoundError(FileNotFoundError):
 #: ``onnx`` runs the transformer in ONNX Runtime (exported once from the module, re-exported when its weights
 #: change), ``traced`` as a TorchScript trace, ``eager`` as its modules are written. Batches and training are eager.
 TextInference = Literal["onnx", "traced", "eager"]
-TEXT_INFERENCES: tuple[str, ...] = get_args(TextInference)
 
 
 def default_text_inference() -> TextInference:
@@ -520,10 +518,8 @@ class TextEncoder(nn.Module):
                 inputs, batch["attention_mask"])
         elif single and self.inference != "eager":
             hidden = self._traced(model, inputs, batch["attention_mask"])(inputs, batch["attention_mask"])
-        elif self.number_embed is not None:
-            hidden = _last_hidden(model(inputs_embeds=inputs, attention_mask=batch["attention_mask"]))
         else:
-            hidden = _last_hidden(model(input_ids=inputs, attention_mask=batch["attention_mask"]))
+            hidden = _last_hidden_module(model, inputs)(inputs, batch["attention_mask"])
         mask = batch["attention_mask"].bool()
         mf = mask.unsqueeze(-1).to(hidden.dtype)
         count = mf.sum(1).clamp_min(1.0)
@@ -552,8 +548,7 @@ class TextEncoder(nn.Module):
         import onnxruntime
 
         merged = bool(getattr(self, "_lora_merged", False))
-        ident = f"{self.fingerprint()}:{merged}:{self.number_embed is not None}:{torch.__version__}:{onnx.__version__}:" \
-                f"{onnxruntime.__version__}:17"
+        ident = f"{self.fingerprint()}:{merged}:{torch.__version__}:{onnx.__version__}:{onnxruntime.__version__}:17"
         return hashlib.sha256(ident.encode()).hexdigest()[:24]
 
     def _single_inference(self, input_ids: Tensor) -> bool:
@@ -573,7 +568,7 @@ class TextEncoder(nn.Module):
         key = (inputs.device, inputs.is_floating_point())
         trace = _TRACES.get(model, {}).get(key)
         if trace is None:
-            with _TRACE_LOCK:
+            with _EXPORT_LOCK:
                 per_key = _TRACES.setdefault(model, {})
                 trace = per_key.get(key)
                 if trace is None:
@@ -697,7 +692,7 @@ class TextEncoder(nn.Module):
 #: leaves no trace behind; a trace holds the module's parameters, not the module).
 _TRACES: "weakref.WeakKeyDictionary[nn.Module, dict[tuple[torch.device, bool], torch.jit.ScriptModule]]" = (
     weakref.WeakKeyDictionary())
-_TRACE_LOCK = threading.Lock()
+_EXPORT_LOCK = threading.Lock()
 
 
 class _LastHidden(nn.Module):
@@ -718,6 +713,17 @@ class _LastHiddenFromEmbeddings(_LastHidden):
         return _last_hidden(self.model(inputs_embeds=inputs_embeds, attention_mask=attention_mask))
 
 
+def _last_hidden_module(model: nn.Module, inputs: Tensor) -> _LastHidden:
+    """The ``(inputs, attention_mask) -> last hidden state`` form of ``model`` for these inputs: token ids, or input
+    embeddings (``numbers: value``). What eager runs, the trace records and ONNX Runtime is exported from. The
+    wrapper's flag is ``model``'s mode: a new module says training, and the ONNX exporter restores the wrapper's
+    mode on every module it holds afterwards, which would turn the encoder's dropout on. (The flag alone:
+    ``train()`` walks the whole transformer, milliseconds a call.)"""
+    wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
+    wrapper.training = model.training
+    return wrapper
+
+
 def _last_hidden(out: Any) -> Tensor:
     return out.last_hidden_state if hasattr(out, "last_hidden_state") else out[0]
 
@@ -725,7 +731,7 @@ def _last_hidden(out: Any) -> Tensor:
 def _trace_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> torch.jit.ScriptModule:
     import warnings
 
-    wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
+    wrapper = _last_hidden_module(model, inputs)
     example = (inputs.detach().clone(), attention_mask.clone())
     with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
         # shape checks of the transformers code become constants (TracerWarning); torch 2.13 marks TorchScript
@@ -778,10 +784,7 @@ class _OnnxTransformer:
         import warnings
 
         cls.exports += 1
-        wrapper = _LastHiddenFromEmbeddings(model) if inputs.is_floating_point() else _LastHidden(model)
-        # a new wrapper is in training mode, and the exporter restores the wrapper's mode on every module it holds
-        # after exporting: without this the encoder would come back with its dropout on
-        wrapper.train(model.training)
+        wrapper = _last_hidden_module(model, inputs)
         buffer = io.BytesIO()
         with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the tracer's constant shape checks; torch's deprecation of this exporter
@@ -799,7 +802,7 @@ class _OnnxTransformer:
 def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor,
                       cache_key: Callable[[], str | None]) -> _OnnxTransformer:
     kind = inputs.is_floating_point()
-    with _TRACE_LOCK:
+    with _EXPORT_LOCK:
         per_kind = _ONNX.setdefault(model, {})
         session = per_kind.get(kind)
         if session is None or session.version != _weights_version(session.params):
