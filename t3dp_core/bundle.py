@@ -170,9 +170,14 @@ class PolicyBundle:
         return self.conditioner.embed(instruction)
 
     @torch.inference_mode()
-    def predict(self, obs_history: Sequence[Observation], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray:
+    def predict(self, obs_history: Sequence[Observation], condition: np.ndarray | None, *, seed: int | None = None,
+                guide: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(horizon, 7) actions in robot units from the last ``n_obs_steps`` observations (the oldest is
-        repeated when fewer are given, as training pads episode starts) and a condition of ``cond_dim``."""
+        repeated when fewer are given, as training pads episode starts) and a condition of ``cond_dim``.
+
+        ``guide = (actions, weights)``: (horizon, 7) actions in robot units for the rows of the predicted
+        sequence and (horizon,) weights in [0, 1] (rows of weight 0 may hold NaN); the sampling is pulled toward
+        them (:meth:`DP3Policy.sample`): the planner's consistency with the previous chunk."""
         cfg = self.config
         if not obs_history:
             raise ValueError("predict needs at least one observation")
@@ -191,10 +196,21 @@ class PolicyBundle:
                 raise ValueError(f"condition must be {cfg.cond_dim} finite values, got {c.size}")
             cond = torch.from_numpy(c)[None]
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        guide_t = None
+        if guide is not None:
+            g_actions, g_weights = (np.asarray(a, np.float64) for a in guide)
+            if g_actions.shape != (cfg.horizon, ACTION_DIM) or g_weights.shape != (cfg.horizon,):
+                raise ValueError(f"guide must be ({cfg.horizon}, {ACTION_DIM}) actions and ({cfg.horizon},) weights, "
+                                 f"got {g_actions.shape} and {g_weights.shape}")
+            if not (np.all((g_weights >= 0) & (g_weights <= 1)) and np.all(np.isfinite(g_actions[g_weights > 0]))):
+                raise ValueError("guide weights must lie in [0, 1] and the guided rows be finite")
+            g_actions = np.where(g_weights[:, None] > 0, g_actions, 0.0)
+            target = self.normalizer.normalize("action", g_actions.astype(np.float32))
+            guide_t = (torch.from_numpy(np.asarray(target, np.float32))[None], torch.from_numpy(g_weights.astype(np.float32)))
         points = point_features(points, state, cfg.point_frame)
         norm_state = torch.from_numpy(self.normalizer.normalize("state", state))[None]
         actions = self.policy.sample(torch.from_numpy(points)[None], norm_state, cond, generator=gen,
-                                     denoiser=self._denoiser)[0].numpy()
+                                     denoiser=self._denoiser, guide=guide_t)[0].numpy()
         out = self.normalizer.unnormalize("action", actions).astype(np.float64)
         if out.shape != (cfg.horizon, ACTION_DIM) or not np.all(np.isfinite(out)):
             raise InvalidChunkError(f"policy produced an invalid chunk of shape {out.shape}")

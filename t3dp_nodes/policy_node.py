@@ -165,6 +165,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "runs out (-1 = from the measured camera-to-chunk latency, 0 = DP3's replanning)", check=as_int(lo=-1, hi=63)),
     ParamSpec("on_refusal", _PLANNER.on_refusal, "a rejected instruction or refused embedding: 'hold' the arm until a "
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
+    ParamSpec("consistency", _PLANNER.consistency, "how strongly each chunk is pulled toward the previous chunk over their "
+              "overlap (inpainting, 0 .. 1; 0 = independent chunks)", check=as_float(lo=0.0, hi=1.0)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "

@@ -274,3 +274,23 @@ def test_runtime_imports_no_diffusers_and_the_policy_node_no_transformers() -> N
     out = subprocess.run([sys.executable, "-c", "import t3dp_core.paths; " + code], cwd=REPO, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_guided_step_returns_the_target_where_its_weight_is_one() -> None:
+    """Inpainting by replacement: rows of weight 1 end equal to the target, rows of weight 0 follow the network."""
+    sched = DDIMScheduler(DDIMConfig())
+    sched.set_timesteps(10)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 16, 7, generator=gen)
+    target = torch.rand(1, 16, 7, generator=gen) * 2 - 1
+    weight = torch.zeros(1, 16, 1)
+    weight[:, :4] = 1.0
+    plain = x.clone()
+    for t in sched.timesteps:
+        out = 0.5 * x  # any network
+        x = sched.step(out, t, x, x0_target=target, x0_weight=weight).prev_sample
+        plain = sched.step(0.5 * plain, t, plain).prev_sample
+    torch.testing.assert_close(x[:, :4], target[:, :4])
+    assert not torch.allclose(x[:, :4], plain[:, :4])
+    with pytest.raises(ValueError, match="x0_weight"):
+        sched.step(x, sched.timesteps[0], x, x0_target=target)

@@ -14,7 +14,7 @@ import pytest
 from t3dp_core.deploy.bridge import BridgeConfig, HoldReason
 from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.deploy.loop import ExecutionLoop, LoopConfigError
-from t3dp_core.deploy.planner import NoConditionError, NonFiniteActionError, PlannerConfig, chunk_rows
+from t3dp_core.deploy.planner import NoConditionError, NonFiniteActionError, PlannerConfig, PolicyLogic, chunk_rows, consistency_guide
 from t3dp_core.observation import Observation
 
 PERIOD_NS = 100_000_000
@@ -33,9 +33,11 @@ class FakeBundle:
         self.step = step
         self.nan_calls = nan_calls
         self.calls: list[tuple[tuple[int, ...], int | None]] = []
+        self.guides: list = []
 
-    def predict(self, history, condition, *, seed=None):
+    def predict(self, history, condition, *, seed=None, guide=None):
         self.calls.append((tuple(int(o.stamp_ns) for o in history), seed))
+        self.guides.append(guide)
         if len(self.calls) - 1 in self.nan_calls:
             return np.full((16, 7), np.nan)
         newest = history[-1]
@@ -270,3 +272,48 @@ def test_the_automatic_lead_follows_the_measured_latency_and_is_capped():
         PlannerConfig(lead_steps=-2)
     with pytest.raises(LoopConfigError, match="latency_steps"):
         ExecutionLoop.for_bundle(FakeBundle(), latency_steps=-1)
+
+
+def test_the_consistency_guide_holds_what_is_past_or_due_and_fades_over_the_overlap():
+    prev = np.arange(16)[:, None] * np.ones((1, 7))  # row i of the previous sequence = i
+    # 8 periods later, no lead: new row i is old row i + 8 (rows 0..7 overlap); row 0 (the past) is held
+    actions, w = consistency_guide(prev, 0, 8 * PERIOD_NS, period_ns=PERIOD_NS, n_obs_steps=2, lead=0, strength=1.0)
+    assert actions[:8, 0].tolist() == list(range(8, 16)) and np.all(np.isnan(actions[8:]))
+    assert w[0] == 1.0 and np.all(np.diff(w[:8]) < 0) and 0 < w[7] < 0.05 and np.all(w[8:] == 0)
+    # one period of lead: the current step (executed from the previous chunk) is held too
+    _, w1 = consistency_guide(prev, 0, 7 * PERIOD_NS, period_ns=PERIOD_NS, n_obs_steps=2, lead=1, strength=0.5)
+    assert w1[:2].tolist() == [0.5, 0.5] and 0 < w1[2] < 0.5 and np.all(w1[9:] == 0)
+    # no overlap, or off
+    assert consistency_guide(prev, 0, 16 * PERIOD_NS, period_ns=PERIOD_NS, n_obs_steps=2, lead=0, strength=1.0) is None
+    assert consistency_guide(prev, 0, 8 * PERIOD_NS, period_ns=PERIOD_NS, n_obs_steps=2, lead=0, strength=0.0) is None
+
+
+def test_with_consistency_each_chunk_is_guided_by_the_previous_until_an_instruction_changes():
+    bundle = FakeBundle(cond_dim=4)
+    logic = PolicyLogic(bundle, config=PlannerConfig(consistency=1.0, lead_steps=0))
+    emb = lambda text, v: InstructionEmbedding(vector=np.full(4, v, np.float32), fingerprint=bundle.fingerprint, instruction=text)
+
+    def plan(k):
+        logic.on_observation(obs(k, HOME), k * PERIOD_NS)
+        item = logic.take_pending()
+        return logic.infer(*item, now_ns=k * PERIOD_NS)
+
+    logic.on_embedding(emb("a", 0.1))
+    first = plan(0)
+    plan(8)
+    assert bundle.guides[0] is None  # nothing to be consistent with yet
+    actions, weights = bundle.guides[1]
+    seq0 = first.positions  # rows 0.. = sequence rows 1.. (first_point current)
+    np.testing.assert_allclose(actions[1:8], seq0[8:15])  # the same times, from the previous prediction
+    assert weights[0] == 1.0 and weights[8:].sum() == 0
+    logic.on_embedding(emb("a", 0.1))  # the same instruction again: still guided
+    plan(16)
+    assert bundle.guides[2] is not None
+    logic.on_embedding(emb("b", 0.2))  # a new instruction starts over
+    plan(24)
+    assert bundle.guides[3] is None
+    off = FakeBundle()
+    plain = ExecutionLoop.for_bundle(off)
+    plain.start()
+    run(plain, 17)
+    assert len(off.guides) == 3 and all(g is None for g in off.guides)  # consistency 0 (default): DP3's chunks

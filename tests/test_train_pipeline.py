@@ -74,6 +74,14 @@ def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
     assert np.all(a1 >= lo - 1e-4) and np.all(a1 <= hi + 1e-4)  # clip_sample keeps it in the normaliser's range (the demonstrated one + its margin)
     with pytest.raises(ValueError, match="condition must be 32"):
         b.predict(obs, np.zeros(5), seed=0)
+    # guided (the planner's consistency): rows of weight 1 come out as the guide, in robot units
+    guide = a1 + 0.01 * (hi - lo)
+    weights = np.r_[np.ones(4), np.zeros(12)]
+    g = b.predict(obs, c, seed=3, guide=(np.where(weights[:, None] > 0, guide, np.nan), weights))
+    np.testing.assert_allclose(g[:4], guide[:4], atol=1e-5)
+    assert not np.allclose(g[:4], a1[:4], atol=1e-5)
+    with pytest.raises(ValueError, match="guide weights"):
+        b.predict(obs, c, seed=3, guide=(guide, np.full(16, 1.5)))
     with pytest.raises(ValueError, match="NaN"):
         b.predict([Observation(np.full((512, 3), np.nan, np.float32), ep.state[0])], c)
 

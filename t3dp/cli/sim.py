@@ -83,6 +83,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
     e.add_argument("--blend-steps", type=int, default=None, help="the bridge's blend_steps (default: the robot's)")
     e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")
+    e.add_argument("--replan-every", type=int, default=None, help="the planner's replan_every (default: the robot's)")
+    e.add_argument("--consistency", type=float, default=None, help="the planner's consistency (default: the robot's)")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
@@ -157,7 +159,9 @@ def _eval(args: argparse.Namespace) -> int:
         bridge = bridge_config_for(bundle)
         bridge = replace(bridge, **{k: v for k, v in (("schedule", args.schedule), ("blend_steps", args.blend_steps))
                                     if v is not None})
-        planner = PlannerConfig() if args.lead_steps is None else PlannerConfig(lead_steps=args.lead_steps)
+        planner = PlannerConfig(**{k: v for k, v in (("lead_steps", args.lead_steps), ("replan_every", args.replan_every),
+                                                      ("consistency", args.consistency))
+                                   if v is not None})
         report = evaluate_bundle(bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
                                  starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
                                  max_steps=args.max_steps, planner=planner, bridge=bridge,

@@ -28,6 +28,17 @@ Planning ahead (``lead_steps``)
     measured latency (:meth:`PolicyLogic.record_published`): the 90th percentile of the last
     :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
+Consistency between chunks (``consistency``)
+    A diffusion policy's chunks can disagree where the demonstrations leave a choice (when to close the gripper,
+    which way round an object): executed 8 points at a time a disagreement is a jump at a chunk boundary, and
+    replanning more often than the bundle's ``n_action_steps`` makes the arm dither between them (dev split,
+    session 15: replanning every 4 control periods placed 7 %, every period 0 %, against 57 % at 8). With
+    ``consistency`` c > 0 each chunk is sampled by inpainting toward the previous chunk's prediction for the same
+    times (:func:`consistency_guide`, after real-time chunking, Black et al. 2025): the rows that are in the past
+    or fall due before the new chunk can arrive (``lead``) with weight c, the rest of the overlap with weights
+    fading from c toward 0, the times the previous chunk did not predict free. A new instruction, a hold, a
+    refusal or a backwards time jump start over unguided.
+
 History
     ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = the
     bundle's spacing, ``obs_stride`` control periods, as it was trained; 0 = simply the previous observation); when
@@ -73,6 +84,8 @@ class PlannerConfig:
     lead_steps: plan the next chunk this many control periods before the current one runs out; -1 = from the
         measured latency (see the module doc), 0 = DP3's replanning after the last executed point.
     seed: DDIM noise seed of every chunk; -1 = fresh noise for each chunk.
+    consistency: how strongly each chunk is pulled toward the previous one over their overlap, 0 .. 1 (0 = off,
+        independent chunks as in DP3; see the module doc).
     on_refusal: what a refused embedding (another encoder) or a rejected instruction does: ``"hold"`` (the
         default) drops the instruction in force and answers every observation with a hold chunk (its own state
         repeated: the arm stops) until a valid one arrives; ``"keep"`` goes on with the previous instruction.
@@ -84,6 +97,7 @@ class PlannerConfig:
     replan_every: int = -1
     lead_steps: int = -1
     seed: int = 0
+    consistency: float = 0.0
     on_refusal: OnRefusal = "hold"
 
     def __post_init__(self) -> None:
@@ -99,6 +113,8 @@ class PlannerConfig:
             raise ValueError(f"lead_steps must be -1 (from the measured latency) or in 0 .. 63, got {self.lead_steps}")
         if not -1 <= self.seed <= 2**31 - 1:
             raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
+        if not 0.0 <= self.consistency <= 1.0:
+            raise ValueError(f"consistency must be in 0 .. 1, got {self.consistency}")
         if self.on_refusal not in ON_REFUSAL:
             raise ValueError(f"on_refusal must be one of {ON_REFUSAL}, got {self.on_refusal!r}")
 
@@ -111,6 +127,39 @@ def chunk_rows(sequence: np.ndarray, *, n_obs_steps: int, first_point: FirstPoin
     horizon = seq.shape[0]
     idx = np.minimum(np.arange(horizon) + (n_obs_steps - 1), horizon - 1)
     return seq[idx]
+
+
+def consistency_guide(previous: np.ndarray, previous_stamp_ns: int, stamp_ns: int, *, period_ns: int, n_obs_steps: int,
+                      lead: int, strength: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The inpainting guide of a sequence predicted for ``stamp_ns`` from the one predicted for
+    ``previous_stamp_ns`` [ns] (both (horizon, D) predicted sequences; row i is the action for
+    stamp + (i - (n_obs_steps - 1)) control periods).
+
+    Returns ``(actions, weights)``: (horizon, D) the previous sequence's actions for the same times (NaN where it
+    has none) and (horizon,) weights: ``strength`` for the rows before the current step + ``lead`` (the past and
+    what falls due before the new chunk can arrive), then over the rest of the overlap the soft mask of
+    real-time chunking, w = strength c (e^c - 1) / (e - 1) with c falling linearly from m / (m + 1) to 1 / (m + 1)
+    over its m rows, and 0 where the previous sequence ends. None when the two do not overlap or
+    ``strength`` is 0.
+    """
+    previous = np.asarray(previous, dtype=np.float64)
+    horizon = previous.shape[0]
+    shift = int(round((int(stamp_ns) - int(previous_stamp_ns)) / period_ns))
+    if strength <= 0.0 or not 0 < shift < horizon:
+        return None
+    rows = np.arange(horizon)
+    covered = rows + shift < horizon
+    actions = np.full_like(previous, np.nan)
+    actions[covered] = previous[rows[covered] + shift]
+    frozen = covered & (rows < n_obs_steps - 1 + max(int(lead), 0))
+    soft = covered & ~frozen
+    weights = np.zeros(horizon)
+    weights[frozen] = 1.0
+    m = int(soft.sum())
+    if m:
+        c = (m - np.arange(m)) / (m + 1.0)
+        weights[soft] = c * np.expm1(c) / np.expm1(1.0)
+    return actions, weights * float(strength)
 
 
 class PlannerError(RuntimeError):
@@ -142,7 +191,8 @@ class Predictor(Protocol):
 
     fingerprint: str
 
-    def predict(self, obs_history: Sequence[Any], condition: np.ndarray | None, *, seed: int | None = None) -> np.ndarray: ...
+    def predict(self, obs_history: Sequence[Any], condition: np.ndarray | None, *, seed: int | None = None,
+                guide: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -230,6 +280,9 @@ class PolicyLogic:
         self._pending: Observation | None = None
         self._embedding: InstructionEmbedding | None = None
         self._hold_reason: str | None = None
+        self._period_ns = int(round(period * NS_PER_S))
+        #: the last predicted sequence and its observation's stamp (``consistency``), or None: start unguided
+        self._previous: tuple[np.ndarray, int] | None = None
 
     @property
     def replan_ns(self) -> int:
@@ -262,6 +315,9 @@ class PolicyLogic:
             self.clear_condition(problem)
             raise EmbeddingRefusedError(problem)
         with self._lock:
+            if self._embedding is None or self._embedding.instruction != emb.instruction \
+                    or not np.array_equal(self._embedding.vector, emb.vector):
+                self._previous = None  # another instruction: its first chunk owes the old plan nothing
             self._embedding = emb
             self._hold_reason = None
 
@@ -275,6 +331,7 @@ class PolicyLogic:
                 return  # no instruction in force: nothing moves, the planner waits for one (no chunk)
             self._embedding = None
             self._hold_reason = reason
+            self._previous = None
             self._last_planned_ns = None  # the next observation is planned at once: the arm stops now
 
     @property
@@ -312,6 +369,7 @@ class PolicyLogic:
                 self._history.clear()  # time went backwards (bag loop, restarted camera): start over
                 self._last_planned_ns = None
                 self._planning = None
+                self._previous = None
             self._history.append(obs)
             keep_ns = max(self.spacing_ns, 1) * (self.n_obs_steps + 1)
             while len(self._history) > self.n_obs_steps and obs.stamp_ns - self._history[0].stamp_ns > keep_ns:
@@ -399,6 +457,7 @@ class PolicyLogic:
             if embedding is None and self._hold_reason is not None:
                 with self._lock:
                     self.stats.holds += 1
+                    self._previous = None
                 state = np.asarray(obs.state, dtype=np.float64)
                 return ChunkResult(positions=np.repeat(state[None], self.horizon, axis=0), stamp_ns=int(obs.stamp_ns),
                                    inference_ms=0.0, history_stamps_ns=(int(obs.stamp_ns),), hold=self._hold_reason)
@@ -407,9 +466,16 @@ class PolicyLogic:
                     self.stats.no_condition += 1
                 raise NoConditionError("no chunk: waiting for an instruction embedding")
             condition = embedding.vector
+        with self._lock:
+            previous, lead = self._previous, self.lead
+        guide = None
+        if previous is not None and self.config.consistency > 0.0:
+            guide = consistency_guide(previous[0], previous[1], int(obs.stamp_ns), period_ns=self._period_ns,
+                                      n_obs_steps=self.n_obs_steps, lead=lead, strength=self.config.consistency)
+        extra = {} if guide is None else {"guide": guide}
         t0 = time.perf_counter()
         try:
-            seq = np.asarray(self.bundle.predict(history, condition, seed=self.seed), dtype=np.float64)
+            seq = np.asarray(self.bundle.predict(history, condition, seed=self.seed, **extra), dtype=np.float64)
         except (RuntimeError, ValueError) as exc:
             with self._lock:
                 self.stats.errors += 1
@@ -431,6 +497,7 @@ class PolicyLogic:
         positions = chunk_rows(seq, n_obs_steps=self.n_obs_steps, first_point=self.first_point)
         with self._lock:
             self.stats.inference_ms.append(inference_ms)
+            self._previous = (seq, int(obs.stamp_ns))
         return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
                            history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
 
@@ -461,4 +528,5 @@ __all__ = [
     "Predictor",
     "StaleObservationError",
     "chunk_rows",
+    "consistency_guide",
 ]

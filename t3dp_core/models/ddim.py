@@ -163,8 +163,15 @@ class DDIMScheduler:
         timesteps = torch.arange(num_inference_steps - 1, -1, -1, dtype=torch.int64) * ratio + self.config.steps_offset
         self.timesteps = timesteps.to(device)
 
-    def step(self, model_output: Tensor, timestep: int | Tensor, sample: Tensor) -> DDIMStepOutput:
-        """One deterministic DDIM step from ``sample`` = x_t to x_{t - T // n}; see the module docstring."""
+    def step(self, model_output: Tensor, timestep: int | Tensor, sample: Tensor, *,
+             x0_target: Tensor | None = None, x0_weight: Tensor | None = None) -> DDIMStepOutput:
+        """One deterministic DDIM step from ``sample`` = x_t to x_{t - T // n}; see the module docstring.
+
+        Guidance by replacement (inpainting): with ``x0_target`` (shaped like ``sample``) and ``x0_weight``
+        (broadcastable to it, in [0, 1]) the clean-sample estimate is pulled toward the target,
+        ``x0 <- x0 + w (target - x0)``, before the step, and the noise is re-derived from the guided ``x0`` (as
+        if the network had predicted it), so that the last step returns the guided ``x0`` itself: rows of
+        weight 1 come out equal to the target and the network denoises the others consistently with them."""
         if self.num_inference_steps is None:
             raise RuntimeError("DDIMScheduler.step: call set_timesteps first")
         cfg = self.config
@@ -184,5 +191,10 @@ class DDIMScheduler:
             eps = abar_t**0.5 * model_output + beta_t**0.5 * sample
         if cfg.clip_sample:
             x0 = x0.clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
+        if x0_target is not None:
+            if x0_weight is None:
+                raise ValueError("DDIMScheduler.step: x0_target needs x0_weight")
+            x0 = x0 + x0_weight * (x0_target - x0)
+            eps = (sample - abar_t**0.5 * x0) / beta_t**0.5
         prev = abar_prev**0.5 * x0 + (1 - abar_prev) ** 0.5 * eps
         return DDIMStepOutput(prev_sample=prev, pred_original_sample=x0)

@@ -428,6 +428,7 @@ class DP3Policy(nn.Module):
         generator: torch.Generator | None = None,
         *,
         denoiser: Callable[[Tensor, list[Tensor]], Tensor] | None = None,
+        guide: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Sample a normalised action sequence (B, horizon, action_dim) by ``num_inference_steps`` DDIM steps.
 
@@ -437,6 +438,11 @@ class DP3Policy(nn.Module):
 
         ``denoiser(sample, film)`` runs one U-Net step instead of the eager model (e.g. a
         :class:`~t3dp_core.models.inference.TracedDenoiser` of ``self.model``; :func:`make_denoiser`).
+
+        ``guide = (target, weight)``: a normalised sequence (B or 1, horizon, action_dim) and per-row weights
+        (horizon,) in [0, 1]; every DDIM step pulls the clean-sample estimate toward ``target`` by ``weight``
+        (:meth:`DDIMScheduler.step`), so rows of weight 1 come out as the target and the rest are denoised
+        consistently with them (inpainting; the planner's ``consistency``). None: plain sampling.
         """
         cfg = self.cfg
         global_cond = self.global_condition(point_cloud, state, cond)
@@ -446,6 +452,12 @@ class DP3Policy(nn.Module):
         trajectory = torch.randn(shape, generator=generator, device=noise_device, dtype=global_cond.dtype)
         trajectory = trajectory.to(global_cond.device)
 
+        target = weight = None
+        if guide is not None:
+            target = guide[0].to(device=global_cond.device, dtype=global_cond.dtype)
+            weight = guide[1].to(device=global_cond.device, dtype=global_cond.dtype).reshape(1, cfg.horizon, 1)
+            if target.shape[-2:] != shape[-2:]:
+                raise ValueError(f"guide target must be (..., {cfg.horizon}, {cfg.action_dim}), got {tuple(target.shape)}")
         scheduler = self.noise_scheduler
         scheduler.set_timesteps(cfg.num_inference_steps, device=global_cond.device)
         # The condition is fixed over the loop: evaluate every block's FiLM for all steps at once.
@@ -454,7 +466,8 @@ class DP3Policy(nn.Module):
         for i, t in enumerate(scheduler.timesteps):
             step_film = [f[i] for f in film]
             model_output = self.model(trajectory, t, film=step_film) if denoiser is None else denoiser(trajectory, step_film)
-            trajectory = scheduler.step(model_output, t, trajectory).prev_sample  # eta 0: no noise drawn
+            # eta 0: no noise drawn
+            trajectory = scheduler.step(model_output, t, trajectory, x0_target=target, x0_weight=weight).prev_sample
         return trajectory
 
 
