@@ -176,8 +176,9 @@ class PolicyBundle:
         repeated when fewer are given, as training pads episode starts) and a condition of ``cond_dim``.
 
         ``guide = (actions, weights)``: (horizon, 7) actions in robot units for the rows of the predicted
-        sequence and (horizon,) weights in [0, 1] (rows of weight 0 may hold NaN); the sampling is pulled toward
-        them (:meth:`DP3Policy.sample`): the planner's consistency with the previous chunk."""
+        sequence and weights in [0, 1], per row (horizon,) or per row and joint (horizon, 7) (entries of weight 0
+        may hold NaN); the sampling is pulled toward them (:meth:`DP3Policy.sample`): the planner's consistency
+        with the previous chunk."""
         cfg = self.config
         if not obs_history:
             raise ValueError("predict needs at least one observation")
@@ -199,12 +200,14 @@ class PolicyBundle:
         guide_t = None
         if guide is not None:
             g_actions, g_weights = (np.asarray(a, np.float64) for a in guide)
-            if g_actions.shape != (cfg.horizon, ACTION_DIM) or g_weights.shape != (cfg.horizon,):
-                raise ValueError(f"guide must be ({cfg.horizon}, {ACTION_DIM}) actions and ({cfg.horizon},) weights, "
-                                 f"got {g_actions.shape} and {g_weights.shape}")
+            if g_weights.ndim == 1 and g_weights.shape == (cfg.horizon,):
+                g_weights = np.repeat(g_weights[:, None], ACTION_DIM, axis=1)
+            if g_actions.shape != (cfg.horizon, ACTION_DIM) or g_weights.shape != (cfg.horizon, ACTION_DIM):
+                raise ValueError(f"guide must be ({cfg.horizon}, {ACTION_DIM}) actions and ({cfg.horizon},) or "
+                                 f"({cfg.horizon}, {ACTION_DIM}) weights, got {g_actions.shape} and {g_weights.shape}")
             if not (np.all((g_weights >= 0) & (g_weights <= 1)) and np.all(np.isfinite(g_actions[g_weights > 0]))):
                 raise ValueError("guide weights must lie in [0, 1] and the guided rows be finite")
-            g_actions = np.where(g_weights[:, None] > 0, g_actions, 0.0)
+            g_actions = np.where(g_weights > 0, g_actions, 0.0)
             target = self.normalizer.normalize("action", g_actions.astype(np.float32))
             guide_t = (torch.from_numpy(np.asarray(target, np.float32))[None], torch.from_numpy(g_weights.astype(np.float32)))
         points = point_features(points, state, cfg.point_frame)

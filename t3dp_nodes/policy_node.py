@@ -84,6 +84,7 @@ from t3dp_core.deploy.planner import (
     InferenceError,
     NoConditionError,
     NonFiniteActionError,
+    CONSISTENCY_ON,
     PlannerConfig,
     PolicyLogic,
     StaleObservationError,
@@ -167,6 +168,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
     ParamSpec("consistency", _PLANNER.consistency, "how strongly each chunk is pulled toward the previous chunk over their "
               "overlap (inpainting, 0 .. 1; 0 = independent chunks)", check=as_float(lo=0.0, hi=1.0)),
+    ParamSpec("consistency_on", _PLANNER.consistency_on, "what consistency pulls: 'gripper' (the opening) or 'all' (every joint)",
+              check=one_of(CONSISTENCY_ON)),
     ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "

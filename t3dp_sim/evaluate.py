@@ -15,8 +15,10 @@ Protocol, per specification i of the split (20 train, 20 held-out, 10 dev) and s
   (computed once per episode; DDIM seed fixed per episode, as the node's ``seed`` parameter fixes it), and the
   bridge executes its first 8 points through the position limits, the 0.1 rad / 0.07 m max step and the
   watchdog; a tick that holds steps the env with its current target (the driver servos to the last command);
-  inference takes no sim time unless ``latency_steps`` says how many control periods a chunk takes to reach the
-  bridge (the graph's latency; the planner's lead and the bridge's timed schedule then act as on the robot);
+  each chunk reaches the bridge ``latency_steps`` control periods after its observation (default
+  :data:`ROBOT_LATENCY_STEPS`, 1: the graph's camera-to-chunk latency, which the bridge's timed schedule rounds up
+  to a whole period), so the planner's lead and the bridge's timed schedule act as on the robot (0: at once, an
+  evaluation no robot can match);
 * the camera renders only the steps whose observations the planner reads
   (:meth:`ExecutionLoop.needs_observation`; every step with ``render_every_step`` or a noisy camera): the
   results are the same, since frame k's point sampling uses seed k and the noise-free camera draws nothing;
@@ -59,10 +61,15 @@ from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
 from t3dp_sim.env import OUTCOMES, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
-__all__ = ["SETTLE_STEPS", "EvaluationError", "evaluate_bundle", "format_report"]
+__all__ = ["ROBOT_LATENCY_STEPS", "SETTLE_STEPS", "EvaluationError", "evaluate_bundle", "format_report"]
 
 #: Consecutive successful control steps that end an episode early (0.3 s at 10 Hz).
 SETTLE_STEPS = 3
+#: Control periods from an observation to its chunk at the bridge in the robot's graph: camera stamp -> chunk is
+#: 40-60 ms (p50) in ``t3dp demo`` (a process per node), so the point due at the observation's own tick has passed
+#: and the first point executed is the next one, as ``latency_steps`` 1 makes it here (the bag of ``t3dp demo``:
+#: every chunk's commands are its points 1..7). The default of :func:`evaluate_bundle` and ``t3dp sim eval``.
+ROBOT_LATENCY_STEPS = 1
 
 
 class EvaluationError(ValueError):
@@ -216,7 +223,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
                     settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False,
                     planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
-                    latency_steps: int = 0) -> dict[str, Any]:
+                    latency_steps: int = ROBOT_LATENCY_STEPS) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -240,7 +247,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         planner, bridge: execution settings other than the robot's defaults (to compare them on the dev split
             before changing the defaults; the planner's seed is always the episode's).
         latency_steps: each chunk reaches the bridge this many control periods after its observation, as the
-            graph's camera-to-chunk latency makes it on the robot (:class:`ExecutionLoop`); 0 = at once.
+            graph's camera-to-chunk latency makes it on the robot (:class:`ExecutionLoop`; default
+            :data:`ROBOT_LATENCY_STEPS`); 0 = at once.
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",

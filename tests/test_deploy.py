@@ -290,7 +290,7 @@ def test_the_consistency_guide_holds_what_is_past_or_due_and_fades_over_the_over
 
 def test_with_consistency_each_chunk_is_guided_by_the_previous_until_an_instruction_changes():
     bundle = FakeBundle(cond_dim=4)
-    logic = PolicyLogic(bundle, config=PlannerConfig(consistency=1.0, lead_steps=0))
+    logic = PolicyLogic(bundle, config=PlannerConfig(consistency=1.0, consistency_on="all", lead_steps=0))
     emb = lambda text, v: InstructionEmbedding(vector=np.full(4, v, np.float32), fingerprint=bundle.fingerprint, instruction=text)
 
     def plan(k):
@@ -313,7 +313,13 @@ def test_with_consistency_each_chunk_is_guided_by_the_previous_until_an_instruct
     plan(24)
     assert bundle.guides[3] is None
     off = FakeBundle()
-    plain = ExecutionLoop.for_bundle(off)
+    plain = ExecutionLoop.for_bundle(off, planner=PlannerConfig(consistency=0.0))
     plain.start()
     run(plain, 17)
-    assert len(off.guides) == 3 and all(g is None for g in off.guides)  # consistency 0 (default): DP3's chunks
+    assert len(off.guides) == 3 and all(g is None for g in off.guides)  # consistency 0: DP3's independent chunks
+    gripper = FakeBundle()
+    default = ExecutionLoop.for_bundle(gripper)  # the robot's default: only the gripper opening is pulled
+    default.start()
+    run(default, 17)
+    _, w = gripper.guides[1]
+    assert w.shape == (16, 7) and w[0, 6] == 1.0 and np.all(w[:, :6] == 0)

@@ -18,6 +18,7 @@ import sys
 
 from t3dp.cli import CommandError
 from t3dp_core.deploy.bridge import SCHEDULES
+from t3dp_core.deploy.planner import CONSISTENCY_ON
 from t3dp_core.models.backend import BACKENDS
 from t3dp_core.tasks import TASKS
 
@@ -75,9 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--workers", type=int, default=1, help="episodes run in this many processes at once (one core each)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--max-steps", type=int, default=None, help="episode step limit [control steps] (default the task's)")
-    e.add_argument("--latency-steps", type=int, default=0,
-                   help="chunks reach the bridge this many control periods after their observation (the graph's "
-                        "latency; default 0: at once)")
+    e.add_argument("--latency-steps", type=int, default=None,
+                   help="chunks reach the bridge this many control periods after their observation (default 1: the "
+                        "robot graph's latency; 0: at once)")
     e.add_argument("--inference", default=BACKENDS[0], choices=BACKENDS,
                    help="how the denoiser runs (t3dp_core.models.inference; bit-identical actions at the cpu widths, float32 rounding at paper)")
     e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
@@ -85,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")
     e.add_argument("--replan-every", type=int, default=None, help="the planner's replan_every (default: the robot's)")
     e.add_argument("--consistency", type=float, default=None, help="the planner's consistency (default: the robot's)")
+    e.add_argument("--consistency-on", default=None, choices=CONSISTENCY_ON, help="the planner's consistency_on (default: the robot's)")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
@@ -160,12 +162,12 @@ def _eval(args: argparse.Namespace) -> int:
         bridge = replace(bridge, **{k: v for k, v in (("schedule", args.schedule), ("blend_steps", args.blend_steps))
                                     if v is not None})
         planner = PlannerConfig(**{k: v for k, v in (("lead_steps", args.lead_steps), ("replan_every", args.replan_every),
-                                                      ("consistency", args.consistency))
+                                                      ("consistency", args.consistency), ("consistency_on", args.consistency_on))
                                    if v is not None})
         report = evaluate_bundle(bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
                                  starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
                                  max_steps=args.max_steps, planner=planner, bridge=bridge,
-                                 latency_steps=args.latency_steps)
+                                 **({} if args.latency_steps is None else {"latency_steps": args.latency_steps}))
     except EvaluationError as exc:
         raise CommandError(str(exc)) from None
     if args.json:

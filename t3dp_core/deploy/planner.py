@@ -28,16 +28,18 @@ Planning ahead (``lead_steps``)
     measured latency (:meth:`PolicyLogic.record_published`): the 90th percentile of the last
     :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
-Consistency between chunks (``consistency``)
-    A diffusion policy's chunks can disagree where the demonstrations leave a choice (when to close the gripper,
-    which way round an object): executed 8 points at a time a disagreement is a jump at a chunk boundary, and
-    replanning more often than the bundle's ``n_action_steps`` makes the arm dither between them (dev split,
-    session 15: replanning every 4 control periods placed 7 %, every period 0 %, against 57 % at 8). With
-    ``consistency`` c > 0 each chunk is sampled by inpainting toward the previous chunk's prediction for the same
-    times (:func:`consistency_guide`, after real-time chunking, Black et al. 2025): the rows that are in the past
-    or fall due before the new chunk can arrive (``lead``) with weight c, the rest of the overlap with weights
-    fading from c toward 0, the times the previous chunk did not predict free. A new instruction, a hold, a
-    refusal or a backwards time jump start over unguided.
+Consistency between chunks (``consistency``, ``consistency_on``)
+    A diffusion policy's chunks can disagree where the demonstrations leave a choice (above all when to close the
+    gripper): a chunk planned just after the gripper closed may open it again. At the robot's latency (one
+    period) this was most of the grasps lost on the dev split, and replanning more often than the bundle's
+    ``n_action_steps`` made the arm dither between choices (session 15, ``docs/results.md``: replanning every 4
+    periods placed 7 %, every period 0 %, against 57 % at 8). With ``consistency`` c > 0 each chunk is sampled by
+    inpainting toward the previous chunk's prediction for the same times (:func:`consistency_guide`, after
+    real-time chunking, Black et al. 2025): the rows in the past or due before the new chunk can arrive
+    (``lead``) with weight c, the rest of the overlap with weights fading from c toward 0, the times the previous
+    chunk did not predict free. ``consistency_on="gripper"`` (default) pulls only the gripper opening, so the arm
+    still corrects toward what the new observation shows; ``"all"`` pulls every joint (grasps as kept, but
+    placements came out less precise). A new instruction, a hold or a backwards time jump start over unguided.
 
 History
     ``n_obs_steps`` (2) observations: the newest and the one nearest to ``obs_spacing_ms`` before it (-1 = the
@@ -67,6 +69,8 @@ LEAD_WINDOW = 20
 
 FirstPoint = Literal["current", "sequence"]
 FIRST_POINTS: tuple[str, ...] = ("current", "sequence")
+ConsistencyOn = Literal["gripper", "all"]
+CONSISTENCY_ON: tuple[str, ...] = ("gripper", "all")
 OnRefusal = Literal["hold", "keep"]
 ON_REFUSAL: tuple[str, ...] = ("hold", "keep")
 
@@ -86,6 +90,8 @@ class PlannerConfig:
     seed: DDIM noise seed of every chunk; -1 = fresh noise for each chunk.
     consistency: how strongly each chunk is pulled toward the previous one over their overlap, 0 .. 1 (0 = off,
         independent chunks as in DP3; see the module doc).
+    consistency_on: what is pulled: ``"gripper"`` (the default: the opening, the discrete choice that flips
+        between chunks) or ``"all"`` (every joint).
     on_refusal: what a refused embedding (another encoder) or a rejected instruction does: ``"hold"`` (the
         default) drops the instruction in force and answers every observation with a hold chunk (its own state
         repeated: the arm stops) until a valid one arrives; ``"keep"`` goes on with the previous instruction.
@@ -97,7 +103,8 @@ class PlannerConfig:
     replan_every: int = -1
     lead_steps: int = -1
     seed: int = 0
-    consistency: float = 0.0
+    consistency: float = 1.0
+    consistency_on: ConsistencyOn = "gripper"
     on_refusal: OnRefusal = "hold"
 
     def __post_init__(self) -> None:
@@ -115,6 +122,8 @@ class PlannerConfig:
             raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
         if not 0.0 <= self.consistency <= 1.0:
             raise ValueError(f"consistency must be in 0 .. 1, got {self.consistency}")
+        if self.consistency_on not in CONSISTENCY_ON:
+            raise ValueError(f"consistency_on must be one of {CONSISTENCY_ON}, got {self.consistency_on!r}")
         if self.on_refusal not in ON_REFUSAL:
             raise ValueError(f"on_refusal must be one of {ON_REFUSAL}, got {self.on_refusal!r}")
 
@@ -130,7 +139,7 @@ def chunk_rows(sequence: np.ndarray, *, n_obs_steps: int, first_point: FirstPoin
 
 
 def consistency_guide(previous: np.ndarray, previous_stamp_ns: int, stamp_ns: int, *, period_ns: int, n_obs_steps: int,
-                      lead: int, strength: float) -> tuple[np.ndarray, np.ndarray] | None:
+                      lead: int, strength: float, on: ConsistencyOn = "all") -> tuple[np.ndarray, np.ndarray] | None:
     """The inpainting guide of a sequence predicted for ``stamp_ns`` from the one predicted for
     ``previous_stamp_ns`` [ns] (both (horizon, D) predicted sequences; row i is the action for
     stamp + (i - (n_obs_steps - 1)) control periods).
@@ -139,8 +148,8 @@ def consistency_guide(previous: np.ndarray, previous_stamp_ns: int, stamp_ns: in
     has none) and (horizon,) weights: ``strength`` for the rows before the current step + ``lead`` (the past and
     what falls due before the new chunk can arrive), then over the rest of the overlap the soft mask of
     real-time chunking, w = strength c (e^c - 1) / (e - 1) with c falling linearly from m / (m + 1) to 1 / (m + 1)
-    over its m rows, and 0 where the previous sequence ends. None when the two do not overlap or
-    ``strength`` is 0.
+    over its m rows, and 0 where the previous sequence ends; with ``on="gripper"`` the weights are (horizon, D),
+    0 for every column but the last (the gripper opening). None when the two do not overlap or ``strength`` is 0.
     """
     previous = np.asarray(previous, dtype=np.float64)
     horizon = previous.shape[0]
@@ -159,7 +168,12 @@ def consistency_guide(previous: np.ndarray, previous_stamp_ns: int, stamp_ns: in
     if m:
         c = (m - np.arange(m)) / (m + 1.0)
         weights[soft] = c * np.expm1(c) / np.expm1(1.0)
-    return actions, weights * float(strength)
+    weights = weights * float(strength)
+    if on == "gripper":
+        per_joint = np.zeros(previous.shape)
+        per_joint[:, -1] = weights
+        return actions, per_joint
+    return actions, weights
 
 
 class PlannerError(RuntimeError):
@@ -471,7 +485,8 @@ class PolicyLogic:
         guide = None
         if previous is not None and self.config.consistency > 0.0:
             guide = consistency_guide(previous[0], previous[1], int(obs.stamp_ns), period_ns=self._period_ns,
-                                      n_obs_steps=self.n_obs_steps, lead=lead, strength=self.config.consistency)
+                                      n_obs_steps=self.n_obs_steps, lead=lead, strength=self.config.consistency,
+                                      on=self.config.consistency_on)
         extra = {} if guide is None else {"guide": guide}
         t0 = time.perf_counter()
         try:
@@ -514,6 +529,7 @@ class PolicyLogic:
 
 
 __all__ = [
+    "CONSISTENCY_ON",
     "ChunkResult",
     "EmbeddingRefusedError",
     "FIRST_POINTS",

@@ -439,8 +439,8 @@ class DP3Policy(nn.Module):
         ``denoiser(sample, film)`` runs one U-Net step instead of the eager model (e.g. a
         :class:`~t3dp_core.models.inference.TracedDenoiser` of ``self.model``; :func:`make_denoiser`).
 
-        ``guide = (target, weight)``: a normalised sequence (B or 1, horizon, action_dim) and per-row weights
-        (horizon,) in [0, 1]; every DDIM step pulls the clean-sample estimate toward ``target`` by ``weight``
+        ``guide = (target, weight)``: a normalised sequence (B or 1, horizon, action_dim) and weights in [0, 1]
+        per row (horizon,) or per row and action dimension (horizon, action_dim); every DDIM step pulls the clean-sample estimate toward ``target`` by ``weight``
         (:meth:`DDIMScheduler.step`), so rows of weight 1 come out as the target and the rest are denoised
         consistently with them (inpainting; the planner's ``consistency``). None: plain sampling.
         """
@@ -455,7 +455,7 @@ class DP3Policy(nn.Module):
         target = weight = None
         if guide is not None:
             target = guide[0].to(device=global_cond.device, dtype=global_cond.dtype)
-            weight = guide[1].to(device=global_cond.device, dtype=global_cond.dtype).reshape(1, cfg.horizon, 1)
+            weight = guide[1].to(device=global_cond.device, dtype=global_cond.dtype).reshape(1, cfg.horizon, -1)
             if target.shape[-2:] != shape[-2:]:
                 raise ValueError(f"guide target must be (..., {cfg.horizon}, {cfg.action_dim}), got {tuple(target.shape)}")
         scheduler = self.noise_scheduler

@@ -44,7 +44,8 @@
     first_point: current         # chunk point 0 = the current step's action (DP3 execution) | sequence
     replan_every: -1             # new chunk every N control periods; -1 = bundle n_action_steps (8), 1 = every observation
     lead_steps: -1               # plan the next chunk N periods early; -1 = from the measured camera-to-chunk latency
-    consistency: 0.0             # pull each chunk toward the previous one over their overlap (inpainting), 0 .. 1; 0 = off
+    consistency: 1.0             # pull each chunk toward the previous one over their overlap (inpainting), 0 .. 1; 0 = off (DP3)
+    consistency_on: gripper      # what is pulled: gripper (the opening) | all (every joint)
     on_refusal: hold             # rejected instruction / refused embedding: hold the arm | keep the previous one
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
