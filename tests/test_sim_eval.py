@@ -116,7 +116,7 @@ def test_refused_policy_output_holds_the_arm_and_is_counted_as_on_the_robot(bund
     bundle = PolicyBundle.load(bundle_path)
     horizon = bundle.config.horizon
 
-    def nan_sample(points, state, cond, generator=None, denoiser=None):
+    def nan_sample(points, state, cond, generator=None, denoiser=None, guide=None):
         return torch.full((points.shape[0], horizon, 7), float("nan"))
 
     monkeypatch.setattr(bundle.policy, "sample", nan_sample)
@@ -154,8 +154,11 @@ def test_execution_settings_other_than_the_robots_can_be_compared(bundle_path):
     default = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, settle_steps=100, progress=False)
     every4 = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, settle_steps=100, progress=False,
                              planner=PlannerConfig(replan_every=4))
-    assert default["policy_calls"] == 1 and every4["policy_calls"] == 2
+    # the robot's latency (one period) by default: the planner plans a period early, at steps 0 and 7 (every 4: 0, 3, 6)
+    assert default["execution"]["latency_steps"] == 1
+    assert default["policy_calls"] == 2 and every4["policy_calls"] == 3
     assert default["execution"]["planner"]["replan_every"] == -1 and every4["execution"]["planner"]["replan_every"] == 4
+    assert default["execution"]["planner"]["consistency"] == 1.0 and default["execution"]["planner"]["consistency_on"] == "gripper"
     assert default["execution"]["bridge"]["max_step_rad"] == 0.1
 
 
