@@ -34,7 +34,10 @@ Episodes
     The target (for success and final error) is ``spec`` (``"x,y"`` for placements, ``"x,y,z"`` for reach [m,
     base_link]) or, when empty, the one ``instruction`` asks for (the task's template), or, when both are empty,
     the task's first training specification. An episode lasts ``episode_s`` of sim time (0: the task's
-    :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x 0.1 s); at its end the final error and success are reported and the
+    :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x 0.1 s), or, with ``end_on_success`` (default), until the task has been
+    successful for :data:`t3dp_sim.env.SETTLE_STEPS` x 0.1 s (checked every tick), as the twin evaluator's
+    episodes end: the arm acting on after a finished placement can knock the object over, and an operator stops
+    it instead; at its end the final error and success are reported and the
     next episode starts (``episodes``; 0 = forever) with seed ``seed + episode``. After the last episode the arm
     keeps being simulated (commands still obeyed) but nothing more is evaluated; :attr:`TwinNode.finished`
     turns true.
@@ -115,6 +118,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("joint_state_rate_hz", 50.0, "joint state rate = physics tick rate [Hz of sim time]",
               check=as_float(lo=1.0, hi=500.0)),
     ParamSpec("camera_rate_hz", 10.0, "cloud rate [Hz of sim time]", check=as_float(lo=0.1, hi=90.0)),
+    ParamSpec("end_on_success", True, "end an episode once the task has been successful for SETTLE_STEPS control "
+              "periods (0.3 s), as the twin evaluator's episodes end; false: only at episode_s", check=as_bool()),
     ParamSpec("real_time_factor", 1.0, "sim time per wall time; 0 = as fast as possible",
               check=as_float(lo=0.0, hi=100.0)),
     ParamSpec("max_ticks_per_callback", 10, "ticks the simulation may fall behind real time and still catch up "
@@ -162,10 +167,13 @@ class TwinNode(Node):
         if ticks_per_frame < 1 or abs(ticks_per_frame - round(ticks_per_frame)) > 1e-6:
             raise TwinNodeError("joint_state_rate_hz must be a whole multiple of camera_rate_hz")
         self.ticks_per_frame = int(round(ticks_per_frame))
-        from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING
+        from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING, SETTLE_STEPS
 
         episode_s = values["episode_s"] or DEFAULT_MAX_STEPS[self.task.name] * 0.1
         self.episode_ticks = max(1, int(round(episode_s * NS_PER_S / self.tick_ns)))
+        # success held this long ends the episode (end_on_success): SETTLE_STEPS control periods of 0.1 s
+        self.settle_ticks = max(1, int(round(SETTLE_STEPS * 0.1 * NS_PER_S / self.tick_ns)))
+        self._success_ticks = 0
         self.hold_target = np.r_[np.asarray(READY_Q[:6], np.float64), READY_OPENING]
 
         self._lock = threading.Lock()
@@ -269,6 +277,7 @@ class TwinNode(Node):
             self._target = None
             self._commands = 0
         self._ticks = 0
+        self._success_ticks = 0
 
     # ---------------------------------------------------------------------------------------- callbacks
     def _on_command(self, msg: JointState) -> None:
@@ -349,7 +358,11 @@ class TwinNode(Node):
         if np.all(np.abs(q[:6]) <= DRIVER_SILENT_RAD):
             self._js_pub.publish(joint_state_msg(q, stamp_ns=self._sim_ns, names=JOINT_NAMES))
             self.joint_states_published += 1
-        if not self.finished and self._ticks >= self.episode_ticks:
+        if self.finished:
+            return
+        if self.values["end_on_success"]:
+            self._success_ticks = self._success_ticks + 1 if self._env.success() else 0
+        if self._ticks >= self.episode_ticks or self._success_ticks >= self.settle_ticks:
             self._end_episode()
 
     def _publish_cloud(self) -> None:

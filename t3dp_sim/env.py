@@ -80,6 +80,10 @@ __all__ = [
 READY_OPENING = 0.07
 #: Episode length limit per task [control steps] (``done`` turns True when it is reached).
 DEFAULT_MAX_STEPS = {"move_pill_bottle": 240, "move_stapler": 240, "reach": 80}
+#: Consecutive successful control steps that end an episode (0.3 s at 10 Hz): the protocol of the twin evaluator
+#: (:mod:`t3dp_sim.evaluate`) and of the twin node (``end_on_success``), as an operator stops the arm once the task is
+#: done. A placement's success already requires the object released and at rest.
+SETTLE_STEPS = 3
 #: Physics time run at reset, arm held at the ready pose, so the object settles on the table [s].
 SETTLE_TIME_S = 0.2
 #: What an episode can come to (:meth:`TwinEnv.outcome`); ``refused`` is kept to read results of evaluators before

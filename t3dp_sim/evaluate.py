@@ -58,13 +58,11 @@ from t3dp_core.observation import Observation as PolicyObservation
 from t3dp_core.pointcloud import decode_xyz
 from t3dp_core.tasks import get_task
 from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
-from t3dp_sim.env import OUTCOMES, TwinEnv
+from t3dp_sim.env import OUTCOMES, SETTLE_STEPS, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
 __all__ = ["ROBOT_LATENCY_STEPS", "SETTLE_STEPS", "EvaluationError", "evaluate_bundle", "format_report"]
 
-#: Consecutive successful control steps that end an episode early (0.3 s at 10 Hz).
-SETTLE_STEPS = 3
 #: Control periods from an observation to its chunk at the bridge in the robot's graph: camera stamp -> chunk is
 #: 40-60 ms (p50) in ``t3dp demo`` (a process per node), so the point due at the observation's own tick has passed
 #: and the first point executed is the next one, as ``latency_steps`` 1 makes it here (the bag of ``t3dp demo``:

@@ -435,6 +435,28 @@ def test_twin_closed_loop_with_the_bridge(ctx):
         g.close()
 
 
+@pytest.mark.parametrize("end_on_success", [True, False])
+def test_a_twin_episode_ends_once_success_held_as_the_evaluators_do(ctx, monkeypatch, end_on_success):
+    """The twin node's protocol is the evaluator's: success held SETTLE_STEPS control periods ends the episode
+    (as an operator stops the arm), so the policy acting on cannot undo a finished placement; off, it runs
+    episode_s."""
+    from t3dp_nodes.twin_node import TwinNode
+    from t3dp_sim import env as twin_env
+
+    monkeypatch.setattr(twin_env.TwinEnv, "success", lambda self: True)  # the task is done from the first tick
+    twin = TwinNode(context=ctx, parameter_overrides=[
+        Parameter("task", value="reach"), Parameter("instruction", value=REACH), Parameter("episode_s", value=1.0),
+        Parameter("real_time_factor", value=0.0), Parameter("end_on_success", value=end_on_success)])
+    try:
+        wait_until(lambda: twin.finished, timeout=60.0, what="the twin's episode to end")
+        (result,) = twin.results
+        assert result.success
+        assert result.duration_s == pytest.approx(twin_env.SETTLE_STEPS * 0.1 if end_on_success else 1.0)
+    finally:
+        twin.stop()
+        twin.destroy_node()
+
+
 #: A twin whose scene takes a second to build (the EGL context on a loaded machine): it says "building" when the
 #: sim thread is inside it, and after ``main()`` returns it says which of its threads are still running.
 _SLOW_TWIN = """

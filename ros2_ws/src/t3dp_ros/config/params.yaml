@@ -90,6 +90,7 @@
     seed: 0                      # episode k uses seed + k
     episodes: 1                  # episodes to evaluate; 0 = forever
     episode_s: 0.0               # sim duration of an episode [s]; 0 = task default
+    end_on_success: true         # an episode ends once the task held success 0.3 s (as the twin evaluator's)
     joint_state_rate_hz: 50.0    # joint states / physics ticks [Hz sim time]
     camera_rate_hz: 10.0         # clouds [Hz sim time]
     real_time_factor: 1.0        # sim time per wall time; 0 = as fast as possible
