@@ -33,7 +33,8 @@ Time and stepping
 Episodes
     The target (for success and final error) is ``spec`` (``"x,y"`` for placements, ``"x,y,z"`` for reach [m,
     base_link]) or, when empty, the one ``instruction`` asks for (the task's template), or, when both are empty,
-    the task's first training specification. An episode lasts ``episode_s`` of sim time (0: the task's
+    the task's first training specification. The object starts at ``start`` (``"x,y,yaw"``) or, when empty, at a
+    point drawn from the task's start region with the episode's seed. An episode lasts ``episode_s`` of sim time (0: the task's
     :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x 0.1 s), or, with ``end_on_success`` (default), until the task has been
     successful for :data:`t3dp_sim.env.SETTLE_STEPS` x 0.1 s (checked every tick), as the twin evaluator's
     episodes end: the arm acting on after a finished placement can knock the object over, and an operator stops
@@ -110,6 +111,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("task", "reach", "task family of the twin scene", check=one_of(TASKS)),
     ParamSpec("spec", "", "episode target 'x,y' (placements) or 'x,y,z' (reach) [m, base_link]; empty = instruction"),
     ParamSpec("instruction", "", "instruction whose target is the episode's (used when spec is empty)"),
+    ParamSpec("start", "", "object start 'x,y,yaw' [m, m, rad, base_link] of every episode; empty = drawn from the "
+              "task's start region with the episode's seed (no object: must be empty)"),
     ParamSpec("seed", 0, "seed of episode 0 (object start, camera noise); episode k uses seed + k",
               check=as_int(lo=0, hi=2**31 - 1)),
     ParamSpec("episodes", 1, "episodes to evaluate; 0 = forever", check=as_int(lo=0, hi=1_000_000)),
@@ -141,6 +144,21 @@ PARAMS: tuple[ParamSpec, ...] = (
 )
 
 
+def _parse_start(text: str, *, has_object: bool) -> np.ndarray | None:
+    """``"x,y,yaw"`` -> (3,) [m, m, rad]; empty -> None (drawn per episode). TwinNodeError when malformed."""
+    if not text.strip():
+        return None
+    if not has_object:
+        raise TwinNodeError(f"start {text!r} given, but the task has no object")
+    try:
+        values = np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
+    except ValueError:
+        raise TwinNodeError(f"start {text!r} is not comma-separated numbers (x [m], y [m], yaw [rad])") from None
+    if values.size != 3 or not np.all(np.isfinite(values)):
+        raise TwinNodeError(f"start needs 3 finite values (x [m], y [m], yaw [rad]), got {text!r}")
+    return values
+
+
 class TwinNode(Node):
     """The twin (see the module doc). Parameters are read once at construction (invalid ones raise
     :class:`ParameterValidationError` / :class:`TwinNodeError`); ``start()`` begins stepping."""
@@ -157,6 +175,7 @@ class TwinNode(Node):
             self.spec = self.task.resolve_target(spec=values["spec"], instruction=values["instruction"])
         except InstructionError as exc:
             raise TwinNodeError(str(exc)) from None
+        self.start_pose = _parse_start(values["start"], has_object=bool(self.task.object_name))
         tick_s = 1.0 / values["joint_state_rate_hz"]
         steps = int(round(tick_s / 0.002))
         if steps < 1 or abs(steps * 0.002 - tick_s) > 1e-9:
@@ -271,7 +290,7 @@ class TwinNode(Node):
 
     def _reset_episode(self) -> None:
         seed = self.values["seed"] + self._episode
-        self._env.reset(spec=self.spec, seed=seed)
+        self._env.reset(spec=self.spec, start=self.start_pose, seed=seed)
         self._camera.reseed(seed)
         with self._lock:
             self._target = None

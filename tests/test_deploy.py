@@ -262,6 +262,9 @@ def test_the_automatic_lead_follows_the_measured_latency_and_is_capped():
     for ms in (80.0, 90.0, 85.0):
         logic.record_published(ms)
     assert logic.lead == 1 and logic.replan_ns == int(6.5 * PERIOD_NS)
+    for ms in (160.0, 170.0, 60.0, 50.0):
+        logic.record_published(ms)  # two slow chunks among seven: the median still says one period
+    assert logic.lead == 1
     for _ in range(30):
         logic.record_published(2500.0)  # 25 periods: more than a chunk executes
     assert logic.lead == 7  # at most replan_every - 1: one new chunk per control period at the worst

@@ -93,18 +93,23 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
     from t3dp_core.tasks import get_task
     from t3dp_nodes.bag_tools import GRAPH_TOPICS
     from t3dp_nodes.graph import GraphOptions, run_graph
+    from t3dp_sim.demos import split_jobs
 
     info = PolicyBundle.load(bundle).info()
     task = get_task(info["task"])
     print(f"[closed loop] bundle {bundle.name}: task {task.name}, variant {info['variant']}, fingerprint {info['fingerprint']}")
     topics = tuple(t for t in GRAPH_TOPICS if t != graph.CLOUD)
     results = []
-    for k, spec in enumerate(task.splits()["heldout"][:episodes]):
-        instruction = task.format_instruction(spec)
-        print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}")
+    # the twin evaluator's held-out episodes: specification k with its own start (t3dp sim eval --split heldout)
+    for k, job in enumerate(split_jobs(task.name, "heldout")[:episodes]):
+        instruction = task.format_instruction(job.spec)
+        start = "" if job.start is None else ",".join(f"{v:.6f}" for v in job.start)
+        print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}" + (f", object start {start}" if start else ""))
+        overrides = {node: dict(values) for node, values in TWIN_OVERRIDES.items()}
+        overrides["twin"]["start"] = start
         res = run_graph(GraphOptions(bundle=bundle, twin=task.name, instruction=instruction, episodes=1,
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
-                                     bag_topics=topics, overrides=TWIN_OVERRIDES), log=lambda s: None)
+                                     bag_topics=topics, overrides=overrides), log=lambda s: None)
         for line in res.summary_lines(first_episode=k + 1):  # one twin episode per run_graph call
             print("   ", line)
         results.append(res.to_dict())

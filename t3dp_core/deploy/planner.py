@@ -25,7 +25,7 @@ Planning ahead (``lead_steps``)
     executes the point due at each tick (its ``"timed"`` schedule), so the points that fell due meanwhile are
     skipped. Planning ``lead`` periods before the current chunk's executable points run out makes the next one
     arrive in time: no idle tick at a chunk boundary. ``lead_steps=-1`` (the default) takes ``lead`` from the
-    measured latency (:meth:`PolicyLogic.record_published`): the 90th percentile of the last
+    measured latency (:meth:`PolicyLogic.record_published`): the median (:data:`LEAD_PERCENTILE`) of the last
     :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
 Consistency between chunks (``consistency``, ``consistency_on``)
@@ -66,6 +66,11 @@ NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 #: Chunks whose latency sets the automatic lead (``lead_steps=-1``).
 LEAD_WINDOW = 20
+#: The percentile of their latencies that sets it: the median. A chunk slower than the lead costs one idle tick
+#: (the arm holds its last command); a lead raised by rare slow chunks would replan every 6 periods instead of 7
+#: for good, and these policies lose their grasps when replanned more often than their ``n_action_steps``
+#: (session 15: ``t3dp demo``'s 40-160 ms made a 90th-percentile lead 2).
+LEAD_PERCENTILE = 50.0
 
 FirstPoint = Literal["current", "sequence"]
 FIRST_POINTS: tuple[str, ...] = ("current", "sequence")
@@ -524,7 +529,7 @@ class PolicyLogic:
             self.stats.graph_ms.append(float(graph_ms))
             if self.config.lead_steps < 0:
                 recent = list(itertools.islice(reversed(self.stats.graph_ms), LEAD_WINDOW))  # not a copy of all 10,000
-                periods = float(np.percentile(recent, 90)) / (self.control_period_s * 1e3)
+                periods = float(np.percentile(recent, LEAD_PERCENTILE)) / (self.control_period_s * 1e3)
                 self.lead = int(min(max(np.ceil(periods - 1e-6), 0), self.replan_steps - 1))
 
 
@@ -534,6 +539,7 @@ __all__ = [
     "EmbeddingRefusedError",
     "FIRST_POINTS",
     "InferenceError",
+    "LEAD_PERCENTILE",
     "LEAD_WINDOW",
     "NoConditionError",
     "NonFiniteActionError",

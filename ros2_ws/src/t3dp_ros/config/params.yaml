@@ -87,6 +87,7 @@
     task: reach                  # twin scene (t3dp up --twin TASK overrides)
     spec: ""                     # target "x,y" or "x,y,z" [m, base_link]; empty = from instruction
     instruction: ""              # instruction whose target the episode evaluates
+    start: ""                    # object start "x,y,yaw" [m, m, rad]; empty = drawn with the episode seed
     seed: 0                      # episode k uses seed + k
     episodes: 1                  # episodes to evaluate; 0 = forever
     episode_s: 0.0               # sim duration of an episode [s]; 0 = task default
