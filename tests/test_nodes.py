@@ -928,7 +928,7 @@ def test_language_logic_without_ros():
     assert "non-finite" in bad.on_instruction(GOOD).error
 
 
-def test_perception_logic_pairs_the_newest_state_within_the_window(scene):
+def test_perception_logic_pairs_the_state_at_or_before_the_cloud_as_the_dataset_does(scene):
     from t3dp_core.pointcloud import CloudPreprocessor
     from t3dp_core.deploy.perception import PerceptionLogic, StaleStateError
 
@@ -938,7 +938,15 @@ def test_perception_logic_pairs_the_newest_state_within_the_window(scene):
     for dt_ms in (-80, -30, 10, 60):
         logic.on_joint_state(HOME + dt_ms, T_CLOUD + dt_ms * 1_000_000)
     t, q = logic.pair(T_CLOUD)
-    assert t == T_CLOUD + 10_000_000 and q[0] == HOME[0] + 10
+    assert t == T_CLOUD - 30_000_000 and q[0] == HOME[0] - 30  # the newest at or before it, not the one 10 ms after
+    strict = PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()), max_state_age_ms=20.0)
+    for dt_ms in (-80, 10, 60):
+        strict.on_joint_state(HOME + dt_ms, T_CLOUD + dt_ms * 1_000_000)
+    assert strict.pair(T_CLOUD)[0] == T_CLOUD + 10_000_000  # none before within the window: the first after
+    same = PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()), max_state_age_ms=50.0)
+    for dt_ms in (-20, 0, 20):
+        same.on_joint_state(HOME + dt_ms, T_CLOUD + dt_ms * 1_000_000)
+    assert same.pair(T_CLOUD)[0] == T_CLOUD  # the same stamp: the twin's (and the demonstrations') pairing
     with pytest.raises(StaleStateError, match="nearest is 120 ms after"):
         logic.pair(T_CLOUD - 200_000_000)
     buf = scene_cloud(twin_calibration(), stamp_ns=T_CLOUD)

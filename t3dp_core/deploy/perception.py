@@ -84,12 +84,18 @@ class PerceptionLogic:
         return len(self._states)
 
     def pair(self, stamp_ns: int) -> tuple[int, np.ndarray]:
-        """(stamp, state) of the newest joint state within ``max_state_age_ms`` of ``stamp_ns``."""
+        """(stamp, state) of the joint state a cloud stamped ``stamp_ns`` pairs with: the newest at or before the
+        cloud's stamp, as the dataset pairs them (:mod:`t3dp_core.bags.to_dataset`), else the first after it;
+        either within ``max_state_age_ms``. (Not simply the newest: a state 20 ms after the cloud is the arm
+        somewhere else, and the policies react to sub-milliradian differences of joints the demonstrations
+        barely moved - session 15, ``docs/results.md``.)"""
         with self._lock:
             states = list(self._states)
         if not states:
             raise StaleStateError("no joint state received yet")
-        for t, q in reversed(states):
+        before = [s for s in states if s[0] <= stamp_ns]
+        after = [s for s in states if s[0] > stamp_ns]
+        for t, q in ([before[-1]] if before else []) + ([after[0]] if after else []):
             if abs(t - stamp_ns) <= self.max_state_age_ns:
                 return t, q
         nearest = min(states, key=lambda s: abs(s[0] - stamp_ns))[0]
