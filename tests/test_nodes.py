@@ -189,8 +189,9 @@ def perception(ctx):
 def test_perception_publishes_points_and_observation(perception, scene):
     rig = perception
     q = HOME + 0.01
-    rig.send_state(q, stamp_ns=T_CLOUD - 20_000_000)
-    rig.send_state(q + 0.001, stamp_ns=T_CLOUD + 5_000_000)  # newest within 100 ms: this one pairs
+    rig.send_state(q - 0.001, stamp_ns=T_CLOUD - 20_000_000)
+    rig.send_state(q, stamp_ns=T_CLOUD - 5_000_000)  # the newest at or before the cloud: this one pairs
+    rig.send_state(q + 0.001, stamp_ns=T_CLOUD + 5_000_000)  # after the cloud: the arm was elsewhere then
     rig.send_state(q + 0.5, stamp_ns=T_CLOUD + 400_000_000)  # too far after the cloud
     rig.send_cloud(cloud_msg(scene))
     rig.h.spin_until(lambda: rig.points and rig.obs, what="points and observation")
@@ -201,8 +202,8 @@ def test_perception_publishes_points_and_observation(perception, scene):
     lo, hi = twin_calibration().workspace.as_arrays()
     assert np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)
     obs = observation_from_msg(rig.obs[-1])
-    assert obs.stamp_ns == T_CLOUD and obs.state_stamp_ns == T_CLOUD + 5_000_000 and obs.frame_id == "base_link"
-    np.testing.assert_allclose(obs.state, q + 0.001, rtol=1e-6)
+    assert obs.stamp_ns == T_CLOUD and obs.state_stamp_ns == T_CLOUD - 5_000_000 and obs.frame_id == "base_link"
+    np.testing.assert_allclose(obs.state, q, rtol=1e-6)
     np.testing.assert_array_equal(obs.points, pts)
     assert obs.points.shape == (512, 3) and obs.points.dtype == np.float32
 
