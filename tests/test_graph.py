@@ -457,6 +457,29 @@ def test_a_twin_episode_ends_once_success_held_as_the_evaluators_do(ctx, monkeyp
         twin.destroy_node()
 
 
+def test_a_twin_start_puts_the_object_there_and_a_bad_one_is_refused_by_name(ctx):
+    """``start`` (the evaluator's start configurations, used by ``t3dp demo``): the object begins where it says."""
+    from t3dp_nodes.twin_node import TwinNode, TwinNodeError
+
+    twin = TwinNode(context=ctx, parameter_overrides=[
+        Parameter("task", value="move_pill_bottle"), Parameter("start", value="0.28,-0.16,0.2"),
+        Parameter("real_time_factor", value=0.0), Parameter("episodes", value=1), Parameter("episode_s", value=0.2)])
+    try:
+        wait_until(lambda: twin.finished, timeout=60.0, what="the twin's episode to end")
+        xy = twin._env.object_pose()[:2]
+        np.testing.assert_allclose(xy, [0.28, -0.16], atol=0.01)
+    finally:
+        twin.stop()
+        twin.destroy_node()
+    for bad, why in (("0.28,-0.16", "3 finite values"), ("a,b,c", "not comma-separated numbers")):
+        with pytest.raises(TwinNodeError, match=why):
+            TwinNode(context=ctx, parameter_overrides=[Parameter("task", value="move_pill_bottle"), Parameter("start", value=bad),
+                                                       Parameter("autostart", value=False)])
+    with pytest.raises(TwinNodeError, match="no object"):
+        TwinNode(context=ctx, parameter_overrides=[Parameter("task", value="reach"), Parameter("start", value="0.3,0,0"),
+                                                   Parameter("autostart", value=False)])
+
+
 #: A twin whose scene takes a second to build (the EGL context on a loaded machine): it says "building" when the
 #: sim thread is inside it, and after ``main()`` returns it says which of its threads are still running.
 _SLOW_TWIN = """
