@@ -155,10 +155,28 @@ def test_normalizer_margin_keeps_the_training_edges_inside_the_clip(rng):
     beyond = x.max(0) + 0.05 * (x.max(0) - x.min(0))  # 5 % past the training range: still reachable under clip(-1, 1)
     assert np.all(norm.normalize("action", beyond) < 1.0)
     np.testing.assert_allclose(norm.unnormalize("action", y), x, atol=1e-5)
-    with pytest.raises(NormalizerError, match="margins for keys that are not fitted"):
+    with pytest.raises(NormalizerError, match="margins or min_ranges for keys that are not fitted"):
         MinMaxNormalizer.fit({"action": x}, margins={"state": 0.1})
     with pytest.raises(NormalizerError, match="must be a finite value >= 0"):
         MinMaxNormalizer.fit({"action": x}, margins={"action": -0.1})
+
+
+def test_a_dimension_the_data_barely_moves_is_normalised_over_the_minimum_range(rng):
+    """A joint the demonstrations never move (3.5 mrad of jitter) must not map its jitter onto [-1, 1]: with a
+    0.2 rad floor a 0.36 mrad change is 0.0036 in normalised units, not 0.2; wider dimensions are untouched."""
+    x = np.stack([rng.uniform(-0.5, 0.6, 500), rng.uniform(-0.0015, 0.0019, 500)], axis=1).astype(np.float32)
+    bare = MinMaxNormalizer.fit({"state": x})
+    floored = MinMaxNormalizer.fit({"state": x}, min_ranges={"state": [0.2, 0.2]})
+    step = np.array([[0.0, 0.00036]], np.float32)
+    base = x[:1]
+    assert abs(float((bare.normalize("state", base + step) - bare.normalize("state", base))[0, 1])) > 0.2
+    assert abs(float((floored.normalize("state", base + step) - floored.normalize("state", base))[0, 1])) < 0.004
+    np.testing.assert_allclose(floored.stats["state"][0][0], bare.stats["state"][0][0])  # 1.1 rad wide: unchanged
+    lo, hi = floored.stats["state"][0][1], floored.stats["state"][1][1]
+    assert hi - lo == pytest.approx(0.2) and (lo + hi) / 2 == pytest.approx((x[:, 1].min() + x[:, 1].max()) / 2, abs=1e-6)
+    np.testing.assert_allclose(floored.unnormalize("state", floored.normalize("state", x)), x, atol=1e-6)
+    with pytest.raises(NormalizerError, match="finite values >= 0"):
+        MinMaxNormalizer.fit({"state": x}, min_ranges={"state": -1.0})
 
 
 def test_vectorised_batch_indices_equal_the_per_sequence_ones():

@@ -7,7 +7,10 @@
 Dimensions whose training range is below ``eps`` (constant) map to 0 and unnormalise to their constant.
 ``margins`` widen a key's range by a fraction of it on each side, so that values at the edge of the training
 range map inside [-1, 1] (a policy whose output is clipped to [-1, 1] can still reach a target just past the
-training range): with margin m, the training range maps to [-1/(1+2m), 1/(1+2m)].
+training range): with margin m, the training range maps to [-1/(1+2m), 1/(1+2m)]. ``min_ranges`` widen a key's
+dimensions whose range is narrower than a floor to that floor, around their midpoint: a joint the demonstrations
+never moved (its range only the sensor's jitter) would otherwise map its jitter onto all of [-1, 1], and a policy
+fed it reacts to noise (session 15: joint4's 3.5 mrad made a 0.36 mrad change move a chunk by 0.25 rad).
 Works on numpy arrays and torch tensors (last axis = feature axis).
 """
 
@@ -35,13 +38,17 @@ class MinMaxNormalizer:
                 raise NormalizerError(f"invalid range for {k!r}")
 
     @classmethod
-    def fit(cls, data: dict[str, np.ndarray], *, eps: float = 1e-6, margins: dict[str, float] | None = None) -> MinMaxNormalizer:
+    def fit(cls, data: dict[str, np.ndarray], *, eps: float = 1e-6, margins: dict[str, float] | None = None,
+            min_ranges: dict[str, Any] | None = None) -> MinMaxNormalizer:
         """Per-feature min and max over all leading axes of each array (fit on training data only), each key's
-        range widened by ``margins[key]`` times itself on both sides (default 0)."""
+        range widened by ``margins[key]`` times itself on both sides (default 0), then each feature's range
+        widened around its midpoint to at least ``min_ranges[key]`` (a scalar or one value per feature, in the
+        data's units; default none)."""
         margins = dict(margins or {})
-        unknown = sorted(set(margins) - set(data))
+        min_ranges = dict(min_ranges or {})
+        unknown = sorted((set(margins) | set(min_ranges)) - set(data))
         if unknown:
-            raise NormalizerError(f"margins for keys that are not fitted: {unknown} (fitted: {sorted(data)})")
+            raise NormalizerError(f"margins or min_ranges for keys that are not fitted: {unknown} (fitted: {sorted(data)})")
         stats = {}
         for k, v in data.items():
             v = np.asarray(v, np.float32)
@@ -52,12 +59,19 @@ class MinMaxNormalizer:
             if not (np.isfinite(m) and m >= 0):
                 raise NormalizerError(f"margin for {k!r} must be a finite value >= 0, got {m}")
             lo, hi = flat.min(axis=0), flat.max(axis=0)
-            stats[k] = (lo - m * (hi - lo), hi + m * (hi - lo))
+            lo, hi = lo - m * (hi - lo), hi + m * (hi - lo)
+            if k in min_ranges:
+                floor = np.broadcast_to(np.asarray(min_ranges[k], np.float32), lo.shape)
+                if not (np.all(np.isfinite(floor)) and np.all(floor >= 0)):
+                    raise NormalizerError(f"min_ranges for {k!r} must be finite values >= 0")
+                mid, half = (lo + hi) / 2, np.maximum(hi - lo, floor) / 2
+                lo, hi = mid - half, mid + half
+            stats[k] = (lo, hi)
         return cls(stats, eps=eps)
 
     @classmethod
     def fit_dataset(cls, dataset: Any, *, keys: tuple[str, ...] = ("state", "action"), split: str = "train", episodes: list[int] | None = None,
-                    margins: dict[str, float] | None = None) -> MinMaxNormalizer:
+                    margins: dict[str, float] | None = None, min_ranges: dict[str, Any] | None = None) -> MinMaxNormalizer:
         """Fit on the frames of ``dataset``'s ``split`` episodes (or the given episode indices) only."""
         chosen = dataset.episode_indices(split=split) if episodes is None else list(episodes)
         if not chosen:
@@ -65,7 +79,7 @@ class MinMaxNormalizer:
         starts, ends = dataset.episode_starts, dataset.episode_ends
         frames = np.concatenate([np.arange(starts[i], ends[i]) for i in chosen])
         data = {k: dataset.array(k)[frames] for k in keys}
-        return cls.fit({k: (v[:, None] if v.ndim == 1 else v) for k, v in data.items()}, margins=margins)
+        return cls.fit({k: (v[:, None] if v.ndim == 1 else v) for k, v in data.items()}, margins=margins, min_ranges=min_ranges)
 
     def keys(self) -> list[str]:
         return list(self.stats)

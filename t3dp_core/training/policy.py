@@ -34,6 +34,7 @@ from t3dp_core.precision import autocast, resolve_precision
 from t3dp_core.runtime import tune_allocator
 from t3dp_core.training import distributed
 from t3dp_core.training.common import load_trainer_state, save_trainer_state, seed_everything, split_validation
+from t3dp_core.robot import STATE_DIM
 from t3dp_core.training.loop import Evaluation, LoopConfig, StageHooks, StageResult, run_loop
 
 
@@ -65,6 +66,10 @@ class PolicyStageConfig:
     #: The action normaliser's range is widened by this fraction of itself on each side, so targets at the
     #: edge of the training range stay reachable under the sampler's [-1, 1] clip (0: the bare min-max).
     action_margin: float = 0.1
+    #: The state normaliser spans at least this range per dimension [rad x6, m] around each one's midpoint, so
+    #: a joint the demonstrations never moved (its range only the sensor's jitter) does not map its jitter onto
+    #: all of [-1, 1] (:class:`MinMaxNormalizer`); () = the bare min-max (bundles before session 15).
+    state_min_range: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.01)
     #: Also write the EMA policy as a bundle at these steps (``OUT/snapshots/step<k>/bundle``): the
     #: success-against-training-length curve from one run.
     snapshot_steps: tuple[int, ...] = ()
@@ -83,6 +88,9 @@ class PolicyStageConfig:
             raise ValueError(f"PolicyStageConfig.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if not (0.0 <= self.action_margin <= 1.0):
             raise ValueError(f"PolicyStageConfig.action_margin must be in [0, 1], got {self.action_margin}")
+        if len(self.state_min_range) not in (0, STATE_DIM) or any(not (0.0 <= v <= 10.0) for v in self.state_min_range):
+            raise ValueError(f"PolicyStageConfig.state_min_range must be () or {STATE_DIM} values in [0, 10] [rad x6, m], "
+                             f"got {self.state_min_range}")
         if not (0.0 <= self.cond_noise <= 10.0):
             raise ValueError(f"PolicyStageConfig.cond_noise must be in [0, 10], got {self.cond_noise}")
         if any(not 1 <= k <= self.steps for k in self.snapshot_steps):
@@ -218,7 +226,8 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
 
     train_eps, val_eps = split_validation(dataset.episode_indices(split="train"), fraction=config.val_fraction, seed=config.seed)
     normalizer = MinMaxNormalizer.fit_dataset(dataset, keys=("state", "action"), episodes=train_eps,
-                                              margins={"action": config.action_margin})
+                                              margins={"action": config.action_margin},
+                                              min_ranges={"state": config.state_min_range} if config.state_min_range else None)
     conditions = {e: conditioner.embed(dataset.episodes[e].instruction) for e in train_eps + val_eps}
     overrides = {"cond_dim": conditioner.cond_dim}
     if config.down_dims:
