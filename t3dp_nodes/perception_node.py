@@ -11,7 +11,8 @@ Processing
     training data - with the calibration in ``calibration_file`` (camera -> ``base_link``, workspace crop,
     voxel pre-filter, farthest point sampling to ``num_points`` = 512). The joint state paired with a cloud is
     the newest one stamped at or before the cloud's header stamp, as the dataset pairs them (else the first after
-    it), within ``max_state_age_ms`` (:meth:`PerceptionLogic.pair`); the last 2 s of joint states are kept for this. A cloud arriving while one is being processed waits
+    it), within ``max_state_age_ms`` (:meth:`PerceptionLogic.pair`); the last 2 s of joint states are kept for this.
+    A cloud arriving while one is being processed waits
     in a one-place slot; a newer one replaces it (the newest wins, nothing queues up; counted in
     ``replaced_clouds``).
 

@@ -294,7 +294,9 @@ def test_the_consistency_guide_holds_what_is_past_or_due_and_fades_over_the_over
 def test_with_consistency_each_chunk_is_guided_by_the_previous_until_an_instruction_changes():
     bundle = FakeBundle(cond_dim=4)
     logic = PolicyLogic(bundle, config=PlannerConfig(consistency=1.0, consistency_on="all", lead_steps=0))
-    emb = lambda text, v: InstructionEmbedding(vector=np.full(4, v, np.float32), fingerprint=bundle.fingerprint, instruction=text)
+
+    def emb(text, v):
+        return InstructionEmbedding(vector=np.full(4, v, np.float32), fingerprint=bundle.fingerprint, instruction=text)
 
     def plan(k):
         logic.on_observation(obs(k, HOME), k * PERIOD_NS)

@@ -440,7 +440,8 @@ class DP3Policy(nn.Module):
         :class:`~t3dp_core.models.inference.TracedDenoiser` of ``self.model``; :func:`make_denoiser`).
 
         ``guide = (target, weight)``: a normalised sequence (B or 1, horizon, action_dim) and weights in [0, 1]
-        per row (horizon,) or per row and action dimension (horizon, action_dim); every DDIM step pulls the clean-sample estimate toward ``target`` by ``weight``
+        per row (horizon,) or per row and action dimension (horizon, action_dim); every DDIM step pulls the
+        clean-sample estimate toward ``target`` by ``weight``
         (:meth:`DDIMScheduler.step`), so rows of weight 1 come out as the target and the rest are denoised
         consistently with them (inpainting; the planner's ``consistency``). None: plain sampling.
         """
