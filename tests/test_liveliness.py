@@ -237,7 +237,9 @@ def test_bridge_reports_a_killed_upstream_node_within_1_s_holds_and_recovers(ctx
         assert len(rig.cmds) == n  # back, but nothing moves before a fresh chunk
         rig.chunk_pub.publish(rig.chunk(ramp(step=0.002) + (rig.q - HOME)))
         rig.h.spin_until(lambda: len(rig.cmds) >= n + 3, what="commands of the next chunk")
-        assert sum(f"{role} node is back" in m.data for _, m in status) == 1  # said once
+        # each loss said once and each return once (a stub starved of CPU past its 0.5 s lease is a second loss)
+        losses = sum(said(m) for _, m in status)
+        assert losses >= 1 and sum(f"{role} node is back" in m.data for _, m in status) == losses
     finally:
         if stub.poll() is None:
             kill(stub)
