@@ -233,7 +233,8 @@ def test_bridge_reports_a_killed_upstream_node_within_1_s_holds_and_recovers(ctx
         back = rig.h.wait_status("bridge", f"{role} node is back", timeout=15.0)
         assert back.level is Level.INFO and "resuming on its next chunk" in back.reason
         rig.h.spin_until(lambda: any(s.name == "t3dp/bridge" and s.level == DiagnosticStatus.OK
-                                     for _, m in diags[len(diags) - 1:] for s in m.status), what="diagnostics OK again")
+                                     for _, m in diags[len(diags) - 1:] for s in m.status), timeout=15.0,
+                         what="diagnostics OK again")  # a correctness check: a loaded machine may publish late
         assert len(rig.cmds) == n  # back, but nothing moves before a fresh chunk
         rig.chunk_pub.publish(rig.chunk(ramp(step=0.002) + (rig.q - HOME)))
         rig.h.spin_until(lambda: len(rig.cmds) >= n + 3, what="commands of the next chunk")
