@@ -33,6 +33,12 @@ class InstructionError(ValueError):
     """An instruction does not follow the task's template or asks for an infeasible specification."""
 
 
+def parse_numbers(text: str) -> np.ndarray:
+    """``"a,b,c"`` (spaces ignored, empty fields skipped) -> float64 values; ValueError when one is not a number.
+    The one reading of the comma-separated targets and poses that parameters and the CLI take."""
+    return np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """One task family. Lengths in [m], ``base_link``; instructions in integer cm."""
@@ -86,7 +92,7 @@ class TaskSpec:
     def parse_spec(self, text: str) -> np.ndarray:
         """``"x,y[,z]"`` [m, base_link] -> the specification (feasibility checked); InstructionError otherwise."""
         try:
-            values = np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
+            values = parse_numbers(text)
         except ValueError:
             raise InstructionError(f"spec {text!r} is not comma-separated numbers [m]") from None
         if values.size != self.dim:

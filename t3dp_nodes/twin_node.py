@@ -68,7 +68,7 @@ from std_msgs.msg import String
 from t3dp_core import graph
 from t3dp_core.kinematics.piper import READY_Q
 from t3dp_core.robot import JOINT_NAMES
-from t3dp_core.tasks import TASKS, InstructionError, get_task
+from t3dp_core.tasks import TASKS, InstructionError, get_task, parse_numbers
 from t3dp_nodes import qos
 from t3dp_nodes.runner import run_node
 from t3dp_nodes.codecs import NS_PER_S, JointStateError, clock_msg, cloud_to_msg, joint_positions_from_msg, joint_state_msg
@@ -151,7 +151,7 @@ def _parse_start(text: str, *, has_object: bool) -> np.ndarray | None:
     if not has_object:
         raise TwinNodeError(f"start {text!r} given, but the task has no object")
     try:
-        values = np.array([float(v) for v in text.replace(" ", "").split(",") if v], dtype=np.float64)
+        values = parse_numbers(text)
     except ValueError:
         raise TwinNodeError(f"start {text!r} is not comma-separated numbers (x [m], y [m], yaw [rad])") from None
     if values.size != 3 or not np.all(np.isfinite(values)):
