@@ -328,3 +328,14 @@ def test_with_consistency_each_chunk_is_guided_by_the_previous_until_an_instruct
     run(default, 17)
     _, w = gripper.guides[1]
     assert w.shape == (16, 7) and w[0, 6] == 1.0 and np.all(w[:, :6] == 0)
+
+
+def test_consistency_settings_out_of_range_are_refused_by_name():
+    from t3dp_core.training.policy import PolicyStageConfig
+
+    with pytest.raises(ValueError, match="consistency must be in 0 .. 1"):
+        PlannerConfig(consistency=1.5)
+    with pytest.raises(ValueError, match="consistency_on must be one of"):
+        PlannerConfig(consistency_on="arm")
+    with pytest.raises(ValueError, match="state_min_range must be"):
+        PolicyStageConfig(state_min_range=(0.2, 0.2))
