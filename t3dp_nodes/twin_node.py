@@ -35,8 +35,8 @@ Episodes
     base_link]) or, when empty, the one ``instruction`` asks for (the task's template), or, when both are empty,
     the task's first training specification. The object starts at ``start`` (``"x,y,yaw"``) or, when empty, at a
     point drawn from the task's start region with the episode's seed. An episode lasts ``episode_s`` of sim time (0: the task's
-    :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x 0.1 s), or, with ``end_on_success`` (default), until the task has been
-    successful for :data:`t3dp_sim.env.SETTLE_STEPS` x 0.1 s (checked every tick), as the twin evaluator's
+    :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x :data:`~t3dp_sim.env.CONTROL_PERIOD_S`), or, with ``end_on_success`` (default), until the task has been
+    successful for :data:`t3dp_sim.env.SETTLE_STEPS` control periods (checked every tick), as the twin evaluator's
     episodes end: the arm acting on after a finished placement can knock the object over, and an operator stops
     it instead; at its end the final error and success are reported and the
     next episode starts (``episodes``; 0 = forever) with seed ``seed + episode``. After the last episode the arm
@@ -177,21 +177,22 @@ class TwinNode(Node):
             raise TwinNodeError(str(exc)) from None
         self.start_pose = _parse_start(values["start"], has_object=bool(self.task.object_name))
         tick_s = 1.0 / values["joint_state_rate_hz"]
-        steps = int(round(tick_s / 0.002))
-        if steps < 1 or abs(steps * 0.002 - tick_s) > 1e-9:
-            raise TwinNodeError(f"1 / joint_state_rate_hz must be a multiple of the 2 ms physics step, got "
-                                f"{values['joint_state_rate_hz']} Hz")
-        self.tick_ns = steps * 2_000_000
+        from t3dp_sim.env import CONTROL_PERIOD_S, DEFAULT_MAX_STEPS, READY_OPENING, SETTLE_STEPS
+        from t3dp_sim.piper_mjcf import PHYSICS_TIMESTEP_S
+
+        steps = int(round(tick_s / PHYSICS_TIMESTEP_S))
+        if steps < 1 or abs(steps * PHYSICS_TIMESTEP_S - tick_s) > 1e-9:
+            raise TwinNodeError(f"1 / joint_state_rate_hz must be a multiple of the {PHYSICS_TIMESTEP_S * 1e3:g} ms physics "
+                                f"step, got {values['joint_state_rate_hz']} Hz")
+        self.tick_ns = int(round(steps * PHYSICS_TIMESTEP_S * NS_PER_S))
         ticks_per_frame = values["joint_state_rate_hz"] / values["camera_rate_hz"]
         if ticks_per_frame < 1 or abs(ticks_per_frame - round(ticks_per_frame)) > 1e-6:
             raise TwinNodeError("joint_state_rate_hz must be a whole multiple of camera_rate_hz")
         self.ticks_per_frame = int(round(ticks_per_frame))
-        from t3dp_sim.env import DEFAULT_MAX_STEPS, READY_OPENING, SETTLE_STEPS
-
-        episode_s = values["episode_s"] or DEFAULT_MAX_STEPS[self.task.name] * 0.1
+        episode_s = values["episode_s"] or DEFAULT_MAX_STEPS[self.task.name] * CONTROL_PERIOD_S
         self.episode_ticks = max(1, int(round(episode_s * NS_PER_S / self.tick_ns)))
-        # success held this long ends the episode (end_on_success): SETTLE_STEPS control periods of 0.1 s
-        self.settle_ticks = max(1, int(round(SETTLE_STEPS * 0.1 * NS_PER_S / self.tick_ns)))
+        # success held this long ends the episode (end_on_success): SETTLE_STEPS control periods
+        self.settle_ticks = max(1, int(round(SETTLE_STEPS * CONTROL_PERIOD_S * NS_PER_S / self.tick_ns)))
         self._success_ticks = 0
         self.hold_target = np.r_[np.asarray(READY_Q[:6], np.float64), READY_OPENING]
 

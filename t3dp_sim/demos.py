@@ -50,7 +50,7 @@ from t3dp_core.data import DemoDataset, DemoWriter, Episode
 from t3dp_core.pointcloud.synthetic import Intrinsics
 from t3dp_core.tasks import get_task
 from t3dp_sim.camera import DepthCamera, DepthNoise
-from t3dp_sim.env import TwinEnv
+from t3dp_sim.env import CONTROL_PERIOD_S, TwinEnv
 from t3dp_sim.experts import EpisodeRecord, ExpertConfig, ExpertError, plan_expert
 from t3dp_sim.scene import D435I_INTRINSICS, build_scene
 
@@ -118,7 +118,7 @@ def split_jobs(task_name: str, split: str, *, starts: int = 1) -> list[Job]:
 
 
 def make_env(task_name: str, *, profile: str = "640x480", noise: DepthNoise | None = None, seed: int = 0,
-             max_steps: int | None = None, control_period_s: float = 0.1) -> TwinEnv:
+             max_steps: int | None = None, control_period_s: float = CONTROL_PERIOD_S) -> TwinEnv:
     """A rendering :class:`TwinEnv` whose D435i stream has the depth ``profile`` (:data:`DEPTH_PROFILES`).
 
     The default profile is the env's own camera; another one renders the env's physics state through a copy of

@@ -72,12 +72,15 @@ __all__ = [
     "EnvError",
     "ActionError",
     "READY_OPENING",
+    "CONTROL_PERIOD_S",
     "DEFAULT_MAX_STEPS",
     "SETTLE_TIME_S",
 ]
 
 #: Gripper opening at the ready pose [m] (fully open).
 READY_OPENING = 0.07
+#: The twin's control period [s]: demonstrations, the evaluator and the twin node step the policy at 10 Hz.
+CONTROL_PERIOD_S = 0.1
 #: Episode length limit per task [control steps] (``done`` turns True when it is reached).
 DEFAULT_MAX_STEPS = {"move_pill_bottle": 240, "move_stapler": 240, "reach": 80}
 #: Consecutive successful control steps that end an episode (0.3 s at 10 Hz): the protocol of the twin evaluator
@@ -135,7 +138,7 @@ class TwinEnv:
         max_steps: episode length limit [control steps]; default :data:`DEFAULT_MAX_STEPS`.
     """
 
-    def __init__(self, task_name: str, *, control_period_s: float = 0.1, seed: int = 0,
+    def __init__(self, task_name: str, *, control_period_s: float = CONTROL_PERIOD_S, seed: int = 0,
                  camera_noise: DepthNoise | None = None, render: bool = True,
                  calibration_path: str | Path = TWIN_CALIBRATION_FILE, max_steps: int | None = None) -> None:
         if task_name not in TASKS:

@@ -45,6 +45,7 @@ from t3dp_core.kinematics.rotation import matrix_to_quat_xyzw, rpy_to_matrix, to
 from t3dp_core.robot import ARM_JOINT_NAMES, GRIPPER_MAX_OPENING
 
 __all__ = [
+    "PHYSICS_TIMESTEP_S",
     "ARM_KP",
     "ARM_KV",
     "ARMATURE",
@@ -61,6 +62,8 @@ __all__ = [
     "load_piper_model",
 ]
 
+#: MuJoCo integration step of the twin [s] (``<option timestep>``).
+PHYSICS_TIMESTEP_S = 0.002
 #: Position gains of the arm servos joint1..joint6 [N m / rad].
 ARM_KP: tuple[float, ...] = (80.0, 80.0, 80.0, 40.0, 10.0, 10.0)
 #: Velocity gains of the arm servos [N m s / rad] (about critical damping for the typical working poses).
@@ -188,7 +191,7 @@ def piper_mjcf(*, include_table: bool = True, table_half_extents: tuple[float, f
     lines = [
         f'<mujoco model="{model_name}">',
         '  <compiler angle="radian" autolimits="true"/>',
-        '  <option timestep="0.002" integrator="implicitfast" gravity="0 0 -9.81" cone="elliptic" '
+        f'  <option timestep="{PHYSICS_TIMESTEP_S}" integrator="implicitfast" gravity="0 0 -9.81" cone="elliptic" '
         'impratio="10"/>',
         f'  <visual><global offwidth="{offscreen_size[0]}" offheight="{offscreen_size[1]}"/></visual>',
         '  <asset>',
