@@ -67,6 +67,19 @@ def test_bench_unknown_preset_is_a_one_line_error(target, capsys):
     assert "unknown preset 'gpu'; choose from paper, cpu" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("argv, named", [
+    (["sim", "eval", "--task", "nosuch"], "t3dp sim eval: argument --task: invalid choice: 'nosuch'"),
+    (["train", "all", "--variant", "nosuch"], "t3dp train all: argument --variant: invalid choice: 'nosuch'"),
+    (["nosuch"], "argument COMMAND: invalid choice: 'nosuch'"),
+])
+def test_an_unknown_name_among_the_choices_is_one_line_and_exit_1(argv, named, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 1
+    assert err.startswith("t3dp: error: ") and named in err and err.count("\n") == 1, err
+
+
 def test_demo_never_empties_a_folder_it_did_not_create(tmp_path):
     from t3dp.cli import CommandError
     from t3dp.cli.demo import MARKER, _prepare_out

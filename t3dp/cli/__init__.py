@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
 #: Subcommand modules, in ``--help`` order. New issues add their module here.
 COMMAND_MODULES: tuple[str, ...] = ("demo", "data", "train", "bundle", "bag", "bench", "calib", "sim", "experiment", "up", "viz")
@@ -23,8 +24,17 @@ class CommandError(RuntimeError):
     """A user-facing failure: printed as one line, exit code 1."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error convention: a bad argument (an unknown task, variant or preset among the
+    choices, a missing option) is one line ``t3dp: error: <subcommand>: <reason>`` and exit code 1, not argparse's
+    usage block and exit 2. Subcommand parsers inherit it (``add_subparsers`` uses the parent's class)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(1, f"t3dp: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="t3dp", description="T3DP: language-conditioned point-cloud diffusion policy on ROS 2 and the PiPer.")
+    parser = _Parser(prog="t3dp", description="T3DP: language-conditioned point-cloud diffusion policy on ROS 2 and the PiPer.")
     parser.add_argument("--version", action="version", version="t3dp 0.1.0")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
