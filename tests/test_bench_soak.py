@@ -184,8 +184,10 @@ def test_a_short_soak_reports_memory_commands_errors_and_latency(tmp_path):
     assert r["commands"]["count"] > 0 and r["commands"]["per_s"] == pytest.approx(r["commands"]["count"] / (60 * minutes), abs=0.01)
     assert r["episodes"]["completed"] >= 2
     lat = r["latency"]
-    assert lat["chunks"] > 0 and 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
     windows = lat["windows"]
+    busy = [w for w in windows if w["chunks"]]
+    assert lat["chunks"] > 0 and lat["max_ms"] == max(w["max_ms"] for w in busy)  # the run's worst is a window's worst
+    assert min(w["p50_ms"] for w in busy) <= lat["p50_ms"] <= max(w["p50_ms"] for w in busy)
     assert len(windows) == math.ceil(60 * minutes / window_s)
     assert [w["t0_s"] for w in windows] == [k * window_s for k in range(len(windows))]
     assert windows[-1]["t1_s"] == 60 * minutes

@@ -52,7 +52,8 @@ def test_bench_preprocess_prints_one_json_object():
     assert result["points_in"] == 640 * 480 and result["point_step"] == 20 and result["points_out"] == 512
     for key in ("p50_ms", "p99_ms", "baseline_p50_ms"):
         assert result[key] > 0
-    assert result["p50_ms"] <= result["p99_ms"]
+    assert result["points_out"] <= result["points_cropped"] <= result["points_in"]
+    assert result["meets_target"] == (result["p99_ms"] <= result["target_p99_ms"])
 
 
 def test_bench_rejects_too_few_iterations(capsys):

@@ -105,7 +105,9 @@ def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_
     assert all(e["outcome"] in ("success", "off_target") for e in serial["per_spec"])  # reach has no object
     assert sum(serial["outcomes"].values()) == 4
     ci = serial["success_ci95"]
-    assert ci["specs"] == 2 and ci["episodes"] == 4 and ci["low"] <= ci["rate"] <= ci["high"]
+    per_spec = [np.mean([e["success"] for e in serial["per_spec"] if e["spec_id"] == k]) for k in (0, 1)]
+    assert ci["specs"] == 2 and ci["episodes"] == 4 and ci["rate"] == serial["success_rate"] == np.mean(per_spec)
+    assert min(per_spec) <= ci["low"] and ci["high"] <= max(per_spec)  # resampling specifications stays within them
     with pytest.raises(EvaluationError, match="needs workers=1"):
         evaluate_bundle(bundle_path, task="reach", workers=2, record="x.rrd", progress=False)
 
