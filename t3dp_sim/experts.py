@@ -41,6 +41,7 @@ import numpy as np
 from t3dp_core.data.store import Episode, EpisodeMeta
 from t3dp_core.deploy.bridge import BridgeConfig
 from t3dp_core.kinematics.piper import solve_ik, top_down_rotation
+from t3dp_core.kinematics.rotation import from_mujoco_quat, quat_xyzw_to_yaw
 from t3dp_core.robot import ACTION_DIM, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
 from t3dp_sim.env import TwinEnv
 
@@ -184,8 +185,7 @@ def _placement_segments(env: TwinEnv, cfg: ExpertConfig, tool0: np.ndarray, yaw0
     pose = env.object_pose()
     ox, oy = float(pose[0]), float(pose[1])
     tx, ty = (float(v) for v in env.spec[:2])
-    w, x, y, z = pose[3:]
-    obj_yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    obj_yaw = quat_xyzw_to_yaw(from_mujoco_quat(pose[3:]))
     if obj.kind == "box":
         # fingers close along the tool y axis = Rz(yaw) e_y: across the box (its body y) when yaw = box yaw
         nat = _natural_yaw(ox, oy)

@@ -26,6 +26,7 @@ from t3dp_core.kinematics.rotation import (
     from_mujoco_quat,
     matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
+    quat_xyzw_to_yaw,
     to_mujoco_quat,
     yaw_matrix,
     yaw_quat_xyzw,
@@ -383,3 +384,14 @@ def test_ik_rejects_malformed_input() -> None:
         solve_ik(np.array([0.3, 0.0, 0.1]), q0=READY_Q, free_yaw=True)
     with pytest.raises(KinematicsError, match="q0"):
         solve_ik(np.array([0.3, 0.0, 0.1]), q0=np.zeros((2, 7)))
+
+
+def test_the_heading_of_a_tilted_object_is_its_rotation_about_z() -> None:
+    """The experts grasp a box across its heading: yaw first, then a tilt about the object's own x and y."""
+    from scipy.spatial.transform import Rotation
+
+    for yaw in (0.0, 0.7, -2.5, np.pi - 1e-6):
+        tilted = Rotation.from_euler("ZYX", [yaw, 0.1, -0.05]).as_quat()
+        assert quat_xyzw_to_yaw(tilted) == pytest.approx(yaw, abs=1e-9)
+        assert quat_xyzw_to_yaw(from_mujoco_quat(to_mujoco_quat(-tilted))) == pytest.approx(yaw, abs=1e-9)  # -q: same
+    assert np.allclose(quat_xyzw_to_yaw(np.stack([yaw_quat_xyzw(0.1), yaw_quat_xyzw(-2.0)])), [0.1, -2.0])

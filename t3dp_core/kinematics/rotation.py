@@ -35,6 +35,7 @@ __all__ = [
     "matrix_to_rotvec",
     "yaw_matrix",
     "yaw_quat_xyzw",
+    "quat_xyzw_to_yaw",
     "to_mujoco_quat",
     "from_mujoco_quat",
 ]
@@ -84,6 +85,13 @@ def yaw_quat_xyzw(yaw: float) -> np.ndarray:
     Not sign-canonicalised: for ``|yaw| > pi`` ``w`` is negative, as ``cos(yaw/2)`` gives it.
     """
     return _scipy_rotation().from_euler("z", float(yaw)).as_quat()
+
+
+def quat_xyzw_to_yaw(q) -> float | np.ndarray:
+    """Heading [rad], in [-pi, pi], of a quaternion ``(x, y, z, w)``: the first angle of its intrinsic z-y'-x''
+    Euler angles, i.e. the rotation about +z of an object standing upright. (4,) -> float, (N, 4) -> (N,)."""
+    yaw = _scipy_rotation().from_quat(np.asarray(q, dtype=np.float64)).as_euler("ZYX")[..., 0]
+    return float(yaw) if np.ndim(yaw) == 0 else yaw
 
 
 def to_mujoco_quat(q_xyzw) -> np.ndarray:
