@@ -452,7 +452,7 @@ class BridgeNode(ReleasingNode):
             if self.status is not None:
                 level = "info" if response.success and not unheard else "warn"
                 self.status.throttle.reset()
-                self.status.report(level, f"/t3dp/enable {bool(request.data)}: {response.message}")
+                self.status.report(level, f"{graph.ENABLE} {bool(request.data)}: {response.message}")
         return response
 
     def _on_timer(self) -> None:

@@ -131,10 +131,10 @@ def _collect_live(args: argparse.Namespace, *, target, prior, fit, still):
     import time
 
     import rclpy
-    from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from sensor_msgs.msg import JointState, PointCloud2
 
     from t3dp_core.calibration.collect import PairCollector
+    from t3dp_nodes import qos
     from t3dp_nodes.codecs import cloud_from_msg, joint_positions_from_msg, stamp_to_ns
 
     collector = PairCollector(target=target, prior=prior, fit=fit, still=still)
@@ -158,8 +158,8 @@ def _collect_live(args: argparse.Namespace, *, target, prior, fit, still):
     rclpy.init()
     node = rclpy.create_node("t3dp_calib_collect")
     try:
-        node.create_subscription(JointState, args.joint_topic, on_joints, QoSProfile(depth=50))
-        node.create_subscription(PointCloud2, args.cloud_topic, on_cloud, qos_profile_sensor_data)
+        node.create_subscription(JointState, args.joint_topic, on_joints, qos.JOINT_STATES)
+        node.create_subscription(PointCloud2, args.cloud_topic, on_cloud, qos.SENSOR_DATA)
         print(f"listening on {args.joint_topic} and {args.cloud_topic}; hold the arm still at each pose (Ctrl-C to stop and save)", flush=True)
         t0 = time.monotonic()
         try:

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 #: The bridge, policy and perception run with the shipped parameters (config/params.yaml), as on the robot. Only
-#: the twin's clock differs: half real time leaves the 2-core machine room for the graph's latency (the policy
-#: saw no latency in training, and the twin evaluation charges none).
+#: the twin's clock differs: half real time leaves the 2-core machine room for the graph's latency, so a chunk
+#: reaches the bridge within the one control period the twin evaluation charges (ROBOT_LATENCY_STEPS).
 TWIN_OVERRIDES = {"twin": {"real_time_factor": 0.5}}
 #: Written into the output folder the demo creates; a folder without it is never emptied.
 MARKER = ".t3dp-demo"

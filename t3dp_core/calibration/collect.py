@@ -40,6 +40,7 @@ from t3dp_core.pointcloud.errors import CloudError
 from t3dp_core import robot
 from t3dp_core.pointcloud.layout import CloudBuffer, cloud_from_message, xyz_view
 from t3dp_core.robot import JOINT_NAMES, joint_vector
+from t3dp_core.stamps import header_stamp_ns
 
 __all__ = [
     "CLOUD_TOPIC",
@@ -198,10 +199,8 @@ def joint_positions_by_name(names: Sequence[str], positions: Sequence[float], *,
 
 
 def _stamp_ns(msg: Any, fallback_ns: int) -> int:
-    stamp = getattr(getattr(msg, "header", None), "stamp", None)
-    if stamp is None:
-        return int(fallback_ns)
-    ns = int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", 0))
+    """The message's header stamp [ns], or ``fallback_ns`` (the bag's receive time) for an unstamped one."""
+    ns = header_stamp_ns(msg) if getattr(msg, "header", None) is not None else 0
     return ns if ns > 0 else int(fallback_ns)
 
 
