@@ -26,7 +26,9 @@ Playing
     Robot commands: topics of :data:`t3dp_core.bags.topics.ROBOT_COMMAND_TOPICS` (``/joint_ctrl_single``, the
     driver's command input: a replay would bypass the bridge's enable, e-stop, clamps and watchdog) are **never
     published** unless named in ``allow_commands`` (``--allow-command TOPIC``), and even then playing is refused
-    while anything but the twin subscribes to them (a driver is listening). Skipped ones are listed in
+    while anything but the twin subscribes to them (a driver is listening): the player looks for
+    :data:`COMMAND_DISCOVERY_S` before it starts (discovery of another process takes time) and again every
+    :data:`COMMAND_RECHECK_S` while it plays, and stops when a driver appears. Skipped ones are listed in
     ``skipped``.
 
     QoS per topic: the graph's publisher QoS (:mod:`t3dp_core.graph`) made reliable: latched topics
@@ -82,6 +84,16 @@ GRAPH_TOPICS: tuple[str, ...] = (
     graph.POLICY_LATENCY,
     graph.GRAPH_LATENCY,
 )
+
+
+#: How long a player asked to publish a robot command topic first looks for a driver subscribing to it [s]. A
+#: subscription in another process on the same host was seen after 0.01 s or, when the first announcements were
+#: missed, after 2.8-2.9 s (Fast DDS announces participants every 3 s); another host can take longer.
+COMMAND_DISCOVERY_S = 4.0
+#: The node name rmw reports for a subscription whose node is not discovered yet.
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+#: While playing a robot command topic, the player looks for a driver again at most this often [s].
+COMMAND_RECHECK_S = 0.2
 
 
 class BagToolError(BagError):
@@ -147,12 +159,15 @@ class BagPlayer:
         clock_hz: ``/clock`` rate between messages [Hz].
         restamp: map header stamps onto the wall clock.
         topics: only these topics (default: all but robot commands).
-        allow_commands: robot command topics to publish anyway (the twin only; see the module doc).
+        allow_commands: robot command topics to publish anyway (the twin only; see the module doc). The player then
+            looks for a driver for ``discovery_s`` before it is made and every :data:`COMMAND_RECHECK_S` while it
+            plays, and refuses (or stops) with :class:`BagToolError` when anything but the twin subscribes.
+        discovery_s: see ``allow_commands`` [s].
     """
 
     def __init__(self, node: Any, bag: str | Path, *, rate: float = 1.0, loops: int = 1, clock: bool = False,
                  clock_hz: float = 100.0, restamp: bool = False, topics: Sequence[str] | None = None,
-                 allow_commands: Sequence[str] = ()) -> None:
+                 allow_commands: Sequence[str] = (), discovery_s: float = COMMAND_DISCOVERY_S) -> None:
         if not rate > 0:
             raise BagToolError(f"rate must be > 0, got {rate}")
         if loops < 0:
@@ -184,15 +199,43 @@ class BagPlayer:
             self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
         finally:
             reader.close()
-        for topic in sorted(set(self.topics) & ROBOT_COMMAND_TOPICS):
-            listeners = sorted({i.node_name for i in node.get_subscriptions_info_by_topic(topic)} - {"twin"})
-            if listeners:
-                raise BagToolError(f"refusing to play {topic}: {', '.join(listeners)} subscribes to it (a driver would "
-                                   "move the arm outside the bridge)")
-            node.get_logger().warning(f"playing robot commands on {topic}: they bypass the bridge (twin only)")
+        self._commands = sorted(set(self.topics) & ROBOT_COMMAND_TOPICS)
+        self._discovery_s = max(0.0, float(discovery_s))
+        self._unnamed_since: float | None = None
+        if self._commands:
+            # a driver in another process is seen only once discovery has run: look for the whole window; a
+            # subscription whose node is still unnamed at its end is refused (it cannot be told from a driver)
+            end = time.monotonic() + self._discovery_s
+            self._refuse_if_driver("refusing to play", patience_s=self._discovery_s)
+            while time.monotonic() < end:
+                time.sleep(0.05)
+                self._refuse_if_driver("refusing to play", patience_s=self._discovery_s)
+            self._refuse_if_driver("refusing to play", patience_s=0.0)
+            for topic in self._commands:
+                node.get_logger().warning(f"playing robot commands on {topic}: they bypass the bridge (twin only)")
         self._publishers = {t: node.create_publisher(message_class(mt), t, publisher_qos(t)) for t, mt in self.topics.items()}
         self._header = {t: has_header(mt) for t, mt in self.topics.items()}
         self._clock_pub = node.create_publisher(message_class(CLOCK_TYPE), CLOCK_TOPIC, 10) if self.clock else None
+
+    def _refuse_if_driver(self, what: str, *, patience_s: float) -> None:
+        """Raise :class:`BagToolError` if a node other than the twin subscribes to a played robot command topic, or
+        one whose name is not discovered yet has for ``patience_s`` [s] (its name arrives after its endpoint)."""
+        now = time.monotonic()
+        unnamed = False
+        for topic in self._commands:
+            names = {i.node_name for i in self.node.get_subscriptions_info_by_topic(topic)} - {"twin"}
+            named = sorted(names - {UNKNOWN_NODE})
+            if named:
+                raise BagToolError(f"{what} {topic}: {', '.join(named)} subscribes to it (a driver would move the "
+                                   "arm outside the bridge)")
+            if UNKNOWN_NODE in names:
+                unnamed = True
+                self._unnamed_since = now if self._unnamed_since is None else self._unnamed_since
+                if now - self._unnamed_since >= patience_s:
+                    raise BagToolError(f"{what} {topic}: a node whose name is not known subscribes to it (it may be a "
+                                       "driver, which would move the arm outside the bridge)")
+        if not unnamed:
+            self._unnamed_since = None
 
     def _open(self) -> AnyReader:
         try:
@@ -227,6 +270,7 @@ class BagPlayer:
         mono0 = time.monotonic_ns()
         loop_span_ns = (self.end_ns - self.start_ns) + int(NS_PER_S / self.clock_hz)  # bag time per loop
         loop = 0
+        checked_mono = time.monotonic()
         while not self._stop.is_set() and (self.loops == 0 or loop < self.loops):
             reader = self._open()
             try:
@@ -249,6 +293,9 @@ class BagPlayer:
                         data = raw if isinstance(raw, bytes) else bytes(raw)
                     if self._clock_pub is not None:
                         self._clock_pub.publish(clock_msg(stamp_ns=self._clock_time(bag_ns, wall0)))
+                    if conn.topic in self._commands and time.monotonic() - checked_mono >= COMMAND_RECHECK_S:
+                        self._refuse_if_driver("stopped playing", patience_s=self._discovery_s)  # a driver came up
+                        checked_mono = time.monotonic()
                     self._publishers[conn.topic].publish(data)
                     stats.published[conn.topic] += 1
                     if stats.first_stamp_ns is None:

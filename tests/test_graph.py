@@ -11,6 +11,9 @@ import ast
 import configparser
 import json
 import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 import xml.etree.ElementTree as ET
@@ -753,4 +756,46 @@ def test_bag_play_never_publishes_robot_commands_unless_asked(ctx):
     finally:
         if driver is not None:
             driver.destroy_node()
+        node.destroy_node()
+
+
+def _driver_process(delay_s: float) -> subprocess.Popen:
+    """A stand-in for the AgileX driver in its own process (its own DDS participant, so it is seen only once
+    discovery has run): subscribes to /joint_ctrl_single after ``delay_s`` and stays until killed."""
+    code = (f"import time, rclpy; from sensor_msgs.msg import JointState; from t3dp_nodes import qos; time.sleep({delay_s}); "
+            "rclpy.init(); n = rclpy.create_node('piper_ctrl_single_node'); "
+            "n.create_subscription(JointState, '/joint_ctrl_single', lambda m: None, qos.JOINT_COMMAND); "
+            "print('up', flush=True); rclpy.spin(n)")
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+
+
+@pytest.mark.slow
+def test_bag_play_waits_for_discovery_and_stops_when_a_driver_appears(ctx):
+    """``t3dp bag play --allow-command``: a driver in another process, not yet discovered when the player is made,
+    is still found (the player looks for COMMAND_DISCOVERY_S); one that comes up while the bag plays stops it."""
+    from t3dp_nodes.bag_tools import BagToolError
+
+    twin_bag = REPO / "bags" / "reach_train_000"
+    node = rclpy.create_node("cmd_player_discovery", context=ctx)
+    driver = _driver_process(0.0)
+    try:
+        assert driver.stdout.readline().strip() == "up"
+        with pytest.raises(BagToolError, match="refusing to play /joint_ctrl_single: piper_ctrl_single_node"):
+            BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"])  # made right away: discovery pending
+    finally:
+        driver.send_signal(signal.SIGINT)  # a clean exit announces that its participant leaves
+        driver.wait(timeout=20)
+    wait_until(lambda: not node.get_subscriptions_info_by_topic("/joint_ctrl_single"), timeout=20.0,
+               what="the killed driver to leave the graph")
+    player = BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"], loops=0)
+    late = _driver_process(1.0)
+    guard = threading.Timer(60.0, player.stop)  # a driver that never comes would leave play looping
+    guard.start()
+    try:
+        with pytest.raises(BagToolError, match="stopped playing /joint_ctrl_single: piper_ctrl_single_node"):
+            player.play()  # loops over the bag until the driver's subscription is seen
+    finally:
+        guard.cancel()
+        late.kill()
+        late.wait()
         node.destroy_node()
