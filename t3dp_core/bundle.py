@@ -24,7 +24,7 @@ import torch
 from safetensors.torch import save_file
 
 from t3dp_core.checkpoint import CheckpointError, load_weights, read_json, read_safetensors
-from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.config import ConfigError, config_to_dict, load_config, unknown_keys
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TEXT_META, TextConditioner
 from t3dp_core.models.dp3 import DP3Config, DP3Policy, point_features
@@ -35,6 +35,10 @@ from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
 BUNDLE_FORMAT = "t3dp-bundle"
 BUNDLE_VERSION = 1
+
+
+#: The keys of ``bundle.json`` (what :func:`write_bundle` writes); any other is refused by name.
+BUNDLE_KEYS = ("format", "version", "task", "variant", "fingerprint", "cond_dim", "control_period_s", "policy", "extra")
 
 
 def write_bundle(directory: str | os.PathLike, *, conditioner: TextConditioner, policy: DP3Policy, normalizer: MinMaxNormalizer,
@@ -112,7 +116,13 @@ class PolicyBundle:
         missing = [k for k in ("policy", "fingerprint", "control_period_s", "task", "variant") if k not in meta]
         if missing:
             raise CheckpointError(f"{meta_path}: lacks {', '.join(missing)} (written by an older or another tool?)")
-        cfg = load_config(DP3Config, meta["policy"])
+        unknown = unknown_keys(meta, BUNDLE_KEYS)
+        if unknown:
+            raise CheckpointError(f"{meta_path}: {'; '.join(unknown)}")
+        try:
+            cfg = load_config(DP3Config, meta["policy"])
+        except ConfigError as exc:
+            raise CheckpointError(f"{meta_path}: policy: {exc}") from None
         policy = DP3Policy(cfg)
         load_weights(policy, read_safetensors(directory / "policy.safetensors"), where=str(directory / "policy.safetensors"))
         conditioner = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from t3dp.cli import main as cli
 from t3dp_core.bags import BagError, BagWriter, bag_info
-from t3dp_core.bags.io import read_messages
+from t3dp_core.bags.io import TYPESTORE, read_messages
 from t3dp_core.bags.to_dataset import bags_to_dataset
 from t3dp_core.bags.topics import CLOUD, EPISODE, INSTRUCTION, JOINT_COMMANDS, JOINT_STATES
 from t3dp_core.calibration.defaults import twin_calibration
@@ -28,7 +29,8 @@ SPEC = (0.30, 0.05)
 POSE = np.array([0.0, 1.0, -1.0, 0.0, 0.5, 0.0, 0.03])
 
 
-def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitter_ns=0, bad_frame=None):
+def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitter_ns=0, bad_frame=None, renamed_frame=None,
+                      empty_cloud=None):
     calib = twin_calibration()
     states = POSE + np.linspace(0, 0.03, frames)[:, None] * np.ones((1, 7))
     if bad_frame is not None:
@@ -40,8 +42,19 @@ def write_episode_bag(path, *, frames=4, with_meta=True, with_reward=True, jitte
         for k in range(frames):
             t = (k + 1) * PERIOD_NS
             objs = (Cylinder(x=0.25 + 0.01 * k, y=0.08, radius=0.02, height=0.08),) + DEFAULT_OBJECTS[1:]
-            bag.joint_state(states[k], stamp_ns=t - 1_000_000)
-            bag.cloud(scene_cloud(calib, objects=objs, stamp_ns=t))
+            if k == renamed_frame:  # a driver that names its joints otherwise: no "joint3"
+                T = TYPESTORE.types
+                stamp = T["builtin_interfaces/msg/Time"](sec=(t - 1_000_000) // 10**9, nanosec=(t - 1_000_000) % 10**9)
+                names = [n if n != "joint3" else "elbow" for n in JOINT_NAMES]
+                bag.write(JOINT_STATES, T["sensor_msgs/msg/JointState"](
+                    header=T["std_msgs/msg/Header"](stamp=stamp, frame_id=""), name=names, position=states[k],
+                    velocity=np.zeros(0), effort=np.zeros(0)), stamp_ns=t - 1_000_000)
+            else:
+                bag.joint_state(states[k], stamp_ns=t - 1_000_000)
+            cloud = scene_cloud(calib, objects=objs, stamp_ns=t)
+            if k == empty_cloud:  # every point at the camera: nothing left in the workspace
+                cloud = dataclasses.replace(cloud, data=np.zeros_like(np.frombuffer(cloud.data, np.uint8)).tobytes())
+            bag.cloud(cloud)
             bag.command(states[k] + 0.01, stamp_ns=t + jitter_ns)
             if with_reward:
                 bag.reward(-0.1 * k, stamp_ns=t)
@@ -83,6 +96,17 @@ def test_to_dataset_refuses_an_impossible_joint_reading(tmp_path):
     pre = CloudPreprocessor(calibration=twin_calibration())
     with pytest.raises(BagError, match=r"ep: frame 2 .*joint1 measured at 2.900 rad, outside its limits"):
         bags_to_dataset([tmp_path / "ep"], tmp_path / "d.zarr", preprocessor=pre, progress=False)
+
+
+def test_to_dataset_names_the_bag_and_the_message_of_a_bad_joint_state_or_cloud(tmp_path):
+    pre = CloudPreprocessor(calibration=twin_calibration())
+    write_episode_bag(tmp_path / "renamed", renamed_frame=1)
+    with pytest.raises(BagError, match=rf"renamed: {JOINT_STATES} message 1 \(t=199000000 ns\): .*joint3"):
+        bags_to_dataset([tmp_path / "renamed"], tmp_path / "a.zarr", preprocessor=pre, progress=False)
+    write_episode_bag(tmp_path / "empty", empty_cloud=2)
+    with pytest.raises(BagError, match=rf"empty: {CLOUD} frame 2 \(t=300000000 ns\): "):
+        bags_to_dataset([tmp_path / "empty"], tmp_path / "b.zarr", preprocessor=pre, progress=False)
+    assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()  # written atomically
 
 
 def test_real_recording_without_metadata_or_reward(tmp_path):

@@ -162,7 +162,7 @@ def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
 
     good = make_untrained_bundle(tmp_path / "good", task="reach", variant="none", down_dims=(16, 32))
     cases = {}
-    for name in ("truncated", "garbage_json", "no_policy"):
+    for name in ("truncated", "garbage_json", "no_policy", "misspelled", "misspelled_policy"):
         shutil.copytree(good, tmp_path / name)
         cases[name] = tmp_path / name
     weights = cases["truncated"] / "policy.safetensors"
@@ -171,8 +171,13 @@ def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):
     meta = json.loads((cases["no_policy"] / "bundle.json").read_text())
     del meta["policy"]
     (cases["no_policy"] / "bundle.json").write_text(json.dumps(meta))
+    meta = json.loads((good / "bundle.json").read_text())
+    (cases["misspelled"] / "bundle.json").write_text(json.dumps({**meta, "extar": {}}))
+    (cases["misspelled_policy"] / "bundle.json").write_text(json.dumps({**meta, "policy": {**meta["policy"], "horizn": 16}}))
     expect = {"truncated": "policy.safetensors: not a readable safetensors file", "garbage_json": "bundle.json: not valid JSON",
-              "no_policy": "bundle.json: lacks policy"}
+              "no_policy": "bundle.json: lacks policy",
+              "misspelled": "bundle.json: unknown key 'extar' (did you mean 'extra'?)",
+              "misspelled_policy": "bundle.json: policy: DP3Config: unknown key 'horizn' (did you mean 'horizon'?)"}
     for name, path in cases.items():
         assert main(["bundle", "info", str(path)]) == 1, name
         err = capsys.readouterr().err.strip()

@@ -71,6 +71,26 @@ def test_data_info_cli_fails_with_one_line(tmp_path, capsys):
     assert len(err) == 1 and "dataset not found" in err[0]
 
 
+def test_a_damaged_dataset_array_is_one_line_naming_the_dataset_and_the_array(dataset, capsys):
+    """Damage below the top of the dataset (an array's metadata, a chunk, a missing array) is a DatasetError naming
+    the dataset and the array when it is read, not a zarr or JSON traceback."""
+    import shutil
+
+    from t3dp_core.data.store import DatasetError
+
+    (dataset.path / "data" / "state" / "zarr.json").write_text("{not json")
+    fresh = DemoDataset(dataset.path)
+    with pytest.raises(DatasetError, match=r"demos.zarr: data/state is damaged \(JSONDecodeError"):
+        fresh.array("state")
+    shutil.rmtree(dataset.path / "data" / "action")
+    with pytest.raises(DatasetError, match=r"demos.zarr: data/action is missing"):
+        DemoDataset(dataset.path).array("action")
+    shutil.rmtree(dataset.path / "meta" / "episode_ends")
+    assert cli(["data", "info", str(dataset.path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "meta/episode_ends is missing" in err[0], err
+
+
 def test_writer_refuses_to_overwrite_and_bad_episodes(tmp_path):
     path = tmp_path / "d.zarr"
     DemoWriter(path).close()

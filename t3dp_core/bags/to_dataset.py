@@ -73,19 +73,24 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
     path = Path(path)
     clouds, states, commands, rewards = [], [], [], []
     instruction, meta_json = None, None
+    seen: dict[str, int] = {}
     for topic, t, msg in read_messages(path, topics=(CLOUD, JOINT_STATES, JOINT_COMMANDS, REWARD, INSTRUCTION, EPISODE)):
-        if topic == CLOUD:
-            clouds.append(msg)
-        elif topic == JOINT_STATES:
-            states.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
-        elif topic == JOINT_COMMANDS:
-            commands.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
-        elif topic == REWARD:
-            rewards.append((t, float(msg.data)))
-        elif topic == INSTRUCTION and instruction is None:
-            instruction = msg.data
-        elif topic == EPISODE and meta_json is None:
-            meta_json = json.loads(msg.data)
+        n = seen[topic] = seen.get(topic, -1) + 1  # this message's index on its topic
+        try:
+            if topic == CLOUD:
+                clouds.append(msg)
+            elif topic == JOINT_STATES:
+                states.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
+            elif topic == JOINT_COMMANDS:
+                commands.append((header_stamp_ns(msg), joint_vector(msg.name, msg.position)))
+            elif topic == REWARD:
+                rewards.append((t, float(msg.data)))
+            elif topic == INSTRUCTION and instruction is None:
+                instruction = msg.data
+            elif topic == EPISODE and meta_json is None:
+                meta_json = json.loads(msg.data)
+        except ValueError as exc:  # a bad joint state or command, unparsable metadata: name the bag and the message
+            raise BagError(f"{path}: {topic} message {n} (t={t} ns): {exc}") from None
     for name, items in ((CLOUD, clouds), (JOINT_STATES, states), (JOINT_COMMANDS, commands)):
         if not items:
             raise BagError(f"{path}: no messages on {name}")
@@ -115,7 +120,10 @@ def episode_from_bag(path: str | os.PathLike, *, preprocessor: CloudPreprocessor
             raise BagError(f"{path}: no command between frame {k} and the next one")
         if t1 is not None:
             j = bisect_left(c_t, t1) - 1  # the last command before the next frame
-        points.append(preprocessor(cloud_from_message(cloud), seed=k).points)
+        try:
+            points.append(preprocessor(cloud_from_message(cloud), seed=k).points)
+        except ValueError as exc:  # CloudError: a cloud of the wrong layout, too few points in the workspace
+            raise BagError(f"{path}: {CLOUD} frame {k} (t={t0} ns): {exc}") from None
         st.append(states[i][1])
         act.append(commands[j][1])
         if reward == "topic":

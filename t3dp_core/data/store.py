@@ -218,13 +218,25 @@ class DemoDataset:
             raise DatasetError(f"{self.path}: not a t3dp dataset (format={attrs.get('format')!r})")
         if int(attrs.get("version", -1)) > FORMAT_VERSION:
             raise DatasetError(f"{self.path}: format version {attrs.get('version')} is newer than {FORMAT_VERSION}")
-        self.episodes: list[EpisodeMeta] = [EpisodeMeta.from_dict(e) for e in attrs.get("episodes", [])]
-        self.episode_ends = np.asarray(self._root["meta/episode_ends"][:], np.int64)
+        try:
+            self.episodes: list[EpisodeMeta] = [EpisodeMeta.from_dict(e) for e in attrs.get("episodes", [])]
+        except (DatasetError, TypeError, ValueError, KeyError) as exc:
+            raise DatasetError(f"{self.path}: an episode record is invalid ({exc})") from None
+        self.episode_ends = np.asarray(self._read("meta/episode_ends"), np.int64)
         if len(self.episodes) != self.episode_ends.size:
             raise DatasetError(f"{self.path}: {len(self.episodes)} episode records but {self.episode_ends.size} episode ends")
         if self.episode_ends.size and (np.any(np.diff(self.episode_ends) <= 0) or self.episode_ends[0] <= 0):
             raise DatasetError(f"{self.path}: episode_ends must be strictly increasing and positive")
         self._cache: dict[str, np.ndarray] = {}
+
+    def _read(self, name: str) -> np.ndarray:
+        """The whole array ``name``; a missing or damaged one (metadata, chunks) is a :class:`DatasetError` naming it."""
+        try:
+            return np.asarray(self._root[name][:])
+        except KeyError:
+            raise DatasetError(f"{self.path}: {name} is missing (a partial or foreign dataset?)") from None
+        except Exception as exc:  # zarr and numcodecs raise several types for damaged metadata or chunks
+            raise DatasetError(f"{self.path}: {name} is damaged ({type(exc).__name__}: {exc})") from None
 
     @property
     def num_frames(self) -> int:
@@ -242,7 +254,7 @@ class DemoDataset:
         if key not in FRAME_KEYS:
             raise KeyError(f"unknown frame key {key!r}; choose from {FRAME_KEYS}")
         if key not in self._cache:
-            arr = np.asarray(self._root[f"data/{key}"][:])
+            arr = self._read(f"data/{key}")
             if arr.shape[0] != self.num_frames:
                 raise DatasetError(f"{self.path}: data/{key} has {arr.shape[0]} frames, episode_ends say {self.num_frames}")
             self._cache[key] = arr
