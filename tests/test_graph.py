@@ -558,7 +558,7 @@ def _node_params() -> dict[str, tuple]:
     return {m.NODE_NAME: m.PARAMS for m in (perception_node, language_node, policy_node, bridge_node, twin_node, viz_node)}
 
 
-def test_params_file_covers_every_node_parameter_with_the_right_types():
+def test_params_file_covers_every_node_parameter_with_the_defaults_and_their_types():
     data = yaml.safe_load((REPO / "config" / "params.yaml").read_text())
     machine_dependent = {"calibration_file"}  # documented in the file's header
     for node, specs in _node_params().items():
@@ -570,6 +570,9 @@ def test_params_file_covers_every_node_parameter_with_the_right_types():
                 continue
             assert spec.name in section, f"{node}.{spec.name} missing from config/params.yaml"
             assert type(section[spec.name]) is type(spec.default), f"{node}.{spec.name}"
+            # the shipped file is the defaults, which come from the config dataclasses the twin evaluator runs with
+            # (BridgeConfig, PlannerConfig, ...): a value changed here alone would make the robot differ from it
+            assert section[spec.name] == spec.default, f"{node}.{spec.name}: {section[spec.name]!r} != {spec.default!r}"
             if spec.check is not None and spec.name != "bundle":  # bundle: empty until the user names one
                 spec.check(section[spec.name])
     assert data["/**/bridge"]["ros__parameters"]["command_topic"] != "/joint_states"
