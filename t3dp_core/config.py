@@ -5,6 +5,10 @@ strict type checks (an unknown key or a wrong type is an error naming the field)
 
     >>> from t3dp_core.pointcloud import PreprocessConfig
     >>> cfg = load_config(PreprocessConfig, {"num_points": 512})
+
+A field's allowed values are written once, beside its default: ``bounded(10.0, lo=0.5, hi=200.0)`` or
+``among("timed", SCHEDULES)``; the dataclass's ``__post_init__`` calls :func:`check_fields`, and the ROS nodes
+build their parameter checks and descriptors from the same metadata (:func:`field_rule`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,72 @@ import yaml
 
 T = TypeVar("T")
 
-__all__ = ["ConfigError", "config_to_dict", "load_config", "save_config", "unknown_keys"]
+__all__ = ["Bounds", "ConfigError", "among", "bounded", "check_fields", "config_to_dict", "field_rule", "load_config",
+           "save_config", "unknown_keys"]
+
+#: The metadata keys of :func:`bounded` and :func:`among` fields.
+BOUNDS_KEY, CHOICES_KEY = "t3dp.bounds", "t3dp.choices"
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """The values a numeric field may take: ``lo <= v <= hi`` (``lo_open``: ``lo < v``), either side open when None,
+    and the ``special`` values outside them (``-1`` = automatic, ...)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    special: tuple[float, ...] = ()
+
+    def __contains__(self, value: float) -> bool:
+        if value in self.special:
+            return True
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        return self.hi is None or value <= self.hi
+
+    def describe(self) -> str:
+        """``in 0 .. 1``, ``> 0``, ``>= 1``, ``<= 64``, with ``-1 or `` before it for special values."""
+        g = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
+        if self.lo is not None and self.hi is not None and not self.lo_open:
+            text = f"in {g(self.lo)} .. {g(self.hi)}"
+        elif self.lo is not None and self.hi is not None:
+            text = f"in ({g(self.lo)}, {g(self.hi)}]"
+        elif self.lo is not None:
+            text = f"{'>' if self.lo_open else '>='} {g(self.lo)}"
+        elif self.hi is not None:
+            text = f"<= {g(self.hi)}"
+        else:
+            text = "any value"
+        return " or ".join([*(g(s) for s in self.special), text])
+
+
+def bounded(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+            special: tuple[float, ...] = ()) -> Any:
+    """A dataclass field with its default and :class:`Bounds` (checked by :func:`check_fields`)."""
+    return dataclasses.field(default=default, metadata={BOUNDS_KEY: Bounds(lo, hi, lo_open, tuple(special))})
+
+
+def among(default: str, choices: tuple[str, ...]) -> Any:
+    """A dataclass field whose value is one of ``choices`` (checked by :func:`check_fields`)."""
+    return dataclasses.field(default=default, metadata={CHOICES_KEY: tuple(choices)})
+
+
+def field_rule(cls: type, name: str) -> Bounds | tuple[str, ...] | None:
+    """The :class:`Bounds` or choices of field ``name`` of dataclass ``cls`` (None: unconstrained)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return f.metadata.get(BOUNDS_KEY, f.metadata.get(CHOICES_KEY))
+
+
+def check_fields(obj: Any, *, error: type[Exception] = ValueError) -> None:
+    """Raise ``error`` naming the first field of ``obj`` outside its :func:`bounded` range or :func:`among` choices."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        bounds, choices = f.metadata.get(BOUNDS_KEY), f.metadata.get(CHOICES_KEY)
+        if bounds is not None and value not in bounds:
+            raise error(f"{f.name} must be {bounds.describe()}, got {value}")
+        if choices is not None and value not in choices:
+            raise error(f"{f.name} must be one of {', '.join(choices)}, got {value!r}")
 
 
 class ConfigError(ValueError):

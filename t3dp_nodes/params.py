@@ -28,6 +28,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor
 
+from t3dp_core.config import Bounds, field_rule
 from t3dp_core.robot import DRIVER_JOINT_NAMES
 
 ParamValue = bool | int | float | str
@@ -149,6 +150,44 @@ def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
     return " and ".join(parts)
 
 
+def within(bounds: Bounds, *, integer: bool) -> Checker:
+    """A number (an integer if ``integer``; ints accepted for a float) within a config field's :class:`Bounds`."""
+    kind = "integer" if integer else "number"
+
+    def check(value: Any) -> int | float:
+        if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+            raise ValueError(f"must be {'an integer' if integer else 'a number'}, got {type(value).__name__}")
+        v = int(value) if integer else float(value)
+        if not math.isfinite(v):
+            raise ValueError("must be finite")
+        if v not in bounds:
+            raise ValueError(f"must be {bounds.describe()}")
+        return v
+
+    return _describe(check, f"{kind} {bounds.describe()}")
+
+
+def from_field(config: Any, name: str, description: str) -> ParamSpec:
+    """The parameter for field ``name`` of the config dataclass instance ``config``: its default and the check that
+    the field's :func:`~t3dp_core.config.bounded` / :func:`~t3dp_core.config.among` metadata gives (one definition
+    of each range: the dataclass refuses the same values on construction). The range reaches ``ros2 param
+    describe`` as the descriptor's constraints text, not as a ROS ``floating_point_range``: rclpy refuses an
+    out-of-range ``-p`` value while declaring (the process dies) instead of letting configure fail with a reason.
+
+    Raises:
+        ValueError: the field carries no range or choices.
+    """
+    default = getattr(config, name)
+    rule = field_rule(type(config), name)
+    if isinstance(rule, Bounds):
+        check = within(rule, integer=isinstance(default, int))
+    elif rule is not None:
+        check = one_of(rule)
+    else:
+        raise ValueError(f"{type(config).__name__}.{name} has no range or choices (bounded / among)")
+    return ParamSpec(name, default, description, check=check)
+
+
 def as_float(*, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> Checker:
     """A finite number (ints accepted) within [lo, hi] (``lo_open``: strictly above ``lo``)."""
     bounds = _bound_text(lo, hi, lo_open)
@@ -263,6 +302,8 @@ __all__ = [
     "as_bool",
     "as_float",
     "as_int",
+    "from_field",
+    "within",
     "check_values",
     "declare_parameters",
     "existing_file",

@@ -78,13 +78,10 @@ from trajectory_msgs.msg import JointTrajectory
 from t3dp_core import graph
 from t3dp_core.models.backend import BACKENDS as INFERENCE_BACKENDS
 from t3dp_core.deploy.planner import (
-    FIRST_POINTS,
-    ON_REFUSAL,
     EmbeddingRefusedError,
     InferenceError,
     NoConditionError,
     NonFiniteActionError,
-    CONSISTENCY_ON,
     PlannerConfig,
     PolicyLogic,
     StaleObservationError,
@@ -103,6 +100,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
+    from_field,
     as_float,
     as_int,
     declare_parameters,
@@ -154,23 +152,21 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("embedding_topic", EMBEDDING_TOPIC, "instruction embeddings of the language node", check=topic_name()),
     ParamSpec("chunk_topic", CHUNK_TOPIC, "action chunks out (JointTrajectory)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
-    ParamSpec("max_observation_age_ms", _PLANNER.max_observation_age_ms, "observations older than this on the node clock are refused [ms]; 0 = off",
-              check=as_float(lo=0.0, hi=60_000.0)),
-    ParamSpec("obs_spacing_ms", _PLANNER.obs_spacing_ms, "spacing of the observation history [ms]; -1 = the bundle's (control period x obs_stride), "
-              "0 = consecutive observations", check=as_float(lo=-1.0, hi=10_000.0)),
-    ParamSpec("first_point", _PLANNER.first_point, "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
-              "or 'sequence' (the raw predicted sequence)", check=one_of(FIRST_POINTS)),
-    ParamSpec("replan_every", _PLANNER.replan_every, "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
-              "execute-8-then-replan; 1 = every observation)", check=as_int(lo=-1, hi=64)),
-    ParamSpec("lead_steps", _PLANNER.lead_steps, "plan the next chunk this many control periods before the current one "
-              "runs out (-1 = from the measured camera-to-chunk latency, 0 = DP3's replanning)", check=as_int(lo=-1, hi=63)),
-    ParamSpec("on_refusal", _PLANNER.on_refusal, "a rejected instruction or refused embedding: 'hold' the arm until a "
-              "valid one arrives, or 'keep' the previous instruction", check=one_of(ON_REFUSAL)),
-    ParamSpec("consistency", _PLANNER.consistency, "how strongly each chunk is pulled toward the previous chunk over their "
-              "overlap (inpainting, 0 .. 1; 0 = independent chunks)", check=as_float(lo=0.0, hi=1.0)),
-    ParamSpec("consistency_on", _PLANNER.consistency_on, "what consistency pulls: 'gripper' (the opening) or 'all' (every joint)",
-              check=one_of(CONSISTENCY_ON)),
-    ParamSpec("seed", _PLANNER.seed, "DDIM noise seed of every chunk; -1 = fresh noise each chunk", check=as_int(lo=-1, hi=2**31 - 1)),
+    from_field(_PLANNER, "max_observation_age_ms", "observations older than this on the node clock are refused [ms]; 0 = off"),
+    from_field(_PLANNER, "obs_spacing_ms", "spacing of the observation history [ms]; -1 = the bundle's (control period x obs_stride), "
+              "0 = consecutive observations"),
+    from_field(_PLANNER, "first_point", "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
+              "or 'sequence' (the raw predicted sequence)"),
+    from_field(_PLANNER, "replan_every", "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
+              "execute-8-then-replan; 1 = every observation)"),
+    from_field(_PLANNER, "lead_steps", "plan the next chunk this many control periods before the current one "
+              "runs out (-1 = from the measured camera-to-chunk latency, 0 = DP3's replanning)"),
+    from_field(_PLANNER, "on_refusal", "a rejected instruction or refused embedding: 'hold' the arm until a "
+              "valid one arrives, or 'keep' the previous instruction"),
+    from_field(_PLANNER, "consistency", "how strongly each chunk is pulled toward the previous chunk over their "
+              "overlap (inpainting, 0 .. 1; 0 = independent chunks)"),
+    from_field(_PLANNER, "consistency_on", "what consistency pulls: 'gripper' (the opening) or 'all' (every joint)"),
+    from_field(_PLANNER, "seed", "DDIM noise seed of every chunk; -1 = fresh noise each chunk"),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "
               "or 'eager' (t3dp_core.models.inference)", check=one_of(INFERENCE_BACKENDS)),

@@ -578,6 +578,37 @@ def test_params_file_covers_every_node_parameter_with_the_defaults_and_their_typ
     assert data["/**/bridge"]["ros__parameters"]["command_topic"] != "/joint_states"
 
 
+def test_the_bridge_and_planner_parameters_take_their_ranges_from_the_config_dataclasses():
+    """One definition of each range: every BridgeConfig / PlannerConfig field with a range is a node parameter whose
+    check refuses what the dataclass refuses (just outside either bound) and says the range in its descriptor."""
+    import dataclasses
+
+    from t3dp_core.config import Bounds, field_rule
+    from t3dp_core.deploy.bridge import BridgeConfig
+    from t3dp_core.deploy.planner import PlannerConfig
+    from t3dp_nodes import bridge_node, policy_node
+
+    for cls, specs in ((BridgeConfig, bridge_node.PARAMS), (PlannerConfig, policy_node.PARAMS)):
+        by_name = {s.name: s for s in specs}
+        ruled = [f.name for f in dataclasses.fields(cls) if field_rule(cls, f.name) is not None]
+        assert len(ruled) >= 9
+        for name in ruled:
+            spec, rule = by_name[name], field_rule(cls, name)
+            assert spec.default == getattr(cls(), name)
+            if isinstance(rule, Bounds):
+                assert rule.describe() in spec.descriptor().additional_constraints, name
+                step = 1 if isinstance(spec.default, int) else 1e-6
+                outside = [v for v in ((rule.lo if rule.lo_open else rule.lo - step) if rule.lo is not None else None,
+                                       rule.hi + step if rule.hi is not None else None) if v is not None and v not in rule.special]
+            else:
+                outside = ["no such choice"]
+            for value in outside:
+                with pytest.raises(ValueError):
+                    spec.check(value)
+                with pytest.raises(ValueError, match=name):
+                    cls(**{name: value})
+
+
 PKG = REPO / "ros2_ws" / "src" / "t3dp_ros"
 
 

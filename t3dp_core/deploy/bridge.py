@@ -92,6 +92,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from t3dp_core.config import among, bounded, check_fields
 from t3dp_core.robot import GRIPPER_MAX_OPENING, JOINT_NAMES, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMIT
 
 NS_PER_S = 1_000_000_000
@@ -171,33 +172,32 @@ class BridgeConfig:
         ``n_execute`` control periods (the policy's replanning interval).
     """
 
-    control_rate_hz: float = 10.0
-    n_execute: int = 8
-    chunk_length: int = 16
-    max_step_rad: float = 0.1
-    max_step_gripper_m: float = GRIPPER_MAX_OPENING
-    chunk_timeout_ms: float = 1500.0
-    state_timeout_ms: float = 100.0
-    max_tracking_rad: float = 0.3
-    period_tolerance: float = 0.05
-    state_limit_tolerance_rad: float = 0.05
-    follow_tolerance_rad: float = 0.3
-    follow_timeout_ms: float = 1000.0
-    upstream_timeout_ms: float = 1500.0
-    schedule: Schedule = "timed"
-    blend_steps: int = 0
-    substeps: int = 1
+    # each field's own range is here (bounded / among: the node's parameter checks and descriptors read it);
+    # __post_init__ adds the ranges that depend on other fields
+    control_rate_hz: float = bounded(10.0, lo=0.5, hi=200.0)
+    n_execute: int = bounded(8, lo=1, hi=1024)
+    chunk_length: int = bounded(16, lo=1, hi=1024)
+    max_step_rad: float = bounded(0.1, lo=0.0, lo_open=True)
+    max_step_gripper_m: float = bounded(GRIPPER_MAX_OPENING, lo=0.0, lo_open=True)
+    chunk_timeout_ms: float = bounded(1500.0, lo=0.0, lo_open=True)
+    state_timeout_ms: float = bounded(100.0, lo=0.0, lo_open=True)
+    max_tracking_rad: float = bounded(0.3, lo=0.0, lo_open=True)
+    period_tolerance: float = bounded(0.05, lo=0.0, hi=0.5, lo_open=True)
+    state_limit_tolerance_rad: float = bounded(0.05, lo=0.0, hi=0.2)
+    follow_tolerance_rad: float = bounded(0.3, lo=0.0, lo_open=True)
+    follow_timeout_ms: float = bounded(1000.0, lo=0.0, lo_open=True)
+    upstream_timeout_ms: float = bounded(1500.0, lo=0.0, lo_open=True)
+    schedule: Schedule = among("timed", SCHEDULES)
+    blend_steps: int = bounded(0, lo=0, hi=63)
+    substeps: int = bounded(1, lo=1, hi=20)
     joint_names: tuple[str, ...] = JOINT_NAMES
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
             raise BridgeConfigError(msg)
 
-        if not 0.5 <= self.control_rate_hz <= 200.0:
-            bad(f"control_rate_hz must be in 0.5 .. 200 Hz, got {self.control_rate_hz}")
-        if self.chunk_length < 1:
-            bad(f"chunk_length must be >= 1, got {self.chunk_length}")
-        if not 1 <= self.n_execute <= self.chunk_length:
+        check_fields(self, error=BridgeConfigError)
+        if not self.n_execute <= self.chunk_length:
             bad(f"n_execute must be in 1 .. chunk_length ({self.chunk_length}), got {self.n_execute}")
         arm_vmax = float(np.min(VELOCITY_LIMIT[:6]))
         if not 0.0 < self.max_step_rad <= arm_vmax / self.control_rate_hz:
@@ -217,26 +217,14 @@ class BridgeConfig:
                 f"chunk_timeout_ms must be >= n_execute control periods ({min_timeout:.0f} ms), "
                 f"got {self.chunk_timeout_ms}"
             )
-        if not self.state_timeout_ms > 0.0:
-            bad(f"state_timeout_ms must be > 0, got {self.state_timeout_ms}")
         if not self.max_tracking_rad >= self.max_step_rad:
             bad(f"max_tracking_rad must be >= max_step_rad ({self.max_step_rad}), got {self.max_tracking_rad}")
-        if not 0.0 < self.period_tolerance < 0.5:
-            bad(f"period_tolerance must be in (0, 0.5), got {self.period_tolerance}")
-        if not 0.0 <= self.state_limit_tolerance_rad <= 0.2:
-            bad(f"state_limit_tolerance_rad must be in [0, 0.2] rad, got {self.state_limit_tolerance_rad}")
         if not self.follow_tolerance_rad >= self.max_step_rad:
             bad(f"follow_tolerance_rad must be >= max_step_rad ({self.max_step_rad}), got {self.follow_tolerance_rad}")
-        if not self.follow_timeout_ms > 0.0:
-            bad(f"follow_timeout_ms must be > 0, got {self.follow_timeout_ms}")
         if not self.upstream_timeout_ms >= min_timeout:
             bad(f"upstream_timeout_ms must be >= n_execute control periods ({min_timeout:.0f} ms), got {self.upstream_timeout_ms}")
-        if self.schedule not in SCHEDULES:
-            bad(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if not 0 <= self.blend_steps < self.n_execute:
+        if not self.blend_steps < self.n_execute:
             bad(f"blend_steps must be in 0 .. n_execute - 1 ({self.n_execute - 1}), got {self.blend_steps}")
-        if not 1 <= self.substeps <= 20:
-            bad(f"substeps must be in 1 .. 20, got {self.substeps}")
         if self.control_rate_hz * self.substeps > 200.0:
             bad(f"control_rate_hz x substeps must be <= 200 Hz (the driver's rate), got {self.control_rate_hz * self.substeps:g} Hz")
         if self.substeps > 1 and self.schedule != "timed":

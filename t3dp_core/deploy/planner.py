@@ -58,6 +58,7 @@ from typing import Any, Literal, Protocol, Sequence
 
 import numpy as np
 
+from t3dp_core.config import among, bounded, check_fields
 from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, JOINT_NAMES
@@ -102,35 +103,18 @@ class PlannerConfig:
         repeated: the arm stops) until a valid one arrives; ``"keep"`` goes on with the previous instruction.
     """
 
-    max_observation_age_ms: float = 500.0
-    obs_spacing_ms: float = -1.0
-    first_point: FirstPoint = "current"
-    replan_every: int = -1
-    lead_steps: int = -1
-    seed: int = 0
-    consistency: float = 1.0
-    consistency_on: ConsistencyOn = "gripper"
-    on_refusal: OnRefusal = "hold"
+    max_observation_age_ms: float = bounded(500.0, lo=0.0, hi=60_000.0)
+    obs_spacing_ms: float = bounded(-1.0, lo=0.0, hi=10_000.0, special=(-1.0,))
+    first_point: FirstPoint = among("current", FIRST_POINTS)
+    replan_every: int = bounded(-1, lo=1, hi=64, special=(-1,))
+    lead_steps: int = bounded(-1, lo=-1, hi=63)
+    seed: int = bounded(0, lo=-1, hi=2**31 - 1)
+    consistency: float = bounded(1.0, lo=0.0, hi=1.0)
+    consistency_on: ConsistencyOn = among("gripper", CONSISTENCY_ON)
+    on_refusal: OnRefusal = among("hold", ON_REFUSAL)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.max_observation_age_ms <= 60_000.0:
-            raise ValueError(f"max_observation_age_ms must be in 0 .. 60000 ms, got {self.max_observation_age_ms}")
-        if not (self.obs_spacing_ms == -1.0 or 0.0 <= self.obs_spacing_ms <= 10_000.0):
-            raise ValueError(f"obs_spacing_ms must be -1 or in 0 .. 10000 ms, got {self.obs_spacing_ms}")
-        if self.first_point not in FIRST_POINTS:
-            raise ValueError(f"first_point must be one of {FIRST_POINTS}, got {self.first_point!r}")
-        if not (self.replan_every == -1 or 1 <= self.replan_every <= 64):
-            raise ValueError(f"replan_every must be -1 or in 1 .. 64, got {self.replan_every}")
-        if not -1 <= self.lead_steps <= 63:
-            raise ValueError(f"lead_steps must be -1 (from the measured latency) or in 0 .. 63, got {self.lead_steps}")
-        if not -1 <= self.seed <= 2**31 - 1:
-            raise ValueError(f"seed must be -1 (fresh noise) or in 0 .. 2^31-1, got {self.seed}")
-        if not 0.0 <= self.consistency <= 1.0:
-            raise ValueError(f"consistency must be in 0 .. 1, got {self.consistency}")
-        if self.consistency_on not in CONSISTENCY_ON:
-            raise ValueError(f"consistency_on must be one of {CONSISTENCY_ON}, got {self.consistency_on!r}")
-        if self.on_refusal not in ON_REFUSAL:
-            raise ValueError(f"on_refusal must be one of {ON_REFUSAL}, got {self.on_refusal!r}")
+        check_fields(self)
 
 
 def chunk_rows(sequence: np.ndarray, *, n_obs_steps: int, first_point: FirstPoint = "current") -> np.ndarray:
