@@ -32,8 +32,8 @@ import numpy as np
 from t3dp_core.config import config_to_dict
 from t3dp_core.data import DemoDataset
 from t3dp_core.tasks import get_task
+from t3dp_core.training.budgets import BUDGETS  # noqa: F401 - re-exported: results/*/run.py import it from here
 from t3dp_core.training.common import read_loss_csv
-from t3dp_core.training.budgets import BUDGETS
 from t3dp_core.training.pipeline import PipelineConfig
 
 VARIANT_ORDER = ("none", "raw", "global", "fine", "soft", "fine_num", "spec")
@@ -147,9 +147,9 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
     from t3dp_core.analysis.geometry import condition_geometry
     from t3dp_core.analysis.probe import same_state_probe
     from t3dp_core.models.condition import TextConditioner, get_variant
-    from t3dp_core.training.align import train_align
     from t3dp_core.training.behavior import train_behavior
-    from t3dp_core.training.policy import train_policy
+    from t3dp_core.training.budgets import UnknownBudgetError, get_budget
+    from t3dp_core.training.pipeline import train_all
     from t3dp_sim.evaluate import evaluate_bundle
 
     out = Path(out)
@@ -157,10 +157,11 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
         raise ValueError(f"probe_sources must be >= 2 (the probe trains and evaluates on disjoint sources), got {probe_sources}")
     if isinstance(budget, PipelineConfig):
         cfg, budget = budget, "custom"
-    elif isinstance(budget, str) and budget in BUDGETS:
-        cfg = BUDGETS[budget]
     else:
-        raise ValueError(f"unknown budget {budget!r}; choose from {', '.join(BUDGETS)} or pass a PipelineConfig")
+        try:
+            cfg = get_budget(str(budget))
+        except UnknownBudgetError as exc:
+            raise ValueError(f"{exc.args[0]}, or pass a PipelineConfig") from None
     t_start = time.time()
     dataset = demonstrations(task, out, starts=demo_starts, progress=progress)
     behavior = out / "behavior"
@@ -215,11 +216,12 @@ def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,),
             if trained.is_file():  # training finished before (e.g. the evaluation was interrupted): reuse it
                 pol = json.loads(trained.read_text())
             else:
-                align = train_align(dataset=dataset, behavior=behavior / "best", out=run / "align",
-                                    config=replace(cfg.align, variant=variant, seed=seed), progress=progress)
+                # the pipeline of `t3dp train all`, with the experiment's folders: the shared stage I made above
+                trained_runs = train_all(dataset=dataset, out=run, config=cfg, variant=variant, seed=seed,
+                                         behavior_dir=behavior, align_dir=run / "align", policy_dir=run / "policy",
+                                         progress=progress)
                 # the result's dict (its old keys included, e.g. best_val_loss): trained.json of earlier runs has those
-                pol = train_policy(dataset=dataset, text=align.best, out=run / "policy",
-                                   config=replace(cfg.policy, variant=variant, seed=seed), progress=progress).to_dict()
+                pol = trained_runs["policy"].to_dict()
                 pol["train_seconds"] = round(time.time() - t0, 1)
                 _save_json(trained, pol)
             train_s = pol["train_seconds"]

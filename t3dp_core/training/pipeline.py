@@ -3,6 +3,9 @@
     RUN/behavior/best   stage I checkpoint (reused when present; only for the variants that align text to it)
     RUN/align_<variant>/best   stage II text checkpoint
     RUN/policy_<variant>/bundle   the deployable bundle
+
+The experiment (:mod:`t3dp_sim.experiment`) calls the same function with its own folders: one stage I for every
+seed and variant (``behavior_dir``), and ``runs/seed<k>/<variant>/{align,policy}`` (``align_dir``, ``policy_dir``).
 """
 
 from __future__ import annotations
@@ -26,8 +29,10 @@ class PipelineConfig:
 
 
 def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, variant: str, seed: int | None = None,
-              reuse_behavior: bool = True, resume: bool = False, progress: bool = True) -> dict[str, StageResult | str]:
-    """Stages I -> II -> III for ``variant`` in ``out`` (layout in the module doc).
+              reuse_behavior: bool = True, resume: bool = False, progress: bool = True, behavior_dir: str | Path | None = None,
+              align_dir: str | Path | None = None, policy_dir: str | Path | None = None) -> dict[str, StageResult | str]:
+    """Stages I -> II -> III for ``variant`` in ``out`` (layout in the module doc; ``behavior_dir``, ``align_dir`` and
+    ``policy_dir`` put a stage's folder elsewhere).
 
     Returns ``{"behavior" (absent when stage I was reused or not needed), "align", "policy"}``: each stage's
     :class:`~t3dp_core.training.loop.StageResult`, and ``"bundle"``: the path of the policy's bundle.
@@ -38,14 +43,16 @@ def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, 
     b_cfg, a_cfg, p_cfg = config.behavior, replace(config.align, variant=variant), replace(config.policy, variant=variant)
     if seed is not None:
         b_cfg, a_cfg, p_cfg = replace(b_cfg, seed=seed), replace(a_cfg, seed=seed), replace(p_cfg, seed=seed)
-    behavior_dir = out / "behavior"
+    behavior_dir = Path(behavior_dir) if behavior_dir is not None else out / "behavior"
+    align_dir = Path(align_dir) if align_dir is not None else out / f"align_{variant}"
+    policy_dir = Path(policy_dir) if policy_dir is not None else out / f"policy_{variant}"
     results: dict[str, StageResult | str] = {}
     needed = get_variant(variant).needs_behavior  # none / raw / spec align nothing to it: no stage I
     if needed and not (reuse_behavior and (behavior_dir / "best" / "model.safetensors").is_file()):
         results["behavior"] = train_behavior(dataset=dataset, out=behavior_dir, config=b_cfg, resume=resume, progress=progress)
-    align = train_align(dataset=dataset, behavior=behavior_dir / "best", out=out / f"align_{variant}", config=a_cfg, resume=resume,
+    align = train_align(dataset=dataset, behavior=behavior_dir / "best", out=align_dir, config=a_cfg, resume=resume,
                         progress=progress)
-    policy = train_policy(dataset=dataset, text=align.best, out=out / f"policy_{variant}", config=p_cfg, resume=resume, progress=progress)
+    policy = train_policy(dataset=dataset, text=align.best, out=policy_dir, config=p_cfg, resume=resume, progress=progress)
     results["align"], results["policy"] = align, policy
-    results["bundle"] = str(out / f"policy_{variant}" / "bundle")
+    results["bundle"] = str(policy_dir / "bundle")
     return results
