@@ -732,6 +732,39 @@ def test_nodes_publish_a_diagnostics_heartbeat_with_their_worst_recent_problem(c
         rig.close()
 
 
+def test_an_impossible_joint_reading_holds_the_arm_with_an_error_on_status_and_diagnostics(ctx):
+    """A driver reading joint1 at 2.9 rad (beyond its 2.618 rad limit: the real driver can publish it) is never
+    stepped toward: the bridge stops commanding, says why on /t3dp/status and /diagnostics (ERROR), and moves again
+    only on a fresh chunk after readings are back within the limits."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    rig = BridgeRig(ctx)
+    try:
+        diags = rig.h.subscribe(DiagnosticArray, "/diagnostics", qos.SERIES)
+        assert rig.enable().success
+        rig.chunk_pub.publish(rig.chunk(ramp(step=0.01)))
+        rig.h.spin_until(lambda: len(rig.cmds) >= 2, what="commands of the first chunk")
+        rig.follows = False
+        rig.q = rig.q.copy()
+        rig.q[0] = 2.9
+        line = rig.h.wait_status("bridge", "outside its limits")
+        assert line.level == "error" and "joint1" in line.reason
+        rig.h.spin_for(0.3)  # readings already in flight
+        sent = len(rig.cmds)
+        rig.h.spin_for(0.5)
+        assert len(rig.cmds) == sent  # nothing while the reading is impossible
+        bridge_diag = lambda: [st for m in diags for st in m.status if st.name == "t3dp/bridge"]  # noqa: E731
+        rig.h.spin_until(lambda: any(st.level == DiagnosticStatus.ERROR and "outside its limits" in st.message
+                                     for st in bridge_diag()), timeout=5.0, what="an ERROR heartbeat")
+        assert all(abs(m.position[0]) <= 2.618 + 1e-9 for m in rig.cmds)
+        rig.q[0] = HOME[0]
+        rig.follows = True
+        rig.chunk_pub.publish(rig.chunk(ramp(step=0.01)))
+        rig.h.spin_until(lambda: len(rig.cmds) > sent, what="commands again after a valid reading and a fresh chunk")
+    finally:
+        rig.close()
+
+
 def test_bridge_reports_an_arm_that_does_not_follow(ctx):
     """A driver that is not enabled drops the commands: its joint states stay put. The bridge says so on status."""
     rig = BridgeRig(ctx, follow_timeout_ms=300.0)
