@@ -14,6 +14,7 @@ build their parameter checks and descriptors from the same metadata (:func:`fiel
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 from typing import Any, TypeVar
@@ -32,8 +33,9 @@ BOUNDS_KEY, CHOICES_KEY = "t3dp.bounds", "t3dp.choices"
 
 @dataclasses.dataclass(frozen=True)
 class Bounds:
-    """The values a numeric field may take: ``lo <= v <= hi`` (``lo_open``: ``lo < v``), either side open when None,
-    and the ``special`` values outside them (``-1`` = automatic, ...)."""
+    """The values a numeric field may take: finite, ``lo <= v <= hi`` (``lo_open``: ``lo < v``), either side open
+    when None, and the ``special`` values outside them (``-1`` = automatic, ...). NaN and infinities never are (an
+    infinite timeout would switch a watchdog off)."""
 
     lo: float | None = None
     hi: float | None = None
@@ -41,6 +43,8 @@ class Bounds:
     special: tuple[float, ...] = ()
 
     def __contains__(self, value: float) -> bool:
+        if not math.isfinite(value):
+            return False
         if value in self.special:
             return True
         if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):

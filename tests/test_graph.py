@@ -602,6 +602,8 @@ def test_the_bridge_and_planner_parameters_take_their_ranges_from_the_config_dat
                                        rule.hi + step if rule.hi is not None else None) if v is not None and v not in rule.special]
             else:
                 outside = ["no such choice"]
+            if isinstance(rule, Bounds) and isinstance(spec.default, float):
+                outside += [float("nan"), float("inf")]  # a NaN or infinite timeout would switch a watchdog off
             for value in outside:
                 with pytest.raises(ValueError):
                     spec.check(value)
