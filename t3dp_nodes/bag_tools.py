@@ -206,11 +206,12 @@ class BagPlayer:
             # a driver in another process is seen only once discovery has run: look for the whole window; a
             # subscription whose node is still unnamed at its end is refused (it cannot be told from a driver)
             end = time.monotonic() + self._discovery_s
-            self._refuse_if_driver("refusing to play", patience_s=self._discovery_s)
-            while time.monotonic() < end:
+            while True:
+                last = time.monotonic() >= end
+                self._refuse_if_driver("refusing to play", patience_s=0.0 if last else self._discovery_s)
+                if last:
+                    break
                 time.sleep(0.05)
-                self._refuse_if_driver("refusing to play", patience_s=self._discovery_s)
-            self._refuse_if_driver("refusing to play", patience_s=0.0)
             for topic in self._commands:
                 node.get_logger().warning(f"playing robot commands on {topic}: they bypass the bridge (twin only)")
         self._publishers = {t: node.create_publisher(message_class(mt), t, publisher_qos(t)) for t, mt in self.topics.items()}

@@ -141,17 +141,9 @@ def _describe(checker: Checker, text: str) -> Checker:
     return checker
 
 
-def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
-    parts = []
-    if lo is not None:
-        parts.append(f"{'>' if lo_open else '>='} {lo}")
-    if hi is not None:
-        parts.append(f"<= {hi}")
-    return " and ".join(parts)
-
-
 def within(bounds: Bounds, *, integer: bool) -> Checker:
-    """A number (an integer if ``integer``; ints accepted for a float) within a config field's :class:`Bounds`."""
+    """A finite number (an integer if ``integer``; ints accepted for a float) within ``bounds`` (a config field's
+    :class:`Bounds`, or those of :func:`as_float` / :func:`as_int`): the one numeric checker."""
     kind = "integer" if integer else "number"
 
     def check(value: Any) -> int | float:
@@ -189,36 +181,13 @@ def from_field(config: Any, name: str, description: str) -> ParamSpec:
 
 
 def as_float(*, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> Checker:
-    """A finite number (ints accepted) within [lo, hi] (``lo_open``: strictly above ``lo``)."""
-    bounds = _bound_text(lo, hi, lo_open)
-
-    def check(value: Any) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"must be a number, got {type(value).__name__}")
-        v = float(value)
-        if not math.isfinite(v):
-            raise ValueError("must be finite")
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            raise ValueError(f"must be {bounds}")
-        if hi is not None and v > hi:
-            raise ValueError(f"must be {bounds}")
-        return v
-
-    return _describe(check, f"number {bounds}".strip())
+    """A finite number (ints accepted) within [lo, hi] (``lo_open``: strictly above ``lo``): :func:`within`."""
+    return within(Bounds(lo, hi, lo_open), integer=False)
 
 
 def as_int(*, lo: int | None = None, hi: int | None = None) -> Checker:
-    """An integer within [lo, hi]."""
-    bounds = _bound_text(lo, hi, False)
-
-    def check(value: Any) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"must be an integer, got {type(value).__name__}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise ValueError(f"must be {bounds}")
-        return int(value)
-
-    return _describe(check, f"integer {bounds}".strip())
+    """An integer within [lo, hi]: :func:`within`."""
+    return within(Bounds(lo, hi), integer=True)
 
 
 def as_bool() -> Checker:
