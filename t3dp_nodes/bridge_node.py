@@ -75,7 +75,7 @@ from t3dp_core.deploy.bridge import (
     Command,
     StateRejectedError,
 )
-from t3dp_nodes.codecs import JointStateError, chunk_from_msg, joint_positions_from_msg, joint_state_msg
+from t3dp_nodes.codecs import JointStateError, chunk_from_msg, joint_positions_from_msg, joint_state_msg, stamp_to_ns
 from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
@@ -120,6 +120,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     from_field(_BRIDGE, "max_tracking_rad", "last command further than this from the measured arm -> step from measured [rad]"),
     from_field(_BRIDGE, "period_tolerance", "relative tolerance on the chunk's time_from_start spacing"),
     from_field(_BRIDGE, "state_limit_tolerance_rad", "a joint reading further than this outside the limits is impossible: hold [rad; gripper a tenth, m]"),
+    from_field(_BRIDGE, "state_jump_tolerance_rad", "a joint reading that moved further than its velocity limit allows "
+               "since the previous one, plus this, jumped: motion dropped until a chunk planned after it [rad]"),
     from_field(_BRIDGE, "follow_tolerance_rad", "an arm joint this far from its command for follow_timeout_ms: 'the arm does not follow' [rad]"),
     from_field(_BRIDGE, "follow_timeout_ms", "see follow_tolerance_rad [ms]"),
     from_field(_BRIDGE, "upstream_timeout_ms", "no chunk for this long while enabled: status warning 'no action chunk' (dead policy / perception) [ms]"),
@@ -351,7 +353,7 @@ class BridgeNode(ReleasingNode):
         return int(self.get_clock().now().nanoseconds)
 
     def _on_joint_state(self, msg: JointState) -> None:
-        self._take_state(msg, self._now_ns())
+        self._take_state(msg, self._now_ns(), stamp_ns=stamp_to_ns(msg.header.stamp) or None)
 
     def _on_feedback(self) -> None:
         """piper_sdk backend: the arm's newest feedback -> ``joint_state_topic`` and the logic (its age counts)."""
@@ -369,14 +371,21 @@ class BridgeNode(ReleasingNode):
         pub.publish(joint_state_msg(feedback.positions, stamp_ns=now, names=self._driver_names))
         self._take_state(feedback.positions, now, steady_ns=time.monotonic_ns() - int(feedback.age_s * 1e9))
 
-    def _take_state(self, source: JointState | np.ndarray, now: int, *, steady_ns: int | None = None) -> None:
-        """A measured state (a JointState matched by name, or positions in JOINT_NAMES order) into the logic."""
+    def _take_state(self, source: JointState | np.ndarray, now: int, *, steady_ns: int | None = None,
+                    stamp_ns: int | None = None) -> None:
+        """A measured state (a JointState matched by name, or positions in JOINT_NAMES order; ``stamp_ns`` its
+        header stamp, 0 or None: unstamped) into the logic."""
         with self._lock:
             if self.logic is None:
                 return
             try:
                 q = joint_positions_from_msg(source, names=self._driver_names) if isinstance(source, JointState) else source
-                self.logic.on_joint_state(q, now, steady_ns=time.monotonic_ns() if steady_ns is None else steady_ns)
+                jump = self.logic.on_joint_state(q, now, steady_ns=time.monotonic_ns() if steady_ns is None else steady_ns,
+                                                 stamp_ns=stamp_ns)
+                if jump is not None:
+                    self.status.warn(f"joint state jumped: {jump} (a reset twin, a restarted driver, or a second "
+                                     "publisher on the joint state topic?): motion dropped, waiting for a "
+                                     "chunk planned after it", key="state:jump")
             except (JointStateError, StateRejectedError) as exc:
                 if self.logic.state_problem is not None:  # an impossible reading: holding, an error
                     self.status.error(str(exc), key="state:impossible")
@@ -394,13 +403,7 @@ class BridgeNode(ReleasingNode):
                 self.status.error(f"chunk rejected: {exc}")
                 return
             if not accepted:
-                if self.logic.estop_latched:
-                    why = "e-stop latched"
-                elif not self.logic.enabled:
-                    why = "bridge disabled (call /t3dp/enable)"
-                else:
-                    why = f"holding while {'; '.join(self.logic.lost_upstream.values())}"
-                self.status.info(f"chunk ignored: {why}", key="chunk:ignored")
+                self.status.info(f"chunk ignored: {self.logic.ignored}", key="chunk:ignored")
 
     def _on_peer(self, change: PeerChange) -> None:
         """A watched node went or came back (its liveliness; the executor thread): hold at once, or may resume."""

@@ -603,6 +603,53 @@ def test_a_backwards_clock_jump_drops_motion_and_a_fresh_chunk_resumes_at_once()
     assert all(c is not None for c in resumed)
 
 
+def test_a_joint_state_that_jumps_faster_than_the_joints_can_move_drops_the_plan_made_before_it():
+    """A twin reset without a pause, a re-homed driver or a second publisher on the joint state topic: the arm
+    'moves' 0.4 rad in 20 ms (the limit allows 0.1 + the 0.1 rad tolerance). The bridge must not go on with the
+    pre-jump chunk from where the arm now is (it did: back-to-back twin episodes stepped joint2 back toward the
+    previous episode's pose), nor execute a chunk planned before the jump; a chunk planned after it resumes from the
+    measured state."""
+    t0 = 100_000 * MS
+    logic = ready(now=t0)
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t0), t0)
+    assert all(c is not None for c in run(logic, t0 + PERIOD, 3))
+    jumped = logic.measured.copy()  # the last reading
+    jumped[1] -= 0.4
+    t_jump = t0 + 3 * PERIOD + 20 * MS
+    why = logic.on_joint_state(jumped, t_jump)
+    assert why is not None and "joint2 moved 0.400 rad in 20 ms" in why
+    t = t0 + 4 * PERIOD
+    logic.on_joint_state(jumped, t)
+    assert logic.tick(t) is None and logic.hold_reason is HoldReason.STATE_JUMPED and not logic.has_chunk
+    # the policy's chunk for an observation before the jump (it was being computed) is dropped, and says why
+    assert logic.on_chunk(make_chunk(ramp(), stamp_ns=t0 + 3 * PERIOD), t) is False
+    assert "before the measured joint state jumped" in logic.ignored
+    assert logic.tick(t + PERIOD) is None and logic.hold_reason is HoldReason.NO_CHUNK
+    # a chunk planned after it runs, stepping from where the arm is
+    t_new = t + PERIOD
+    logic.on_joint_state(jumped, t_new)
+    assert logic.on_chunk(make_chunk(ramp(jumped), stamp_ns=t_new), t_new) and logic.ignored is None
+    cmd = logic.tick(t_new + PERIOD)
+    assert cmd is not None and np.max(np.abs(cmd.positions[:6] - jumped[:6])) <= logic.config.max_step_rad + 1e-12
+
+
+def test_fast_motion_and_bursts_of_readings_are_not_jumps():
+    """What the arm can do is not a jump: 0.4 rad in 100 ms (the 5 rad/s limit allows 0.5), and readings taken 5 ms
+    apart but delivered in one burst (judged by their stamps, not their common time of receipt)."""
+    t0 = 100_000 * MS
+    logic = ready(now=t0)
+    fast = HOME.copy()
+    fast[1] += 0.4
+    assert logic.on_joint_state(fast, t0 + PERIOD) is None
+    q = fast.copy()
+    for k in range(1, 6):  # 0.02 rad per 5 ms reading (4 rad/s), all received at the same instant
+        q[0] += 0.02
+        assert logic.on_joint_state(q, t0 + 2 * PERIOD, steady_ns=t0 + 2 * PERIOD,
+                                    stamp_ns=t0 + 2 * PERIOD - (5 - k) * 5 * MS) is None
+    assert logic.on_chunk(make_chunk(ramp(q), stamp_ns=t0 + 2 * PERIOD), t0 + 2 * PERIOD)
+    assert logic.tick(t0 + 3 * PERIOD) is not None
+
+
 def test_the_state_watchdog_runs_on_the_steady_clock_when_the_node_clock_stalls():
     """A paused /clock (bag paused, twin frozen) must not blind the watchdog: state age is measured on the steady
     clock the node passes."""

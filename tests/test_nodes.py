@@ -765,6 +765,38 @@ def test_an_impossible_joint_reading_holds_the_arm_with_an_error_on_status_and_d
         rig.close()
 
 
+def test_a_joint_state_jump_stops_the_old_plan_says_why_and_a_chunk_planned_after_it_resumes(ctx):
+    """The driver's reading of joint2 jumps 0.5 rad between two 50 Hz readings (a reset twin, a restarted driver, a
+    bag replayed beside it): the bridge stops executing the chunk it had (it would step from where the arm now is
+    toward the old plan), warns on /t3dp/status, ignores a chunk planned before the jump, and resumes on one planned
+    after it, from the new position."""
+    rig = BridgeRig(ctx)
+    try:
+        assert rig.enable().success
+        old = rig.chunk(ramp(step=0.01))
+        rig.chunk_pub.publish(old)
+        rig.h.spin_until(lambda: len(rig.cmds) >= 2, what="commands of the first chunk")
+        rig.follows = False
+        jumped = rig.q.copy()
+        jumped[1] -= 0.5
+        rig.q = jumped
+        line = rig.h.wait_status("bridge", "joint state jumped")
+        assert line.level == "warn" and "joint2 moved" in line.reason and "planned after it" in line.reason
+        rig.h.spin_for(0.2)  # commands already in flight
+        sent = len(rig.cmds)
+        rig.h.spin_for(0.5)
+        assert len(rig.cmds) == sent  # the old chunk is not continued
+        rig.chunk_pub.publish(old)  # a chunk for an observation before the jump
+        assert "planned before" in rig.h.wait_status("bridge", "chunk ignored").reason
+        rig.follows = True
+        rig.chunk_pub.publish(rig.chunk(jumped + ramp(step=0.01) - HOME))
+        rig.h.spin_until(lambda: len(rig.cmds) > sent, what="commands of a chunk planned after the jump")
+        first = joint_positions_from_msg(rig.cmds[sent])
+        assert np.max(np.abs(first[:6] - jumped[:6])) <= 0.1 + 1e-9  # one max step from where the arm is
+    finally:
+        rig.close()
+
+
 def test_bridge_reports_an_arm_that_does_not_follow(ctx):
     """A driver that is not enabled drops the commands: its joint states stay put. The bridge says so on status."""
     rig = BridgeRig(ctx, follow_timeout_ms=300.0)

@@ -57,6 +57,14 @@ Impossible states and clock jumps
     motion and the command timing (one tick reports :attr:`HoldReason.CLOCK_JUMPED`); the next fresh chunk
     resumes at once.
 
+    A reading that moved an arm joint further since the previous one than its velocity limit allows in the time
+    between them (:data:`t3dp_core.robot.VELOCITY_LIMIT` x dt + ``state_jump_tolerance_rad``, dt the larger of the
+    readings' stamp and receipt spacings) is a jump the arm cannot make: a reset twin, a re-homed or restarted
+    driver, a second publisher on the joint state topic (a bag replayed beside the driver). It is taken as the new
+    measured state, but the motion is dropped (one tick reports :attr:`HoldReason.STATE_JUMPED`) and chunks
+    planned from observations before it (stamp earlier than the reading's) are dropped: the pre-jump plan is never
+    continued from where the arm now is.
+
 Upstream nodes gone
     :meth:`BridgeLogic.upstream_lost` (the node calls it when a watched node's liveliness is lost: a killed policy
     or perception process) drops the motion at once and holds (:attr:`HoldReason.UPSTREAM_LOST`) while any watched
@@ -126,13 +134,15 @@ class HoldReason(str, enum.Enum):
     TOO_EARLY = "less than half a control period since the last command"
     STATE_OUT_OF_LIMITS = "the measured joint state lies outside the joint limits"
     CLOCK_JUMPED = "the clock jumped backwards: motion dropped, waiting for a fresh chunk"
+    STATE_JUMPED = "the measured joint state jumped faster than the joints can move: waiting for a chunk planned after it"
     LATE_CHUNK = "the chunk arrived after its executable points were due: dropped (latency above n_execute periods)"
     UPSTREAM_LOST = "an upstream node is gone: waiting for it to come back and send a fresh chunk"
 
 
 #: Hold reasons that are the watchdog tripping (reported as warnings by the node).
 WATCHDOG_REASONS = frozenset({HoldReason.NO_STATE, HoldReason.STALE_STATE, HoldReason.STALE_CHUNK,
-                              HoldReason.STATE_OUT_OF_LIMITS, HoldReason.CLOCK_JUMPED, HoldReason.LATE_CHUNK})
+                              HoldReason.STATE_OUT_OF_LIMITS, HoldReason.CLOCK_JUMPED, HoldReason.STATE_JUMPED,
+                              HoldReason.LATE_CHUNK})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,6 +168,8 @@ class BridgeConfig:
     state_limit_tolerance_rad: a measured arm joint further than this outside its position limits (the gripper:
         a tenth of it, in m) is an impossible reading: the bridge holds until a reading within the limits arrives
         [rad].
+    state_jump_tolerance_rad: an arm joint whose reading changed by more than its velocity limit allows since the
+        previous reading, plus this, jumped (module doc, "Impossible states"): the motion is dropped [rad].
     follow_tolerance_rad, follow_timeout_ms: while enabled, an arm joint that gets further than
         ``follow_tolerance_rad`` from the last command and does not come back within half a max step of it for
         ``follow_timeout_ms`` means the arm does not follow (the driver is not enabled, listens on another
@@ -184,6 +196,7 @@ class BridgeConfig:
     max_tracking_rad: float = bounded(0.3, lo=0.0, lo_open=True)
     period_tolerance: float = bounded(0.05, lo=0.0, hi=0.5, lo_open=True)
     state_limit_tolerance_rad: float = bounded(0.05, lo=0.0, hi=0.2)
+    state_jump_tolerance_rad: float = bounded(0.1, lo=0.0, hi=1.0, lo_open=True)
     follow_tolerance_rad: float = bounded(0.3, lo=0.0, lo_open=True)
     follow_timeout_ms: float = bounded(1000.0, lo=0.0, lo_open=True)
     upstream_timeout_ms: float = bounded(1500.0, lo=0.0, lo_open=True)
@@ -293,6 +306,18 @@ class Command:
     limit_excess: np.ndarray = field(default_factory=lambda: np.zeros(7))
 
 
+def state_jump(previous: np.ndarray, current: np.ndarray, *, dt_s: float, tolerance_rad: float) -> str | None:
+    """Why the arm joints' change from ``previous`` to ``current`` (7,) [rad x6, m] in ``dt_s`` [s] is more than
+    they can move (:data:`t3dp_core.robot.VELOCITY_LIMIT` x ``dt_s`` + ``tolerance_rad``), or None."""
+    moved = np.abs(np.asarray(current, np.float64)[:6] - np.asarray(previous, np.float64)[:6])
+    allowed = VELOCITY_LIMIT[:6] * max(float(dt_s), 0.0) + float(tolerance_rad)
+    j = int(np.argmax(moved - allowed))
+    if moved[j] <= allowed[j]:
+        return None
+    return (f"{JOINT_NAMES[j]} moved {moved[j]:.3f} rad in {dt_s * 1e3:.0f} ms, more than its {VELOCITY_LIMIT[j]:g} "
+            f"rad/s allow ({allowed[j]:.3f} rad with state_jump_tolerance_rad)")
+
+
 def out_of_limits(q: np.ndarray, *, tolerance: np.ndarray, what: str = "measured at") -> str | None:
     """Why ``q`` (7,) [rad x6, m] lies outside the position limits by more than ``tolerance`` (7,), or None.
 
@@ -369,6 +394,10 @@ class BridgeLogic:
         self._measured: np.ndarray | None = None
         self._measured_rx_ns: int | None = None  # steady clock
         self._state_invalid: str | None = None
+        self._reading: tuple[np.ndarray, int, int] | None = None  # the last accepted (positions, stamp, steady) [ns]
+        self._jump_ns: int | None = None  # node clock: chunks stamped before the last jump are not executed
+        self._jumped = False  # a jump since the last tick: that tick reports STATE_JUMPED
+        self.ignored: str | None = None  # why the last valid chunk was dropped (on_chunk returned False)
         self._latest_now_ns: int | None = None
         self._last_cmd: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
@@ -396,6 +425,11 @@ class BridgeLogic:
     @property
     def has_chunk(self) -> bool:
         return self._chunk is not None
+
+    @property
+    def chunk_stamp_ns(self) -> int | None:
+        """The stamp of the chunk being executed (its observation's) [ns], or None."""
+        return None if self._chunk is None else self._chunk.stamp_ns
 
     @property
     def lost_upstream(self) -> dict[str, str]:
@@ -464,11 +498,17 @@ class BridgeLogic:
         """``node`` is alive again: once no watched node is gone, the next fresh chunk resumes."""
         self._lost.pop(str(node), None)
 
-    def on_joint_state(self, positions: np.ndarray, now_ns: int, *, steady_ns: int | None = None) -> None:
+    def on_joint_state(self, positions: np.ndarray, now_ns: int, *, steady_ns: int | None = None,
+                       stamp_ns: int | None = None) -> str | None:
         """Measured positions (7,) in JOINT_NAMES order [rad x6, m], received at ``now_ns`` (node clock).
 
         ``steady_ns``: the time of receipt on a clock that never stalls or jumps (``time.monotonic_ns``; default
         ``now_ns``), on which the state watchdog measures, so a paused or rewound ``/clock`` cannot blind it.
+        ``stamp_ns``: the reading's header stamp (node clock; default ``now_ns``): readings delivered in a burst are
+        judged by the time between their measurements.
+
+        Returns why this reading jumped (faster than the joints can move: the motion is dropped, see the module
+        doc), or None.
 
         Raises :class:`StateRejectedError` for a wrong size or NaN/inf, and for a reading outside the position
         limits by more than ``state_limit_tolerance_rad``: an impossible state, on which the bridge holds (drops
@@ -486,9 +526,21 @@ class BridgeLogic:
             self._drop_motion()
             raise StateRejectedError(f"impossible joint state, holding: {self._state_invalid}")
         self._state_invalid = None
+        stamp = int(now_ns if stamp_ns is None else stamp_ns)
+        steady = int(now_ns if steady_ns is None else steady_ns)
+        jump = None
+        if self._reading is not None:
+            before, stamp0, steady0 = self._reading
+            jump = state_jump(before, q, dt_s=max(stamp - stamp0, steady - steady0, 0) / NS_PER_S,
+                              tolerance_rad=self.config.state_jump_tolerance_rad)
+        self._reading = (q.copy(), stamp, steady)
+        if jump is not None:
+            self._drop_motion()
+            self._jump_ns, self._jumped = stamp, True
         self._measured = q.copy()
-        self._measured_rx_ns = int(now_ns if steady_ns is None else steady_ns)
+        self._measured_rx_ns = steady
         self._track_following(q, self._measured_rx_ns)
+        return jump
 
     def _track_following(self, q: np.ndarray, steady_ns: int) -> None:
         if not self._enabled or self._last_cmd is None or not self._continuous:
@@ -548,6 +600,7 @@ class BridgeLogic:
             self._drop_motion()
             self._last_cmd_ns = None
             self._heard_ns = None
+            self._jump_ns = None  # stamps start over: a jump's time on the old time line means nothing now
             self._clock_jumped = True
             self._latest_now_ns = now_ns
         elif last is None or now_ns > last:
@@ -606,20 +659,32 @@ class BridgeLogic:
     def on_chunk(self, chunk: ActionChunk, now_ns: int) -> bool:
         """Validate ``chunk`` and make it the one executed from the next tick.
 
-        Returns False when it is valid but dropped because the bridge is disabled or e-stopped or an upstream node
-        is gone (:meth:`upstream_lost`); raises :class:`ChunkRejectedError` when invalid (the current chunk, if
-        any, continues).
+        Returns False when it is valid but dropped (:attr:`ignored` says why): the bridge is disabled or e-stopped,
+        an upstream node is gone (:meth:`upstream_lost`), or it was planned before the measured state jumped; raises
+        :class:`ChunkRejectedError` when invalid (the current chunk, if any, continues).
         """
         self._observe_clock(now_ns)
         self._heard_ns = int(now_ns)
         targets = self.validate_chunk(chunk, now_ns)
-        if not self._enabled or self._estop_latched or self._lost:
+        self.ignored = self._ignore_reason(int(chunk.stamp_ns))
+        if self.ignored is not None:
             return False
         first_ns = int(chunk.stamp_ns) + int(round(float(np.asarray(chunk.time_from_start_s).reshape(-1)[0]) * NS_PER_S))
         previous = self._executed if self._continuous else None
         self._chunk = _Active(targets=targets.copy(), stamp_ns=int(chunk.stamp_ns), first_ns=first_ns)
         self._blend_from, self._blend_left = (previous, self.config.blend_steps) if previous is not None else (None, 0)
         return True
+
+    def _ignore_reason(self, stamp_ns: int) -> str | None:
+        if self._estop_latched:
+            return "e-stop latched"
+        if not self._enabled:
+            return "bridge disabled (call /t3dp/enable)"
+        if self._lost:
+            return f"holding while {'; '.join(self._lost.values())}"
+        if self._jump_ns is not None and stamp_ns < self._jump_ns:
+            return "planned before the measured joint state jumped (waiting for a chunk planned after it)"
+        return None
 
     # ------------------------------------------------------------------------------------------- tick
     def _hold(self, reason: HoldReason, *, drop: bool = False) -> None:
@@ -642,6 +707,9 @@ class BridgeLogic:
         if self._clock_jumped:
             self._clock_jumped = False
             return self._hold(HoldReason.CLOCK_JUMPED, drop=True)
+        if self._jumped:
+            self._jumped = False
+            return self._hold(HoldReason.STATE_JUMPED, drop=True)
         if self._estop_latched:
             return self._hold(HoldReason.ESTOP)
         if not self._enabled:
@@ -751,4 +819,5 @@ __all__ = [
     "clamp_target",
     "make_chunk",
     "out_of_limits",
+    "state_jump",
 ]

@@ -66,6 +66,7 @@
     max_tracking_rad: 0.3        # command this far from the measured arm -> step from measured [rad]
     period_tolerance: 0.05       # relative tolerance on the chunk's time_from_start spacing
     state_limit_tolerance_rad: 0.05  # a joint reading further outside the limits is impossible: hold [rad]
+    state_jump_tolerance_rad: 0.1   # a reading that moved faster than the joints can, plus this, jumped: drop motion [rad]
     follow_tolerance_rad: 0.3    # an arm joint this far from its command ...
     follow_timeout_ms: 1000.0    # ... for this long: status error "the arm does not follow" [rad, ms]
     upstream_timeout_ms: 1500.0  # no chunk this long while enabled: status warning (dead policy / perception) [ms]
@@ -94,6 +95,7 @@
     end_on_success: true         # an episode ends once the task held success 0.3 s (as the twin evaluator's)
     joint_state_rate_hz: 50.0    # joint states / physics ticks [Hz sim time]
     camera_rate_hz: 10.0         # clouds [Hz sim time]
+    reset_pause_s: 2.0           # sim time skipped at each episode reset [s] (no plan of one episode runs in the next)
     real_time_factor: 1.0        # sim time per wall time; 0 = as fast as possible
     max_ticks_per_callback: 10   # catch-up ticks per late timer callback
     start_time_s: 1.0            # sim time of the first tick [s]
