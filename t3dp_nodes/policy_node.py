@@ -58,7 +58,7 @@ Liveliness
     observations no chunk goes out anyway, and the embedding in force stays valid without the language node.
 
 Refusals (status + throttled log, nothing published): a stale observation (node clock - stamp >
-``max_observation_age_ms``, checked on arrival and again before inference), an observation that fails to decode,
+``max_observation_age_ms``, checked on arrival, before inference and before its chunk is published), an observation that fails to decode,
 no embedding yet, a predict error, and a chunk holding NaN/inf (never published).
 
 Run: ``python -m t3dp_nodes.policy_node --ros-args -p bundle:=runs/pill/policy_fine/bundle``.
@@ -409,6 +409,11 @@ class PolicyNode(WorkerNode):
             status.error(str(exc), key="chunk:error")
             return
         if self._stopping:  # deactivated while computing: the chunk is not sent
+            return
+        try:  # the clock may have moved on meanwhile (a slow inference; a twin's episode reset skips 2 s)
+            logic.check_fresh(obs, self._now_ns())
+        except StaleObservationError as exc:
+            status.warn(f"chunk not published: {exc}, by the time it was computed", key="obs:stale")
             return
         if result.hold is not None:
             status.warn(f"holding (a chunk of the current state): {result.hold}", key="chunk:hold")

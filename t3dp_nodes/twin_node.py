@@ -28,7 +28,13 @@ Time and stepping
     more than ``max_ticks_per_callback`` ticks behind, in which case it continues from now (slower than real
     time, as fast as rendering allows). ``real_time_factor`` 0 never sleeps. Sim time starts at
     ``start_time_s`` and never goes backwards: each episode continues the time line (TwinEnv's own episode
-    clock restarts at 0; the node adds an offset).
+    clock restarts at 0; the node adds an offset). An episode reset skips ``reset_pause_s`` (2 s) of sim time, as
+    an operator's reset of the scene takes seconds on the robot: the arm and the object are put back at once, and
+    the clock moves on by more than the bridge's ``chunk_timeout_ms`` (1.5 s) and a chunk's horizon (1.6 s), so
+    nothing planned in the episode before (the chunk being executed, the planner's history and its consistency
+    guide) is used in the next. Without the pause (0) the bridge would go on executing the pre-reset chunk from
+    the teleported arm and the first chunk after it would be planned on a history spanning two scenes: the next
+    episodes failed (``docs/deployment.md``, "Soak").
 
 Episodes
     The target (for success and final error) is ``spec`` (``"x,y"`` for placements, ``"x,y,z"`` for reach [m,
@@ -123,6 +129,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("camera_rate_hz", 10.0, "cloud rate [Hz of sim time]", check=as_float(lo=0.1, hi=90.0)),
     ParamSpec("end_on_success", True, "end an episode once the task has been successful for SETTLE_STEPS control "
               "periods (0.3 s), as the twin evaluator's episodes end; false: only at episode_s", check=as_bool()),
+    ParamSpec("reset_pause_s", 2.0, "sim time skipped at each episode reset [s] (module doc: longer than the "
+              "bridge's chunk_timeout_ms and a chunk's horizon, so no plan of one episode runs in the next)",
+              check=as_float(lo=0.0, hi=3600.0)),
     ParamSpec("real_time_factor", 1.0, "sim time per wall time; 0 = as fast as possible",
               check=as_float(lo=0.0, hi=100.0)),
     ParamSpec("max_ticks_per_callback", 10, "ticks the simulation may fall behind real time and still catch up "
@@ -412,7 +421,8 @@ class TwinNode(Node):
         if total and self._episode >= total:
             self.finished = True
             return
-        self._time_base_ns = self._sim_ns + self.tick_ns
+        # the first tick of the next episode (TwinEnv time one tick) comes one tick + the pause after the last one
+        self._time_base_ns = self._sim_ns + int(round(self.values["reset_pause_s"] * NS_PER_S))
         self._reset_episode()
 
 

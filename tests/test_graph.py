@@ -460,6 +460,37 @@ def test_a_twin_episode_ends_once_success_held_as_the_evaluators_do(ctx, monkeyp
         twin.destroy_node()
 
 
+def test_a_twin_episode_reset_skips_more_sim_time_than_any_plan_of_the_episode_before_lasts(ctx):
+    """Back-to-back twin episodes: the reset puts the arm and the object back at once, so the clock must move on by
+    more than a chunk stays executable (the bridge's chunk_timeout_ms) and a chunk's horizon (the planner's
+    consistency guide), or the bridge goes on with the old episode's chunk from the teleported arm and the
+    planner's first chunk sees two scenes (the second and third of three episodes failed, 21 cm off). Each
+    episode's time line is otherwise one joint-state tick per step."""
+    from t3dp_core.deploy.bridge import BridgeConfig
+    from t3dp_nodes.twin_node import TwinNode
+
+    twin = TwinNode(context=ctx, parameter_overrides=[
+        Parameter("task", value="reach"), Parameter("instruction", value=REACH), Parameter("episode_s", value=0.3),
+        Parameter("episodes", value=2), Parameter("real_time_factor", value=0.0), Parameter("end_on_success", value=False)])
+    g = Graph(ctx, twin)
+    try:
+        states = g.subscribe(JointState, "/joint_states_single", qos.JOINT_STATES)
+        wait_until(lambda: twin.finished, timeout=60.0, what="the twin's two episodes")
+        time.sleep(0.5)
+        with g.lock:
+            stamps = np.array([stamp_to_ns(m.header.stamp) for m in states])
+    finally:
+        g.close()
+    gaps = np.diff(stamps) / 1e9
+    pause = float(twin.values["reset_pause_s"])
+    bridge = BridgeConfig()
+    assert pause > bridge.chunk_timeout_ms / 1e3 and pause > bridge.chunk_length / bridge.control_rate_hz
+    assert len(twin.results) == 2 and np.all(gaps > 0)
+    big = np.flatnonzero(gaps > 0.1)
+    assert big.size == 1 and gaps[big[0]] == pytest.approx(pause + 0.02, abs=1e-6)  # the reset, once
+    np.testing.assert_allclose(np.delete(gaps, big), 0.02, atol=1e-6)
+
+
 def test_a_twin_start_puts_the_object_there_and_a_bad_one_is_refused_by_name(ctx):
     """``start`` (the evaluator's start configurations, used by ``t3dp demo``): the object begins where it says."""
     from t3dp_nodes.twin_node import TwinNode, TwinNodeError
@@ -764,6 +795,86 @@ def test_policy_node_publishes_the_chunks_the_twin_evaluator_executes(ctx, bundl
     assert [s for s, _ in published] == [s for s, _ in planned] == [0, 8 * period_ns, 16 * period_ns]
     for (_, a), (_, b) in zip(published, planned):
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_the_bridge_node_sends_the_arm_the_commands_the_twin_evaluator_executes(ctx, bundles):
+    """Parity at the arm: the policy node and the bridge node on a sim clock (this test's /clock) send on
+    /joint_ctrl_single, step for step, the commands the twin evaluator's ExecutionLoop executes at one period of
+    latency (its default): the planner's history, replan gate and automatic lead (lead_steps -1, measured from
+    the chunks' latency as the node measures it), then the bridge's timed schedule, limits and max step.
+
+    Step k of the loop (sim time s_k) hands the bridge the chunk of observation k-1 and ticks. Here, at s_k the
+    observation of s_{k-1} arrives (so its chunk is published one period after its stamp: the latency the loop
+    models), and the bridge's timer fires 10 ms later, executing the point nearest to that time."""
+    from rosgraph_msgs.msg import Clock
+
+    from t3dp_core.bundle import PolicyBundle
+    from t3dp_core.deploy.loop import ExecutionLoop
+    from t3dp_nodes.codecs import clock_msg, joint_positions_from_msg, joint_state_msg, observation_from_msg
+
+    period_ns = 100_000_000
+    t0 = 20 * 10**9
+    stamps = [t0 + (k + 1) * period_ns - 10_000_000 for k in range(20)]  # s_k: 10 ms before the bridge's tick k
+    msgs = [observation(s, seed=k) for k, s in enumerate(stamps)]
+    loop = ExecutionLoop.for_bundle(PolicyBundle.load(bundles["none"]), latency_steps=1)
+    loop.start()
+    expected, planned = [], []
+    for msg in msgs:
+        ob = observation_from_msg(msg)
+        out = loop.step(state=ob.state, now_ns=ob.stamp_ns, observation=ob)
+        expected.append(None if out.command is None else out.command.positions)
+        planned.append(out.chunk is not None)
+    assert sum(c is not None for c in expected) >= 12  # the comparison covers two chunks' commands
+
+    probe = rclpy.create_node("clock_source", context=ctx)
+    clock_pub = probe.create_publisher(Clock, "/clock", qos.SERIES)
+    sim = [Parameter("use_sim_time", value=True)]
+    policy = policy_node(ctx, bundles["none"], use_sim_time=True)
+    # the state watchdog measures on the wall clock, which this test does not hurry
+    bridge = BridgeNode(context=ctx, parameter_overrides=sim + [Parameter("state_timeout_ms", value=60_000.0)])
+    g = Graph(ctx, probe, policy, bridge)
+    try:
+        def set_clock(ns: int) -> None:
+            clock_pub.publish(clock_msg(stamp_ns=ns))
+            wait_until(lambda: now_ns(policy) == ns and now_ns(bridge) == ns, what=f"the nodes' clocks at {ns}")
+
+        set_clock(t0)
+        configure_activate(policy, bridge)  # the bridge's 10 Hz timer fires at t0 + k periods
+        cmds = g.subscribe(JointState, "/joint_ctrl_single", qos.JOINT_COMMAND)
+        chunks = g.subscribe(JointTrajectory, "/t3dp/action_chunk", qos.ACTION_CHUNK)
+        obs_pub = g.publisher(Float32MultiArray, "/t3dp/observation", qos.OBSERVATION)
+        js_pub = g.publisher(JointState, "/joint_states_single", qos.JOINT_STATES)
+        g.enable_bridge()
+        sent = []
+        for k, s in enumerate(stamps):
+            set_clock(s)
+            js_pub.publish(joint_state_msg(READY, stamp_ns=s))
+            wait_until(lambda: bridge.logic.measured is not None, what="the bridge's joint state")
+            if k > 0:
+                before = len(chunks)
+                obs_pub.publish(msgs[k - 1])
+                wait_until(lambda: policy.stats()["received"] == k and not policy.logic.has_pending,
+                           what=f"the policy to take observation {k - 1}")
+                if planned[k - 1]:
+                    wait_until(lambda: len(chunks) > before, what=f"the chunk of observation {k - 1}")
+                    wait_until(lambda: bridge.logic.chunk_stamp_ns == stamps[k - 1], what="the bridge to take it")
+            n = len(cmds)
+            set_clock(s + 10_000_000)  # the bridge's tick k
+            if expected[k] is not None:
+                wait_until(lambda: len(cmds) > n, what=f"the command of tick {k}")
+            else:
+                time.sleep(0.05)
+            with g.lock:
+                sent.append(joint_positions_from_msg(cmds[-1]) if len(cmds) > n else None)
+    finally:
+        g.close()
+    with g.lock:
+        assert [stamp_to_ns(m.header.stamp) for m in chunks] == [s for s, p in zip(stamps, planned) if p][:len(chunks)]
+    assert [c is None for c in sent] == [c is None for c in expected]
+    for k, (a, b) in enumerate(zip(sent, expected)):
+        if b is not None:
+            np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"tick {k}")
+    assert policy.logic.lead == loop.planner.lead == 1
 
 
 def test_bag_play_never_publishes_robot_commands_unless_asked(ctx):
