@@ -10,6 +10,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``fine``   | pretrained + LoRA     | LoRA + projection, L_global + 0.25 L_local | projected pooled tokens (256) |
 | ``soft``   | pretrained + LoRA     | as ``fine``, L_global with soft targets from the demos' outcomes | projected pooled tokens (256) |
 | ``fine_num`` | as ``fine``, numerals read by value | as ``fine`` (and the numbers' direction) | projected pooled tokens (256) |
+| ``global_num`` | as ``global``, numerals read by value | as ``global`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -28,6 +29,8 @@ placeholder token whose embedding moves along a learned direction by its value (
 tokens an unseen number is an unseen token, and alignment learns 17-20 training numbers apart; by value the
 condition is a smooth function of the number, which is what the oracle shows a policy needs to interpolate. It
 needs no task parser: any numeral in any instruction is read the same way, and the template decides what it means.
+``global_num`` is its ablation without the local term: what ``fine_num`` - ``global_num`` measures is the paper's
+token-by-segment alignment once numerals are read by value.
 
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
 variants, ``text.safetensors`` (LoRA + projection tensors).

@@ -41,6 +41,9 @@ VARIANTS: dict[str, Variant] = {
     # beyond the paper: fine whose encoder reads each numeral as one placeholder token shifted by its value (after
     # xVal), so an unseen number is not an unseen token and the condition moves smoothly with it
     "fine_num": Variant("fine_num", uses_text=True, trains_text=True, local_loss=True, projected=True, numbers="value"),
+    # beyond the paper: global with numerals read by value, the ablation of fine_num's local term (does the
+    # token-by-segment alignment still matter once numbers are read by value?)
+    "global_num": Variant("global_num", uses_text=True, trains_text=True, local_loss=False, projected=True, numbers="value"),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 
