@@ -411,10 +411,14 @@ class TwinNode(Node):
         self.results.append(result)
         total = self.values["episodes"]
         of = f"/{total}" if total else ""
+        last = bool(total) and result.index + 1 >= total
+        pause = self.values["reset_pause_s"]
         self.status.info(
             f"episode {result.index + 1}{of} done: {'success' if result.success else 'failure'}, final error "
             f"{result.final_error_m:.4f} m ({self.task.name}, target {[round(v, 3) for v in result.spec]} m, "
-            f"{result.duration_s:g} s sim, {commands} commands)",
+            f"{result.duration_s:g} s sim, {commands} commands)"
+            + ("" if last else f"; resetting the scene, sim time skips {pause:g} s (the graph's stale-chunk holds that "
+                               "follow are the reset's)" if pause > 0 else "; resetting the scene"),
             key=f"episode:{result.index}",
         )
         self._episode += 1

@@ -128,3 +128,12 @@ def test_an_installed_wheel_finds_its_files_in_itself(wheel, tmp_path):
                           capture_output=True, text=True, env=_env(), timeout=300)
     assert info.returncode == 0, info.stderr
     assert f"path: {installed_bundle}" in info.stdout and "task: move_pill_bottle" in info.stdout, info.stdout
+    # and what `t3dp demo` runs, less ROS (this venv does not run the ROS wheels' bootstrap): one held-out twin
+    # episode through the planner and the bridge logic, with the installed bundle, calibration and text encoder
+    ev = subprocess.run([str(venv / "bin" / "t3dp"), "sim", "eval", "--bundle", str(installed_bundle), "--task",
+                         "move_pill_bottle", "--split", "heldout", "--episodes", "1", "--json"], cwd=run_dir,
+                        capture_output=True, text=True, env=_env(), timeout=600)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    report = json.loads(ev.stdout)
+    assert report["bundle"] == str(installed_bundle) and report["episodes"] == 1 and report["errors"] == 0
+    assert report["per_spec"][0]["success"], report["per_spec"][0]  # the shipped bundle places it (0.38 cm here)

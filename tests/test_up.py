@@ -156,6 +156,9 @@ def test_the_twins_episode_status_line_is_read_back():
     assert episode_from_status(line.replace("2/3", "3/3"))[1] is True
     assert episode_from_status(line.replace("2/3", "4"))[1] is False  # episodes 0: forever
     assert episode_from_status("twin: info: twin stopped") is None
+    # the reset note after an episode that is not the last is part of the line
+    assert episode_from_status(line + "; resetting the scene, sim time skips 2 s (the graph's stale-chunk holds that "
+                               "follow are the reset's)")[0] == ep
 
 
 def test_params_file_sections_are_merged_per_node(tmp_path):

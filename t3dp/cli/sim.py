@@ -64,10 +64,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=_demos)
 
     e = ssub.add_parser("eval", help="closed-loop success of a policy bundle on a split",
-                        description="Closed loop in process: every n_action_steps control steps the bundle predicts "
-                                    "a chunk from the last two observations and the first n_action_steps actions are "
-                                    "executed, until success-and-settled or the step limit. Reports success rate, "
-                                    "final error [cm], episode length [steps] and policy latency p50 [ms].")
+                        description="Closed loop in process, through the robot's execution path: the policy node's "
+                                    "planner (history, replan gate, lead, consistency) and the bridge's logic (timed "
+                                    "schedule, limits, max step, watchdog) with the robot's defaults, each chunk handed "
+                                    "to the bridge --latency-steps control periods after its observation, until "
+                                    "success-and-settled or the step limit. Reports success rate, final error [cm], "
+                                    "episode length [steps] and policy latency p50 [ms].")
     e.add_argument("--bundle", required=True, help="bundle folder (t3dp train ... output)")
     e.add_argument("--task", required=True, choices=TASK_CHOICES)
     e.add_argument("--split", default="heldout", choices=SPLIT_CHOICES)
