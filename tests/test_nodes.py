@@ -1020,6 +1020,36 @@ def test_perception_logic_pairs_the_state_at_or_before_the_cloud_as_the_dataset_
     assert res.observation is not None and res.observation.points.shape == (512, 3)
 
 
+def test_an_unpaired_cloud_is_freed_as_soon_as_its_result_is_dropped(scene):
+    """A cloud with no joint state near its stamp (every twin episode reset: the clock skips 2 s) gives a result
+    whose problem must not carry a traceback: its frames link back to the caller's, which holds the result, and
+    that cycle kept each unpaired 6 MB cloud alive until the cyclic garbage collector ran (perception's RSS swung
+    by ~100 MB in a twin run with resets, flat without them)."""
+    import gc
+    import weakref
+
+    from t3dp_core.pointcloud import CloudPreprocessor
+    from t3dp_core.deploy.perception import PerceptionLogic, StaleStateError
+
+    logic = PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()))
+    logic.on_joint_state(HOME, T_CLOUD + 2_000_000_000)
+
+    def process() -> weakref.ref:  # as the node's worker: its frame holds the result
+        buf = scene_cloud(twin_calibration(), stamp_ns=T_CLOUD)
+        result = logic.on_cloud(buf)
+        assert result.observation is None and isinstance(result.state_problem, StaleStateError)
+        assert "nearest is 2000 ms after" in str(result.state_problem)
+        return weakref.ref(buf)
+
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        assert process()() is None  # freed by reference counting, without a collection
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def test_every_node_cycles_through_its_lifecycle(ctx):
     fake = Embedder(embed=lambda text: np.ones(4, np.float32), fingerprint="0123", name="fake")
     nodes = [PerceptionNode(context=ctx, parameter_overrides=[Parameter("calibration_file", value=TWIN_CALIBRATION)]),

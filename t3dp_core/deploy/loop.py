@@ -117,7 +117,7 @@ class ExecutionLoop:
                 if item is not None:
                     chunk = self.planner.infer(*item, now_ns=now_ns)
             except PlannerError as exc:
-                refusal = exc
+                refusal = exc.with_traceback(None)  # kept in the result: no frames (a cycle through the caller's)
             if chunk is not None:
                 self._in_flight.append(chunk)
         while self._in_flight and now_ns - self._in_flight[0].stamp_ns >= self.latency_ns:

@@ -112,7 +112,10 @@ class PerceptionLogic:
         try:
             t_state, q = self.pair(cloud.stamp_ns)
         except StaleStateError as exc:
-            return PerceptionResult(processed, cloud.stamp_ns, None, exc)
+            # without its traceback: the traceback's frames link back (f_back) to the caller's frame, which holds
+            # this result, a cycle that kept every unpaired cloud (6 MB from the twin) alive until the cyclic
+            # garbage collector ran: perception's RSS swung by 100 MB in a twin run with episode resets
+            return PerceptionResult(processed, cloud.stamp_ns, None, exc.with_traceback(None))
         obs = Observation(points=processed.points, state=q, stamp_ns=cloud.stamp_ns, state_stamp_ns=t_state)
         return PerceptionResult(processed, cloud.stamp_ns, obs, None)
 
