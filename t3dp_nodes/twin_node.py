@@ -413,12 +413,12 @@ class TwinNode(Node):
         of = f"/{total}" if total else ""
         last = bool(total) and result.index + 1 >= total
         pause = self.values["reset_pause_s"]
+        skips = f", sim time skips {pause:g} s (the graph's stale-chunk holds that follow are the reset's)" if pause > 0 else ""
+        reset = "" if last else "; resetting the scene" + skips
         self.status.info(
             f"episode {result.index + 1}{of} done: {'success' if result.success else 'failure'}, final error "
             f"{result.final_error_m:.4f} m ({self.task.name}, target {[round(v, 3) for v in result.spec]} m, "
-            f"{result.duration_s:g} s sim, {commands} commands)"
-            + ("" if last else f"; resetting the scene, sim time skips {pause:g} s (the graph's stale-chunk holds that "
-                               "follow are the reset's)" if pause > 0 else "; resetting the scene"),
+            f"{result.duration_s:g} s sim, {commands} commands)" + reset,
             key=f"episode:{result.index}",
         )
         self._episode += 1
@@ -426,7 +426,7 @@ class TwinNode(Node):
             self.finished = True
             return
         # the first tick of the next episode (TwinEnv time one tick) comes one tick + the pause after the last one
-        self._time_base_ns = self._sim_ns + int(round(self.values["reset_pause_s"] * NS_PER_S))
+        self._time_base_ns = self._sim_ns + int(round(pause * NS_PER_S))
         self._reset_episode()
 
 

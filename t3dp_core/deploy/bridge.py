@@ -393,8 +393,8 @@ class BridgeLogic:
         self._executed: _Active | None = None  # the chunk the last command came from (while continuous)
         self._measured: np.ndarray | None = None
         self._measured_rx_ns: int | None = None  # steady clock
+        self._measured_stamp_ns: int | None = None  # the reading's stamp (node clock): with the above, a jump's dt
         self._state_invalid: str | None = None
-        self._reading: tuple[np.ndarray, int, int] | None = None  # the last accepted (positions, stamp, steady) [ns]
         self._jump_ns: int | None = None  # node clock: chunks stamped before the last jump are not executed
         self._jumped = False  # a jump since the last tick: that tick reports STATE_JUMPED
         self.ignored: str | None = None  # why the last valid chunk was dropped (on_chunk returned False)
@@ -529,16 +529,14 @@ class BridgeLogic:
         stamp = int(now_ns if stamp_ns is None else stamp_ns)
         steady = int(now_ns if steady_ns is None else steady_ns)
         jump = None
-        if self._reading is not None:
-            before, stamp0, steady0 = self._reading
-            jump = state_jump(before, q, dt_s=max(stamp - stamp0, steady - steady0, 0) / NS_PER_S,
-                              tolerance_rad=self.config.state_jump_tolerance_rad)
-        self._reading = (q.copy(), stamp, steady)
+        if self._measured is not None and self._measured_rx_ns is not None and self._measured_stamp_ns is not None:
+            dt_ns = max(stamp - self._measured_stamp_ns, steady - self._measured_rx_ns, 0)
+            jump = state_jump(self._measured, q, dt_s=dt_ns / NS_PER_S, tolerance_rad=self.config.state_jump_tolerance_rad)
         if jump is not None:
             self._drop_motion()
             self._jump_ns, self._jumped = stamp, True
         self._measured = q.copy()
-        self._measured_rx_ns = steady
+        self._measured_rx_ns, self._measured_stamp_ns = steady, stamp
         self._track_following(q, self._measured_rx_ns)
         return jump
 
