@@ -117,7 +117,6 @@ CHUNK_TOPIC = graph.ACTION_CHUNK
 POLICY_LATENCY_TOPIC = graph.POLICY_LATENCY
 GRAPH_LATENCY_TOPIC = graph.GRAPH_LATENCY
 STATUS_TOPIC = graph.STATUS
-NS_PER_MS = 1_000_000
 #: Nodes whose liveliness the policy can watch (``watch_nodes``).
 WATCHABLE = ("perception", "language")
 
@@ -411,16 +410,14 @@ class PolicyNode(WorkerNode):
         if self._stopping:  # deactivated while computing: the chunk is not sent
             return
         try:  # the clock may have moved on meanwhile (a slow inference; a twin's episode reset skips 2 s)
-            logic.check_fresh(obs, self._now_ns())
+            graph_ms = logic.release(result, self._now_ns())
         except StaleObservationError as exc:
-            status.warn(f"chunk not published: {exc}, by the time it was computed", key="obs:stale")
+            status.warn(str(exc), key="obs:stale")
             return
         if result.hold is not None:
             status.warn(f"holding (a chunk of the current state): {result.hold}", key="chunk:hold")
         msg = chunk_to_msg(result.positions, stamp_ns=result.stamp_ns, period_s=logic.control_period_s)
         pubs["chunk"].publish(msg)
-        graph_ms = (self._now_ns() - result.stamp_ns) / NS_PER_MS
-        logic.record_published(graph_ms)
         pubs["policy_ms"].publish(Float32(data=float(result.inference_ms)))
         pubs["graph_ms"].publish(Float32(data=float(graph_ms)))
         if logic.stats.chunks == 1:

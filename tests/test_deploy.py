@@ -14,7 +14,8 @@ import pytest
 from t3dp_core.deploy.bridge import BridgeConfig, HoldReason
 from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.deploy.loop import ExecutionLoop, LoopConfigError
-from t3dp_core.deploy.planner import NoConditionError, NonFiniteActionError, PlannerConfig, PolicyLogic, chunk_rows, consistency_guide
+from t3dp_core.deploy.planner import (ChunkResult, NoConditionError, NonFiniteActionError, PlannerConfig, PolicyLogic,
+                                      StaleObservationError, chunk_rows, consistency_guide)
 from t3dp_core.observation import Observation
 
 PERIOD_NS = 100_000_000
@@ -254,27 +255,61 @@ def test_with_latency_the_planner_plans_ahead_and_the_bridge_executes_the_points
     assert set(late) == {0} and idle[:6] == [0, 1, 8, 9, 16, 17]
 
 
-def test_the_automatic_lead_follows_the_measured_latency_and_is_capped():
-    from t3dp_core.deploy.planner import PolicyLogic
+def _released(logic: PolicyLogic, ms: float, *, stamp_ns: int = 0) -> float:
+    """Release a chunk of observation ``stamp_ns`` ``ms`` after it (the latency the node measures)."""
+    chunk = ChunkResult(positions=np.zeros((16, 7)), stamp_ns=stamp_ns, inference_ms=1.0, history_stamps_ns=(stamp_ns,))
+    return logic.release(chunk, stamp_ns + int(ms * 1e6))
 
-    logic = PolicyLogic(FakeBundle())
+
+def test_the_automatic_lead_follows_the_measured_latency_and_is_capped():
+    logic = PolicyLogic(FakeBundle(), config=PlannerConfig(max_observation_age_ms=0.0))
     assert logic.lead == 0 and logic.replan_ns == int(7.5 * PERIOD_NS)  # nothing measured yet: DP3's 8 steps
     for ms in (80.0, 90.0, 85.0):
-        logic.record_published(ms)
+        assert _released(logic, ms) == pytest.approx(ms)
     assert logic.lead == 1 and logic.replan_ns == int(6.5 * PERIOD_NS)
     for ms in (160.0, 170.0, 60.0, 50.0):
-        logic.record_published(ms)  # two slow chunks among seven: the median still says one period
+        _released(logic, ms)  # two slow chunks among seven: the median still says one period
     assert logic.lead == 1
     for _ in range(30):
-        logic.record_published(2500.0)  # 25 periods: more than a chunk executes
+        _released(logic, 2500.0)  # 25 periods: more than a chunk executes
     assert logic.lead == 7  # at most replan_every - 1: one new chunk per control period at the worst
+    assert logic.stats.chunks == 37
     fixed = PolicyLogic(FakeBundle(), config=PlannerConfig(lead_steps=3))
-    fixed.record_published(10.0)
+    _released(fixed, 10.0)
     assert fixed.lead == 3
     with pytest.raises(ValueError, match="lead_steps"):
         PlannerConfig(lead_steps=-2)
     with pytest.raises(LoopConfigError, match="latency_steps"):
         ExecutionLoop.for_bundle(FakeBundle(), latency_steps=-1)
+
+
+def test_a_chunk_whose_observation_went_stale_while_computed_is_not_released_and_leaves_no_trace():
+    """A slow inference (or a twin reset, which skips 2 s) makes the observation stale before its chunk is out:
+    the chunk is refused and counted, the next observation is planned for at once (not 8 periods later), and the
+    next chunk is guided by the chunk the bridge has, not by the refused one."""
+    bundle = FakeBundle()
+    logic = PolicyLogic(bundle, config=PlannerConfig(max_observation_age_ms=500.0, consistency=1.0,
+                                                     consistency_on="all", lead_steps=0))
+    logic.on_observation(obs(0, HOME), now_ns=0)
+    first = logic.infer(*logic.take_pending(), now_ns=0)
+    logic.release(first, PERIOD_NS)  # out one period later: fine
+    logic.on_observation(obs(8, HOME), now_ns=8 * PERIOD_NS)
+    late = logic.infer(*logic.take_pending(), now_ns=8 * PERIOD_NS)
+    assert bundle.guides[-1] is not None  # guided by the first chunk
+    with pytest.raises(StaleObservationError, match=r"chunk not published: its observation was 600 ms old \(limit 500 ms\)"):
+        logic.release(late, 14 * PERIOD_NS)
+    assert logic.stats.stale == 1 and logic.stats.chunks == 1
+    # planned for at once: one period after the refused chunk's observation, inside its replan gate
+    logic.on_observation(obs(9, HOME), now_ns=9 * PERIOD_NS)
+    assert logic.has_pending
+    nxt = logic.infer(*logic.take_pending(), now_ns=9 * PERIOD_NS)
+    # guided toward the first chunk (the one the bridge executes) at 9 periods, as if the refused one never was
+    guide_actions = bundle.guides[-1][0]
+    first_seq = FakeBundle().predict([obs(0, HOME)] * 2, None)
+    expected = consistency_guide(first_seq, 0, 9 * PERIOD_NS, period_ns=PERIOD_NS, n_obs_steps=2, lead=0,
+                                 strength=1.0, on="all")[0]
+    np.testing.assert_array_equal(guide_actions, expected)
+    assert logic.release(nxt, 10 * PERIOD_NS) == pytest.approx(100.0) and logic.stats.chunks == 2
 
 
 def test_the_consistency_guide_holds_what_is_past_or_due_and_fades_over_the_overlap():

@@ -19,7 +19,7 @@ Equivalence with the graph: a chunk's ``time_from_start`` is k control periods f
 :func:`t3dp_nodes.codecs.chunk_to_msg` publishes) and its stamp is the observation's, so the bridge
 validates and executes it exactly as the bridge node would. ``latency_steps`` d > 0 hands each chunk to the
 bridge d control periods after its observation instead of at once (the graph's camera-to-chunk latency, which
-the twin's clock otherwise does not see), and tells the planner so (:meth:`PolicyLogic.record_published`, as the
+the twin's clock otherwise does not see), and tells the planner so (:meth:`PolicyLogic.release`, as the
 policy node does), so the planner's lead and the bridge's timed schedule run as on the robot.
 """
 
@@ -122,10 +122,14 @@ class ExecutionLoop:
                 self._in_flight.append(chunk)
         while self._in_flight and now_ns - self._in_flight[0].stamp_ns >= self.latency_ns:
             sent = self._in_flight.pop(0)
+            try:  # what the policy node does before it publishes
+                self.planner.release(sent, now_ns)
+            except PlannerError as exc:
+                refusal = exc.with_traceback(None)
+                continue
             self.bridge.on_chunk(make_chunk(sent.positions, stamp_ns=sent.stamp_ns,
                                             control_rate_hz=self.bridge.config.control_rate_hz, first_at_zero=True),
                                  now_ns)
-            self.planner.record_published((now_ns - sent.stamp_ns) / 1e6)
         command = self.bridge.tick(now_ns)
         return LoopStep(command=command, chunk=chunk, refusal=refusal,
                         hold_reason=None if command is not None else self.bridge.hold_reason)

@@ -25,7 +25,7 @@ Planning ahead (``lead_steps``)
     executes the point due at each tick (its ``"timed"`` schedule), so the points that fell due meanwhile are
     skipped. Planning ``lead`` periods before the current chunk's executable points run out makes the next one
     arrive in time: no idle tick at a chunk boundary. ``lead_steps=-1`` (the default) takes ``lead`` from the
-    measured latency (:meth:`PolicyLogic.record_published`): the median (:data:`LEAD_PERCENTILE`) of the last
+    measured latency (:meth:`PolicyLogic.release`): the median (:data:`LEAD_PERCENTILE`) of the last
     :data:`LEAD_WINDOW` chunks, rounded up to whole periods, at most ``replan_every - 1``; 0 before the first.
 
 Consistency between chunks (``consistency``, ``consistency_on``)
@@ -277,6 +277,8 @@ class PolicyLogic:
         self.lead = 0 if config.lead_steps < 0 else min(int(config.lead_steps), self.replan_steps - 1)
         self._last_planned_ns: int | None = None
         self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
+        #: (stamp, the plan and the guide before it) of the last chunk computed and not yet released, or None
+        self._unreleased: tuple[int, int | None, tuple[np.ndarray, int] | None] | None = None
         self.stats = PolicyStats()
         self._lock = threading.Lock()
         self._history: deque[Observation] = deque()
@@ -342,22 +344,20 @@ class PolicyLogic:
         """Why the planner answers with hold chunks (a refused or rejected instruction), or None."""
         return self._hold_reason
 
-    def check_fresh(self, obs: Observation, now_ns: int) -> None:
-        """Raise :class:`StaleObservationError` when ``obs`` is older than the limit at ``now_ns``."""
-        age = int(now_ns) - int(obs.stamp_ns)
+    def _age_problem(self, stamp_ns: int, now_ns: int) -> str | None:
+        """Why an observation stamped ``stamp_ns`` is too old at ``now_ns`` [ns], or None."""
+        age = int(now_ns) - int(stamp_ns)
         if self.max_age_ns > 0 and age > self.max_age_ns:
-            raise StaleObservationError(
-                f"observation stale: {age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
-            )
+            return f"{age / NS_PER_MS:.0f} ms old (limit {self.max_age_ns / NS_PER_MS:g} ms)"
+        return None
 
     def _require_fresh(self, obs: Observation, now_ns: int) -> None:
-        """:meth:`check_fresh` that also counts a refusal in ``stats.stale``."""
-        try:
-            self.check_fresh(obs, now_ns)
-        except StaleObservationError:
+        """Raise :class:`StaleObservationError` (counted in ``stats.stale``) when ``obs`` is too old at ``now_ns``."""
+        problem = self._age_problem(obs.stamp_ns, now_ns)
+        if problem is not None:
             with self._lock:
                 self.stats.stale += 1
-            raise
+            raise StaleObservationError(f"observation stale: {problem}")
 
     def on_observation(self, obs: Observation, now_ns: int) -> None:
         """Keep ``obs`` in the history and make it the pending one (a pending one not yet taken is skipped).
@@ -440,7 +440,12 @@ class PolicyLogic:
     # inference ----------------------------------------------------------------------------------------
     def infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
               now_ns: int) -> ChunkResult:
-        """One chunk for ``obs`` (see the module doc); raises a :class:`PlannerError` subclass."""
+        """One chunk for ``obs`` (see the module doc); raises a :class:`PlannerError` subclass. Hand the chunk
+        to the bridge only after :meth:`release` accepts it."""
+        with self._lock:
+            planning = self._planning
+            before = planning[1] if planning is not None and planning[0] == obs.stamp_ns else self._last_planned_ns
+            undo = (int(obs.stamp_ns), before, self._previous)
         try:
             result = self._infer(obs, history, embedding, now_ns)
         except Exception:
@@ -450,6 +455,7 @@ class PolicyLogic:
             if not self._history or self._history[-1].stamp_ns >= obs.stamp_ns:
                 self._last_planned_ns = int(obs.stamp_ns)
             self._planning = None
+            self._unreleased = undo
         return result
 
     def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
@@ -505,16 +511,37 @@ class PolicyLogic:
         return ChunkResult(positions=positions, stamp_ns=int(obs.stamp_ns), inference_ms=inference_ms,
                            history_stamps_ns=tuple(int(o.stamp_ns) for o in history))
 
-    def record_published(self, graph_ms: float) -> None:
-        """A chunk was handed to the bridge ``graph_ms`` after its observation (node clock) [ms]; with
-        ``lead_steps=-1`` this sets the lead (the module doc)."""
+    def release(self, result: ChunkResult, now_ns: int) -> float:
+        """Hand ``result`` to the bridge at ``now_ns`` (the caller's clock) [ns]: returns its latency from the
+        observation [ms], counted in ``stats`` (``chunks``, ``graph_ms``) and, with ``lead_steps=-1``, setting the
+        lead (the module doc).
+
+        Raises :class:`StaleObservationError` (counted in ``stats.stale``) when the observation went stale while
+        the chunk was computed (a slow inference; a twin's episode reset skips 2 s of sim time). The chunk must
+        then not be sent, and the planner forgets it was planned: the next observation is planned for at once,
+        and the next chunk is guided (``consistency``) by the chunk the bridge has, not by this one.
+        """
+        stamp = int(result.stamp_ns)
+        problem = self._age_problem(stamp, now_ns)
         with self._lock:
+            undo, self._unreleased = self._unreleased, None
+            if problem is not None:
+                self.stats.stale += 1
+                if undo is not None and undo[0] == stamp:
+                    if self._last_planned_ns == stamp:
+                        self._last_planned_ns = undo[1]
+                    if self._previous is not None and self._previous[1] == stamp:
+                        self._previous = undo[2]
+                raise StaleObservationError(f"chunk not published: its observation was {problem} by the time "
+                                            "the chunk was computed")
+            graph_ms = (int(now_ns) - stamp) / NS_PER_MS
             self.stats.chunks += 1
-            self.stats.graph_ms.append(float(graph_ms))
+            self.stats.graph_ms.append(graph_ms)
             if self.config.lead_steps < 0:
                 recent = list(itertools.islice(reversed(self.stats.graph_ms), LEAD_WINDOW))  # not a copy of all 10,000
                 periods = float(np.percentile(recent, LEAD_PERCENTILE)) / (self.control_period_s * 1e3)
                 self.lead = int(min(max(np.ceil(periods - 1e-6), 0), self.replan_steps - 1))
+        return graph_ms
 
 
 __all__ = [
