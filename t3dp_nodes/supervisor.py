@@ -34,7 +34,10 @@ Logs: every line a child writes (stdout and stderr, rclpy's log lines included) 
 the supervisor's stderr (``echo``).
 
 Stopping (:meth:`Supervisor.stop`): SIGINT to each child's process group, SIGTERM to those still running after
-``sigint_grace_s``, SIGKILL after a further ``sigterm_grace_s``; each escalation is one log line.
+``sigint_grace_s``, SIGKILL after a further ``sigterm_grace_s``; each escalation is one log line. The whole graph
+stops downstream first (:data:`STOP_ORDER`): a node that watches its upstream (the bridge, the policy) is gone
+before that upstream leaves, so an orderly stop reports no node gone. (``ros2 launch`` signals every node at
+once; there the bridge may log that the policy left while it is itself shutting down.)
 
 Restarts: :class:`RestartBudget` allows ``max_restarts`` deaths of one node within ``window_s``; one more and the
 caller gives up (``t3dp up`` stops the graph and exits non-zero).
@@ -75,6 +78,10 @@ NODE_MODULES: dict[str, str] = {
     "twin": "t3dp_nodes.twin_node",
     "viz": "t3dp_nodes.viz_node",
 }
+#: The order :meth:`Supervisor.stop` stops a graph in, downstream first: the bridge (which reports a policy that
+#: leaves) and the viewer, then the policy (which reports perception and language leaving), then those two, then
+#: the twin (the clock and the arm). A node in no stage stops last.
+STOP_ORDER: tuple[tuple[str, ...], ...] = (("bridge", "viz"), ("policy",), ("language", "perception"), ("twin",))
 #: The lifecycle nodes (their main configures + activates them when ``autostart`` is true).
 LIFECYCLE_NODES: frozenset[str] = frozenset({"perception", "language", "policy", "bridge"})
 #: Environment of a child: where its exit report goes, and the supervisor's pid (for the parent-death check).
@@ -527,10 +534,21 @@ class Supervisor:
 
     def stop(self, names: list[str] | None = None) -> dict[str, int | None]:
         """Stop the running nodes (all, or ``names``): SIGINT, SIGTERM after the grace period, then SIGKILL.
-        Returns node -> exit code."""
-        if names is None:
-            self._stop_spares()
-        nodes = [self.nodes[n] for n in (names if names is not None else list(self.nodes)) if n in self.nodes]
+        All of them stop downstream first, in the stages of :data:`STOP_ORDER` (each stage gone before the
+        next is signalled), so no node sees its upstream leave and reports it gone. Returns node -> exit code."""
+        if names is not None:
+            nodes = [self.nodes[n] for n in names if n in self.nodes]
+            self._stop_group(nodes)
+            return {n.name: n.returncode for n in nodes}
+        self._stop_spares()
+        staged = [n for stage in STOP_ORDER for n in stage]
+        stages = [list(stage) for stage in STOP_ORDER] + [[n for n in self.nodes if n not in staged]]
+        for stage in stages:
+            self._stop_group([self.nodes[n] for n in stage if n in self.nodes])
+        return {n.name: n.returncode for n in self.nodes.values()}
+
+    def _stop_group(self, nodes: list[NodeProcess]) -> None:
+        """SIGINT ``nodes`` at once, then escalate for those still running (the class doc)."""
         running = [n for n in nodes if n.alive]
         for node in running:
             self._signal(node, signal.SIGINT)
@@ -548,7 +566,6 @@ class Supervisor:
         for node in nodes:
             if node.reader is not None:
                 node.reader.join(timeout=2.0)
-        return {n.name: n.returncode for n in nodes}
 
 
 # ------------------------------------------------------------------------------------------------ ROS side
@@ -600,7 +617,7 @@ class LifecycleWatch:
             future.cancel()
 
 
-__all__ = ["LIFECYCLE_NODES", "NODE_MODULES", "STANDBY_FLAG", "LifecycleWatch", "NodeProcess", "RestartBudget", "Supervisor",
+__all__ = ["LIFECYCLE_NODES", "NODE_MODULES", "STANDBY_FLAG", "STOP_ORDER", "LifecycleWatch", "NodeProcess", "RestartBudget", "Supervisor",
            "child_main", "describe_exit", "episode_dict", "node_report"]
 
 if __name__ == "__main__":

@@ -573,6 +573,8 @@ def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
         assert (logs / f"{node}.log").is_file() and json.loads((logs / f"{node}.0.json").read_text())["exit_code"] == 0
     assert "configured: bundle" in (logs / "policy.log").read_text()
     assert "[policy] " in captured.err  # each child's lines also reach stderr, prefixed with its node
+    # the graph stops downstream first: no node saw its upstream leave
+    assert "node is gone" not in captured.err, [l for l in captured.err.splitlines() if "node is gone" in l]
     assert "episode 1:" in out and "final error" in out
     policy_line = next(line for line in out.splitlines() if line.startswith("policy:"))
     assert " 0 chunks" not in policy_line and "inference p50 n/a" not in policy_line
