@@ -49,6 +49,8 @@ TWIN_CALIBRATION_FILE = CALIBRATION_DIR / "twin_d435i.yaml"
 FASTDDS_PROFILE = _data_path("config/fastdds_shm.xml")
 #: Every node's parameters (the ament package holds the file; ``config/params.yaml`` links to it).
 PARAMS_FILE = _data_path("config/params.yaml")
+#: What ``t3dp demo`` changes in :data:`PARAMS_FILE`, layered over it (``config/``).
+DEMO_PARAMS_OVERLAY = _data_path("config/demo.yaml")
 
 #: Everything that ships, by its name under ``t3dp_core/_data/`` (= its path in the checkout). A folder ships
 #: with every file in it. ``[tool.setuptools.package-data]`` lists the same names (tests/test_install.py).
@@ -57,6 +59,7 @@ SHIPPED_PATHS: dict[str, Path] = {
     "calibration/twin_d435i.yaml": TWIN_CALIBRATION_FILE,
     "config/fastdds_shm.xml": FASTDDS_PROFILE,
     "config/params.yaml": PARAMS_FILE,
+    "config/demo.yaml": DEMO_PARAMS_OVERLAY,
 }
 
 
@@ -73,5 +76,5 @@ def shipped(path: Path) -> Path:
     return path
 
 
-__all__ = ["CALIBRATION_DIR", "DATA_DIR", "FASTDDS_PROFILE", "PARAMS_FILE", "REPO_ROOT", "SHIPPED_BUNDLE", "SHIPPED_PATHS",
+__all__ = ["CALIBRATION_DIR", "DATA_DIR", "DEMO_PARAMS_OVERLAY", "FASTDDS_PROFILE", "PARAMS_FILE", "REPO_ROOT", "SHIPPED_BUNDLE", "SHIPPED_PATHS",
            "ShippedFileMissing", "TWIN_CALIBRATION_FILE", "shipped"]

@@ -72,7 +72,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -89,7 +89,9 @@ class GraphError(RuntimeError):
 class GraphOptions:
     """What ``t3dp up`` takes (see the module doc).
 
-    config: params file (``/**/<node>:`` sections); None = node defaults only.
+    config: params file (``/**/<node>:`` sections), or several layered in order, a later file's value winning
+        (as ``ros2 launch`` layers several ``parameters``): the shipped file, then an overlay of differences such
+        as ``config/demo.yaml``; None = node defaults only.
     bundle: policy bundle folder; None = the params file's ``policy.bundle`` (with the twin and none named there: the
         shipped bundle when it was trained on the twin's task).
     twin: task of the twin to run (None: real sensors / driver).
@@ -111,7 +113,7 @@ class GraphOptions:
     echo_node_logs: copy every child's log lines to stderr, prefixed ``[NODE]``.
     """
 
-    config: str | Path | None = DEFAULT_PARAMS_FILE
+    config: str | Path | Sequence[str | Path] | None = DEFAULT_PARAMS_FILE
     bundle: str | Path | None = None
     twin: str | None = None
     instruction: str | None = None
@@ -223,36 +225,44 @@ def _twin_overrides(options: GraphOptions) -> dict[str, Any]:
     return over
 
 
-def _check(options: GraphOptions) -> tuple[Path | None, bool, bool]:
-    """(params file, with the twin, enable the bridge) after checking the options."""
+def params_files(config: str | Path | Sequence[str | Path] | None) -> tuple[Path, ...]:
+    """``GraphOptions.config`` as the tuple of params files it names, in layering order (later wins)."""
+    if config is None:
+        return ()
+    return (Path(config),) if isinstance(config, (str, Path)) else tuple(Path(c) for c in config)
+
+
+def _check(options: GraphOptions) -> tuple[tuple[Path, ...], bool, bool]:
+    """(params files, with the twin, enable the bridge) after checking the options."""
     from t3dp_core.tasks import TASKS
 
     if options.duration_s < 0:
         raise GraphError(f"duration_s must be >= 0 [s], got {options.duration_s}")
     if options.twin is not None and options.twin not in TASKS:
         raise GraphError(f"unknown twin task {options.twin!r}; choose from {', '.join(TASKS)}")
-    config = Path(options.config) if options.config is not None else None
-    if config is not None and not config.is_file():
-        raise GraphError(f"params file not found: {config}")
+    config = params_files(options.config)
+    for path in config:
+        if not path.is_file():
+            raise GraphError(f"params file not found: {path}")
     sim = options.twin is not None
     return config, sim, options.enable_bridge if options.enable_bridge is not None else sim
 
 
-def file_params(config: Path | None, node: str) -> dict[str, Any]:
-    """``node``'s parameters in the params file (sections ``/**``, ``/**/<node>``, ``<node>``, ``/<node>``)."""
-    if config is None:
-        return {}
+def file_params(config: str | Path | Sequence[str | Path] | None, node: str) -> dict[str, Any]:
+    """``node``'s parameters in the params file, or files layered in order (sections ``/**``, ``/**/<node>``,
+    ``<node>``, ``/<node>``)."""
     import yaml
 
-    try:
-        doc = yaml.safe_load(config.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise GraphError(f"params file {config} is not valid YAML: {exc}") from None
     merged: dict[str, Any] = {}
-    for key in ("/**", "**", f"/**/{node}", node, f"/{node}"):
-        section = doc.get(key) if isinstance(doc, dict) else None
-        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            merged.update(section["ros__parameters"])
+    for path in params_files(config):
+        try:
+            doc = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise GraphError(f"params file {path} is not valid YAML: {exc}") from None
+        for key in ("/**", "**", f"/**/{node}", node, f"/{node}"):
+            section = doc.get(key) if isinstance(doc, dict) else None
+            if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
+                merged.update(section["ros__parameters"])
     return merged
 
 
@@ -275,8 +285,8 @@ def _with_default_bundle(options: GraphOptions, *, log: Callable[[str], None]) -
 
     if options.twin is None or options.bundle or options.overrides.get("policy", {}).get("bundle"):
         return options
-    config = Path(options.config) if options.config is not None else None
-    if config is not None and config.is_file() and file_params(config, "policy").get("bundle"):
+    config = [p for p in params_files(options.config) if p.is_file()]
+    if file_params(config, "policy").get("bundle"):
         return options
     try:
         shipped_task = _bundle_meta(SHIPPED_BUNDLE).get("task")
@@ -525,7 +535,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     helper.create_subscription(Float32, graph.GRAPH_LATENCY, watch.series(watch.graph_ms), qos.SERIES)
     lifecycle = LifecycleWatch(helper)
     enable_client = helper.create_client(SetBool, graph.ENABLE)
-    sup = Supervisor(log_dir, params_file=config, log=log, echo=options.echo_node_logs,
+    sup = Supervisor(log_dir, params_files=config, log=log, echo=options.echo_node_logs,
                      sigint_grace_s=options.stop_grace_s, max_restarts=options.max_restarts,
                      window_s=options.restart_window_s, standby=options.standby, standby_delay_s=options.standby_delay_s)
     recorder = None
@@ -740,7 +750,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
         return [Parameter(k, value=v) for k, v in merged.items()]
 
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(config)] if config is not None else None)
+    rclpy.init(context=ctx, args=["--ros-args", *(a for p in config for a in ("--params-file", str(p)))] if config else None)
     nodes: list = []
     executor = make_executor(options.num_threads, context=ctx)
     spin_thread: threading.Thread | None = None
@@ -860,4 +870,4 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
                        bag_counts=bag_counts, mode="single-process")
 
 
-__all__ = ["DEFAULT_PARAMS_FILE", "GraphError", "GraphOptions", "GraphResult", "file_params", "run_graph"]
+__all__ = ["DEFAULT_PARAMS_FILE", "GraphError", "GraphOptions", "GraphResult", "file_params", "params_files", "run_graph"]

@@ -7,7 +7,7 @@ code), where a dead thread is not.
 
 Child command (what :meth:`Supervisor.start` runs)::
 
-    python -m t3dp_nodes.supervisor NODE --ros-args [--params-file CONFIG] --params-file LOG_DIR/params/NODE.yaml
+    python -m t3dp_nodes.supervisor NODE --ros-args [--params-file CONFIG ...] --params-file LOG_DIR/params/NODE.yaml
 
 This module's child entry (:func:`child_main`) calls the node module's own ``main()`` -- the same
 :func:`t3dp_nodes.runner.run_node` as ``python -m t3dp_nodes.policy_node`` and the ament launch file -- with
@@ -67,7 +67,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 #: Node name -> module whose ``main()`` runs it.
 NODE_MODULES: dict[str, str] = {
@@ -284,7 +284,8 @@ class Supervisor:
 
     Args:
         log_dir: per-node logs (``NODE.log``), parameter files (``params/NODE.yaml``) and exit reports.
-        params_file: the params file every child reads first (None: the nodes' defaults).
+        params_files: the params files every child reads first, in order (a later one's values win; none: the
+            nodes' defaults).
         log: the supervisor's own lines (started, died, escalations).
         echo: also write each child line, prefixed ``[NODE]``, to stderr.
         env: extra environment of every child (``OMP_NUM_THREADS`` defaults to 1).
@@ -293,7 +294,7 @@ class Supervisor:
             bring-up for the CPU) [s].
     """
 
-    def __init__(self, log_dir: str | os.PathLike, *, params_file: str | os.PathLike | None = None,
+    def __init__(self, log_dir: str | os.PathLike, *, params_files: Sequence[str | os.PathLike] = (),
                  log: Callable[[str], None] = print, echo: bool = True, env: dict[str, str] | None = None,
                  sigint_grace_s: float = 10.0, sigterm_grace_s: float = 5.0, max_restarts: int = 3,
                  window_s: float = 60.0, standby: bool = False, standby_delay_s: float = 10.0) -> None:
@@ -302,7 +303,7 @@ class Supervisor:
         self.standby, self.standby_delay_s = bool(standby), float(standby_delay_s)
         self.log_dir = Path(log_dir)
         (self.log_dir / "params").mkdir(parents=True, exist_ok=True)
-        self.params_file = Path(params_file) if params_file is not None else None
+        self.params_files = tuple(Path(p) for p in params_files)
         self._log, self.echo = log, echo
         self.env = dict(env or {})
         self.sigint_grace_s, self.sigterm_grace_s = float(sigint_grace_s), float(sigterm_grace_s)
@@ -314,8 +315,8 @@ class Supervisor:
     # -------------------------------------------------------------------------------------- start
     def command(self, node: NodeProcess, *, standby: bool = False) -> list[str]:
         cmd = [sys.executable, "-m", "t3dp_nodes.supervisor", node.name, *([STANDBY_FLAG] if standby else []), "--ros-args"]
-        if self.params_file is not None:
-            cmd += ["--params-file", str(self.params_file)]
+        for path in self.params_files:
+            cmd += ["--params-file", str(path)]
         return cmd + ["--params-file", str(node.params_path)]
 
     def start(self, name: str, params: dict[str, Any]) -> NodeProcess:

@@ -4,8 +4,9 @@ The wheel is built from a copy of the checkout's files (what git tracks or would
 links), so the build writes nothing into the checkout and uses nothing git does not hold. It is installed without
 its dependencies into a fresh venv that reuses this venv's installed packages through a ``.pth`` line (a ``.pth``
 in a folder named that way is not run, so the editable t3dp of this venv stays out), and everything runs from a
-working directory outside the checkout. Nothing here imports rclpy: the ROS wheels' ``ros_wheels_bootstrapper.pth``
-of this venv (it sets LD_LIBRARY_PATH) does not run in that venv either.
+working directory outside the checkout. The ROS wheels' ``ros_wheels_bootstrapper.pth`` of this venv (it sets
+LD_LIBRARY_PATH and re-executes Python) does not run in that venv, but this process already ran it, and its
+environment passes to the installed ``t3dp demo``, which then runs the ROS graph as a user's install does.
 """
 
 from __future__ import annotations
@@ -128,12 +129,18 @@ def test_an_installed_wheel_finds_its_files_in_itself(wheel, tmp_path):
                           capture_output=True, text=True, env=_env(), timeout=300)
     assert info.returncode == 0, info.stderr
     assert f"path: {installed_bundle}" in info.stdout and "task: move_pill_bottle" in info.stdout, info.stdout
-    # and what `t3dp demo` runs, less ROS (this venv does not run the ROS wheels' bootstrap): one held-out twin
-    # episode through the planner and the bridge logic, with the installed bundle, calibration and text encoder
-    ev = subprocess.run([str(venv / "bin" / "t3dp"), "sim", "eval", "--bundle", str(installed_bundle), "--task",
-                         "move_pill_bottle", "--split", "heldout", "--episodes", "1", "--json"], cwd=run_dir,
-                        capture_output=True, text=True, env=_env(), timeout=600)
-    assert ev.returncode == 0, ev.stderr[-3000:]
-    report = json.loads(ev.stdout)
-    assert report["bundle"] == str(installed_bundle) and report["episodes"] == 1 and report["errors"] == 0
-    assert report["per_spec"][0]["success"], report["per_spec"][0]  # the shipped bundle places it (0.38 cm here)
+    # and `t3dp demo` itself, ROS included: the ROS wheels' bootstrap ran for this process (its LD_LIBRARY_PATH and
+    # guard variable reach the installed command through _env), so the installed command runs the whole graph, a
+    # process per node, with the installed bundle, params files, calibration and text encoder
+    demo = run_dir / "demo"
+    ran = subprocess.run([str(venv / "bin" / "t3dp"), "demo", "--episodes", "1", "--out", str(demo)], cwd=run_dir,
+                         capture_output=True, text=True, env=_env(), timeout=600)
+    assert ran.returncode == 0, ran.stdout[-2000:] + ran.stderr[-3000:]
+    assert f"configured: bundle {installed_bundle} " in ran.stderr, ran.stderr[-3000:]  # the policy node loaded it
+    (result,) = json.loads((demo / "demo.json").read_text())
+    assert result["error"] is None and result["mode"] == "processes" and result["commands"] > 0, result
+    (episode,) = result["episodes"]
+    # the episode ran to its end through the graph; whether it places the bottle is the policy's business, and
+    # tests/test_graph.py and the results check that, not an install test
+    assert episode["complete"] and episode["commands"] > 0, episode
+    assert (demo / "demo.rrd").is_file() and (demo / "bag_1").is_dir()

@@ -171,6 +171,47 @@ def test_params_file_sections_are_merged_per_node(tmp_path):
     assert file_params(PARAMS_FILE, "bridge")["control_rate_hz"] == 10.0
 
 
+def test_params_files_layer_in_order_and_the_demo_overlay_changes_only_the_twins_clock(tmp_path, monkeypatch):
+    """``t3dp up --config A --config B`` (and GraphOptions.config as a sequence): B's values win, A's others stay,
+    as ros2 launch layers parameter files; every child gets the files in that order, its own overrides last.
+    ``t3dp demo`` is the shipped params file with config/demo.yaml over it, and that overlay changes one value."""
+    import t3dp_nodes.graph as graph_mod
+    from t3dp.cli.demo import _closed_loop
+    from t3dp_core.paths import DEMO_PARAMS_OVERLAY, SHIPPED_BUNDLE
+    from t3dp_nodes.graph import params_files
+    from t3dp_nodes.supervisor import NODE_MODULES, NodeProcess, Supervisor
+
+    base, over = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    base.write_text(yaml.safe_dump({"/**/policy": {"ros__parameters": {"x": 1, "y": 1}}}))
+    over.write_text(yaml.safe_dump({"/**/policy": {"ros__parameters": {"y": 2}}}))
+    assert file_params((base, over), "policy") == {"x": 1, "y": 2} and file_params((over, base), "policy")["y"] == 1
+    assert params_files(str(base)) == (base,) and params_files(None) == ()
+    shipped = {n: file_params(PARAMS_FILE, n) for n in NODE_MODULES}
+    demo = {n: file_params((PARAMS_FILE, DEMO_PARAMS_OVERLAY), n) for n in NODE_MODULES}
+    changed = {(n, k) for n in NODE_MODULES for k, v in demo[n].items() if shipped[n].get(k) != v}
+    assert changed == {("twin", "real_time_factor")} and demo["twin"]["real_time_factor"] == 0.5
+    sup = Supervisor(tmp_path / "logs", params_files=(PARAMS_FILE, DEMO_PARAMS_OVERLAY), echo=False)
+    cmd = sup.command(NodeProcess(name="twin", params={}, log_path=tmp_path / "t.log", params_path=tmp_path / "t.yaml"))
+    files = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--params-file"]
+    assert files == [str(PARAMS_FILE), str(DEMO_PARAMS_OVERLAY), str(tmp_path / "t.yaml")]
+
+    seen = []
+
+    class Result:
+        def summary_lines(self, first_episode):
+            return []
+
+        def to_dict(self):
+            return {"episodes": []}
+
+    monkeypatch.setattr(graph_mod, "run_graph", lambda options, log: seen.append(options) or Result())
+    (tmp_path / "demo").mkdir()
+    _closed_loop(tmp_path / "demo", SHIPPED_BUNDLE, episodes=1)
+    (options,) = seen
+    assert params_files(options.config) == (PARAMS_FILE, DEMO_PARAMS_OVERLAY)
+    assert set(options.overrides) == {"twin"} and set(options.overrides["twin"]) == {"start"}  # the episode's start only
+
+
 # ------------------------------------------------------------------------------------------------ graph
 @pytest.mark.slow
 @pytest.mark.slow

@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 from t3dp_core import graph
-from t3dp_core.paths import SHIPPED_BUNDLE
+from t3dp_core.paths import DEMO_PARAMS_OVERLAY, PARAMS_FILE, SHIPPED_BUNDLE
 
 import argparse
 import json
@@ -23,10 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-#: The bridge, policy and perception run with the shipped parameters (config/params.yaml), as on the robot. Only
-#: the twin's clock differs: half real time leaves the 2-core machine room for the graph's latency, so a chunk
-#: reaches the bridge within the one control period the twin evaluation charges (ROBOT_LATENCY_STEPS).
-TWIN_OVERRIDES = {"twin": {"real_time_factor": 0.5}}
 #: Written into the output folder the demo creates; a folder without it is never emptied.
 MARKER = ".t3dp-demo"
 
@@ -105,11 +101,11 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
         instruction = task.format_instruction(job.spec)
         start = "" if job.start is None else ",".join(f"{v:.6f}" for v in job.start)
         print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}" + (f", object start {start}" if start else ""))
-        overrides = {node: dict(values) for node, values in TWIN_OVERRIDES.items()}
-        overrides["twin"]["start"] = start
-        res = run_graph(GraphOptions(bundle=bundle, twin=task.name, instruction=instruction, episodes=1,
+        # the shipped parameters with the demo's overlay (config/demo.yaml: only the twin's clock differs)
+        res = run_graph(GraphOptions(config=(PARAMS_FILE, DEMO_PARAMS_OVERLAY), bundle=bundle, twin=task.name,
+                                     instruction=instruction, episodes=1, overrides={"twin": {"start": start}},
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
-                                     bag_topics=topics, overrides=overrides), log=lambda s: None)
+                                     bag_topics=topics), log=lambda s: None)
         for line in res.summary_lines(first_episode=k + 1):  # one twin episode per run_graph call
             print("   ", line)
         results.append(res.to_dict())

@@ -5,6 +5,7 @@
     t3dp up --config config/params.yaml --bundle B --instruction "Pick up the pill bottle and place it at x 30 cm, y 5 cm."
     t3dp up --twin reach --bundle B --duration 10 --rrd run.rrd --bag out_bag
     t3dp up --twin reach --bundle B --single-process               # every node in this process (debugging)
+    t3dp up --twin move_pill_bottle --config config/params.yaml --config config/demo.yaml   # an overlay layered over it
 
 Each node's log is ``LOG_DIR/<node>.log`` (``--log-dir``; default a new folder under ``~/.ros/log/t3dp_up/``),
 and each line is also written to stderr prefixed ``[<node>]``. A node that dies is restarted (``--max-restarts``
@@ -30,7 +31,9 @@ from t3dp.cli import CommandError
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="bring up the ROS 2 graph, a supervised process per node (optionally with the twin)")
-    p.add_argument("--config", default=None, help="params file (default: the shipped config/params.yaml, t3dp_core.paths.PARAMS_FILE)")
+    p.add_argument("--config", action="append", default=None, metavar="PARAMS_YAML",
+                   help="params file (default: the shipped config/params.yaml, t3dp_core.paths.PARAMS_FILE); repeat it to "
+                        "layer overlays over it, a later file's values winning (as ros2 launch layers parameter files)")
     p.add_argument("--bundle", default=None, help="policy bundle folder (default: policy.bundle of the params file; with "
                    "--twin move_pill_bottle and none named, the shipped bundle)")
     p.add_argument("--twin", default=None, metavar="TASK", help="run the MuJoCo twin of TASK instead of the robot")
