@@ -8,7 +8,9 @@ strict type checks (an unknown key or a wrong type is an error naming the field)
 
 A field's allowed values are written once, beside its default: ``bounded(10.0, lo=0.5, hi=200.0)`` or
 ``among("timed", SCHEDULES)``; the dataclass's ``__post_init__`` calls :func:`check_fields`, and the ROS nodes
-build their parameter checks and descriptors from the same metadata (:func:`field_rule`).
+build their parameter checks and descriptors from the same metadata (:func:`field_rule`). What a field means is
+written once too, in the class docstring (``name: text [unit]`` entries, :func:`field_docs`), which the nodes'
+parameter descriptions read.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -24,8 +27,8 @@ import yaml
 
 T = TypeVar("T")
 
-__all__ = ["Bounds", "ConfigError", "among", "bounded", "check_fields", "config_to_dict", "field_rule", "load_config",
-           "save_config", "unknown_keys"]
+__all__ = ["Bounds", "ConfigError", "among", "bounded", "check_fields", "config_to_dict", "field_docs", "field_rule",
+           "load_config", "save_config", "unknown_keys"]
 
 #: The metadata keys of :func:`bounded` and :func:`among` fields.
 BOUNDS_KEY, CHOICES_KEY = "t3dp.bounds", "t3dp.choices"
@@ -82,6 +85,34 @@ def field_rule(cls: type, name: str) -> Bounds | tuple[str, ...] | None:
     """The :class:`Bounds` or choices of field ``name`` of dataclass ``cls`` (None: unconstrained)."""
     f = {f.name: f for f in dataclasses.fields(cls)}[name]
     return f.metadata.get(BOUNDS_KEY, f.metadata.get(CHOICES_KEY))
+
+
+_DOC_ENTRY = re.compile(r"^(?P<indent> *)(?P<names>[a-z_][a-z0-9_]*(?:, [a-z_][a-z0-9_]*)*): (?P<text>.+)$")
+_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """What each field of dataclass ``cls`` means, from its docstring's entries: a line ``name: text`` (or
+    ``a, b: text`` for fields described together) and the lines indented under it, as one line of plain text
+    (reST roles and literals reduced to their text). Fields the docstring does not describe are absent."""
+    import inspect
+
+    fields = {f.name for f in dataclasses.fields(cls)}
+    out: dict[str, str] = {}
+    current: list[str] | None = None
+    indent = 0
+    for line in inspect.cleandoc(cls.__doc__ or "").splitlines():
+        m = _DOC_ENTRY.match(line)
+        if m is not None and set(m["names"].split(", ")) <= fields:
+            names, indent = m["names"].split(", "), len(m["indent"])
+            current = [m["text"].strip()]
+            for name in names:
+                out[name] = current  # type: ignore[assignment]  # joined below
+        elif current is not None and line.strip() and len(line) - len(line.lstrip()) > indent:
+            current.append(line.strip())
+        else:
+            current = None
+    return {name: _ROLE.sub(r"\1", " ".join(parts)).replace("``", "") for name, parts in out.items()}  # type: ignore[arg-type]
 
 
 def check_fields(obj: Any, *, error: type[Exception] = ValueError) -> None:

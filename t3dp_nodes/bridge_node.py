@@ -80,7 +80,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
-    from_field,
+    params_from_config,
     DRIVER_JOINT_NAMES_PARAM,
     as_float,
     as_int,
@@ -110,27 +110,7 @@ WATCHABLE = ("policy", "perception", "language")
 _BRIDGE = BridgeConfig()
 
 PARAMS: tuple[ParamSpec, ...] = (
-    from_field(_BRIDGE, "control_rate_hz", "command rate [Hz]; chunks must be spaced at this period"),
-    from_field(_BRIDGE, "n_execute", "actions executed from each chunk (the first ones)"),
-    from_field(_BRIDGE, "chunk_length", "points a chunk must have"),
-    from_field(_BRIDGE, "max_step_rad", "largest joint target change per command [rad]"),
-    from_field(_BRIDGE, "max_step_gripper_m", "largest gripper opening change per command [m]"),
-    from_field(_BRIDGE, "chunk_timeout_ms", "chunks older than this (now - header.stamp) are not executed [ms]"),
-    from_field(_BRIDGE, "state_timeout_ms", "joint states older than this trip the watchdog [ms]"),
-    from_field(_BRIDGE, "max_tracking_rad", "last command further than this from the measured arm -> step from measured [rad]"),
-    from_field(_BRIDGE, "period_tolerance", "relative tolerance on the chunk's time_from_start spacing"),
-    from_field(_BRIDGE, "state_limit_tolerance_rad", "a joint reading further than this outside the limits is impossible: hold [rad; gripper a tenth, m]"),
-    from_field(_BRIDGE, "state_jump_tolerance_rad", "a joint reading that moved further than its velocity limit allows "
-               "since the previous one, plus this, jumped: motion dropped until a chunk planned after it [rad]"),
-    from_field(_BRIDGE, "follow_tolerance_rad", "an arm joint this far from its command for follow_timeout_ms: 'the arm does not follow' [rad]"),
-    from_field(_BRIDGE, "follow_timeout_ms", "see follow_tolerance_rad [ms]"),
-    from_field(_BRIDGE, "upstream_timeout_ms", "no chunk for this long while enabled: status warning 'no action chunk' (dead policy / perception) [ms]"),
-    from_field(_BRIDGE, "schedule", "which chunk point a tick executes: timed (the one due now: points that fell "
-              "due during inference are skipped) | sequential (DP3: one after the other from arrival)"),
-    from_field(_BRIDGE, "blend_steps", "commands after a chunk switch cross-faded with the previous chunk "
-              "(0 = none)"),
-    from_field(_BRIDGE, "substeps", "commands per control period, interpolated toward the point due next so the "
-              "arm moves continuously (5 = 50 Hz at 10 Hz); 1 = one command per chunk point"),
+    *params_from_config(_BRIDGE),
     ParamSpec("command_topic", graph.JOINT_COMMANDS, "driver command topic (never /joint_states)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     ParamSpec("joint_state_topic", graph.JOINT_STATES, "measured joint states of the driver (piper_sdk backend: published by "

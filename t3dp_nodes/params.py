@@ -19,6 +19,8 @@ change, ``cleanup`` then ``configure`` again.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import os
 import re
@@ -28,7 +30,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor
 
-from t3dp_core.config import Bounds, field_rule
+from t3dp_core.config import Bounds, field_docs, field_rule
 from t3dp_core.robot import DRIVER_JOINT_NAMES
 
 ParamValue = bool | int | float | str
@@ -159,16 +161,20 @@ def within(bounds: Bounds, *, integer: bool) -> Checker:
     return _describe(check, f"{kind} {bounds.describe()}")
 
 
-def from_field(config: Any, name: str, description: str) -> ParamSpec:
-    """The parameter for field ``name`` of the config dataclass instance ``config``: its default and the check that
+def from_field(config: Any, name: str) -> ParamSpec:
+    """The parameter for field ``name`` of the config dataclass instance ``config``: its default, the check that
     the field's :func:`~t3dp_core.config.bounded` / :func:`~t3dp_core.config.among` metadata gives (one definition
-    of each range: the dataclass refuses the same values on construction). The range reaches ``ros2 param
-    describe`` as the descriptor's constraints text, not as a ROS ``floating_point_range``: rclpy refuses an
-    out-of-range ``-p`` value while declaring (the process dies) instead of letting configure fail with a reason.
+    of each range: the dataclass refuses the same values on construction) and the description its class
+    docstring gives (:func:`~t3dp_core.config.field_docs`). The range reaches ``ros2 param describe`` as the
+    descriptor's constraints text, not as a ROS ``floating_point_range``: rclpy refuses an out-of-range ``-p``
+    value while declaring (the process dies) instead of letting configure fail with a reason.
 
     Raises:
-        ValueError: the field carries no range or choices.
+        ValueError: the field carries no range or choices, or its class docstring does not describe it.
     """
+    description = field_docs(type(config)).get(name)
+    if description is None:
+        raise ValueError(f"{type(config).__name__}.{name} is not described in its class docstring ('{name}: ...')")
     default = getattr(config, name)
     rule = field_rule(type(config), name)
     if isinstance(rule, Bounds):
@@ -178,6 +184,13 @@ def from_field(config: Any, name: str, description: str) -> ParamSpec:
     else:
         raise ValueError(f"{type(config).__name__}.{name} has no range or choices (bounded / among)")
     return ParamSpec(name, default, description, check=check)
+
+
+def params_from_config(config: Any) -> tuple[ParamSpec, ...]:
+    """:func:`from_field` for every field of the config dataclass instance ``config`` that has a range or choices
+    (a field without one, such as ``BridgeConfig.joint_names``, is not a node parameter), in field order: a new
+    field of the config is a parameter of the node at once (and ``config/params.yaml`` must list it)."""
+    return tuple(from_field(config, f.name) for f in dataclasses.fields(config) if field_rule(type(config), f.name) is not None)
 
 
 def as_float(*, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> Checker:
@@ -272,6 +285,7 @@ __all__ = [
     "as_float",
     "as_int",
     "from_field",
+    "params_from_config",
     "within",
     "check_values",
     "declare_parameters",

@@ -100,7 +100,7 @@ from t3dp_nodes.params import (
     ParameterValidationError,
     ParamSpec,
     as_bool,
-    from_field,
+    params_from_config,
     as_float,
     as_int,
     declare_parameters,
@@ -151,21 +151,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("embedding_topic", EMBEDDING_TOPIC, "instruction embeddings of the language node", check=topic_name()),
     ParamSpec("chunk_topic", CHUNK_TOPIC, "action chunks out (JointTrajectory)",
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
-    from_field(_PLANNER, "max_observation_age_ms", "observations older than this on the node clock are refused [ms]; 0 = off"),
-    from_field(_PLANNER, "obs_spacing_ms", "spacing of the observation history [ms]; -1 = the bundle's (control period x obs_stride), "
-              "0 = consecutive observations"),
-    from_field(_PLANNER, "first_point", "point 0 of the chunk: 'current' (the current step's action, DP3 execution) "
-              "or 'sequence' (the raw predicted sequence)"),
-    from_field(_PLANNER, "replan_every", "plan a new chunk every N control periods (-1 = the bundle's n_action_steps, DP3's "
-              "execute-8-then-replan; 1 = every observation)"),
-    from_field(_PLANNER, "lead_steps", "plan the next chunk this many control periods before the current one "
-              "runs out (-1 = from the measured camera-to-chunk latency, 0 = DP3's replanning)"),
-    from_field(_PLANNER, "on_refusal", "a rejected instruction or refused embedding: 'hold' the arm until a "
-              "valid one arrives, or 'keep' the previous instruction"),
-    from_field(_PLANNER, "consistency", "how strongly each chunk is pulled toward the previous chunk over their "
-              "overlap (inpainting, 0 .. 1; 0 = independent chunks)"),
-    from_field(_PLANNER, "consistency_on", "what consistency pulls: 'gripper' (the opening) or 'all' (every joint)"),
-    from_field(_PLANNER, "seed", "DDIM noise seed of every chunk; -1 = fresh noise each chunk"),
+    *params_from_config(_PLANNER),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
     ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "
               "or 'eager' (t3dp_core.models.inference)", check=one_of(INFERENCE_BACKENDS)),

@@ -191,7 +191,7 @@ def test_shipped_files_are_where_the_one_path_table_says():
     from t3dp_core import paths
 
     assert set(paths.SHIPPED_PATHS.values()) == {paths.SHIPPED_BUNDLE, paths.TWIN_CALIBRATION_FILE, paths.FASTDDS_PROFILE,
-                                                 paths.PARAMS_FILE}
+                                                 paths.PARAMS_FILE, paths.DEMO_PARAMS_OVERLAY}
     assert paths.REPO_ROOT == REPO and paths.DATA_DIR == REPO / "t3dp_core" / "_data"
     for name, p in paths.SHIPPED_PATHS.items():
         assert paths.shipped(p) == p and p == REPO / name, name

@@ -612,11 +612,12 @@ def test_params_file_covers_every_node_parameter_with_the_defaults_and_their_typ
 
 
 def test_the_bridge_and_planner_parameters_take_their_ranges_from_the_config_dataclasses():
-    """One definition of each range: every BridgeConfig / PlannerConfig field with a range is a node parameter whose
-    check refuses what the dataclass refuses (just outside either bound) and says the range in its descriptor."""
+    """One definition of each range and meaning: every BridgeConfig / PlannerConfig field with a range is a node
+    parameter whose check refuses what the dataclass refuses (just outside either bound), says the range in its
+    descriptor, and whose description is the class docstring's entry for it."""
     import dataclasses
 
-    from t3dp_core.config import Bounds, field_rule
+    from t3dp_core.config import Bounds, field_docs, field_rule
     from t3dp_core.deploy.bridge import BridgeConfig
     from t3dp_core.deploy.planner import PlannerConfig
     from t3dp_nodes import bridge_node, policy_node
@@ -628,6 +629,8 @@ def test_the_bridge_and_planner_parameters_take_their_ranges_from_the_config_dat
         for name in ruled:
             spec, rule = by_name[name], field_rule(cls, name)
             assert spec.default == getattr(cls(), name)
+            assert spec.description == field_docs(cls)[name] and len(spec.description) > 20, name
+            assert "``" not in spec.description and ":meth:" not in spec.description, spec.description
             if isinstance(rule, Bounds):
                 assert rule.describe() in spec.descriptor().additional_constraints, name
                 step = 1 if isinstance(spec.default, int) else 1e-6
