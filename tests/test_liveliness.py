@@ -299,3 +299,27 @@ def test_policy_reports_a_killed_perception_within_1_s(ctx, tmp_path, torch_one_
         if stub.poll() is None:
             kill(stub)
         h.close()
+
+
+def test_the_shipped_profile_shortens_discovery_and_the_bench_measures_both_profiles(tmp_path):
+    """A restarted node's first input waits on discovery: the shipped profile re-announces every 0.25 s (Fast DDS
+    default 3 s); ``t3dp bench discovery`` times a joining process with it and with the defaults (its baseline)."""
+    import xml.etree.ElementTree as ET
+
+    from t3dp_core.paths import FASTDDS_PROFILE
+    from t3dp_nodes.bench.discovery import baseline_profile, bench_discovery
+
+    ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+
+    def announcement(path: Path):
+        return ET.parse(path).getroot().find(".//f:participant/f:rtps/f:builtin/f:discovery_config/f:leaseAnnouncement", ns)
+
+    lease = announcement(FASTDDS_PROFILE)
+    assert lease is not None and lease.find("f:sec", ns).text == "0" and lease.find("f:nanosec", ns).text == "250000000"
+    base = baseline_profile(FASTDDS_PROFILE, tmp_path / "base.xml")
+    assert announcement(base) is None and "<segment_size>67108864</segment_size>" in base.read_text()
+    out = bench_discovery(tries=2)
+    assert len(out["join_s"]) == len(out["baseline_join_s"]) == 2
+    assert all(0.0 < s < 20.0 for s in out["join_s"] + out["baseline_join_s"]) and out["max_s"] == max(out["join_s"])
+    with pytest.raises(ValueError, match="tries"):
+        bench_discovery(tries=1)

@@ -181,6 +181,23 @@ def _soak(args: argparse.Namespace) -> dict:
         raise CommandError(str(exc)) from None
 
 
+def _discovery_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tries", type=int, default=8, help="fresh subscriber processes per profile (>= 2)")
+    p.add_argument("--profile", default=None, help="Fast DDS profile (default: the shipped config/fastdds_shm.xml); "
+                   "the baseline is the same file without its discovery settings")
+
+
+@bench("discovery", "a fresh process joining the graph: rclpy.init -> first message from a running node, with the "
+                    "shipped Fast DDS profile and with Fast DDS's default discovery settings", _discovery_args)
+def _discovery(args: argparse.Namespace) -> dict:
+    from t3dp_nodes.bench.discovery import BenchDiscoveryError, bench_discovery
+
+    try:
+        return bench_discovery(tries=args.tries, profile=args.profile)
+    except (BenchDiscoveryError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")
