@@ -8,7 +8,7 @@ What runs
     rate) and, one after the other, ``tries`` fresh subscriber processes. Each subscriber reports the time from
     its ``rclpy.init`` to its first message [s]: discovery (participant and endpoint matching) plus node and
     subscription creation, which is what a restarted node waits before its first input. Every process runs with
-    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` on a domain of its own (``ROS_DOMAIN_ID`` drawn from the pid).
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` on a domain of its own (``ROS_DOMAIN_ID`` 101-230, from the pid).
 
     Both profiles run in the same call: ``profile`` (default the shipped ``config/fastdds_shm.xml``) and, as the
     baseline, the same file with its ``<builtin>`` discovery settings removed (the Fast DDS defaults: a
@@ -118,11 +118,11 @@ def bench_discovery(*, tries: int = 8, profile: str | Path | None = None, timeou
     profile = Path(profile) if profile is not None else FASTDDS_PROFILE
     if not profile.is_file():
         raise ValueError(f"Fast DDS profile not found: {profile}")
-    domain = 100 + os.getpid() % 100
+    domain = 101 + 2 * (os.getpid() % 64)  # 101 .. 229 and the next: above the tests' 1 .. 100, within DDS's 232
     with tempfile.TemporaryDirectory(prefix="t3dp_discovery_") as tmp:
         base = baseline_profile(profile, Path(tmp) / "baseline.xml")
         join = _join_times(profile, tries=tries, domain=domain, timeout_s=timeout_s)
-        baseline = _join_times(base, tries=tries, domain=domain + 100, timeout_s=timeout_s)
+        baseline = _join_times(base, tries=tries, domain=domain + 1, timeout_s=timeout_s)
 
     def stats(prefix: str, values: list[float]) -> dict[str, float]:
         return {f"{prefix}p50_s": round(float(np.median(values)), 4), f"{prefix}max_s": round(max(values), 4)}
