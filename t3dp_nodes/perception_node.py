@@ -7,7 +7,10 @@ Inputs
     (joint1..joint6 [rad], gripper opening [m]), best effort depth 20.
 
 Processing
-    Every cloud goes through :class:`t3dp_core.pointcloud.CloudPreprocessor` - the function that builds the
+    Clouds are taken at most ``max_rate_hz`` (10) times per second of their stamps, the policy's control rate
+    (:meth:`PerceptionLogic.admit`: a 30 fps camera gives every third cloud, the 10 Hz twin every cloud; the others
+    are counted in ``throttled_clouds`` and cost nothing). Each taken cloud goes through
+    :class:`t3dp_core.pointcloud.CloudPreprocessor` - the function that builds the
     training data - with the calibration in ``calibration_file`` (camera -> ``base_link``, workspace crop,
     voxel pre-filter, farthest point sampling to ``num_points`` = 512). The joint state paired with a cloud is
     the newest one stamped at or before the cloud's header stamp, as the dataset pairs them (else the first after
@@ -57,7 +60,8 @@ from t3dp_core.observation import Observation
 from t3dp_core.calibration.defaults import TWIN_CALIBRATION_FILE
 from t3dp_core.pointcloud import CloudError, CloudPreprocessor, PreprocessConfig
 from t3dp_core.robot import BASE_FRAME, DRIVER_JOINT_NAMES, JOINT_NAMES
-from t3dp_core.deploy.perception import DEFAULT_MAX_STATE_AGE_MS, PerceptionLogic, PerceptionResult, StaleStateError
+from t3dp_core.deploy.perception import (DEFAULT_MAX_RATE_HZ, DEFAULT_MAX_STATE_AGE_MS, PerceptionLogic, PerceptionResult,
+                                         StaleStateError)
 from t3dp_nodes import qos
 from t3dp_nodes.coalesce import LatestWorker
 from t3dp_nodes.runner import WorkerNode, run_node
@@ -100,6 +104,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "unset: refused, except with use_sim_time (the twin's camera)", check=existing_file(allow_empty=True)),
     ParamSpec("max_state_age_ms", DEFAULT_MAX_STATE_AGE_MS, "largest |joint state stamp - cloud stamp| paired [ms]",
               check=as_float(lo=0.0, hi=10_000.0, lo_open=True)),
+    ParamSpec("max_rate_hz", DEFAULT_MAX_RATE_HZ, "clouds processed at most this often, by their stamps [Hz]: the "
+              "policy's control rate (a 30 fps camera: every third cloud); 0 = every cloud", check=as_float(lo=0.0, hi=1000.0)),
     ParamSpec("num_points", PreprocessConfig.num_points, "points per observation (must match the policy)", check=as_int(lo=1, hi=65536)),
     ParamSpec("min_points", PreprocessConfig.min_points, "fewer points in the workspace is a rejected cloud",
               check=as_int(lo=1, hi=65536)),
@@ -144,7 +150,8 @@ def build_logic(values: dict[str, Any], *, sim_time: bool = False) -> tuple[Perc
         num_points=values["num_points"], voxel_size=values["voxel_size"], min_points=values["min_points"]
     )
     pre = CloudPreprocessor(calibration=calibration, config=config)
-    return PerceptionLogic(pre, max_state_age_ms=values["max_state_age_ms"], seed=values["fps_seed"]), calibration
+    return PerceptionLogic(pre, max_state_age_ms=values["max_state_age_ms"], max_rate_hz=values["max_rate_hz"],
+                           seed=values["fps_seed"]), calibration
 
 
 class PerceptionNode(WorkerNode):
@@ -215,9 +222,20 @@ class PerceptionNode(WorkerNode):
             self.status.warn(f"joint state ignored: {exc}", key="joint_state")
 
     def _on_cloud(self, msg: PointCloud2) -> None:
-        worker = self._worker
-        if worker is not None:
+        worker, logic = self._worker, self.logic
+        if worker is not None and logic is not None and logic.admit(stamp_to_ns(msg.header.stamp)):
             worker.offer(msg)
+
+    @property
+    def throttled_clouds(self) -> int:
+        """Clouds not taken because they came faster than ``max_rate_hz``, since configure."""
+        logic = self.logic
+        return logic.throttled if logic is not None else 0
+
+    def cloud_stats(self) -> dict[str, int]:
+        """Clouds throttled (above ``max_rate_hz``) and replaced (a newer one while busy): its exit report's
+        ``perception``."""
+        return {"throttled_clouds": self.throttled_clouds, "replaced_clouds": self.replaced_clouds}
 
     @property
     def replaced_clouds(self) -> int:

@@ -98,12 +98,16 @@ def episode_dict(result: Any, *, complete: bool) -> dict[str, Any]:
 
 
 def node_report(node: Any) -> dict[str, Any]:
-    """What ``t3dp up``'s summary needs from ``node`` when it ends: ``policy`` (the policy's stats) or
-    ``episodes`` + ``finished`` (the twin: finished episodes and the running one, ``complete`` false)."""
+    """What ``t3dp up``'s summary needs from ``node`` when it ends: ``policy`` (the policy's stats),
+    ``perception`` (clouds throttled and replaced) or ``episodes`` + ``finished`` (the twin: finished episodes and
+    the running one, ``complete`` false)."""
     report: dict[str, Any] = {}
     stats = getattr(node, "stats", None)
     if callable(stats):
         report["policy"] = stats()
+    clouds = getattr(node, "cloud_stats", None)
+    if callable(clouds):
+        report["perception"] = clouds()
     if hasattr(node, "results") and hasattr(node, "current_result"):
         node.stop()  # the simulation thread ends first (idempotent; destroy_node calls it again)
         episodes = [episode_dict(r, complete=True) for r in node.results]

@@ -584,6 +584,20 @@ def test_t3dp_up_with_the_twin_runs_and_exits_0(bundles, tmp_path, capsys):
     assert rrd.is_file() and rrd.stat().st_size > 1000
 
 
+@pytest.mark.slow
+def test_bench_graph_runs_perception_and_the_policy_as_t3dp_up_does(bundles):
+    """``t3dp bench graph``: a replay at 30 Hz through a perception and a policy process; perception takes every
+    third cloud (max_rate_hz 10), and every played cloud is accounted for (taken, throttled or dropped)."""
+    from t3dp_nodes.bench.graph import bench_graph
+
+    out = bench_graph(bundle=bundles["none"], frames=12, duration_s=4.0)
+    assert out["processes"].startswith("player | perception | policy") and out["perception_max_rate_hz"] == 10.0
+    assert out["chunks"] >= 2 and out["p50_ms"] > 0 and out["observations"] > 0
+    assert out["clouds_played"] == out["perception_clouds"] + out["throttled_clouds"] + out["dropped_clouds"], out
+    # two of three turned away by stamp; a loaded machine's late, bunched clouds (or DDS overwrites) shift that a bit
+    assert out["throttled_clouds"] >= 0.4 * out["clouds_played"] and out["perception_clouds"] <= 0.5 * out["clouds_played"], out
+
+
 # ------------------------------------------------------------------------------------------------ config + ament
 def _node_params() -> dict[str, tuple]:
     from t3dp_nodes import bridge_node, language_node, perception_node, policy_node, twin_node, viz_node

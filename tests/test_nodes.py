@@ -1020,6 +1020,47 @@ def test_perception_logic_pairs_the_state_at_or_before_the_cloud_as_the_dataset_
     assert res.observation is not None and res.observation.points.shape == (512, 3)
 
 
+def test_perception_takes_clouds_at_most_at_max_rate_hz_by_their_stamps():
+    """A 30 fps camera gives the 10 Hz policy every third cloud (stamp jitter included), a 10 Hz source every cloud;
+    a duplicate stamp is turned away, a backwards stamp restarts; 0 takes everything."""
+    from t3dp_core.pointcloud import CloudPreprocessor
+    from t3dp_core.deploy.perception import DEFAULT_MAX_RATE_HZ, PerceptionLogic
+
+    def logic(rate: float) -> PerceptionLogic:
+        return PerceptionLogic(CloudPreprocessor(calibration=twin_calibration()), max_rate_hz=rate)
+
+    assert DEFAULT_MAX_RATE_HZ == 10.0
+    rng = np.random.default_rng(0)
+    camera = [T_CLOUD + int(k * 1e9 / 30 + rng.uniform(-3e6, 3e6)) for k in range(30)]  # 1 s of a 30 fps camera
+    ten = logic(10.0)
+    taken = [k for k, t in enumerate(camera) if ten.admit(t)]
+    assert taken == list(range(0, 30, 3)) and ten.throttled == 20
+    twin = logic(10.0)
+    assert all(twin.admit(T_CLOUD + k * 100_000_000) for k in range(10)) and twin.throttled == 0
+    assert not twin.admit(T_CLOUD + 9 * 100_000_000)  # the same stamp again
+    assert twin.admit(T_CLOUD) and twin.admit(T_CLOUD + 100_000_000)  # time went backwards: counts from there
+    every = logic(0.0)
+    assert all(every.admit(t) for t in camera) and every.throttled == 0
+    with pytest.raises(ValueError, match="max_rate_hz"):
+        logic(-1.0)
+
+
+def test_the_perception_node_publishes_observations_at_max_rate_hz(perception, scene):
+    """Clouds stamped 33 ms apart (a 30 fps camera): observations for the first and the fourth only, the others
+    counted as throttled (not as replaced: they never reach the worker)."""
+    rig = perception
+    assert rig.node.values["max_rate_hz"] == 10.0
+    stamps = [T_CLOUD + k * 33_333_333 for k in range(4)]
+    for t in stamps:
+        rig.send_state(stamp_ns=t)
+        rig.send_cloud(cloud_msg(scene, stamp_ns=t))
+        rig.h.spin_for(0.3)
+    rig.h.spin_until(lambda: len(rig.obs) >= 2, what="two observations")
+    rig.h.spin_for(0.3)
+    assert [observation_from_msg(m).stamp_ns for m in rig.obs] == [stamps[0], stamps[3]]
+    assert rig.node.cloud_stats() == {"throttled_clouds": 2, "replaced_clouds": 0}
+
+
 def test_an_unpaired_cloud_is_freed_as_soon_as_its_result_is_dropped(scene):
     """A cloud with no joint state near its stamp (every twin episode reset: the clock skips 2 s) gives a result
     whose problem must not carry a traceback: its frames link back to the caller's, which holds the result, and

@@ -22,7 +22,7 @@ RUNS = {
     "global (T2DA)": {0: HERE / "glob_s0_floor", 1: R / "move_pill_bottle_session16/global_s1_floor"},
     "raw": {0: HERE / "raw_s0_floor", 1: R / "move_pill_bottle_session16/raw_s1_floor"},
 }
-PAIRS = [("oracle (spec)", "fine_num"), ("fine_num", "fine (T3DP)"), ("fine_num", "global_num"),
+PAIRS = [("oracle (spec)", "fine_num"), ("fine_num", "fine (T3DP)"), ("fine_num", "global (T2DA)"), ("fine_num", "global_num"),
          ("global_num", "global (T2DA)"), ("fine (T3DP)", "global (T2DA)"), ("global (T2DA)", "raw")]
 
 

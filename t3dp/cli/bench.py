@@ -132,6 +132,8 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
                    help="the policy's replan_every (-1: the bundle's n_action_steps, as deployed; 1: every observation)")
     p.add_argument("--threads", type=int, default=1, help="the policy's torch threads")
     p.add_argument("--max-state-age-ms", type=float, default=100.0, help="perception's joint-state pairing window [ms]")
+    p.add_argument("--perception-max-rate-hz", type=float, default=None,
+                   help="perception's max_rate_hz (default: the deployed 10 Hz; 0 = every cloud of the 30 Hz replay)")
     p.add_argument("--in-process", action="store_true",
                    help="perception + policy in one process (as t3dp up --single-process); default: a process per "
                         "node, as t3dp up runs them")
@@ -145,12 +147,15 @@ def _graph(args: argparse.Namespace) -> dict:
         raise CommandError("--rate-hz and --duration-s must be > 0, --frames >= 3 and --loops >= 1")
     if args.joint_states_per_frame < 1:
         raise CommandError("--joint-states-per-frame must be >= 1")
+    if args.perception_max_rate_hz is not None and not args.perception_max_rate_hz >= 0:
+        raise CommandError("--perception-max-rate-hz must be >= 0 (0 = every cloud)")
     if args.replan_every == 0 or args.replan_every < -1:
         raise CommandError("--replan-every must be -1 (the bundle's) or >= 1")
     return bench_graph(bag=args.bag, bundle=args.bundle, rate_hz=args.rate_hz, frames=args.frames, loops=args.loops,
                        duration_s=args.duration_s, replan_every=args.replan_every,
                        joint_states_per_frame=args.joint_states_per_frame,
                        torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
+                       **({} if args.perception_max_rate_hz is None else {"max_rate_hz": args.perception_max_rate_hz}),
                        in_process=args.in_process, progress=not args.json)
 
 

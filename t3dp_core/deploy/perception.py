@@ -2,6 +2,15 @@
 (:class:`t3dp_core.pointcloud.CloudPreprocessor`, the same code as the training data's) and paired with the newest
 joint state within ``max_state_age_ms`` of its stamp into an :class:`t3dp_core.observation.Observation`.
 
+Rate (``max_rate_hz``, :meth:`PerceptionLogic.admit`): clouds are processed at most this often, by their header
+stamps. The policy acts at its control rate (10 Hz, the rate its training frames were sampled at), while a D435i
+streams 30 fps: preprocessing every cloud costs three times the CPU for observations the policy never reads, and on
+a 2-core machine that CPU is taken from the policy's chunk. A cloud is admitted when it is stamped at least 0.9 /
+``max_rate_hz`` after the last admitted one (the 10 % absorbs stamp jitter), so a 30 fps camera gives every third
+cloud and a 10 Hz twin every cloud; a camera rate that is not a multiple of ``max_rate_hz`` gives the next lower
+rate (15 fps at 10 Hz: 7.5 Hz). A stamp before the last admitted one (time went backwards) is admitted and
+restarts the count.
+
 The node (``t3dp_nodes.perception_node``) adapts it to messages; the twin evaluator pairs its own renders.
 """
 
@@ -36,12 +45,18 @@ class PerceptionResult:
 
 #: Largest |joint state stamp - cloud stamp| paired by default [ms] (the perception node's ``max_state_age_ms``).
 DEFAULT_MAX_STATE_AGE_MS = 100.0
+#: Clouds processed at most this often by default [Hz]: the policy's control rate (the perception node's
+#: ``max_rate_hz``; module doc, "Rate").
+DEFAULT_MAX_RATE_HZ = 10.0
+#: The share of the period a cloud's stamp may fall short of and still be admitted (stamp jitter).
+RATE_TOLERANCE = 0.1
 
 
 class PerceptionLogic:
     """Pairs clouds with joint states and runs the preprocessor; ROS-free.
 
     ``max_state_age_ms``: largest |joint state stamp - cloud stamp| accepted [ms].
+    ``max_rate_hz``: clouds admitted at most this often, by their stamps [Hz]; 0 = every cloud (module doc, "Rate").
     ``history_s``: how much joint-state history is kept [s] (states older than the newest by more are dropped).
     ``seed``: FPS start seed (the same for every cloud, as in training data construction).
     """
@@ -51,11 +66,19 @@ class PerceptionLogic:
         preprocessor: CloudPreprocessor,
         *,
         max_state_age_ms: float = DEFAULT_MAX_STATE_AGE_MS,
+        max_rate_hz: float = 0.0,
         history_s: float = 2.0,
         seed: int = 0,
     ) -> None:
         if not max_state_age_ms > 0:
             raise ValueError(f"max_state_age_ms must be > 0, got {max_state_age_ms}")
+        if not 0.0 <= max_rate_hz < float("inf"):
+            raise ValueError(f"max_rate_hz must be >= 0 [Hz] (0 = every cloud), got {max_rate_hz}")
+        self.max_rate_hz = float(max_rate_hz)
+        self.min_spacing_ns = int(round((1.0 - RATE_TOLERANCE) * 1e9 / max_rate_hz)) if max_rate_hz > 0 else 0
+        self._last_admitted_ns: int | None = None
+        #: Clouds :meth:`admit` turned away (above ``max_rate_hz``).
+        self.throttled = 0
         self.preprocessor = preprocessor
         self.max_state_age_ns = int(max_state_age_ms * NS_PER_MS)
         self.history_ns = int(history_s * 1e9)
@@ -106,6 +129,18 @@ class PerceptionLogic:
             f"(nearest is {abs(dt_ms):.0f} ms {side} it)"
         )
 
+    def admit(self, stamp_ns: int) -> bool:
+        """Whether a cloud stamped ``stamp_ns`` [ns] is processed under ``max_rate_hz`` (module doc, "Rate"); an
+        admitted stamp becomes the one the next is measured from, a turned-away one counts in ``throttled``."""
+        stamp_ns = int(stamp_ns)
+        with self._lock:
+            last = self._last_admitted_ns
+            if self.min_spacing_ns and last is not None and 0 <= stamp_ns - last < self.min_spacing_ns:
+                self.throttled += 1
+                return False
+            self._last_admitted_ns = stamp_ns
+            return True
+
     def on_cloud(self, cloud: CloudBuffer) -> PerceptionResult:
         """Preprocess ``cloud`` (raises a ``CloudError`` subclass for bad clouds) and pair a joint state."""
         processed = self.preprocessor(cloud, seed=self.seed)
@@ -120,4 +155,4 @@ class PerceptionLogic:
         return PerceptionResult(processed, cloud.stamp_ns, obs, None)
 
 
-__all__ = ["PerceptionLogic", "PerceptionResult", "StaleStateError"]
+__all__ = ["DEFAULT_MAX_RATE_HZ", "PerceptionLogic", "PerceptionResult", "RATE_TOLERANCE", "StaleStateError"]

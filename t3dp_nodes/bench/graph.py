@@ -29,8 +29,10 @@ Reported (one JSON object)
     ``chunks_per_s``: chunks received / time between the first and the last; the policy plans for one
     observation per ``replan_every`` control periods (deployed: the bundle's ``n_action_steps`` = 8, i.e. one
     chunk per 0.8 s at 10 Hz, as the bridge executes 8 points of each). ``clouds_played``: clouds the player
-    published; ``dropped_clouds``: played clouds that gave no ``/t3dp/points`` (DDS depth-1 overwrites,
-    replaced in perception's newest-wins slot while it was busy, or rejected); ``policy_skipped``: observations the policy
+    published; ``throttled_clouds``: clouds perception did not take because they came faster than its
+    ``max_rate_hz`` (10 Hz: two of every three at 30 Hz); ``dropped_clouds``: the others that gave no
+    ``/t3dp/points`` (DDS depth-1 overwrites, replaced in perception's newest-wins slot while it was busy, or
+    rejected); ``policy_skipped``: observations the policy
     replaced while busy (its newest-wins counter). ``perception_p50_ms`` / ``perception_p99_ms``: observation
     receipt here - cloud stamp [ms] (the perception stage with both DDS hops).
     ``latency_trend_ms`` / ``perception_trend_ms``: median latency of the second half minus the first, for
@@ -63,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from t3dp_core.deploy.perception import DEFAULT_MAX_RATE_HZ
 from t3dp_core.paths import TWIN_CALIBRATION_FILE
 from t3dp_nodes.transport import use_shm_profile
 
@@ -228,8 +231,8 @@ def process_cpu_s(proc: Any) -> float:
 
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
                 frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
-                max_state_age_ms: float = 100.0, replan_every: int = -1, joint_states_per_frame: int = 8,
-                in_process: bool = False, workdir: str | os.PathLike | None = None,
+                max_state_age_ms: float = 100.0, max_rate_hz: float = DEFAULT_MAX_RATE_HZ, replan_every: int = -1,
+                joint_states_per_frame: int = 8, in_process: bool = False, workdir: str | os.PathLike | None = None,
                 progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
 
@@ -249,6 +252,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             (:class:`t3dp_nodes.supervisor.Supervisor`; their logs under ``workdir/logs``).
         max_state_age_ms: the perception node's pairing window [ms] (100 = the deployed value; a larger one
             keeps clouds from being rejected when joint states lag on a loaded machine).
+        max_rate_hz: the perception node's ``max_rate_hz`` (default: the deployed 10 Hz, every third cloud of the
+            30 Hz replay; 0 = every cloud, as before session 18).
         workdir: where the bag / bundle are written (default: a temporary folder, removed afterwards).
     """
     profile = use_shm_profile()
@@ -270,8 +275,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         if loops < 1:
             raise BenchGraphError(f"loops must be >= 1, got {loops}")
         result = _run(bag_path, bundle_path, play_rate=play_rate, loops=loops, torch_threads=torch_threads,
-                      replan_every=replan_every,
-                      max_state_age_ms=max_state_age_ms, in_process=in_process, progress=progress,
+                      replan_every=replan_every, max_state_age_ms=max_state_age_ms, max_rate_hz=max_rate_hz,
+                      in_process=in_process, progress=progress,
                       log_dir=work / "logs")
         result.update({
             "bag": str(bag_path) if bag is not None else f"twin reach, {frames} frames (recorded by the bench)",
@@ -280,6 +285,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             "fastdds_profile": profile,
             "torch_threads": torch_threads,
             "max_state_age_ms": max_state_age_ms,
+            "perception_max_rate_hz": max_rate_hz,
             "processes": "player | perception + policy (single process)" if in_process
                          else "player | perception | policy (process per node, as t3dp up)",
             "load_average_1min": round(os.getloadavg()[0], 2),
@@ -292,7 +298,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
 
 
 def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_threads: int, replan_every: int,
-         max_state_age_ms: float, in_process: bool, progress: bool, log_dir: Path) -> dict[str, Any]:
+         max_state_age_ms: float, max_rate_hz: float, in_process: bool, progress: bool,
+         log_dir: Path) -> dict[str, Any]:
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
@@ -308,7 +315,8 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     SUCCESS = TransitionCallbackReturn.SUCCESS
     meta = json.loads((bundle_path / "bundle.json").read_text())
     needs_condition = int(meta.get("cond_dim", 0) or 0) > 0
-    perception_params = {"max_state_age_ms": float(max_state_age_ms), "calibration_file": str(TWIN_CALIBRATION_FILE)}
+    perception_params = {"max_state_age_ms": float(max_state_age_ms), "max_rate_hz": float(max_rate_hz),
+                         "calibration_file": str(TWIN_CALIBRATION_FILE)}
     policy_params = {"bundle": str(bundle_path), "torch_threads": int(torch_threads), "max_observation_age_ms": 1000.0,
                      "replan_every": int(replan_every)}
     ctx = rclpy.Context()
@@ -332,7 +340,7 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
                 if node.trigger_configure() != SUCCESS or node.trigger_activate() != SUCCESS:
                     raise BenchGraphError(f"{node.get_name()} failed to configure/activate (see its log)")
         else:  # as t3dp up: a process per node, the same child command and parameter files
-            sup = Supervisor(log_dir, params_file=None, echo=False,
+            sup = Supervisor(log_dir, params_files=(), echo=False,
                              log=(lambda line: print(f"bench graph: {line}", file=sys.stderr)) if progress else (lambda line: None))
             sup.start("perception", {**perception_params, "autostart": True})
             sup.start("policy", {**policy_params, "autostart": True})
@@ -437,11 +445,14 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
         play = json.loads(out.strip().splitlines()[-1])
         player_cpu = 100.0 * cpu_player_s / max(play.get("wall_s", wall), 1e-9) if proc is not None else None
         if policy is not None:
-            stats = policy.stats()
-        else:  # the policy process's exit report (t3dp_nodes.supervisor)
+            stats, clouds_stats = policy.stats(), perception.cloud_stats()
+        else:  # the policy and perception processes' exit reports (t3dp_nodes.supervisor)
             sup.stop()
             reports = sup.reports("policy")
             stats = (reports[-1] or {}).get("policy", {}) if reports else {}
+            reports = sup.reports("perception")
+            clouds_stats = (reports[-1] or {}).get("perception", {}) if reports else {}
+        throttled = int(clouds_stats.get("throttled_clouds", 0))
         with lock:
             data = list(rx)
         if not data:
@@ -464,7 +475,8 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
             "chunks_per_s": round(len(lat) / span_s, 2) if span_s > 0 else None,
             "chunk_spacing_p50_ms": round(float(np.median(np.diff([st for _, st in data]))) / 1e6, 1) if len(data) > 1 else None,
             "clouds_played": clouds,
-            "dropped_clouds": max(0, clouds - counts["points"]),
+            "throttled_clouds": throttled,
+            "dropped_clouds": max(0, clouds - throttled - counts["points"]),
             "perception_clouds": counts["points"],
             "observations": counts["observations"],
             "perception_p50_ms": round(float(np.percentile(olat, 50)), 2) if olat.size else None,

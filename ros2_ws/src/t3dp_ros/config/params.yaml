@@ -18,6 +18,7 @@
     joint_state_topic: /joint_states_single          # AgileX driver feedback (rad, gripper m)
     driver_joint_names: piper_ros  # piper_ros (joint1..6 + gripper) | piper_ros_2024 (joint0..6, the 2024 branches)
     max_state_age_ms: 100.0      # largest |joint state stamp - cloud stamp| paired [ms]
+    max_rate_hz: 10.0            # clouds processed at most this often [Hz]: the control rate (30 fps camera: every third)
     num_points: 512              # points per observation (must match the policy)
     min_points: 64               # fewer workspace points = rejected cloud
     voxel_size: 0.004            # voxel pre-filter edge [m], 0 = off
