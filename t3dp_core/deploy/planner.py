@@ -276,9 +276,9 @@ class PolicyLogic:
         self.replan_steps = int(cfg.n_action_steps) if config.replan_every < 0 else max(1, int(config.replan_every))
         self.lead = 0 if config.lead_steps < 0 else min(int(config.lead_steps), self.replan_steps - 1)
         self._last_planned_ns: int | None = None
-        self._planning: tuple[int, int | None] | None = None  # (stamp being planned, the previous plan's)
-        #: (stamp, the plan and the guide before it) of the last chunk computed and not yet released, or None
-        self._unreleased: tuple[int, int | None, tuple[np.ndarray, int] | None] | None = None
+        #: (stamp being planned, the plan and the guide before it) from :meth:`take_pending` until its chunk is
+        #: released (:meth:`release`), or None; :meth:`_withdraw_plan` restores them when no chunk goes out
+        self._planning: tuple[int, int | None, tuple[np.ndarray, int] | None] | None = None
         self.stats = PolicyStats()
         self._lock = threading.Lock()
         self._history: deque[Observation] = deque()
@@ -405,23 +405,27 @@ class PolicyLogic:
         """(newest observation, history for predict, embedding) and clear the pending slot; None if empty.
 
         The observation counts as planned from here on (observations arriving while its chunk is computed
-        are kept in the history only); :meth:`infer` withdraws that when it publishes no chunk.
+        are kept in the history only); :meth:`infer` and :meth:`release` withdraw that when no chunk goes out.
         """
         with self._lock:
             obs = self._pending
             self._pending = None
             if obs is None:
                 return None
-            self._planning = (obs.stamp_ns, self._last_planned_ns)
+            self._planning = (int(obs.stamp_ns), self._last_planned_ns, self._previous)
             self._last_planned_ns = int(obs.stamp_ns)
             return obs, self._select_history(obs), self._embedding
 
-    def _withdraw_plan(self, obs: Observation) -> None:
-        """No chunk for ``obs``: the next observation may be planned for at once."""
-        with self._lock:
-            if self._planning is not None and self._planning[0] == obs.stamp_ns and self._last_planned_ns == obs.stamp_ns:
-                self._last_planned_ns = self._planning[1]
-            self._planning = None
+    def _withdraw_plan(self, stamp_ns: int) -> None:
+        """No chunk goes out for the observation stamped ``stamp_ns``: the next observation may be planned for at
+        once, and the next chunk is guided by the one before (what the bridge has). Call with the lock held."""
+        planning, self._planning = self._planning, None
+        if planning is None or planning[0] != stamp_ns:
+            return
+        if self._last_planned_ns == stamp_ns:
+            self._last_planned_ns = planning[1]
+        if self._previous is not None and self._previous[1] == stamp_ns:
+            self._previous = planning[2]
 
     def _select_history(self, newest: Observation) -> list[Observation]:
         older = [o for o in self._history if o.stamp_ns < newest.stamp_ns]
@@ -442,20 +446,15 @@ class PolicyLogic:
               now_ns: int) -> ChunkResult:
         """One chunk for ``obs`` (see the module doc); raises a :class:`PlannerError` subclass. Hand the chunk
         to the bridge only after :meth:`release` accepts it."""
-        with self._lock:
-            planning = self._planning
-            before = planning[1] if planning is not None and planning[0] == obs.stamp_ns else self._last_planned_ns
-            undo = (int(obs.stamp_ns), before, self._previous)
         try:
             result = self._infer(obs, history, embedding, now_ns)
         except Exception:
-            self._withdraw_plan(obs)
+            with self._lock:
+                self._withdraw_plan(int(obs.stamp_ns))
             raise
         with self._lock:  # the next chunk waits until this one is executed (unless time went backwards since)
             if not self._history or self._history[-1].stamp_ns >= obs.stamp_ns:
                 self._last_planned_ns = int(obs.stamp_ns)
-            self._planning = None
-            self._unreleased = undo
         return result
 
     def _infer(self, obs: Observation, history: list[Observation], embedding: InstructionEmbedding | None,
@@ -524,16 +523,13 @@ class PolicyLogic:
         stamp = int(result.stamp_ns)
         problem = self._age_problem(stamp, now_ns)
         with self._lock:
-            undo, self._unreleased = self._unreleased, None
             if problem is not None:
                 self.stats.stale += 1
-                if undo is not None and undo[0] == stamp:
-                    if self._last_planned_ns == stamp:
-                        self._last_planned_ns = undo[1]
-                    if self._previous is not None and self._previous[1] == stamp:
-                        self._previous = undo[2]
+                self._withdraw_plan(stamp)
                 raise StaleObservationError(f"chunk not published: its observation was {problem} by the time "
                                             "the chunk was computed")
+            if self._planning is not None and self._planning[0] == stamp:
+                self._planning = None  # out: it stands
             graph_ms = (int(now_ns) - stamp) / NS_PER_MS
             self.stats.chunks += 1
             self.stats.graph_ms.append(graph_ms)
