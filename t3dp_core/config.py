@@ -16,11 +16,13 @@ parameter descriptions read.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import re
 from pathlib import Path
-from typing import Any, TypeVar
+from types import MappingProxyType
+from typing import Any, Mapping, TypeVar
 
 import dacite
 import yaml
@@ -91,10 +93,12 @@ _DOC_ENTRY = re.compile(r"^(?P<indent> *)(?P<names>[a-z_][a-z0-9_]*(?:, [a-z_][a
 _ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
 
 
-def field_docs(cls: type) -> dict[str, str]:
+@functools.cache
+def field_docs(cls: type) -> Mapping[str, str]:
     """What each field of dataclass ``cls`` means, from its docstring's entries: a line ``name: text`` (or
     ``a, b: text`` for fields described together) and the lines indented under it, as one line of plain text
-    (reST roles and literals reduced to their text). Fields the docstring does not describe are absent."""
+    (reST roles and literals reduced to their text). Fields the docstring does not describe are absent. Parsed
+    once per class (a node declares one parameter per field)."""
     import inspect
 
     fields = {f.name for f in dataclasses.fields(cls)}
@@ -112,7 +116,8 @@ def field_docs(cls: type) -> dict[str, str]:
             current.append(line.strip())
         else:
             current = None
-    return {name: _ROLE.sub(r"\1", " ".join(parts)).replace("``", "") for name, parts in out.items()}  # type: ignore[arg-type]
+    return MappingProxyType({name: _ROLE.sub(r"\1", " ".join(parts)).replace("``", "")  # type: ignore[arg-type]
+                             for name, parts in out.items()})
 
 
 def check_fields(obj: Any, *, error: type[Exception] = ValueError) -> None:

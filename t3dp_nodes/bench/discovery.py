@@ -29,7 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -134,7 +134,7 @@ def bench_discovery(*, tries: int = 8, profile: str | Path | None = None, timeou
 def main(argv: list[str] | None = None) -> int:
     """``python -m t3dp_nodes.bench.discovery publish | subscribe TIMEOUT_S``: the bench's child processes."""
     argv = sys.argv[1:] if argv is None else argv
-    role: Literal["publish", "subscribe"] | str = argv[0] if argv else ""
+    role = argv[0] if argv else ""
     if role == "publish":
         _publish()
         return 0
