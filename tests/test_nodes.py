@@ -275,8 +275,9 @@ def test_perception_stale_joint_state_gives_no_observation(perception, scene):
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"calibration_file": "/nonexistent/calib.yaml"}, {"max_state_age_ms": -1.0}, {"num_points": "many"}],
-    ids=["missing_calibration", "negative_age", "wrong_type"],
+    [{"calibration_file": "/nonexistent/calib.yaml"}, {"max_state_age_ms": -1.0}, {"num_points": "many"},
+     {"max_rate_hz": -1.0}],
+    ids=["missing_calibration", "negative_age", "wrong_type", "negative_rate"],
 )
 def test_perception_bad_parameter_fails_configure(ctx, overrides):
     overrides = {"calibration_file": TWIN_CALIBRATION, **overrides}
