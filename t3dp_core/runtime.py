@@ -1,14 +1,23 @@
-"""Process-wide settings for the compute-heavy paths (training).
+"""Process-wide settings for the paths that move large buffers: training steps and the nodes' point clouds.
 
-    tune_allocator()   # call once, early; True where it applied
+    tune_allocator()               # training (the default): call once, early; True where it applied
+    tune_allocator(NODE)           # every node process and the bag player (t3dp_nodes.runner.run_node)
 
-**Why the allocator.** A stage III step allocates and frees tens of tensors of 4-34 MB (the point encoder's
-activations over B x 2 x 512 points). With glibc's defaults each of them is a fresh ``mmap`` or a heap top that
-is trimmed and grown again, so every step page-faults and zero-fills hundreds of MB; on the 2-core dev VM that
-was a third of the step. Keeping such blocks on the heap (mmap threshold 32 MB, glibc's maximum) and not
-returning the heap top to the OS below 1 GB makes freed blocks reusable: 1.4-1.5x stage III samples/s at batch 32
-there (``t3dp bench train``). The cost: the process keeps up to ~1 GB of freed memory mapped. No third-party
-allocator is needed (jemalloc via LD_PRELOAD measured slower here, and needs a re-exec).
+**Why the allocator.** With glibc's defaults every block of 128 kB or more that was freed is returned to the OS (an
+``munmap``, or a trimmed heap top), so the next block of that size is fresh memory that page-faults and is
+zero-filled page by page. Two paths allocate such blocks all the time:
+
+- A stage III step allocates and frees tens of tensors of 4-34 MB (the point encoder's activations over
+  B x 2 x 512 points): every step page-faulted and zero-filled hundreds of MB, a third of the step on the 2-core
+  dev VM. :data:`TRAINING` keeps them on the heap: 1.4-1.5x stage III samples/s at batch 32 there
+  (``t3dp bench train``). The cost: the process keeps up to ~1 GB of freed memory mapped.
+- A node taking a 640 x 480 camera cloud (4.9 MB of CDR) goes through three such buffers (the DDS sample, the C
+  message, the Python message) for every cloud, also for the two of three clouds perception then throttles.
+  Measured on the 2-core machine, a 30 Hz publisher in another process: 14 ms of CPU per cloud taken with glibc's
+  defaults, 3.6-4.1 ms with :data:`NODE` (35 % -> 9-10 % of a core). :data:`NODE` keeps at most 64 MB of freed
+  heap top (a dozen clouds), so a node's resident memory stays what its clouds need.
+
+No third-party allocator is needed (jemalloc via LD_PRELOAD measured slower for training, and needs a re-exec).
 """
 
 from __future__ import annotations
@@ -16,20 +25,54 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import sys
+from dataclasses import dataclass
 
-__all__ = ["tune_allocator"]
+__all__ = ["AllocatorSettings", "NODE", "TRAINING", "applied_allocator", "tune_allocator"]
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_MMAP_THRESHOLD = 32 * 2**20  # glibc's upper limit on 64-bit
-_TRIM_THRESHOLD = 2**30
-_TOP_PAD = 256 * 2**20
-_applied = False
+_MMAP_MAX = 32 * 2**20  # glibc's upper limit of M_MMAP_THRESHOLD on 64-bit
 
 
-def tune_allocator() -> bool:
-    """Set glibc's malloc thresholds as the module docstring explains; False (and nothing done) off glibc."""
+@dataclass(frozen=True)
+class AllocatorSettings:
+    """glibc malloc thresholds (``mallopt``), in bytes.
+
+    mmap_threshold: blocks at least this large get their own ``mmap`` (and are unmapped when freed) [B, <= 32 MiB].
+    trim_threshold: freed memory at the heap top beyond this is returned to the OS [B].
+    top_pad: extra heap grown per ``brk`` [B]; None leaves glibc's default (128 kB).
+    """
+
+    mmap_threshold: int
+    trim_threshold: int
+    top_pad: int | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.mmap_threshold <= _MMAP_MAX:
+            raise ValueError(f"AllocatorSettings.mmap_threshold must be in (0, {_MMAP_MAX}] B, got {self.mmap_threshold}")
+        if self.trim_threshold <= 0:
+            raise ValueError(f"AllocatorSettings.trim_threshold must be > 0 B, got {self.trim_threshold}")
+        if self.top_pad is not None and self.top_pad < 0:
+            raise ValueError(f"AllocatorSettings.top_pad must be >= 0 B or None, got {self.top_pad}")
+
+
+#: Training: stage I-III steps (keeps up to ~1 GB of freed memory; see the module doc).
+TRAINING = AllocatorSettings(mmap_threshold=_MMAP_MAX, trim_threshold=2**30, top_pad=256 * 2**20)
+#: Node processes: camera clouds of ~5 MB reuse heap blocks; at most 64 MB of freed heap top kept.
+NODE = AllocatorSettings(mmap_threshold=_MMAP_MAX, trim_threshold=64 * 2**20)
+
+_applied: AllocatorSettings | None = None
+
+
+def applied_allocator() -> AllocatorSettings | None:
+    """The settings :func:`tune_allocator` last applied in this process, None if none."""
+    return _applied
+
+
+def tune_allocator(settings: AllocatorSettings = TRAINING) -> bool:
+    """Set glibc's malloc thresholds to ``settings`` (the module docstring says why); False, and nothing done,
+    off glibc. Calling it again with the same settings does nothing; with others, the later ones win."""
     global _applied
-    if _applied:
+    if _applied == settings:
         return True
     if not sys.platform.startswith("linux"):
         return False
@@ -38,7 +81,9 @@ def tune_allocator() -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):  # musl and others have no mallopt
         return False
-    ok = all(mallopt(p, v) == 1 for p, v in ((_M_MMAP_THRESHOLD, _MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, _TRIM_THRESHOLD),
-                                             (_M_TOP_PAD, _TOP_PAD)))
-    _applied = ok
+    wanted = [(_M_MMAP_THRESHOLD, settings.mmap_threshold), (_M_TRIM_THRESHOLD, settings.trim_threshold)]
+    if settings.top_pad is not None:
+        wanted.append((_M_TOP_PAD, settings.top_pad))
+    ok = all(mallopt(p, v) == 1 for p, v in wanted)
+    _applied = settings if ok else None
     return ok

@@ -425,9 +425,11 @@ def play_command(bag: str, *, rate: float = 1.0, loops: int = 1, clock: bool = F
     """``t3dp bag play``: its own rclpy context and node (``t3dp_bag_player``); Ctrl-C stops."""
     import rclpy
 
+    from t3dp_core.runtime import NODE, tune_allocator
     from t3dp_nodes.transport import use_shm_profile
 
     use_shm_profile()
+    tune_allocator(NODE)  # clouds of ~5 MB: reused heap blocks (t3dp_core.runtime)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("t3dp_bag_player", context=ctx)
@@ -454,9 +456,11 @@ def record_command(out: str, *, topics: Sequence[str], duration_s: float = 0.0,
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+    from t3dp_core.runtime import NODE, tune_allocator
     from t3dp_nodes.transport import use_shm_profile
 
     use_shm_profile()
+    tune_allocator(NODE)  # clouds of ~5 MB: reused heap blocks (t3dp_core.runtime)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("t3dp_bag_recorder", context=ctx)

@@ -77,6 +77,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from t3dp_core.paths import PARAMS_FILE as DEFAULT_PARAMS_FILE
+from t3dp_core.runtime import NODE, tune_allocator
 from t3dp_nodes.transport import use_shm_profile
 from t3dp_nodes.runner import make_executor
 
@@ -725,6 +726,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
                         stop: threading.Event | None) -> GraphResult:
     """``--single-process``: every node in this process, one rclpy context + executor (debugging)."""
     use_shm_profile()
+    tune_allocator(NODE)  # as run_node does in each node's own process
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter

@@ -5,7 +5,8 @@
 - :class:`WorkerNode`: a :class:`ReleasingNode` whose inputs (subscriptions + one newest-wins worker thread)
   live from activate to deactivate: perception and the policy.
 - :func:`make_executor`: the executor the nodes run under (single-threaded unless asked).
-- :func:`run_node`: ``main()`` of every node: init, build, (configure + activate a lifecycle node unless
+- :func:`run_node`: ``main()`` of every node: the node allocator settings (:data:`t3dp_core.runtime.NODE`: a
+  camera cloud's buffers reuse heap blocks instead of page-faulting fresh memory), init, build, (configure + activate a lifecycle node unless
   ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
 - :data:`EXIT_HOOKS`: called when :func:`run_node` ends, before the node is destroyed (``t3dp up``'s child
   entry, :mod:`t3dp_nodes.supervisor`, writes the node's exit report with one).
@@ -22,6 +23,7 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.node import Node
 
+from t3dp_core.runtime import NODE, tune_allocator
 from t3dp_nodes.coalesce import LatestWorker
 
 
@@ -144,6 +146,7 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
     raised while making the node, a failed configure or activate (its reason is logged by the node)."""
     from rclpy._rclpy_pybind11 import RCLError
 
+    tune_allocator(NODE)
     try:
         rclpy.init(args=args)
     except RCLError as exc:  # e.g. "Couldn't parse params file: '--params-file x.yaml'. Error: ... near line 3"

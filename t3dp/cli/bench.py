@@ -203,6 +203,23 @@ def _discovery(args: argparse.Namespace) -> dict:
         raise CommandError(str(exc)) from None
 
 
+def _clouds_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per subscriber block")
+    p.add_argument("--rate-hz", type=float, default=30.0, help="the publisher's cloud rate [Hz] (the D435i's 30)")
+    p.add_argument("--blocks", type=int, default=3, help="subscriber blocks per allocator, alternating")
+
+
+@bench("clouds", "CPU per 640x480 camera cloud taken by a node, with the node allocator settings every t3dp node "
+                 "runs with and with glibc's defaults (the baseline)", _clouds_args)
+def _clouds(args: argparse.Namespace) -> dict:
+    from t3dp_nodes.bench.clouds import BenchCloudsError, bench_clouds
+
+    try:
+        return bench_clouds(seconds=args.seconds, rate_hz=args.rate_hz, blocks=args.blocks)
+    except (BenchCloudsError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p.add_subparsers(dest="bench_target", metavar="TARGET")

@@ -78,14 +78,15 @@ def baseline_profile(profile: Path, out: Path) -> Path:
     return out
 
 
-def _env(profile: Path, domain: int) -> dict[str, str]:
+def child_env(profile: Path, domain: int) -> dict[str, str]:
+    """The environment of a bench child process: Fast DDS ``profile``, ``ROS_DOMAIN_ID`` ``domain``, localhost only."""
     env = {k: v for k, v in os.environ.items() if k not in ("FASTDDS_DEFAULT_PROFILES_FILE",)}
     return {**env, "FASTRTPS_DEFAULT_PROFILES_FILE": str(profile), "ROS_DOMAIN_ID": str(domain),
             "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
 
 
 def _join_times(profile: Path, *, tries: int, domain: int, timeout_s: float) -> list[float]:
-    env = _env(profile, domain)
+    env = child_env(profile, domain)
     cmd = [sys.executable, "-m", "t3dp_nodes.bench.discovery"]
     pub = subprocess.Popen([*cmd, "publish"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-__all__ = ["BenchDiscoveryError", "baseline_profile", "bench_discovery"]
+__all__ = ["BenchDiscoveryError", "baseline_profile", "bench_discovery", "child_env"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,77 @@
+"""Allocator settings (t3dp_core.runtime): a camera cloud's buffers reuse memory in every node process."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from t3dp_core.runtime import NODE, TRAINING, AllocatorSettings
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+
+# What taking one 640 x 480 x 16 B camera cloud allocates: the DDS sample, the C message, the Python message, each
+# ~4.9 MB, freed in turn (t3dp_core.runtime's module doc); page faults counted over 30 clouds after the first.
+_CLOUDS = textwrap.dedent("""
+    import resource, sys
+    import numpy as np
+    from t3dp_core.runtime import NODE, tune_allocator
+    if sys.argv[1] == "node":
+        assert tune_allocator(NODE)
+    n = 640 * 480 * 16
+    def take_cloud():
+        sample = np.empty(n + 353, np.uint8); sample.fill(1)
+        c_msg = np.empty(n + 96, np.uint8); c_msg[:] = sample[:n + 96]
+        del sample
+        py_msg = np.empty(n, np.uint8); py_msg[:] = c_msg[:n]
+        del c_msg, py_msg
+    take_cloud()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(30):
+        take_cloud()
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+""")
+
+
+def _page_faults(mode: str) -> int:
+    out = subprocess.run([sys.executable, "-c", _CLOUDS, mode], capture_output=True, text=True, timeout=120, check=True)
+    return int(out.stdout.strip())
+
+
+def test_node_settings_let_cloud_sized_buffers_reuse_memory_instead_of_faulting_fresh_pages():
+    default, node = _page_faults("default"), _page_faults("node")
+    pages_per_cloud = 640 * 480 * 16 // 4096
+    assert default > 30 * pages_per_cloud / 2, f"glibc's defaults should fault the clouds' pages, got {default}"
+    assert node < 30 * pages_per_cloud / 50, f"NODE should reuse the heap blocks: {node} faults vs {default} by default"
+
+
+def test_every_node_process_runs_with_the_node_settings_also_when_it_cannot_start():
+    code = ("from t3dp_nodes.runner import run_node; from t3dp_core.runtime import applied_allocator, NODE; "
+            "rc = run_node(lambda: None, name='probe', args=['--ros-args', '--params-file', '/nonexistent.yaml']); "
+            "print(rc, applied_allocator() == NODE)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["1", "True"], out.stdout + out.stderr
+
+
+def test_settings_are_checked_and_the_node_ones_keep_far_less_than_training():
+    assert NODE.trim_threshold * 8 <= TRAINING.trim_threshold
+    for bad in ({"mmap_threshold": 0, "trim_threshold": 1}, {"mmap_threshold": 64 * 2**20, "trim_threshold": 1},
+                {"mmap_threshold": 1, "trim_threshold": 0}, {"mmap_threshold": 1, "trim_threshold": 1, "top_pad": -1}):
+        with pytest.raises(ValueError, match="AllocatorSettings"):
+            AllocatorSettings(**bad)
+
+
+def test_bench_clouds_times_a_nodes_take_of_camera_clouds_with_both_allocators():
+    """``t3dp bench clouds``: CPU per 6.1 MB cloud taken by a subscriber process with NODE and with glibc's defaults."""
+    from t3dp_nodes.bench.clouds import bench_clouds
+
+    out = bench_clouds(seconds=2.0, rate_hz=20.0, blocks=1, warmup=3)
+    assert out["cloud_bytes"] == 640 * 480 * 20
+    for key in ("clouds_taken", "baseline_clouds_taken"):
+        assert out[key][0] >= 20, out  # 2 s at 20 Hz: most clouds arrive
+    assert out["cpu_ms_per_cloud"] > 0 and out["baseline_cpu_ms_per_cloud"] > 0
+    assert out["speedup"] == round(out["baseline_cpu_ms_per_cloud"] / out["cpu_ms_per_cloud"], 2)
+    with pytest.raises(ValueError, match="rate_hz"):
+        bench_clouds(rate_hz=0.0)
