@@ -148,7 +148,8 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
 
     tune_allocator(NODE)
     try:
-        rclpy.init(args=args)
+        if not rclpy.ok():  # a promoted spare's context exists already (t3dp_nodes.supervisor.join_graph)
+            rclpy.init(args=args)
     except RCLError as exc:  # e.g. "Couldn't parse params file: '--params-file x.yaml'. Error: ... near line 3"
         print(f"{name}: error: {str(exc).split(', at /')[0]}", file=sys.stderr)
         _run_exit_hooks(None, 1)

@@ -49,9 +49,13 @@ torch, transformers: seconds) and the node's own loading (the policy's bundle an
 module's ``standby(ros_args)`` hook where there is one (the policy loads and warms up its bundle there), and waits
 on its stdin. When the node dies, :meth:`Supervisor.restart` promotes the spare (one line ``go REPORT_PATH`` on
 its stdin: it then runs ``main()`` as a cold child does) and a new spare follows ``standby_delay_s`` later; a
-spare that exits on its own is reported once and not replaced (restarts are then cold). A spare creates no
-rclpy context before it is promoted: nothing of it is in the ROS graph. It costs its imports' memory (the
-policy's: torch and the model, ~0.3-0.5 GB) while it waits.
+spare that exits on its own is reported once and not replaced (restarts are then cold). A spare also joins the
+DDS graph before it waits (:func:`join_graph`): its rclpy context and one hidden node without inputs or outputs
+(``_t3dp_standby_<node>_<pid>``, shown by ``ros2 node list -a`` only), so that its DDS participant has been
+discovered by the running ones and a promoted node's publishers and subscriptions need only endpoint matching
+(milliseconds), not participant discovery (~0.5 s p50, ~1 s worst: ``t3dp bench discovery``). The node itself is
+made at promotion, under its own name, in that context. A spare costs its imports' memory (the policy's: torch and
+the model, ~0.3-0.5 GB) while it waits.
 """
 
 from __future__ import annotations
@@ -154,9 +158,28 @@ def _die_with_parent() -> None:
 STANDBY_FLAG = "--standby"
 
 
-def _wait_for_go(module: Any, args: list[str]) -> str | None:
-    """A spare's life before promotion: the module's ``standby(ros_args)`` hook, then block on stdin for
-    ``go REPORT_PATH``. Returns the report path ('' for none), or None when stdin closed (the supervisor stops it)."""
+#: The hidden node a spare holds in the graph until it is promoted (:func:`join_graph`); kept referenced here.
+_STANDBY_NODES: list[Any] = []
+
+
+def join_graph(name: str, args: list[str]) -> str:
+    """A spare's rclpy context (``rclpy.init`` with the node's ``--ros-args``, which its ``main()`` then reuses:
+    :func:`t3dp_nodes.runner.run_node` initialises only a context that is not) and a hidden node
+    ``_t3dp_standby_<name>_<pid>`` without parameter services or rosout, which makes the context's DDS participant
+    (module doc, "Standby"). Returns its name; raises what rclpy raises (a params file it cannot parse)."""
+    import rclpy
+
+    rclpy.init(args=[sys.argv[0], *args])
+    node = rclpy.create_node(f"_t3dp_standby_{name}_{os.getpid()}", start_parameter_services=False,
+                             enable_rosout=False)
+    _STANDBY_NODES.append(node)
+    return node.get_name()
+
+
+def _wait_for_go(module: Any, name: str, args: list[str]) -> str | None:
+    """A spare's life before promotion: the module's ``standby(ros_args)`` hook, :func:`join_graph`, then block on
+    stdin for ``go REPORT_PATH``. Returns the report path ('' for none), or None when stdin closed (the supervisor
+    stops it)."""
     t0 = time.monotonic()
     hook = getattr(module, "standby", None)
     if callable(hook):
@@ -164,6 +187,16 @@ def _wait_for_go(module: Any, args: list[str]) -> str | None:
             hook(args)
         except Exception as exc:  # noqa: BLE001 - the promoted node loads for itself; say why here
             print(f"standby: preparing failed ({exc!r}); the node will load at promotion", flush=True)
+    try:
+        joined = join_graph(name, args)
+    except Exception as exc:  # noqa: BLE001 - the promoted node's main() reports it as a cold start would
+        import rclpy
+
+        rclpy.try_shutdown()
+        print(f"standby: joining the graph failed ({str(exc).splitlines()[0] if str(exc) else repr(exc)}); "
+              "the node will join at promotion", flush=True)
+    else:
+        print(f"standby: in the graph as {joined}", flush=True)
     print(f"standby ready ({time.monotonic() - t0:.1f} s to prepare)", flush=True)
     line = sys.stdin.readline()
     if not line.startswith("go"):
@@ -189,12 +222,12 @@ def child_main(argv: list[str] | None = None) -> int:
 
         module = importlib.import_module(NODE_MODULES[name])
         if standby:
-            report = _wait_for_go(module, args)
+            report = _wait_for_go(module, name, args)
             if report is None:
                 return 0
             if report:
                 os.environ[REPORT_ENV] = report
-            print("standby promoted", flush=True)
+            print(f"standby promoted [{time.time():.3f}]", flush=True)  # the ROS log lines' clock
         report_path = os.environ.get(REPORT_ENV)
         if report_path:
             def write_report(node: Any, code: int) -> None:
@@ -578,9 +611,11 @@ class LifecycleWatch:
     """The lifecycle state of nodes in other processes (``/<node>/get_state``, lifecycle_msgs/srv/GetState),
     asked without blocking: :meth:`state` sends a request when none is pending and returns the last answer. A
     request unanswered after ``retry_s`` is sent again (one sent before a restarted server's reader matched is
-    lost). The ``node`` that owns the clients must be spun by an executor."""
+    lost, as is one the dead process's server still in the graph was sent). The ``node`` that owns the clients
+    must be spun by an executor. ``retry_s`` bounds how late a restarted node is seen active: at 1 s every
+    standby restart was reported ~0.8 s after its first chunk."""
 
-    def __init__(self, node: Any, *, retry_s: float = 1.0) -> None:
+    def __init__(self, node: Any, *, retry_s: float = 0.2) -> None:
         self._node = node
         self.retry_s = float(retry_s)
         self._clients: dict[str, Any] = {}

@@ -280,8 +280,8 @@ def test_a_restarted_bridge_stays_disabled_on_the_robot(bundle, robot_params, tm
 
 
 def test_a_killed_policy_is_replaced_by_its_spare_then_restarted_cold_and_chunks_come_again(bundle, tmp_path):
-    """kill -9 of the policy under --standby: its waiting spare (imports done, bundle loaded, outside the ROS
-    graph) becomes the policy (the same pid) and chunks come again; killed again before the next spare is due,
+    """kill -9 of the policy under --standby: its waiting spare (imports done, bundle loaded, in the DDS graph as a
+    hidden node without endpoints) becomes the policy (the same pid) and chunks come again; killed again before the next spare is due,
     it is restarted cold (a new interpreter). Exit reports: none from a SIGKILLed process; Ctrl-C leaves no
     process behind, spares included."""
     delay = 20.0
@@ -295,6 +295,7 @@ def test_a_killed_policy_is_replaced_by_its_spare_then_restarted_cold_and_chunks
         first = up.pids()["policy"][0]
         assert spare != first and alive(spare)
         up.wait_file_line(policy_log, "standby ready")  # its bundle loaded and warmed up
+        assert f"standby: in the graph as _t3dp_standby_policy_{spare}" in policy_log.read_text()
         os.kill(first, signal.SIGKILL)
         died = up.wait_line("policy died", timeout=10.0)
         assert "exit code -9 (SIGKILL)" in died and "restarting it" in died
