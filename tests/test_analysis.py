@@ -146,3 +146,29 @@ def test_bundle_geometry_reads_a_text_side_on_a_split_and_refuses_what_it_cannot
     assert "--task" in capsys.readouterr().err
     assert cli(["bundle", "geometry", str(tmp_path), "--task", "move_pill_bottle"]) == 1
     assert "text.json" in capsys.readouterr().err
+
+
+def test_seed_table_pools_the_seeds_each_split_has_and_pairs_only_common_seeds(tmp_path):
+    """results/*/table.py: per-seed and pooled success per variant; a difference over the seeds both sides have."""
+    import json
+
+    from t3dp_core.analysis.tables import seed_table
+
+    def write(stem: str, split: str, wins: list[bool]) -> None:
+        per_spec = [{"spec_id": i // 2, "success": w} for i, w in enumerate(wins)]  # 2 starts per specification
+        (tmp_path / f"{stem}_{split}.json").write_text(json.dumps({"per_spec": per_spec}))
+
+    write("a0", "heldout", [True] * 8)
+    write("a1", "heldout", [True, True, True, False] * 2)
+    write("a1", "dev", [True, False])
+    write("b0", "heldout", [False, False, True, True] * 2)
+    runs = {"A": {0: tmp_path / "a0", 1: tmp_path / "a1"}, "B": {0: tmp_path / "b0"}}
+    rows, data = seed_table(runs, [("A", "B")])
+    a = data["variants"]["A"]
+    assert a["heldout"]["per_seed"][0]["rate"] == 1.0 and a["heldout"]["per_seed"][1]["rate"] == 0.75
+    assert a["heldout"]["pooled"]["rate"] == 0.875 and a["heldout"]["pooled"]["episodes"] == 16
+    assert list(a["dev"]["per_seed"]) == [1] and data["variants"]["B"]["dev"]["pooled"] is None
+    pair = data["pairs"]["A - B"]
+    assert "dev" not in pair and pair["heldout"]["seeds"] == [0] and pair["heldout"]["diff"] == 0.5  # seed 0 only
+    assert rows[2].startswith("| A | 0, 1 | s1 50.0 | 50.0 % [50.0, 50.0] | s0 100.0 / s1 75.0 | 87.5 %")
+    assert rows[-1].startswith("| A - B | - | +50.0 [")

@@ -1,0 +1,73 @@
+"""Results tables over training seeds: success per variant (per seed and pooled) and paired differences.
+
+    rows, data = seed_table(runs, pairs)      # runs: variant -> seed -> file stem; pairs: (A, B) variants
+    print("\\n".join(rows))                   # markdown
+
+A stem names two evaluation files, ``<stem>_dev.json`` and ``<stem>_heldout.json`` (``t3dp sim eval --json``);
+a missing file is a seed that split does not have. Success carries its 95 % interval, a difference is paired per
+specification and pooled over the seeds both variants have (:mod:`t3dp_core.analysis.stats`: each
+specification's success over its starts x seeds, bootstrap over specifications). The ``results/*/table.py``
+scripts name their runs and call this.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from t3dp_core.analysis.stats import paired_difference, success_interval
+
+__all__ = ["SPLITS", "episodes", "seed_table"]
+
+SPLITS = ("dev", "heldout")
+
+
+def episodes(stem: str | Path, split: str) -> list | None:
+    """``per_spec`` of ``<stem>_<split>.json``, None when that file does not exist."""
+    path = Path(f"{stem}_{split}.json")
+    return json.loads(path.read_text())["per_spec"] if path.is_file() else None
+
+
+def _have(runs: Mapping[str, Mapping[int, str | Path]], variant: str, split: str) -> dict[int, list]:
+    return {s: e for s, stem in sorted(runs[variant].items()) if (e := episodes(stem, split)) is not None}
+
+
+def _pct(iv: Mapping[str, float]) -> str:
+    return f"{100 * iv['rate']:.1f} % [{100 * iv['low']:.1f}, {100 * iv['high']:.1f}]"
+
+
+def seed_table(runs: Mapping[str, Mapping[int, str | Path]], pairs: Sequence[tuple[str, str]]
+               ) -> tuple[list[str], dict[str, Any]]:
+    """Markdown rows (a variant table, then a difference table) and the same numbers as a dict."""
+    out: dict[str, Any] = {"variants": {}, "pairs": {}}
+    rows = ["| variant | seeds | dev, per seed | dev, pooled | held-out, per seed | held-out, pooled |",
+            "|---|---|---|---|---|---|"]
+    for variant in runs:
+        cells, rec = [], {}
+        for split in SPLITS:
+            have = _have(runs, variant, split)
+            per_seed = {s: success_interval(e) for s, e in have.items()}
+            pooled = success_interval([x for e in have.values() for x in e]) if have else None
+            rec[split] = {"per_seed": per_seed, "pooled": pooled}
+            cells += [" / ".join(f"s{s} {100 * iv['rate']:.1f}" for s, iv in per_seed.items()) or "-",
+                      _pct(pooled) if pooled else "-"]
+        seeds = sorted(set(_have(runs, variant, "heldout")) | set(_have(runs, variant, "dev")))
+        rows.append(f"| {variant} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + " |")
+        out["variants"][variant] = rec
+    rows += ["", "| A - B (paired per specification, pooled over the seeds both have) | dev | held-out |", "|---|---|---|"]
+    for a, b in pairs:
+        cells, rec = [], {}
+        for split in SPLITS:
+            ra, rb = _have(runs, a, split), _have(runs, b, split)
+            common = sorted(set(ra) & set(rb))
+            if not common:
+                cells.append("-")
+                continue
+            d = paired_difference([x for s in common for x in ra[s]], [x for s in common for x in rb[s]])
+            rec[split] = {"seeds": common, **d}
+            cells.append(f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] "
+                         f"(seeds {', '.join(map(str, common))})")
+        rows.append(f"| {a} - {b} | " + " | ".join(cells) + " |")
+        out["pairs"][f"{a} - {b}"] = rec
+    return rows, out
