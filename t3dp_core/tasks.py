@@ -27,6 +27,8 @@ import numpy as np
 NUM_TRAIN = 20
 NUM_HELDOUT = 20
 NUM_DEV = 10
+#: The most training specifications a coverage run takes (:meth:`Task.coverage`): the 20 and 20 more.
+MAX_COVERAGE = 40
 
 
 class InstructionError(ValueError):
@@ -146,6 +148,34 @@ class TaskSpec:
         start, so no bias toward the boundary), snapped to distinct grid points, then split alternately in a
         farthest-point order of the sites so both sets interleave over the whole region.
         """
+        grid, _, ids = self._split_grid()
+        return {name: grid[ids[name]].copy() for name in ("train", "heldout", "dev")}
+
+    def coverage(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The training specifications of a coverage run (the paper's Table 3): ``(spec_ids, specs)``, (n,) and
+        (n, dim) [m]. The held-out and dev sets stay those of :meth:`splits`.
+
+        ``n`` <= 20: ``n`` of the 20 training specifications in their farthest-point order (from the one nearest
+        their centroid), so every prefix spreads over the region and coverage 10 is a subset of coverage 20; their
+        spec ids are their indices in ``splits()["train"]``. ``n`` > 20 (at most :data:`MAX_COVERAGE`): the 20, then
+        ``n - 20`` more continuing the farthest-point order over the grid from the 50 specifications of every split
+        (so each sits in one of the largest gaps left, and none is a held-out or dev target), spec ids 20, 21, ...
+        Deterministic. Raises ``ValueError`` for ``n`` outside 1 .. MAX_COVERAGE.
+        """
+        if not 1 <= n <= MAX_COVERAGE:
+            raise ValueError(f"{self.name}: coverage must be 1 .. {MAX_COVERAGE} training specifications, got {n}")
+        grid, scaled, ids = self._split_grid()
+        train = np.asarray(ids["train"])
+        if n <= NUM_TRAIN:
+            order = _fps(scaled[train], n)
+            return np.asarray(order, dtype=np.int64), grid[train[order]].copy()
+        taken = list(ids["train"]) + list(ids["heldout"]) + list(ids["dev"])
+        extra = _continue_fps(scaled, taken, n - NUM_TRAIN)
+        spec_ids = np.arange(n, dtype=np.int64)
+        return spec_ids, np.concatenate([grid[train], grid[extra]]).copy()
+
+    def _split_grid(self) -> tuple[np.ndarray, np.ndarray, dict[str, list[int]]]:
+        """The feasible grid [m], the same scaled to equal weight per axis, and each split's grid indices."""
         grid = self.candidate_grid()
         span = np.asarray(self.spec_high) - np.asarray(self.spec_low)
         scaled = grid / span  # equal weight per axis
@@ -166,12 +196,8 @@ class TaskSpec:
             (heldout if i % 2 == 0 else train).append(chosen[second])
         # dev: farthest-point order continued from the 40 sites, so each dev target lies in one of the largest
         # gaps between training and held-out targets (as far from a training target as held-out ones are).
-        dist = np.min(np.linalg.norm(scaled[:, None] - scaled[train + heldout][None], axis=-1), axis=1)
-        dev: list[int] = []
-        for _ in range(NUM_DEV):
-            dev.append(int(np.argmax(dist)))
-            dist = np.minimum(dist, np.linalg.norm(scaled - scaled[dev[-1]], axis=1))
-        return {"train": grid[train].copy(), "heldout": grid[heldout].copy(), "dev": grid[dev].copy()}
+        dev = _continue_fps(scaled, train + heldout, NUM_DEV)
+        return grid, scaled, {"train": train, "heldout": heldout, "dev": dev}
 
     def start_configurations(self, n: int = NUM_TRAIN, *, seed: int = 0) -> np.ndarray:
         """``n`` reproducible object starts (x, y, yaw) [m, m, rad] around the nominal start."""
@@ -194,14 +220,20 @@ def _nearest_pairs(points: np.ndarray) -> list[tuple[int, int]]:
     return pairs
 
 
+def _continue_fps(points: np.ndarray, taken: list[int], k: int) -> list[int]:
+    """``k`` more indices of ``points`` in farthest-point order from the ``taken`` ones (deterministic)."""
+    dist = np.min(np.linalg.norm(points[:, None] - points[taken][None], axis=-1), axis=1)
+    out: list[int] = []
+    for _ in range(k):
+        out.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[out[-1]], axis=1))
+    return out
+
+
 def _fps(points: np.ndarray, k: int) -> list[int]:
     """Farthest-point order of ``k`` points, starting nearest the centroid (deterministic)."""
-    order = [int(np.argmin(np.linalg.norm(points - points.mean(0), axis=1)))]
-    dist = np.linalg.norm(points - points[order[0]], axis=1)
-    for _ in range(k - 1):
-        order.append(int(np.argmax(dist)))
-        dist = np.minimum(dist, np.linalg.norm(points - points[order[-1]], axis=1))
-    return order
+    start = int(np.argmin(np.linalg.norm(points - points.mean(0), axis=1)))
+    return [start, *_continue_fps(points, [start], k - 1)]
 
 
 TASKS: dict[str, TaskSpec] = {

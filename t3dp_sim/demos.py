@@ -55,6 +55,7 @@ from t3dp_sim.experts import EpisodeRecord, ExpertConfig, ExpertError, plan_expe
 from t3dp_sim.scene import D435I_INTRINSICS, build_scene
 
 __all__ = [
+    "EXTRA_TRAIN_START_SEED",
     "START_SEEDS",
     "STATE_LEAD_NS",
     "DEPTH_PROFILES",
@@ -68,6 +69,8 @@ __all__ = [
 
 #: Seed of ``task.start_configurations(20, seed=...)`` per split: specification i runs from start i.
 START_SEEDS: dict[str, int] = {"train": 0, "heldout": 1, "dev": 3}  # 2: the experiment's probe starts
+#: Start seed of the training specifications beyond the split's 20 (a coverage run's, :func:`split_jobs`).
+EXTRA_TRAIN_START_SEED = 4
 #: The measured joint state is stamped this long before the cloud it goes with [ns] (1 ms).
 STATE_LEAD_NS = 1_000_000
 #: Depth stream profiles: name -> intrinsics [px] of the rendered cloud (see the module docstring).
@@ -99,9 +102,14 @@ class Job:
 REPEAT_SEED_STRIDE = 1000
 
 
-def split_jobs(task_name: str, split: str, *, starts: int = 1) -> list[Job]:
+def split_jobs(task_name: str, split: str, *, starts: int = 1, coverage: int | None = None) -> list[Job]:
     """Specification i of ``split`` paired with start configuration i (:data:`START_SEEDS`), and with
     ``starts - 1`` further starts drawn with the seeds of :data:`REPEAT_SEED_STRIDE`; specification-major order.
+
+    ``coverage`` (``train`` only): the training specifications of :meth:`t3dp_core.tasks.TaskSpec.coverage`
+    instead, in that order. The 20 of the split keep their spec ids and starts (so coverage 10 records exactly
+    10 of the standard training demonstrations); the ones beyond them (spec ids 20, ...) draw their starts with
+    :data:`EXTRA_TRAIN_START_SEED`.
 
     Reach has no object, so its repeats differ only by their episode and sampling seeds.
     """
@@ -109,12 +117,30 @@ def split_jobs(task_name: str, split: str, *, starts: int = 1) -> list[Job]:
         raise DemoError(f"split must be one of {', '.join(START_SEEDS)}, got {split!r}")
     if starts < 1:
         raise DemoError(f"starts must be >= 1, got {starts}")
+    if coverage is not None and split != "train":
+        raise DemoError(f"coverage chooses training specifications: use it with split 'train', not {split!r}")
     task = get_task(task_name)
     specs = task.splits()[split]
-    per_repeat = [task.start_configurations(len(specs), seed=START_SEEDS[split] + REPEAT_SEED_STRIDE * r) if task.object_name else None
-                  for r in range(starts)]
-    return [Job(i, spec.copy(), None if per_repeat[r] is None else per_repeat[r][i].copy(), r)
-            for i, spec in enumerate(specs) for r in range(starts)]
+    if coverage is None:
+        ids, chosen = np.arange(len(specs)), specs
+    else:
+        try:
+            ids, chosen = task.coverage(coverage)
+        except ValueError as exc:
+            raise DemoError(str(exc)) from None
+    extra = max(0, int(ids.max()) + 1 - len(specs))
+
+    def draws(n: int, seed: int) -> list[np.ndarray | None]:
+        return [task.start_configurations(n, seed=seed + REPEAT_SEED_STRIDE * r) if task.object_name and n else None
+                for r in range(starts)]
+
+    own, beyond = draws(len(specs), START_SEEDS[split]), draws(extra, EXTRA_TRAIN_START_SEED)
+
+    def start(i: int, r: int) -> np.ndarray | None:
+        table, row = (own[r], i) if i < len(specs) else (beyond[r], i - len(specs))
+        return None if table is None else table[row].copy()
+
+    return [Job(int(i), spec.copy(), start(int(i), r), r) for i, spec in zip(ids, chosen) for r in range(starts)]
 
 
 def make_env(task_name: str, *, profile: str = "640x480", noise: DepthNoise | None = None, seed: int = 0,
@@ -233,8 +259,10 @@ def record_episode(env: TwinEnv, *, spec, start=None, seed: int = 0, split: str 
 def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bool = False, noise: bool = False,
                  seed: int = 0, episodes: int | None = None, profile: str = "640x480", max_frames: int | None = None,
                  keep_failed: bool = False, overwrite: bool = False, progress: bool = True,
-                 config: ExpertConfig | None = None, starts: int = 1) -> dict[str, Any]:
-    """Run the expert over a split and write ``out/<task>_<split>.zarr`` (and ``out/bags/<task>_<split>_<i:03d>``).
+                 config: ExpertConfig | None = None, starts: int = 1, coverage: int | None = None) -> dict[str, Any]:
+    """Run the expert over a split and write ``out/<task>_<split>.zarr`` (and ``out/bags/<task>_<split>_<i:03d>``);
+    with ``coverage`` N, over that many training specifications (:func:`split_jobs`) into
+    ``out/<task>_train_c<N>.zarr``.
 
     Args:
         task_name: the task; split: ``train`` or ``heldout``; out: output folder (created).
@@ -246,6 +274,8 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
         overwrite: replace an existing dataset / bags of this task and split.
         starts: demonstrations per specification, each from another object start (:func:`split_jobs`); repeat r
             of specification i uses episode seed ``seed + i + REPEAT_SEED_STRIDE * r`` (the evaluator's rule).
+        coverage: record that many training specifications instead of the split's 20 (``split`` must be
+            ``train``; :meth:`t3dp_core.tasks.TaskSpec.coverage`: 1 .. 40).
 
     Returns:
         ``{"task", "split", "episodes", "successes", "expert_success_rate", "kept", "frames", "dataset",
@@ -254,13 +284,15 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
     Raises:
         DemoError: bad arguments, existing output without ``overwrite``, or no episode to keep.
     """
-    jobs = split_jobs(task_name, split, starts=starts)
+    jobs = split_jobs(task_name, split, starts=starts, coverage=coverage)
     if episodes is not None:
+        if coverage is not None:
+            raise DemoError("episodes and coverage both choose specifications: give one")
         if episodes < 1:
             raise DemoError(f"episodes must be >= 1, got {episodes}")
         jobs = [j for j in jobs if j.spec_id < episodes]
     out = Path(out)
-    name = f"{task_name}_{split}"
+    name = f"{task_name}_{split}" + (f"_c{coverage}" if coverage is not None else "")
     dataset_path = out / f"{name}.zarr"
     bag_dir = out / "bags"
     existing = [dataset_path] + (sorted(bag_dir.glob(f"{name}_[0-9][0-9][0-9]*")) if bags else [])
@@ -318,5 +350,5 @@ def record_demos(task_name: str, *, split: str, out: str | os.PathLike, bags: bo
         "task": task_name, "split": split, "episodes": len(jobs), "successes": successes,
         "expert_success_rate": successes / len(jobs), "kept": len(kept), "frames": ds.num_frames,
         "dataset": str(dataset_path), "bags": bag_paths, "failures": failures,
-        "camera": f"{intr.width}x{intr.height}", "noise": noise, "starts": starts,
+        "camera": f"{intr.width}x{intr.height}", "noise": noise, "starts": starts, "coverage": coverage,
     }

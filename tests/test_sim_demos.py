@@ -19,7 +19,7 @@ from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.pointcloud import CloudPreprocessor
 from t3dp_core.robot import JOINT_NAMES, POSITION_LOWER, POSITION_UPPER
 from t3dp_core.tasks import get_task
-from t3dp_sim.demos import DEPTH_PROFILES, STATE_LEAD_NS, DemoError, make_env, record_demos, record_episode, split_jobs
+from t3dp_sim.demos import DEPTH_PROFILES, EXTRA_TRAIN_START_SEED, STATE_LEAD_NS, DemoError, make_env, record_demos, record_episode, split_jobs
 from t3dp_sim.env import TwinEnv
 from t3dp_sim.experts import run_expert
 
@@ -94,6 +94,22 @@ def test_record_episode_matches_run_expert_and_splits_pair_starts():
     np.testing.assert_array_equal(np.stack([j.start for j in jobs if j.repeat == 0]), pill.start_configurations(20, seed=1))
     assert len({tuple(j.start) for j in jobs}) == 60 and all(np.array_equal(j.spec, jobs[3 * j.spec_id].spec) for j in jobs)
     assert len(split_jobs("move_pill_bottle", "dev")) == 10
+    # coverage runs: the 20's jobs keep their spec ids and starts; the ones beyond draw new starts
+    standard = {(j.spec_id, j.repeat): j for j in split_jobs("move_pill_bottle", "train", starts=2)}
+    c10 = split_jobs("move_pill_bottle", "train", starts=2, coverage=10)
+    assert len(c10) == 20 and len({j.spec_id for j in c10}) == 10
+    for j in c10:
+        ref = standard[(j.spec_id, j.repeat)]
+        np.testing.assert_array_equal(j.spec, ref.spec)
+        np.testing.assert_array_equal(j.start, ref.start)
+    c40 = split_jobs("move_pill_bottle", "train", coverage=40)
+    assert [j.spec_id for j in c40] == list(range(40))
+    extra_starts = np.stack([j.start for j in c40[20:]])
+    np.testing.assert_array_equal(extra_starts, pill.start_configurations(20, seed=EXTRA_TRAIN_START_SEED))
+    with pytest.raises(DemoError, match="use it with split 'train'"):
+        split_jobs("move_pill_bottle", "heldout", coverage=10)
+    with pytest.raises(DemoError, match="coverage must be 1 .. 40"):
+        split_jobs("move_pill_bottle", "train", coverage=41)
     with pytest.raises(DemoError, match="starts must be"):
         split_jobs("reach", "dev", starts=0)
     with pytest.raises(DemoError, match="split must be"):
@@ -115,6 +131,14 @@ def test_failed_episodes_are_dropped_unless_kept(tmp_path):
         record_demos("reach", out=tmp_path / "b", bags=True, keep_failed=True, **kw)
     with pytest.raises(DemoError, match="unknown depth profile"):
         make_env("reach", profile="1280x720")
+    cov = record_demos("reach", out=tmp_path / "c", keep_failed=True, coverage=2, split="train", profile="212x120",
+                       max_frames=1, progress=False)  # a coverage run's dataset: its own name, the coverage's spec ids
+    ids, specs = get_task("reach").coverage(2)
+    assert Path(cov["dataset"]).name == "reach_train_c2.zarr" and cov["coverage"] == 2
+    got = DemoDataset(cov["dataset"]).episodes
+    assert [m.spec_id for m in got] == list(ids) and np.allclose([m.spec for m in got], specs)
+    with pytest.raises(DemoError, match="give one"):
+        record_demos("reach", out=tmp_path / "d", coverage=2, **kw)
 
 
 def test_depth_profiles_render_their_intrinsics():

@@ -45,6 +45,34 @@ def test_adding_the_dev_split_left_train_and_heldout_as_the_recorded_results_use
 
 
 @pytest.mark.parametrize("name", list(TASKS))
+def test_coverage_sets_are_nested_spread_and_never_a_held_out_or_dev_target(name):
+    """Coverage runs (paper Table 3): N training specifications with the same held-out set."""
+    task = get_task(name)
+    s = task.splits()
+    train = {tuple(x) for x in s["train"]}
+    others = {tuple(x) for k in ("heldout", "dev") for x in s[k]}
+    ids10, c10 = task.coverage(10)
+    ids20, c20 = task.coverage(20)
+    ids40, c40 = task.coverage(40)
+    np.testing.assert_array_equal(c10, s["train"][ids10])  # spec ids are indices in the training split
+    assert {tuple(x) for x in c20} == train and sorted(ids20) == list(range(20))
+    np.testing.assert_array_equal(c20[:10], c10)  # nested: coverage 10 is a prefix of coverage 20
+    np.testing.assert_array_equal(c40[:20], s["train"])
+    assert list(ids40) == list(range(40)) and len({tuple(x) for x in c40}) == 40
+    assert not ({tuple(x) for x in c40} & others) and all(task.feasible(x) for x in c40)
+
+    def nearest(train_specs: np.ndarray) -> float:  # held-out targets' mean distance to a training one [m]
+        return float(np.linalg.norm(s["heldout"][:, None] - train_specs[None], axis=-1).min(1).mean())
+
+    assert nearest(c40) < nearest(c20) <= nearest(c10)  # more coverage: held-out targets nearer a training one
+    span = np.subtract(task.spec_high, task.spec_low)
+    assert np.all(np.abs(c10.mean(0) - s["train"].mean(0)) < 0.15 * span)  # the 10 spread over the region
+    for bad in (0, 41):
+        with pytest.raises(ValueError, match="coverage must be 1 .. 40"):
+            task.coverage(bad)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
 def test_instruction_round_trip(name):
     task = get_task(name)
     for spec in task.splits()["heldout"]:

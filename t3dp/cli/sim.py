@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--episodes", type=int, default=None, help="only the first N specifications (default all 20)")
     d.add_argument("--starts", type=int, default=1,
                    help="demonstrations per specification, each from another object start (default 1)")
+    d.add_argument("--coverage", type=int, default=None,
+                   help="with --split train: N training specifications (1-40; the paper's coverage runs): N of the "
+                        "20 spread over the region, or the 20 and N-20 more; DIR/<task>_train_cN.zarr")
     d.add_argument("--camera", default="640x480", choices=("640x480", "424x240", "212x120"),
                    help="depth profile of the rendered cloud (212x120: 424x240 + decimation filter 2)")
     d.add_argument("--max-frames", type=int, default=None, help="truncate each episode to N frames (use with --keep-failed)")
@@ -132,7 +135,7 @@ def _demos(args: argparse.Namespace) -> int:
         summary = record_demos(args.task, split=args.split, out=args.out, bags=args.bags, noise=args.noise, seed=args.seed,
                                episodes=args.episodes, profile=args.camera, max_frames=args.max_frames,
                                keep_failed=args.keep_failed, overwrite=args.overwrite, progress=not args.json,
-                               starts=args.starts)
+                               starts=args.starts, coverage=args.coverage)
     except DemoError as exc:
         raise CommandError(str(exc)) from None
     if args.json:
