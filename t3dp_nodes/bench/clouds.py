@@ -23,7 +23,6 @@ Measured (one JSON object)
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -32,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from t3dp_core.paths import FASTDDS_PROFILE
-from t3dp_nodes.bench.discovery import child_env
+from t3dp_nodes.bench.children import bench_domain, child_env, stop_child
 
 TOPIC = "/t3dp/bench/clouds"
 WIDTH, HEIGHT, POINT_STEP = 640, 480, 20  # the D435i's unorganised XYZRGB cloud (docs/robot.md)
@@ -106,7 +105,7 @@ def bench_clouds(*, seconds: float = 10.0, rate_hz: float = 30.0, blocks: int = 
     if seconds <= 0 or not 0 < rate_hz <= 120 or blocks < 1 or warmup < 1:
         raise ValueError(f"need seconds > 0, 0 < rate_hz <= 120, blocks >= 1 and warmup >= 1; got seconds={seconds}, "
                          f"rate_hz={rate_hz}, blocks={blocks}, warmup={warmup}")
-    env = child_env(FASTDDS_PROFILE, 101 + 2 * (os.getpid() % 64))
+    env = child_env(FASTDDS_PROFILE, bench_domain())
     cmd = [sys.executable, "-m", "t3dp_nodes.bench.clouds"]
     pub = subprocess.Popen([*cmd, "publish", str(rate_hz)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                            text=True)
@@ -125,12 +124,7 @@ def bench_clouds(*, seconds: float = 10.0, rate_hz: float = 30.0, blocks: int = 
                                            f"{(ran.stderr or ran.stdout)[-500:]}")
                 runs[allocator].append((int(fields[0]), float(fields[1])))
     finally:
-        pub.terminate()
-        try:
-            pub.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pub.kill()
-            pub.wait()
+        stop_child(pub)
 
     def per_cloud(allocator: str) -> list[float]:
         return [round(cpu * 1e3 / n, 3) for n, cpu in runs[allocator]]

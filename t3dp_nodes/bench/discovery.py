@@ -22,7 +22,6 @@ Measured (one JSON object)
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from t3dp_core.paths import FASTDDS_PROFILE
+from t3dp_nodes.bench.children import bench_domain, child_env, stop_child
 
 TOPIC = "/t3dp/bench/discovery"
 
@@ -78,13 +78,6 @@ def baseline_profile(profile: Path, out: Path) -> Path:
     return out
 
 
-def child_env(profile: Path, domain: int) -> dict[str, str]:
-    """The environment of a bench child process: Fast DDS ``profile``, ``ROS_DOMAIN_ID`` ``domain``, localhost only."""
-    env = {k: v for k, v in os.environ.items() if k not in ("FASTDDS_DEFAULT_PROFILES_FILE",)}
-    return {**env, "FASTRTPS_DEFAULT_PROFILES_FILE": str(profile), "ROS_DOMAIN_ID": str(domain),
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-
-
 def _join_times(profile: Path, *, tries: int, domain: int, timeout_s: float) -> list[float]:
     env = child_env(profile, domain)
     cmd = [sys.executable, "-m", "t3dp_nodes.bench.discovery"]
@@ -104,12 +97,7 @@ def _join_times(profile: Path, *, tries: int, domain: int, timeout_s: float) -> 
             out.append(float(line))
         return out
     finally:
-        pub.terminate()
-        try:
-            pub.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pub.kill()
-            pub.wait()
+        stop_child(pub)
 
 
 def bench_discovery(*, tries: int = 8, profile: str | Path | None = None, timeout_s: float = 20.0) -> dict[str, Any]:
@@ -119,7 +107,7 @@ def bench_discovery(*, tries: int = 8, profile: str | Path | None = None, timeou
     profile = Path(profile) if profile is not None else FASTDDS_PROFILE
     if not profile.is_file():
         raise ValueError(f"Fast DDS profile not found: {profile}")
-    domain = 101 + 2 * (os.getpid() % 64)  # 101 .. 229 and the next: above the tests' 1 .. 100, within DDS's 232
+    domain = bench_domain()
     with tempfile.TemporaryDirectory(prefix="t3dp_discovery_") as tmp:
         base = baseline_profile(profile, Path(tmp) / "baseline.xml")
         join = _join_times(profile, tries=tries, domain=domain, timeout_s=timeout_s)
@@ -146,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-__all__ = ["BenchDiscoveryError", "baseline_profile", "bench_discovery", "child_env"]
+__all__ = ["BenchDiscoveryError", "baseline_profile", "bench_discovery"]
 
 if __name__ == "__main__":
     sys.exit(main())
