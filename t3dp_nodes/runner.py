@@ -6,7 +6,8 @@
   live from activate to deactivate: perception and the policy.
 - :func:`make_executor`: the executor the nodes run under (single-threaded unless asked).
 - :func:`run_node`: ``main()`` of every node: the node allocator settings (:data:`t3dp_core.runtime.NODE`: a
-  camera cloud's buffers reuse heap blocks instead of page-faulting fresh memory), init, build, (configure + activate a lifecycle node unless
+  camera cloud's buffers reuse heap blocks instead of page-faulting fresh memory, and free memory is released every
+  5 s: :func:`release_memory_periodically`), init, build, (configure + activate a lifecycle node unless
   ``autostart`` is false), spin until Ctrl-C / external shutdown, tear down. Exit code 1 when it cannot start.
 - :data:`EXIT_HOOKS`: called when :func:`run_node` ends, before the node is destroyed (``t3dp up``'s child
   entry, :mod:`t3dp_nodes.supervisor`, writes the node's exit report with one).
@@ -23,7 +24,7 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.node import Node
 
-from t3dp_core.runtime import NODE, tune_allocator
+from t3dp_core.runtime import NODE, AllocatorSettings, release_free_memory, tune_allocator
 from t3dp_nodes.coalesce import LatestWorker
 
 
@@ -116,6 +117,16 @@ def make_executor(threads: int = 1, *, context=None):
     return MultiThreadedExecutor(num_threads=threads, context=context) if threads > 1 else SingleThreadedExecutor(context=context)
 
 
+def release_memory_periodically(node: Node, settings: AllocatorSettings = NODE) -> Any:
+    """A timer on ``node`` (steady clock: it runs also while ``/clock`` is paused) that calls
+    :func:`t3dp_core.runtime.release_free_memory` every ``settings.release_period_s``; None when that is None."""
+    if settings.release_period_s is None:
+        return None
+    from rclpy.clock import Clock, ClockType
+
+    return node.create_timer(settings.release_period_s, release_free_memory, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
 #: ``hook(node, exit_code)`` for each entry, when :func:`run_node` ends: after the executor stopped and before the
 #: node is destroyed (``node`` is None when it could not be made). A hook's exception is printed, never raised.
 EXIT_HOOKS: list[Callable[[Node | None, int], None]] = []
@@ -175,6 +186,7 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
     if not rclpy.ok():
         return _clean_stop(node)
     try:
+        release_memory_periodically(node)
         executor = make_executor(threads)
         executor.add_node(node)
     except KeyboardInterrupt:

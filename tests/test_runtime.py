@@ -47,6 +47,28 @@ def test_node_settings_let_cloud_sized_buffers_reuse_memory_instead_of_faulting_
     assert node < 30 * pages_per_cloud / 50, f"NODE should reuse the heap blocks: {node} faults vs {default} by default"
 
 
+_PEAK = textwrap.dedent("""
+    import numpy as np
+    from t3dp_core.runtime import NODE, release_free_memory, tune_allocator
+    def rss_mb():
+        return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+    assert tune_allocator(NODE)
+    base = rss_mb()
+    clouds = [np.ones(640 * 480 * 20, np.uint8) for _ in range(8)]  # a moment with 8 clouds alive (49 MB)
+    del clouds
+    kept = rss_mb() - base
+    release_free_memory()
+    print(kept, rss_mb() - base)
+""")
+
+
+def test_a_moment_with_many_clouds_alive_does_not_stay_in_a_nodes_memory_after_the_release():
+    out = subprocess.run([sys.executable, "-c", _PEAK], capture_output=True, text=True, timeout=120, check=True)
+    kept, after = map(float, out.stdout.split())
+    assert kept > 40, f"NODE keeps freed blocks for reuse (below its 64 MB trim threshold), kept {kept:.1f} MB"
+    assert after < 5, f"release_free_memory should hand them back, {after:.1f} MB still resident"
+
+
 def test_every_node_process_runs_with_the_node_settings_also_when_it_cannot_start():
     code = ("from t3dp_nodes.runner import run_node; from t3dp_core.runtime import applied_allocator, NODE; "
             "rc = run_node(lambda: None, name='probe', args=['--ros-args', '--params-file', '/nonexistent.yaml']); "

@@ -9,7 +9,7 @@ What runs
     Subscriber processes take it as perception does (one rclpy node, a SingleThreadedExecutor, the sensor-data
     subscription; the callback does nothing else), ``blocks`` times each, alternating: one with the node
     allocator settings every t3dp node runs with (:data:`t3dp_core.runtime.NODE`, applied by
-    :func:`t3dp_nodes.runner.run_node`) and, as the baseline, one with glibc's defaults. Each subscriber reports
+    :func:`t3dp_nodes.runner.run_node`, with its periodic release of free memory) and, as the baseline, one with glibc's defaults. Each subscriber reports
     its process CPU time per cloud over ``seconds`` after its first ``warmup`` clouds. Every process runs with the
     shipped Fast DDS profile, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a domain of its own (as
     ``t3dp bench discovery``).
@@ -85,6 +85,10 @@ def _subscribe(allocator: str, seconds: float, warmup: int, timeout_s: float) ->
     node = rclpy.create_node(f"bench_clouds_sub_{allocator}")
     taken = [0]
     node.create_subscription(PointCloud2, TOPIC, lambda _msg: taken.__setitem__(0, taken[0] + 1), qos.SENSOR_DATA)
+    if allocator == "node":
+        from t3dp_nodes.runner import release_memory_periodically
+
+        release_memory_periodically(node)  # as run_node does
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     t0 = time.monotonic()
