@@ -17,7 +17,9 @@ What runs
 Measured (one JSON object)
     ``cpu_ms_per_cloud`` / ``baseline_cpu_ms_per_cloud``: the median over blocks [ms of CPU per cloud taken];
     ``cpu_percent`` / ``baseline_cpu_percent``: of one core at ``rate_hz``; ``speedup`` = baseline / node; the
-    blocks' values and clouds taken. The clouds perception throttles (two of three at 30 Hz) are taken too, so this
+    worst block of each (``max_cpu_ms_per_cloud``, ``baseline_max_cpu_ms_per_cloud``, ``speedup_max``: glibc's
+    default is bimodal, :mod:`t3dp_core.runtime`, so the worst block is what a node may be stuck with); the blocks'
+    values and clouds taken. The clouds perception throttles (two of three at 30 Hz) are taken too, so this
     is a cost per camera frame, not per observation.
 """
 
@@ -134,10 +136,13 @@ def bench_clouds(*, seconds: float = 10.0, rate_hz: float = 30.0, blocks: int = 
         return [round(cpu * 1e3 / n, 3) for n, cpu in runs[allocator]]
 
     node_ms, base_ms = float(np.median(per_cloud("node"))), float(np.median(per_cloud("default")))
+    node_max, base_max = max(per_cloud("node")), max(per_cloud("default"))
     return {"bench": "clouds", "cloud_bytes": WIDTH * HEIGHT * POINT_STEP, "rate_hz": rate_hz, "seconds": seconds,
             "blocks": blocks, "cpu_ms_per_cloud": round(node_ms, 3), "baseline_cpu_ms_per_cloud": round(base_ms, 3),
             "cpu_percent": round(node_ms * rate_hz / 10, 1), "baseline_cpu_percent": round(base_ms * rate_hz / 10, 1),
             "speedup": round(base_ms / node_ms, 2) if node_ms > 0 else None,
+            "max_cpu_ms_per_cloud": node_max, "baseline_max_cpu_ms_per_cloud": base_max,
+            "speedup_max": round(base_max / node_max, 2) if node_max > 0 else None,
             "blocks_cpu_ms_per_cloud": per_cloud("node"), "baseline_blocks_cpu_ms_per_cloud": per_cloud("default"),
             "clouds_taken": [n for n, _ in runs["node"]], "baseline_clouds_taken": [n for n, _ in runs["default"]],
             "allocator": "t3dp_core.runtime.NODE", "baseline": "glibc defaults", "fastdds_profile": str(FASTDDS_PROFILE)}
