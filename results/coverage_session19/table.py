@@ -2,11 +2,10 @@
 the oracle and `fine_num` trained on 10 of the 20 training specifications (`TaskSpec.coverage(10)`, the same
 demonstrations as the 20's), on the same held-out set; coverage 20 is session 17's seed-0 runs. Run from this
 folder (t3dp_core.analysis.tables)."""
-import json
 import sys
 from pathlib import Path
 
-from t3dp_core.analysis.tables import seed_table
+from t3dp_core.analysis.tables import print_seed_table
 
 HERE = Path(__file__).resolve().parent
 S17 = HERE.parent / "move_pill_bottle_session17"
@@ -21,10 +20,5 @@ PAIRS = [("oracle (spec), coverage 20", "oracle (spec), coverage 10"), ("fine_nu
          ("oracle (spec), coverage 10", "fine_num, coverage 10")]
 
 
-def main() -> None:
-    rows, out = seed_table(RUNS, PAIRS)
-    print("\n".join(rows) if "--markdown" in sys.argv else json.dumps(out, indent=1, default=float))
-
-
 if __name__ == "__main__":
-    main()
+    print_seed_table(RUNS, PAIRS, markdown="--markdown" in sys.argv)

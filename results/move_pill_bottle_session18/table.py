@@ -2,11 +2,10 @@
 pooled over the seeds it has, dev and held-out, with 95 % intervals; then the paired differences the docs report
 (pooled over the seeds both sides have; each specification's success over its 3 starts x the seeds, bootstrap
 over specifications: t3dp_core.analysis.stats). Run from this folder; it reads the sessions' result files."""
-import json
 import sys
 from pathlib import Path
 
-from t3dp_core.analysis.tables import seed_table
+from t3dp_core.analysis.tables import print_seed_table
 
 HERE = Path(__file__).resolve().parent
 R = HERE.parent
@@ -26,10 +25,5 @@ PAIRS = [("oracle (spec)", "fine_num"), ("fine_num", "fine (T3DP)"), ("fine_num"
          ("global_num", "global (T2DA)"), ("fine (T3DP)", "global (T2DA)"), ("global (T2DA)", "raw")]
 
 
-def main() -> None:
-    rows, out = seed_table(RUNS, PAIRS)
-    print("\n".join(rows) if "--markdown" in sys.argv else json.dumps(out, indent=1, default=float))
-
-
 if __name__ == "__main__":
-    main()
+    print_seed_table(RUNS, PAIRS, markdown="--markdown" in sys.argv)

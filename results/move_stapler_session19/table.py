@@ -1,11 +1,10 @@
 """python table.py [--markdown]: move_stapler at the state-floor recipe (seed 0): the oracle, `fine_num`, the paper's
 `fine` and `global`, dev and held-out with 95 % intervals, then the paired differences the docs report; session
 15's two move_stapler bundles without the floor beside them. Run from this folder (t3dp_core.analysis.tables)."""
-import json
 import sys
 from pathlib import Path
 
-from t3dp_core.analysis.tables import seed_table
+from t3dp_core.analysis.tables import print_seed_table
 
 HERE = Path(__file__).resolve().parent
 S15 = HERE.parent / "move_pill_bottle_session15"
@@ -22,10 +21,5 @@ PAIRS = [("oracle (spec)", "fine_num"), ("oracle (spec)", "fine (T3DP)"), ("fine
          ("fine_num", "global (T2DA)"), ("fine (T3DP)", "global (T2DA)"), ("fine_num", "fine_num, no floor (session 15)")]
 
 
-def main() -> None:
-    rows, out = seed_table(RUNS, PAIRS)
-    print("\n".join(rows) if "--markdown" in sys.argv else json.dumps(out, indent=1, default=float))
-
-
 if __name__ == "__main__":
-    main()
+    print_seed_table(RUNS, PAIRS, markdown="--markdown" in sys.argv)

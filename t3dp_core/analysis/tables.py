@@ -1,13 +1,13 @@
 """Results tables over training seeds: success per variant (per seed and pooled) and paired differences.
 
     rows, data = seed_table(runs, pairs)      # runs: variant -> seed -> file stem; pairs: (A, B) variants
-    print("\\n".join(rows))                   # markdown
+    print_seed_table(runs, pairs, markdown=True)   # what a results/*/table.py prints (JSON without markdown)
 
 A stem names two evaluation files, ``<stem>_dev.json`` and ``<stem>_heldout.json`` (``t3dp sim eval --json``);
 a missing file is a seed that split does not have. Success carries its 95 % interval, a difference is paired per
 specification and pooled over the seeds both variants have (:mod:`t3dp_core.analysis.stats`: each
 specification's success over its starts x seeds, bootstrap over specifications). The ``results/*/table.py``
-scripts name their runs and call this.
+scripts name their runs and call :func:`print_seed_table`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 
 from t3dp_core.analysis.stats import paired_difference, success_interval
 
-__all__ = ["SPLITS", "episodes", "seed_table"]
+__all__ = ["SPLITS", "episodes", "print_seed_table", "seed_table"]
 
 SPLITS = ("dev", "heldout")
 
@@ -71,3 +71,10 @@ def seed_table(runs: Mapping[str, Mapping[int, str | Path]], pairs: Sequence[tup
         rows.append(f"| {a} - {b} | " + " | ".join(cells) + " |")
         out["pairs"][f"{a} - {b}"] = rec
     return rows, out
+
+
+def print_seed_table(runs: Mapping[str, Mapping[int, str | Path]], pairs: Sequence[tuple[str, str]], *,
+                     markdown: bool) -> None:
+    """Print :func:`seed_table`'s markdown rows, or its numbers as indented JSON."""
+    rows, out = seed_table(runs, pairs)
+    print("\n".join(rows) if markdown else json.dumps(out, indent=1, default=float))
