@@ -457,6 +457,7 @@ def record_command(out: str, *, topics: Sequence[str], duration_s: float = 0.0,
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from t3dp_core.runtime import NODE, tune_allocator
+    from t3dp_nodes.runner import release_memory_periodically
     from t3dp_nodes.transport import use_shm_profile
 
     use_shm_profile()
@@ -464,6 +465,7 @@ def record_command(out: str, *, topics: Sequence[str], duration_s: float = 0.0,
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("t3dp_bag_recorder", context=ctx)
+    release_memory_periodically(node)  # NODE's release, as run_node does: the recorder takes every camera cloud
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     recorder = None
