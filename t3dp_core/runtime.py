@@ -12,16 +12,17 @@ zero-filled page by page. Two paths allocate such blocks all the time:
   B x 2 x 512 points): every step page-faulted and zero-filled hundreds of MB, a third of the step on the 2-core
   dev VM. :data:`TRAINING` keeps them on the heap: 1.4-1.5x stage III samples/s at batch 32 there
   (``t3dp bench train``). The cost: the process keeps up to ~1 GB of freed memory mapped.
-- A node taking a 640 x 480 camera cloud (4.9 MB of CDR) goes through three such buffers (the DDS sample, the C
-  message, the Python message) for every cloud, also for the two of three clouds perception then throttles.
-  With glibc's defaults the cost is bimodal: its dynamic mmap threshold rises to the size of the last mmapped
-  block freed, and whether that covers all three buffers depends on the order they were freed in. Measured on the
-  2-core machine, a 30 Hz publisher in another process: 13-18 ms of CPU per cloud taken when it does not (35 % of a
-  core), ~4.3 ms when it does; 3.6-5.2 ms with :data:`NODE` every time (``t3dp bench clouds`` prints every block). What a node keeps is bounded twice:
-  at most 64 MB of freed heap top (a dozen clouds), and every ``release_period_s`` (5 s) the free memory of every
-  arena is handed back (:func:`release_free_memory`), so a moment with more clouds alive than usual does not stay
-  in the node's resident memory (a 10-minute soak showed perception's RSS stepping up by two clouds, 12 MB, and
-  staying there, without it). Re-faulting the few blocks in use once per 5 s costs nothing measurable.
+- A node taking a 640 x 480 camera cloud (4.9-6.1 MB of CDR: the twin's, the D435i's) goes through three such
+  buffers (the DDS sample, the C message, the Python message) for every cloud, also for the two of three clouds
+  perception then throttles. With glibc's defaults the cost is bimodal: its dynamic mmap threshold rises to the
+  size of the last mmapped block freed, and whether that covers all three buffers depends on the order they were
+  freed in. Measured on the 2-core machine, a 30 Hz publisher in another process: 13-26 ms of CPU per cloud taken
+  when it does not (35 % of a core and more), ~4-6 ms when it does; 3.6-6.6 ms with :data:`NODE` every time
+  (``t3dp bench clouds`` prints every block). What a node keeps is bounded twice: at most 64 MB of freed heap top
+  (a dozen clouds), and every ``release_period_s`` (5 s) the free memory of every arena is handed back
+  (:func:`release_free_memory`), so a moment with more clouds alive than usual does not stay in the node's
+  resident memory (a 10-minute soak showed perception's RSS stepping up by two clouds, 12 MB, and staying there,
+  without it). Re-faulting the few blocks in use once per 5 s costs nothing measurable.
 
 No third-party allocator is needed (jemalloc via LD_PRELOAD measured slower for training, and needs a re-exec).
 """
@@ -81,7 +82,7 @@ def applied_allocator() -> AllocatorSettings | None:
     return _applied
 
 
-@functools.lru_cache(maxsize=1)
+@functools.cache
 def _libc() -> ctypes.CDLL | None:
     if not sys.platform.startswith("linux"):
         return None
@@ -100,7 +101,8 @@ def release_free_memory() -> bool:
 
 def tune_allocator(settings: AllocatorSettings = TRAINING) -> bool:
     """Set glibc's malloc thresholds to ``settings`` (the module docstring says why); False, and nothing done,
-    off glibc. Calling it again with the same settings does nothing; with others, the later ones win."""
+    off glibc. Calling it again with the same settings does nothing; with others, the later ones win (a ``top_pad``
+    of None leaves the value in force, which is glibc's default unless an earlier call set one)."""
     global _applied
     if _applied == settings:
         return True

@@ -726,7 +726,7 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
                         stop: threading.Event | None) -> GraphResult:
     """``--single-process``: every node in this process, one rclpy context + executor (debugging)."""
     use_shm_profile()
-    tune_allocator(NODE)  # as run_node does in each node's own process
+    tune_allocator(NODE)  # run_node's thresholds (not its periodic release: this mode is for debugging)
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter

@@ -9,8 +9,9 @@ What runs
     Subscriber processes take it as perception does (one rclpy node, a SingleThreadedExecutor, the sensor-data
     subscription; the callback does nothing else), ``blocks`` times each, alternating: one with the node
     allocator settings every t3dp node runs with (:data:`t3dp_core.runtime.NODE`, applied by
-    :func:`t3dp_nodes.runner.run_node`, with its periodic release of free memory) and, as the baseline, one with glibc's defaults. Each subscriber reports
-    its process CPU time per cloud over ``seconds`` after its first ``warmup`` clouds. Every process runs with the
+    :func:`t3dp_nodes.runner.run_node`, with its periodic release of free memory) and, as the baseline, one with
+    glibc's defaults. Each subscriber reports its process CPU time per cloud over ``seconds`` after its first
+    ``warmup`` clouds. Every process runs with the
     shipped Fast DDS profile, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a domain of its own (as
     ``t3dp bench discovery``).
 
