@@ -47,7 +47,7 @@ import numpy as np
 from tqdm import tqdm
 
 from t3dp_core.data import DemoDataset, DemoWriter, Episode
-from t3dp_core.pointcloud.synthetic import Intrinsics
+from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
 from t3dp_core.tasks import get_task
 from t3dp_sim.camera import DepthCamera, DepthNoise
 from t3dp_sim.env import CONTROL_PERIOD_S, TwinEnv
@@ -63,6 +63,7 @@ __all__ = [
     "Job",
     "split_jobs",
     "make_env",
+    "profile_camera",
     "record_episode",
     "record_demos",
 ]
@@ -73,12 +74,6 @@ START_SEEDS: dict[str, int] = {"train": 0, "heldout": 1, "dev": 3}  # 2: the exp
 EXTRA_TRAIN_START_SEED = 4
 #: The measured joint state is stamped this long before the cloud it goes with [ns] (1 ms).
 STATE_LEAD_NS = 1_000_000
-#: Depth stream profiles: name -> intrinsics [px] of the rendered cloud (see the module docstring).
-DEPTH_PROFILES: dict[str, Intrinsics] = {
-    "640x480": D435I_INTRINSICS,
-    "424x240": Intrinsics(width=424, height=240, fx=213.0, fy=213.0, cx=211.5, cy=119.5),
-    "212x120": Intrinsics(width=212, height=120, fx=106.5, fy=106.5, cx=105.5, cy=59.5),
-}
 
 
 class DemoError(ValueError):
@@ -156,19 +151,35 @@ def make_env(task_name: str, *, profile: str = "640x480", noise: DepthNoise | No
     if profile not in DEPTH_PROFILES:
         raise DemoError(f"unknown depth profile {profile!r}; choose from {', '.join(DEPTH_PROFILES)}")
     env = TwinEnv(task_name, camera_noise=noise, seed=seed, max_steps=max_steps, control_period_s=control_period_s)
-    intr = DEPTH_PROFILES[profile]
-    if intr != D435I_INTRINSICS:
-        model = build_scene(task_name, intrinsics=intr)
-        m0 = env.model
-        same = (model.nq, model.nv, model.nbody, model.ngeom, model.ncam, model.nsite) == (
-            m0.nq, m0.nv, m0.nbody, m0.ngeom, m0.ncam, m0.nsite)
-        if not same:  # build_scene only changes the camera; anything else is a bug
+    if DEPTH_PROFILES[profile] != D435I_INTRINSICS:
+        try:
+            camera = profile_camera(env, profile, noise=noise, seed=seed)
+        except DemoError:
             env.close()
-            raise DemoError(f"the {profile} scene differs from the env's scene beyond the camera")
+            raise
         assert env.camera is not None
         env.camera.close()
-        env.camera = DepthCamera(model, env.data, width=intr.width, height=intr.height, noise=noise, seed=seed)
+        env.camera = camera
     return env
+
+
+def profile_camera(env: TwinEnv, profile: str, *, noise: DepthNoise | None = None, seed: int = 0) -> DepthCamera:
+    """A :class:`DepthCamera` that renders ``env``'s physics state with the depth ``profile``'s intrinsics
+    (:data:`DEPTH_PROFILES`): a copy of the env's scene whose camera carries them (same extrinsic, bodies, geoms).
+
+    Raises:
+        DemoError: unknown profile, or a scene that differs from the env's beyond the camera (a bug).
+    """
+    if profile not in DEPTH_PROFILES:
+        raise DemoError(f"unknown depth profile {profile!r}; choose from {', '.join(DEPTH_PROFILES)}")
+    intr = DEPTH_PROFILES[profile]
+    if intr == D435I_INTRINSICS:
+        return DepthCamera(env.model, env.data, width=intr.width, height=intr.height, noise=noise, seed=seed)
+    model, m0 = build_scene(env.task_name, intrinsics=intr), env.model
+    if (model.nq, model.nv, model.nbody, model.ngeom, model.ncam, model.nsite) != (
+            m0.nq, m0.nv, m0.nbody, m0.ngeom, m0.ncam, m0.nsite):  # build_scene only changes the camera
+        raise DemoError(f"the {profile} scene differs from the env's scene beyond the camera")
+    return DepthCamera(model, env.data, width=intr.width, height=intr.height, noise=noise, seed=seed)
 
 
 def _episode_from(rec: EpisodeRecord, *, split: str, spec_id: int, source: str, extra: dict[str, Any]) -> Episode:

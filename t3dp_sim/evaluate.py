@@ -57,7 +57,7 @@ from t3dp_core.deploy.planner import InferenceError, PlannerConfig
 from t3dp_core.observation import Observation as PolicyObservation
 from t3dp_core.pointcloud import decode_xyz
 from t3dp_core.tasks import get_task
-from t3dp_sim.demos import REPEAT_SEED_STRIDE, START_SEEDS, Job, split_jobs
+from t3dp_sim.demos import DEPTH_PROFILES, REPEAT_SEED_STRIDE, START_SEEDS, Job, make_env, split_jobs
 from t3dp_sim.env import OUTCOMES, SETTLE_STEPS, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
 
@@ -188,8 +188,9 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
     return entry
 
 
-def _open_env(bundle: PolicyBundle, task: str, *, seed: int, max_steps: int | None, render_every_step: bool) -> tuple[TwinEnv, bool]:
-    env = TwinEnv(task, control_period_s=bundle.control_period_s, seed=seed, max_steps=max_steps)
+def _open_env(bundle: PolicyBundle, task: str, *, seed: int, max_steps: int | None, render_every_step: bool,
+              camera: str) -> tuple[TwinEnv, bool]:
+    env = make_env(task, profile=camera, seed=seed, max_steps=max_steps, control_period_s=bundle.control_period_s)
     skip_unread = not render_every_step and env.camera is not None and env.camera.noise is None
     return env, skip_unread
 
@@ -204,7 +205,8 @@ def _worker_init(bundle_path: str, task: str, kw: dict[str, Any]) -> None:
     torch.set_num_threads(1)  # one core per worker: workers share the machine's cores
     bundle = PolicyBundle.load(bundle_path, inference=kw["inference"])
     bundle.warm_up()  # one-off costs (the trace) before the first episode, not in its latencies
-    env, skip_unread = _open_env(bundle, task, seed=kw["seed"], max_steps=kw["max_steps"], render_every_step=kw["render_every_step"])
+    env, skip_unread = _open_env(bundle, task, seed=kw["seed"], max_steps=kw["max_steps"], render_every_step=kw["render_every_step"],
+                                 camera=kw["camera"])
     _WORKER.update(bundle=bundle, env=env, skip_unread=skip_unread, task_spec=get_task(task), kw=kw)
 
 
@@ -221,7 +223,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
                     settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False,
                     planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
-                    latency_steps: int = ROBOT_LATENCY_STEPS) -> dict[str, Any]:
+                    latency_steps: int = ROBOT_LATENCY_STEPS, camera: str = "640x480") -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -247,20 +249,23 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         latency_steps: each chunk reaches the bridge this many control periods after its observation, as the
             graph's camera-to-chunk latency makes it on the robot (:class:`ExecutionLoop`; default
             :data:`ROBOT_LATENCY_STEPS`); 0 = at once.
+        camera: the D435i depth profile the twin renders (:data:`t3dp_sim.demos.DEPTH_PROFILES`; default the
+            640x480 the demonstrations are recorded with): to check that a bundle keeps its success at the
+            profile the robot's camera runs.
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
         "mean_final_error_cm", "mean_episode_length", "per_spec": [{"spec_id", "repeat", "spec", "instruction",
         "success", "final_error_cm", "length", "outcome", "first_place_error_cm", "error"?}], "policy_ms_p50",
         "policy_ms_p90", "policy_calls", "errors", "outcomes", "first_placement", "start_seed", "max_steps",
-        "bundle", "fingerprint"}``; ``first_place_error_cm`` is where the object first came to rest after a lift
+        "bundle", "fingerprint", "camera"}``; ``first_place_error_cm`` is where the object first came to rest after a lift
         (None: never placed; :class:`PlacementWatch`), ``first_placement`` its summary; final errors in cm, lengths in control
         steps, latency in ms (``bundle.predict`` wall time on this machine); ``success_ci95`` is the
         specification-bootstrap interval of :func:`t3dp_core.analysis.stats.success_interval`.
 
     Raises:
         EvaluationError: a bundle for another task (with ``check_task``), ``episodes``/``starts``/``workers``
-            < 1, a recording with several workers, bad step limits.
+            < 1, a recording with several workers, bad step limits, an unknown camera profile.
         ValueError: the bundle does not take the twin's observations (propagated from ``predict``).
     """
     from t3dp_core.analysis.stats import success_interval
@@ -275,6 +280,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         raise EvaluationError(f"settle_steps must be >= 1, got {settle_steps}")
     if starts < 1 or workers < 1:
         raise EvaluationError(f"starts and workers must be >= 1, got {starts} and {workers}")
+    if camera not in DEPTH_PROFILES:
+        raise EvaluationError(f"unknown camera profile {camera!r}; choose from {', '.join(DEPTH_PROFILES)}")
     if record is not None and workers > 1:
         raise EvaluationError("a Rerun recording needs workers=1 (episodes follow each other on one timeline)")
     jobs = split_jobs(task, split, starts=starts)
@@ -302,7 +309,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
             from concurrent.futures import ProcessPoolExecutor
 
             kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
-                  "planner": planner, "bridge": bridge, "latency_steps": latency_steps, "inference": bundle.inference}
+                  "planner": planner, "bridge": bridge, "latency_steps": latency_steps, "inference": bundle.inference,
+                  "camera": camera}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
                 for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):
@@ -310,7 +318,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     done(entry)
         else:
             bundle.warm_up()
-            env, skip_unread = _open_env(bundle, task, seed=seed, max_steps=max_steps, render_every_step=render_every_step)
+            env, skip_unread = _open_env(bundle, task, seed=seed, max_steps=max_steps, render_every_step=render_every_step,
+                                         camera=camera)
             with env:
                 period_ns = int(round(env.control_period_s * 1e9))
                 offset_ns = 0
@@ -353,6 +362,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                       "latency_steps": int(latency_steps)},
         "bundle": str(bundle.path),
         "fingerprint": bundle.fingerprint,
+        "camera": camera,
     }
 
 

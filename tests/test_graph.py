@@ -598,6 +598,20 @@ def test_bench_graph_runs_perception_and_the_policy_as_t3dp_up_does(bundles):
     assert out["throttled_clouds"] >= 0.4 * out["clouds_played"] and out["perception_clouds"] <= 0.5 * out["clouds_played"], out
 
 
+def test_the_bench_bag_carries_the_camera_profile_asked_for(tmp_path):
+    """``t3dp bench graph --camera 424x240`` replays the clouds of that depth profile (2.0 MB, not 6.1 MB)."""
+    from t3dp_core.bags import read_messages
+
+    widths = {}
+    for camera in ("640x480", "424x240"):
+        bag = write_twin_bag(tmp_path / camera, task="reach", frames=2, joint_states_per_frame=1, camera=camera)
+        widths[camera] = [m.width * m.height for _, _, m in read_messages(bag, topics=(graph.CLOUD,))]
+    assert len(widths["424x240"]) == 2 and all(0.5 * 424 * 240 < n <= 424 * 240 for n in widths["424x240"]), widths
+    assert all(n > 424 * 240 for n in widths["640x480"]), widths
+    with pytest.raises(ValueError, match="unknown depth profile"):
+        write_twin_bag(tmp_path / "bad", frames=2, camera="1280x720")
+
+
 # ------------------------------------------------------------------------------------------------ config + ament
 def _node_params() -> dict[str, tuple]:
     from t3dp_nodes import bridge_node, language_node, perception_node, policy_node, twin_node, viz_node

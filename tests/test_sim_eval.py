@@ -148,6 +148,28 @@ def test_eval_cli_json(bundle_path, capsys):
     assert "trained on 'reach'" in capsys.readouterr().err
 
 
+def test_the_twin_renders_the_camera_profile_asked_for(bundle_path, monkeypatch):
+    """``t3dp sim eval --camera 424x240``: the episodes see that depth profile's clouds (to check a bundle at the
+    profile the robot's camera runs), and the report says which; an unknown profile is refused by name."""
+    from t3dp_sim import evaluate
+
+    seen: list[tuple[int, int]] = []
+    real = evaluate.make_env
+
+    def spy(*args, **kwargs):
+        env = real(*args, **kwargs)
+        seen.append((env.camera.intrinsics.width, env.camera.intrinsics.height))
+        return env
+
+    monkeypatch.setattr(evaluate, "make_env", spy)
+    report = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, camera="424x240", progress=False)
+    assert report["camera"] == "424x240" and seen == [(424, 240)] and report["policy_calls"] >= 1
+    default = evaluate_bundle(bundle_path, task="reach", split="dev", episodes=1, max_steps=8, progress=False)
+    assert default["camera"] == "640x480" and seen[-1] == (640, 480)
+    with pytest.raises(EvaluationError, match="unknown camera profile '1280x720'"):
+        evaluate_bundle(bundle_path, task="reach", episodes=1, camera="1280x720", progress=False)
+
+
 def test_execution_settings_other_than_the_robots_can_be_compared(bundle_path):
     """For choices on dev: another replan period changes how often the planner plans, and the report says which
     settings ran (the robot's defaults unless given)."""

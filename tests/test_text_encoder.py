@@ -331,6 +331,34 @@ def test_onnx_embedding_is_the_eager_one_within_rounding_and_follows_new_weights
     torch.testing.assert_close(after, _embed_with(enc, "eager", SHORT), atol=1e-5, rtol=1e-5)
 
 
+def test_one_instruction_skips_the_batch_path_and_keeps_its_embedding(minilm_lora: TextEncoder,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The language node's call (one instruction, ONNX Runtime) goes straight from the tokenizer's backend to
+    the export and pools in NumPy: the batch tokenizer is not called, the embedding (projected or not) is the
+    eager one within rounding; a batch, and an instruction truncated at max_length, take the full path."""
+    enc = minilm_lora
+    enc.inference = "onnx"
+    expected = {p: enc.embed([SHORT], projected=p) for p in (True, False)}  # export made here
+
+    def no_batch_path(texts):
+        raise AssertionError("the single-instruction ONNX path went through tokenize()")
+
+    monkeypatch.setattr(enc, "tokenize", no_batch_path)
+    for projected in (True, False):
+        out = enc.embed([SHORT], projected=projected)
+        assert out.shape == expected[projected].shape and out.dtype == torch.float32
+        torch.testing.assert_close(out, expected[projected], atol=1e-6, rtol=1e-5)  # float32 rounding
+    with pytest.raises(AssertionError, match="went through tokenize"):
+        enc.embed([SHORT, LONG])  # a batch: the eager path, which tokenizes with padding
+    with pytest.raises(AssertionError, match="went through tokenize"):
+        enc.embed(["left " * 120])  # longer than max_length: truncated by the full path
+    monkeypatch.undo()
+    enc.inference = "eager"
+    for projected in (True, False):
+        torch.testing.assert_close(expected[projected], enc.embed([SHORT], projected=projected), atol=1e-5, rtol=1e-5)
+    enc.inference = "onnx"
+
+
 def test_an_encoder_with_the_same_weights_loads_the_export_from_disk(minilm_lora: TextEncoder, tmp_path: Path,
                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """The export (~2 s) is made once per encoder identity: a second process with the same bundle, here a fresh

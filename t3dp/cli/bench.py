@@ -11,6 +11,7 @@ import platform
 from typing import Callable
 
 from t3dp.cli import CommandError
+from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
 from t3dp_core.tasks import TASKS
 
 #: bench target -> (help, add_arguments, run). Other issues add their targets here.
@@ -126,6 +127,8 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=30.0, help="cloud rate of the replay [Hz]")
     p.add_argument("--frames", type=int, default=90, help="twin frames recorded when no --bag is given")
     p.add_argument("--joint-states-per-frame", type=int, default=8, help="joint states per recorded 32 ms twin frame (8: 250 Hz)")
+    p.add_argument("--camera", default="640x480", choices=tuple(DEPTH_PROFILES),
+                   help="depth profile of the recorded twin frames (640x480: 6.1 MB clouds; 424x240: 2.0 MB)")
     p.add_argument("--duration-s", type=float, default=60.0, help="replay length [s] (the bag is looped)")
     p.add_argument("--loops", type=int, default=None, help="times the bag is played (overrides --duration-s)")
     p.add_argument("--replan-every", type=int, default=-1,
@@ -153,7 +156,7 @@ def _graph(args: argparse.Namespace) -> dict:
         raise CommandError("--replan-every must be -1 (the bundle's) or >= 1")
     return bench_graph(bag=args.bag, bundle=args.bundle, rate_hz=args.rate_hz, frames=args.frames, loops=args.loops,
                        duration_s=args.duration_s, replan_every=args.replan_every,
-                       joint_states_per_frame=args.joint_states_per_frame,
+                       joint_states_per_frame=args.joint_states_per_frame, camera=args.camera,
                        torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
                        **({} if args.perception_max_rate_hz is None else {"max_rate_hz": args.perception_max_rate_hz}),
                        in_process=args.in_process, progress=not args.json)

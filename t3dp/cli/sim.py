@@ -2,6 +2,7 @@
 
     t3dp sim demos --task reach --split train --out demos/ [--bags] [--noise] [--seed 0] [--camera 424x240]
     t3dp sim eval --bundle runs/reach/policy_fine/bundle --task reach --split heldout [--episodes N] [--starts 3] [--workers 2] [--json] [--rrd run.rrd]
+        [--camera 424x240]
     t3dp sim targets --task move_pill_bottle --out splits.png
     t3dp sim expert --task move_stapler [--split heldout] [--json]
 
@@ -20,10 +21,12 @@ from t3dp.cli import CommandError
 from t3dp_core.deploy.bridge import SCHEDULES
 from t3dp_core.deploy.planner import CONSISTENCY_ON
 from t3dp_core.models.backend import BACKENDS
+from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
 from t3dp_core.tasks import TASKS
 
 TASK_CHOICES = tuple(TASKS)
 SPLIT_CHOICES = ("train", "heldout", "dev")
+CAMERA_CHOICES = tuple(DEPTH_PROFILES)
 
 
 def _node(args: argparse.Namespace) -> int:
@@ -58,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--coverage", type=int, default=None,
                    help="with --split train: N training specifications (1-40; the paper's coverage runs): N of the "
                         "20 spread over the region, or the 20 and N-20 more; DIR/<task>_train_cN.zarr")
-    d.add_argument("--camera", default="640x480", choices=("640x480", "424x240", "212x120"),
+    d.add_argument("--camera", default=CAMERA_CHOICES[0], choices=CAMERA_CHOICES,
                    help="depth profile of the rendered cloud (212x120: 424x240 + decimation filter 2)")
     d.add_argument("--max-frames", type=int, default=None, help="truncate each episode to N frames (use with --keep-failed)")
     d.add_argument("--keep-failed", action="store_true", help="keep unsuccessful (or truncated) episodes too")
@@ -92,6 +95,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--replan-every", type=int, default=None, help="the planner's replan_every (default: the robot's)")
     e.add_argument("--consistency", type=float, default=None, help="the planner's consistency (default: the robot's)")
     e.add_argument("--consistency-on", default=None, choices=CONSISTENCY_ON, help="the planner's consistency_on (default: the robot's)")
+    e.add_argument("--camera", default=CAMERA_CHOICES[0], choices=CAMERA_CHOICES,
+                   help="depth profile the twin renders (default 640x480, the demonstrations' own): a bundle's success "
+                        "at the profile the robot's camera runs")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
@@ -171,7 +177,7 @@ def _eval(args: argparse.Namespace) -> int:
                                    if v is not None})
         report = evaluate_bundle(bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
                                  starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
-                                 max_steps=args.max_steps, planner=planner, bridge=bridge,
+                                 max_steps=args.max_steps, planner=planner, bridge=bridge, camera=args.camera,
                                  **({} if args.latency_steps is None else {"latency_steps": args.latency_steps}))
     except EvaluationError as exc:
         raise CommandError(str(exc)) from None

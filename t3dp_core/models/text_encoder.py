@@ -49,6 +49,7 @@ from typing import Any, Callable, Iterator, Literal, Sequence, get_args
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never touch the network (also pass local_files_only everywhere)
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -582,6 +583,8 @@ class TextEncoder(nn.Module):
         Switches the mode only when the encoder is training: transformers' ``train()``/``eval()`` walk every module
         and its kernel registry, ~5-15 ms per call on one core, more than ONNX Runtime's whole forward."""
         was_training = self.training
+        if not was_training and (fast := self._embed_one_onnx(texts, projected=projected)) is not None:
+            return fast
         if was_training:
             self.eval()
         try:
@@ -591,6 +594,35 @@ class TextEncoder(nn.Module):
             if was_training:
                 self.train(True)
         return enc.pooled_proj if projected else enc.pooled
+
+    def _embed_one_onnx(self, texts: Sequence[str], *, projected: bool) -> Tensor | None:
+        """The deployed embedding of one instruction with ``inference: onnx`` (the language node's), or ``None``
+        where it does not apply (a batch, another backend, ``numbers: value``, a GPU encoder, an instruction
+        truncated at ``max_length``): :meth:`encode`'s single-instruction path without its per-call overhead.
+        The tokenizer's Rust backend instead of the transformers wrapper (~0.4 ms of its ~0.5 ms on one core) and
+        the mean pooling and projection on the (1, M, D) ONNX output in NumPy instead of torch's masked
+        token-by-token form (one instruction has no padding; the mean of ``proj(h_t)`` is ``proj`` of the mean
+        of ``h_t``): the same embedding within float32 rounding (``tests/test_text_encoder.py``: 1e-5)."""
+        if (len(texts) != 1 or not isinstance(texts[0], str) or self.inference != "onnx" or self.number_embed is not None
+                or self.number_token_id is not None or self.device.type != "cpu" or self.proj.weight.dtype != torch.float32):
+            return None
+        backend = getattr(self.tokenizer, "backend_tokenizer", None)
+        if backend is None:
+            return None
+        encoding = backend.encode(texts[0])
+        if not 0 < len(encoding.ids) <= self.config.max_length or encoding.overflowing or 0 in encoding.attention_mask:
+            return None  # too long (truncated, whatever the backend's last settings were) or padded: the full path
+        ids = torch.tensor([encoding.ids], dtype=torch.int64)
+        mask = torch.ones_like(ids)
+        model = self.hf_model.get_base_model() if getattr(self, "_lora_merged", False) else self.hf_model
+        with torch.inference_mode():
+            session = _onnx_transformer(model, ids, mask, self._onnx_cache_key)
+        hidden = session.run_numpy(ids.numpy(), mask.numpy())  # (1, M, D) float32
+        pooled = hidden.mean(axis=1, dtype=np.float32)
+        if projected:
+            weight, bias = self.proj.weight.detach(), self.proj.bias
+            pooled = pooled @ weight.numpy().T + (0.0 if bias is None else bias.detach().numpy())
+        return torch.from_numpy(np.ascontiguousarray(pooled, dtype=np.float32))
 
     # ------------------------------------------------------------------------------------------------ state
     def text_state_dict(self) -> dict[str, Tensor]:
@@ -795,8 +827,11 @@ class _OnnxTransformer:
         return buffer.getvalue()
 
     def __call__(self, inputs: Tensor, attention_mask: Tensor) -> Tensor:
-        out = self.session.run(None, {"inputs": inputs.cpu().numpy(), "attention_mask": attention_mask.cpu().numpy()})[0]
-        return torch.from_numpy(out)
+        return torch.from_numpy(self.run_numpy(inputs.cpu().numpy(), attention_mask.cpu().numpy()))
+
+    def run_numpy(self, inputs: np.ndarray, attention_mask: np.ndarray) -> np.ndarray:
+        """The last hidden state (B, M, D) float32 of token ids (or input embeddings) and their mask."""
+        return self.session.run(None, {"inputs": inputs, "attention_mask": attention_mask})[0]
 
 
 def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor,

@@ -36,6 +36,16 @@ class Intrinsics:
         return d.reshape(-1, 3)
 
 
+#: D435i depth stream profiles: name -> intrinsics [px] of the depth image the cloud is deprojected from
+#: (realsense-ros ``depth_module.depth_profile:=WxHx30``; "212x120" is 424x240 through the decimation filter of
+#: magnitude 2). The twin renders any of them (``t3dp sim demos/eval --camera``); 640x480 is the default.
+DEPTH_PROFILES: dict[str, Intrinsics] = {
+    "640x480": Intrinsics(),
+    "424x240": Intrinsics(width=424, height=240, fx=213.0, fy=213.0, cx=211.5, cy=119.5),
+    "212x120": Intrinsics(width=212, height=120, fx=106.5, fy=106.5, cx=105.5, cy=59.5),
+}
+
+
 @dataclass(frozen=True)
 class Cylinder:
     """Upright cylinder standing on the table: centre (x, y) [m, base_link], radius and height [m]."""

@@ -123,7 +123,8 @@ def make_untrained_bundle(directory: str | os.PathLike, *, task: str = "move_pil
 
 # ------------------------------------------------------------------------------------------------ bag
 def write_twin_bag(path: str | os.PathLike, *, task: str = "reach", frames: int = 60, frame_period_s: float = 0.032,
-                   joint_states_per_frame: int = 4, seed: int = 0, spec=None, instruction: bool = True) -> Path:
+                   joint_states_per_frame: int = 4, seed: int = 0, spec=None, instruction: bool = True,
+                   camera: str = "640x480") -> Path:
     """Record ``frames`` twin frames into a new MCAP bag (what the D435i + the PiPer driver would publish).
 
     Per frame: the realsense-layout cloud (``camera_depth_optical_frame``, stamp = sim time) and
@@ -133,6 +134,7 @@ def write_twin_bag(path: str | os.PathLike, *, task: str = "reach", frames: int 
 
     Args:
         frame_period_s: time between clouds [s]; frame_period_s / joint_states_per_frame must be a multiple of the 2 ms physics step (0.032 s / 4 = 8 ms).
+        camera: the D435i depth profile of the clouds (:data:`t3dp_core.pointcloud.synthetic.DEPTH_PROFILES`).
     """
     from t3dp_core.bags import BagWriter
     from t3dp_core.bags.topics import INSTRUCTION
@@ -149,10 +151,10 @@ def write_twin_bag(path: str | os.PathLike, *, task: str = "reach", frames: int 
     spec = np.asarray(spec if spec is not None else t.splits()["train"][0], np.float64)
     base = np.r_[np.asarray(READY_Q[:6]), READY_OPENING]
     with TwinEnv(task, control_period_s=steps * 0.002, render=False, max_steps=10**9, seed=seed) as env:
-        from t3dp_sim.camera import DepthCamera
+        from t3dp_sim.demos import profile_camera
 
         env.reset(spec=spec, seed=seed)
-        cam = DepthCamera(env.model, env.data, seed=seed)
+        cam = profile_camera(env, camera, seed=seed)
         t0_ns = 1_000_000_000  # keep stamps away from 0 (ROS time 0 means "unset")
         try:
             with BagWriter(path) as bag:
@@ -232,8 +234,8 @@ def process_cpu_s(proc: Any) -> float:
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
                 frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
                 max_state_age_ms: float = 100.0, max_rate_hz: float = DEFAULT_MAX_RATE_HZ, replan_every: int = -1,
-                joint_states_per_frame: int = 8, in_process: bool = False, workdir: str | os.PathLike | None = None,
-                progress: bool = False) -> dict[str, Any]:
+                joint_states_per_frame: int = 8, camera: str = "640x480", in_process: bool = False,
+                workdir: str | os.PathLike | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
 
     Args:
@@ -244,6 +246,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             periods, 0.8 s, so 60 s gives ~75 chunks).
         loops: times the bag is played (overrides ``duration_s``).
         joint_states_per_frame: joint states per cloud in the recorded bag (8: 250 Hz at 32 ms frames).
+        camera: the depth profile of the recorded bag's clouds (:data:`t3dp_core.pointcloud.synthetic.DEPTH_PROFILES`;
+            640x480: 6.1 MB per cloud, 424x240: 2.0 MB).
         replan_every: the policy's ``replan_every`` (-1: the bundle's ``n_action_steps``, as deployed; 1: a
             chunk for every observation, a stress test of the policy's newest-wins hand-off).
         torch_threads: the policy's intra-op threads.
@@ -262,7 +266,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
     work.mkdir(parents=True, exist_ok=True)
     try:
         t_setup = time.perf_counter()
-        bag_path = Path(bag) if bag is not None else write_twin_bag(work / "twin_bag", frames=frames,
+        bag_path = Path(bag) if bag is not None else write_twin_bag(work / "twin_bag", frames=frames, camera=camera,
                                                                     joint_states_per_frame=joint_states_per_frame)
         bundle_path = Path(bundle) if bundle is not None else make_untrained_bundle(work / "bundle")
         setup_s = time.perf_counter() - t_setup
@@ -279,7 +283,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
                       in_process=in_process, progress=progress,
                       log_dir=work / "logs")
         result.update({
-            "bag": str(bag_path) if bag is not None else f"twin reach, {frames} frames (recorded by the bench)",
+            "bag": str(bag_path) if bag is not None else f"twin reach, {frames} {camera} frames (recorded by the bench)",
+            "camera": None if bag is not None else camera,
             "bundle": str(bundle_path) if bundle is not None else "untrained cpu preset (global variant, cond_dim 256)",
             "rate_hz": rate_hz,
             "fastdds_profile": profile,
