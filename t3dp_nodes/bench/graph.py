@@ -269,6 +269,9 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         bag_path = Path(bag) if bag is not None else write_twin_bag(work / "twin_bag", frames=frames, camera=camera,
                                                                     joint_states_per_frame=joint_states_per_frame)
         bundle_path = Path(bundle) if bundle is not None else make_untrained_bundle(work / "bundle")
+        # the bag just written (550 MB at 640x480) is still in the page cache as dirty pages; written back during
+        # the timed run (the kernel's expiry or its dirty threshold), it stalls every process that writes (logs)
+        os.sync()
         setup_s = time.perf_counter() - t_setup
         if progress:
             print(f"bench graph: bag {bag_path}, bundle {bundle_path} ({setup_s:.1f} s set-up)", file=sys.stderr)
