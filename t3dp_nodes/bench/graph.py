@@ -270,7 +270,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
                                                                     joint_states_per_frame=joint_states_per_frame)
         bundle_path = Path(bundle) if bundle is not None else make_untrained_bundle(work / "bundle")
         # the bag just written (550 MB at 640x480) is still in the page cache as dirty pages; written back during
-        # the timed run (the kernel's expiry or its dirty threshold), it stalls every process that writes (logs)
+        # the timed run (the kernel's expiry or its dirty threshold) it can stall the processes that write (logs)
         os.sync()
         setup_s = time.perf_counter() - t_setup
         if progress:
