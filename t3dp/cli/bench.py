@@ -47,7 +47,7 @@ def _preprocess(args: argparse.Namespace) -> dict:
 
 
 def _language_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--iters", type=int, default=100)
+    p.add_argument("--iters", type=int, default=None, help="timed calls of each path (default 300)")
     p.add_argument("--model", default="minilm", help="text encoder: minilm, clip or a local path")
     p.add_argument("--threads", type=int, default=1)
 
@@ -58,7 +58,8 @@ def _language(args: argparse.Namespace) -> dict:
     from t3dp_core.bench.preprocess import pin_to_one_core
 
     cpu = pin_to_one_core() if args.threads == 1 else "unpinned"
-    return {**bench_language(model=args.model, iters=args.iters, threads=args.threads), "cpu": cpu}
+    iters = {} if args.iters is None else {"iters": args.iters}
+    return {**bench_language(model=args.model, threads=args.threads, **iters), "cpu": cpu}
 
 
 def _policy_args(p: argparse.ArgumentParser) -> None:

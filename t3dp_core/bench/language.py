@@ -5,7 +5,9 @@
 The deployed path (``TextEncoder.inference``'s default: ``onnx``, the transformer in ONNX Runtime, where it is
 installed), the TorchScript trace (``traced_p50_ms``) and the plain eager forward (``baseline_p50_ms``)
 alternate call by call on the same instructions, so load on the machine hits them alike; ``speedup`` is the
-eager p50 over the deployed one, ``max_abs_diff`` the largest difference between their embeddings.
+eager p50 over the deployed one, ``max_abs_diff`` the largest difference between their embeddings. With
+``onnx`` deployed, ``onnx_encode_p50_ms`` is the same ONNX Runtime forward reached through ``TextEncoder.encode``
+(the batch tokenizer and torch's masked pooling, the deployed path before session 20), alternating with the rest.
 """
 
 from __future__ import annotations
@@ -21,9 +23,11 @@ from t3dp_core.bench.preprocess import percentiles_ms
 #: language node, ~0 ms).
 TARGET_P50_MS = 10.0
 INSTRUCTION = "Pick up the pill bottle and place it at x 31 cm, y -4 cm."
+#: The ONNX Runtime forward reached through ``TextEncoder.encode`` (batch tokenizer, torch pooling).
+ONNX_ENCODE = "onnx_encode"
 
 
-def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1, lora: bool = True) -> dict:
+def bench_language(*, model: str = "minilm", iters: int = 300, threads: int = 1, lora: bool = True) -> dict:
     from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig, default_text_inference
 
     torch.set_num_threads(threads)
@@ -35,14 +39,20 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
     rng = np.random.default_rng(0)
     texts = [f"Pick up the pill bottle and place it at x {rng.integers(20, 41)} cm, y {rng.integers(-18, 19)} cm." for _ in range(iters + 5)]
     def timed(backend: str, text: str) -> tuple[float, torch.Tensor]:
+        if backend == ONNX_ENCODE:
+            enc.inference = "onnx"
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                emb = enc.encode([text]).pooled_proj
+            return time.perf_counter() - t0, emb
         enc.inference = backend
         t0 = time.perf_counter()
         emb = enc.embed([text])
         return time.perf_counter() - t0, emb
 
-    backends = tuple(dict.fromkeys((deployed, "traced", "eager")))
+    backends = tuple(dict.fromkeys((deployed, "traced", *((ONNX_ENCODE,) if deployed == "onnx" else ()), "eager")))
     prepare_s = {}
-    for backend in backends[:-1]:
+    for backend in backends[:-1]:  # eager has nothing to prepare
         t0 = time.perf_counter()
         timed(backend, INSTRUCTION)  # exports (onnx) or records the trace (once per encoder)
         prepare_s[backend] = round(time.perf_counter() - t0, 3)
@@ -61,6 +71,7 @@ def bench_language(*, model: str = "minilm", iters: int = 100, threads: int = 1,
         "inference": deployed,
         **fast,
         "traced_p50_ms": percentiles_ms(times["traced"])["p50_ms"],
+        "onnx_encode_p50_ms": percentiles_ms(times[ONNX_ENCODE])["p50_ms"] if ONNX_ENCODE in times else None,
         "baseline_p50_ms": eager["p50_ms"],
         "baseline_p99_ms": eager["p99_ms"],
         "speedup": round(eager["p50_ms"] / fast["p50_ms"], 3),
