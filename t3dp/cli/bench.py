@@ -11,7 +11,7 @@ import platform
 from typing import Callable
 
 from t3dp.cli import CommandError
-from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
+from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES, ROBOT_DEPTH_PROFILE
 from t3dp_core.tasks import TASKS
 
 #: bench target -> (help, add_arguments, run). Other issues add their targets here.
@@ -128,8 +128,9 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=30.0, help="cloud rate of the replay [Hz]")
     p.add_argument("--frames", type=int, default=90, help="twin frames recorded when no --bag is given")
     p.add_argument("--joint-states-per-frame", type=int, default=8, help="joint states per recorded 32 ms twin frame (8: 250 Hz)")
-    p.add_argument("--camera", default="640x480", choices=tuple(DEPTH_PROFILES),
-                   help="depth profile of the recorded twin frames (640x480: 6.1 MB clouds; 424x240: 2.0 MB)")
+    p.add_argument("--camera", default=ROBOT_DEPTH_PROFILE, choices=tuple(DEPTH_PROFILES),
+                   help=f"depth profile of the recorded twin frames (default {ROBOT_DEPTH_PROFILE}, the robot's: 2.0 MB "
+                        "clouds; 640x480: 6.1 MB)")
     p.add_argument("--duration-s", type=float, default=60.0, help="replay length [s] (the bag is looped)")
     p.add_argument("--loops", type=int, default=None, help="times the bag is played (overrides --duration-s)")
     p.add_argument("--replan-every", type=int, default=-1,

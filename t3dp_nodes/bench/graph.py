@@ -1,6 +1,7 @@
 """``t3dp bench graph``: a recorded bag replayed at 30 Hz through perception + policy; end-to-end latency.
 
     t3dp bench graph --json                       # bag recorded from the twin here, untrained cpu-preset bundle
+    t3dp bench graph --camera 640x480 --json      # the same with 6.1 MB clouds instead of the robot's 2.0 MB
     t3dp bench graph --bag bags/pill_000 --bundle runs/pill/policy_fine/bundle --rate-hz 30
 
 What runs
@@ -18,9 +19,9 @@ What runs
     * Without ``--bundle`` an **untrained** DP3 bundle of the ``cpu`` preset (down_dims 32/64/128, cond_dim
       256 with the ``global`` variant's MiniLM text side, 10 DDIM steps) is written with
       :func:`make_untrained_bundle`: latency does not depend on the weights. Without ``--bag`` a bag of
-      ``frames`` twin frames (640x480 realsense-layout clouds + joint states) is written with
-      :func:`write_twin_bag` with ``joint_states_per_frame`` (8) joint states per 32 ms cloud: 250 Hz, above
-      the PiPer driver's 200 Hz feedback.
+      ``frames`` twin frames (realsense-layout clouds of ``camera``, by default the robot's depth profile
+      424x240, and joint states) is written with :func:`write_twin_bag` with ``joint_states_per_frame`` (8)
+      joint states per 32 ms cloud: 250 Hz, above the PiPer driver's 200 Hz feedback.
 
 Reported (one JSON object)
     ``p50_ms`` / ``p99_ms`` / ``mean_ms`` / ``max_ms``: chunk receipt (system clock, in this process) - the
@@ -67,6 +68,7 @@ import numpy as np
 
 from t3dp_core.deploy.perception import DEFAULT_MAX_RATE_HZ
 from t3dp_core.paths import TWIN_CALIBRATION_FILE
+from t3dp_core.pointcloud.synthetic import ROBOT_DEPTH_PROFILE
 from t3dp_nodes.transport import use_shm_profile
 
 CLOUD_TOPIC = graph.CLOUD
@@ -234,7 +236,7 @@ def process_cpu_s(proc: Any) -> float:
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
                 frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
                 max_state_age_ms: float = 100.0, max_rate_hz: float = DEFAULT_MAX_RATE_HZ, replan_every: int = -1,
-                joint_states_per_frame: int = 8, camera: str = "640x480", in_process: bool = False,
+                joint_states_per_frame: int = 8, camera: str = ROBOT_DEPTH_PROFILE, in_process: bool = False,
                 workdir: str | os.PathLike | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
 
@@ -247,7 +249,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         loops: times the bag is played (overrides ``duration_s``).
         joint_states_per_frame: joint states per cloud in the recorded bag (8: 250 Hz at 32 ms frames).
         camera: the depth profile of the recorded bag's clouds (:data:`t3dp_core.pointcloud.synthetic.DEPTH_PROFILES`;
-            640x480: 6.1 MB per cloud, 424x240: 2.0 MB).
+            default the robot's, :data:`~t3dp_core.pointcloud.synthetic.ROBOT_DEPTH_PROFILE`, 2.0 MB per cloud;
+            640x480: 6.1 MB).
         replan_every: the policy's ``replan_every`` (-1: the bundle's ``n_action_steps``, as deployed; 1: a
             chunk for every observation, a stress test of the policy's newest-wins hand-off).
         torch_threads: the policy's intra-op threads.
