@@ -28,7 +28,7 @@ from t3dp_core.config import ConfigError, config_to_dict, load_config, unknown_k
 from t3dp_core.data.normalizer import MinMaxNormalizer
 from t3dp_core.models.condition import TEXT_META, TextConditioner
 from t3dp_core.models.dp3 import DP3Config, DP3Policy, point_features
-from t3dp_core.models.backend import BACKENDS, Backend
+from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND, Backend
 from t3dp_core.models.inference import make_denoiser
 from t3dp_core.observation import Observation
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
@@ -84,7 +84,7 @@ class PolicyBundle:
     """A loaded bundle; ``predict`` is what the ROS policy node and the twin's evaluator call."""
 
     def __init__(self, *, meta: dict[str, Any], conditioner: TextConditioner | None, policy: DP3Policy, normalizer: MinMaxNormalizer,
-                 path: Path, inference: Backend = "traced") -> None:
+                 path: Path, inference: Backend = DEFAULT_BACKEND) -> None:
         self.meta, self._conditioner, self.policy, self.normalizer, self.path = meta, conditioner, policy.eval(), normalizer, path
         self.inference = inference
 
@@ -97,13 +97,13 @@ class PolicyBundle:
 
     @classmethod
     def load(cls, directory: str | os.PathLike, *, text: Literal["eager", "lazy"] = "eager",
-             inference: Backend = "traced") -> PolicyBundle:
+             inference: Backend = DEFAULT_BACKEND) -> PolicyBundle:
         """Load and check a bundle folder (raises :class:`CheckpointError` naming the file and the problem).
 
         ``text="lazy"`` defers loading the text side (MiniLM through transformers: most of the load time) to the
         first :meth:`condition`; its ``text.json`` is still checked against the policy (cond_dim, fingerprint)
         here. The policy node uses it: it takes embeddings from the language node and never encodes text.
-        ``inference``: how :meth:`predict` runs the denoiser (``traced`` or ``eager``, see :attr:`inference`)."""
+        ``inference``: how :meth:`predict` runs the denoiser (``onnx``, ``traced`` or ``eager``, see :attr:`inference`)."""
         if text not in ("eager", "lazy"):
             raise ValueError(f"text must be 'eager' or 'lazy', got {text!r}")
         directory = Path(directory)
@@ -136,9 +136,10 @@ class PolicyBundle:
 
     @property
     def inference(self) -> Backend:
-        """How :meth:`predict` runs the denoiser (:mod:`t3dp_core.models.inference`): ``traced`` (the default;
-        bit-identical to ``eager`` at the ``cpu`` preset's widths, float32 rounding at ``paper``; ~2x faster) or
-        ``eager``. Settable; the trace is recorded on the next chunk (see :meth:`warm_up`)."""
+        """How :meth:`predict` runs the denoiser (:mod:`t3dp_core.models.inference`): ``onnx`` (the default:
+        ONNX Runtime, ``eager``'s actions within float32 rounding, the fastest on a CPU), ``traced`` (a TorchScript
+        trace, bit-identical to ``eager`` at the ``cpu`` preset's widths) or ``eager``. Settable; the export or
+        trace is made on the next chunk (see :meth:`warm_up`)."""
         return self._inference
 
     @inference.setter
@@ -151,8 +152,8 @@ class PolicyBundle:
         self._denoiser = make_denoiser(self.policy.model, backend)
 
     def warm_up(self) -> float:
-        """Plan one chunk from an all-zero observation, so that one-off costs (the trace of ``traced``
-        inference: ~1 s at the ``cpu`` preset, ~10 s at ``paper``) are paid now and not by the first real
+        """Plan one chunk from an all-zero observation, so that one-off costs (the export of ``onnx`` inference:
+        ~1 s at the ``cpu`` preset, ~30 s at ``paper``; the trace of ``traced``: ~1 / ~10 s) are paid now and not by the first real
         chunk. Returns its wall time [s]. The chunk is discarded, so an invalid one is not an error here: the
         planner refuses such chunks one by one where they would run."""
         cfg = self.config

@@ -77,6 +77,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from t3dp_core import graph
 from t3dp_core.models.backend import BACKENDS as INFERENCE_BACKENDS
+from t3dp_core.models.backend import DEFAULT_BACKEND as DEFAULT_INFERENCE
 from t3dp_core.deploy.planner import (
     EmbeddingRefusedError,
     InferenceError,
@@ -153,7 +154,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               check=topic_name(forbidden=(graph.DRIVER_JOINT_STATES,))),
     *params_from_config(_PLANNER),
     ParamSpec("torch_threads", 1, "intra-op threads of the policy (leave cores to perception)", check=as_int(lo=1, hi=256)),
-    ParamSpec("inference", "traced", "how the denoiser runs: 'traced' (TorchScript trace, ~2x faster; bit-identical actions at the cpu widths) "
+    ParamSpec("inference", DEFAULT_INFERENCE, "how the denoiser runs: 'onnx' (ONNX Runtime, the fastest on a CPU; actions "
+              "equal to eager's within float32 rounding), 'traced' (TorchScript trace; bit-identical at the cpu widths) "
               "or 'eager' (t3dp_core.models.inference)", check=one_of(INFERENCE_BACKENDS)),
     ParamSpec("watch_nodes", "perception", "nodes whose liveliness (/t3dp/alive/<node>) the policy watches and reports "
               "when gone (comma-separated, out of perception, language; empty: none)", check=watch_list(WATCHABLE)),
@@ -219,7 +221,7 @@ def standby(ros_args: list[str]) -> None:
     key = str(Path(str(values["bundle"])).expanduser().resolve())
     stamp = _bundle_stamp(key)
     bundle = load_bundle(Path(key))
-    bundle.inference = values.get("inference", "traced")
+    bundle.inference = values.get("inference", DEFAULT_INFERENCE)
     bundle.warm_up()
     _PRELOADED[key] = (bundle, stamp)
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from t3dp_core.models.dp3 import DP3Config, DP3Policy
-from t3dp_core.models.inference import TracedDenoiser, conv1d_as_matmul, make_denoiser, sample_reference
+from t3dp_core.models.inference import OnnxDenoiser, TracedDenoiser, conv1d_as_matmul, make_denoiser, sample_reference
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -76,8 +76,33 @@ def test_the_trace_follows_weights_loaded_into_the_model_and_refuses_training_mo
         _sample(policy, _obs(policy.cfg, batch=2), 0, TracedDenoiser(policy.model))
 
 
+def test_the_onnx_denoiser_gives_the_eager_actions_within_rounding_and_follows_new_weights():
+    """The default backend: ONNX Runtime's chunk equals eager's within float32 rounding for every shape it meets
+    (one export per shape), the export leaves the model in eval mode, weights written in place are exported
+    again, and a model in training mode is refused."""
+    policy, other = _policy(0), _policy(1)
+    denoiser = make_denoiser(policy.model, "onnx")
+    assert isinstance(denoiser, OnnxDenoiser)
+    before = OnnxDenoiser.exports
+    for batch, seed in ((1, 0), (1, 1), (3, 2)):
+        obs = _obs(policy.cfg, batch, seed)
+        eager = _sample(policy, obs, seed)
+        assert (_sample(policy, obs, seed, denoiser) - eager).abs().max() < 1e-5 and eager.abs().max() > 0.1
+    assert OnnxDenoiser.exports == before + 2 and len(denoiser._sessions) == 2
+    assert not any(m.training for m in policy.modules())  # the exporter did not turn dropout & co. back on
+    obs = _obs(policy.cfg)
+    first = _sample(policy, obs, 0, denoiser)
+    policy.load_state_dict(other.state_dict())  # in place, as a checkpoint load does
+    moved = _sample(policy, obs, 0, denoiser)
+    assert OnnxDenoiser.exports == before + 3  # a new export for the new weights
+    assert (moved - _sample(other, obs, 0)).abs().max() < 1e-5 and (moved - first).abs().max() > 1e-3
+    policy.train()
+    with pytest.raises(RuntimeError, match="training mode"):
+        _sample(policy, _obs(policy.cfg, batch=2), 0, OnnxDenoiser(policy.model))
+
+
 def test_an_unknown_backend_is_refused_by_name():
-    with pytest.raises(ValueError, match="traced, eager"):
+    with pytest.raises(ValueError, match="onnx, traced, eager"):
         make_denoiser(_policy().model, "compiled")
     with pytest.raises(ValueError, match="matmul_min_inner"):
         TracedDenoiser(_policy().model, matmul_min_inner=0)

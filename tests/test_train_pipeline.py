@@ -87,19 +87,23 @@ def test_bundle_predicts_robot_units_deterministically(fine_run, toy):
 
 
 @pytest.mark.slow
-def test_a_bundle_plans_the_same_chunk_traced_or_eager_and_warms_up_before_the_first(fine_run, toy):
+def test_a_bundle_plans_the_same_chunk_onnx_traced_or_eager_and_warms_up_before_the_first(fine_run, toy):
     _, r = fine_run
     b = PolicyBundle.load(r["bundle"])
-    assert b.inference == "traced" and b.info()["inference"] == "traced"
-    assert b.warm_up() > 0 and len(b._denoiser._traces) == 1  # the trace exists before the first real chunk
+    assert b.inference == "onnx" and b.info()["inference"] == "onnx"  # the default, the robot's
+    assert b.warm_up() > 0 and len(b._denoiser._sessions) == 1  # the export exists before the first real chunk
     ep = toy.episode(0)
     obs, c = [Observation(ep.point_cloud[i], ep.state[i]) for i in (0, 1)], b.condition(ep.meta.instruction)
+    onnx = b.predict(obs, c, seed=3)
+    b.inference = "traced"
     traced = b.predict(obs, c, seed=3)
     b.inference = "eager"
-    np.testing.assert_array_equal(traced, b.predict(obs, c, seed=3))
-    with pytest.raises(ValueError, match="traced, eager"):
+    eager = b.predict(obs, c, seed=3)
+    np.testing.assert_array_equal(traced, eager)
+    np.testing.assert_allclose(onnx, eager, atol=1e-5, rtol=0)  # [rad] / [m]: float32 rounding
+    with pytest.raises(ValueError, match="onnx, traced, eager"):
         b.inference = "compiled"
-    with pytest.raises(ValueError, match="traced, eager"):
+    with pytest.raises(ValueError, match="onnx, traced, eager"):
         PolicyBundle.load(r["bundle"], inference="fast")
 
 

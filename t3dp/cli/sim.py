@@ -20,7 +20,7 @@ import sys
 from t3dp.cli import CommandError
 from t3dp_core.deploy.bridge import SCHEDULES
 from t3dp_core.deploy.planner import CONSISTENCY_ON
-from t3dp_core.models.backend import BACKENDS
+from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND
 from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
 from t3dp_core.tasks import TASKS
 
@@ -87,8 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--latency-steps", type=int, default=None,
                    help="chunks reach the bridge this many control periods after their observation (default 1: the "
                         "robot graph's latency; 0: at once)")
-    e.add_argument("--inference", default=BACKENDS[0], choices=BACKENDS,
-                   help="how the denoiser runs (t3dp_core.models.inference; bit-identical actions at the cpu widths, float32 rounding at paper)")
+    e.add_argument("--inference", default=DEFAULT_BACKEND, choices=BACKENDS,
+                   help="how the denoiser runs (t3dp_core.models.inference; default onnx, the robot's: eager's actions "
+                        "within float32 rounding; traced: bit-identical at the cpu widths)")
     e.add_argument("--schedule", default=None, choices=SCHEDULES, help="the bridge's chunk schedule (default: the robot's)")
     e.add_argument("--blend-steps", type=int, default=None, help="the bridge's blend_steps (default: the robot's)")
     e.add_argument("--lead-steps", type=int, default=None, help="the planner's lead_steps (default: the robot's)")

@@ -35,16 +35,19 @@ import contextlib
 import threading
 import types
 from collections.abc import Iterator
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from t3dp_core.models.backend import BACKENDS, Backend
+from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND, Backend
 
 __all__ = [
     "BACKENDS",
     "Backend",
+    "DEFAULT_BACKEND",
     "MATMUL_CONV_MIN_INNER",
+    "OnnxDenoiser",
     "TracedDenoiser",
     "conv1d_as_matmul",
     "make_denoiser",
@@ -161,11 +164,92 @@ def _quiet_tracer() -> Iterator[None]:
         yield
 
 
+class OnnxDenoiser:
+    """One denoising step exported to ONNX (opset 17) and run by ONNX Runtime on the CPU with torch's thread count.
+
+    ``denoiser(sample, film)`` equals ``model(sample, t, film=film)`` within float32 rounding (ONNX Runtime fuses
+    and reorders: ~5e-7 per step at the ``cpu`` widths, ~2e-6 at the ``paper`` widths; ``tests/test_inference.py``
+    bounds a whole chunk). Why: ONNX Runtime's kernels and its per-operator dispatch beat the TorchScript
+    interpreter on both ends, the ``cpu`` preset's ~120 small operators and the ``paper`` preset's wide
+    convolutions (measured one step at a time, one AVX2 core, the two alternating: 1.6 against 2.5 ms per step at
+    the ``cpu`` widths, 180 against 305 ms at the ``paper`` widths; ``t3dp bench policy`` times whole chunks).
+    An export is made on the first call of each input shape (~1 s at the ``cpu`` widths, ~30 s and 1 GB at the
+    ``paper`` ones; :meth:`PolicyBundle.warm_up` makes it before the first chunk) and made again when a weight of
+    the model was written in place (the graph holds a copy of the weights). A sample on another device (a GPU)
+    runs the TorchScript trace instead (CUDA graphs are the lever there, not ONNX Runtime on the CPU).
+    """
+
+    #: Exports made in this process (tests read it).
+    exports = 0
+
+    def __init__(self, model: nn.Module) -> None:
+        self.model = model
+        self._params = list(model.parameters())
+        self._sessions: dict[tuple, tuple[tuple[int, ...], object, list[str]]] = {}
+        self._lock = threading.Lock()
+        self._traced: TracedDenoiser | None = None
+        #: For ``t3dp bench policy`` (as :class:`TracedDenoiser`): no convolution is rewritten here.
+        self.matmul_convs = 0
+
+    def __call__(self, sample: Tensor, film: list[Tensor]) -> Tensor:
+        if sample.device.type != "cpu":
+            if self._traced is None:
+                self._traced = TracedDenoiser(self.model)
+            return self._traced(sample, film)
+        key = (tuple(sample.shape), sample.dtype, tuple(tuple(f.shape) for f in film))
+        version = tuple(p._version for p in self._params)
+        entry = self._sessions.get(key)
+        if entry is None or entry[0] != version:
+            with self._lock:
+                entry = self._sessions.get(key)
+                if entry is None or entry[0] != version:
+                    entry = self._sessions[key] = (version, *self._export(sample, film))
+        _, session, names = entry
+        arrays = [sample, *film]
+        feed = {name: np.ascontiguousarray(arrays[i].numpy()) for i, name in names}
+        return torch.from_numpy(session.run(None, feed)[0])
+
+    def _export(self, sample: Tensor, film: list[Tensor]) -> tuple[object, list[tuple[int, str]]]:
+        import io
+        import warnings
+
+        import onnxruntime as ort
+
+        if self.model.training:
+            raise RuntimeError("OnnxDenoiser: the model is in training mode; call .eval() first")
+        type(self).exports += 1
+        names = ["sample", *(f"film{i}" for i in range(len(film)))]
+        buffer = io.BytesIO()
+        step = _Step(self.model)
+        # the exporter restores the wrapper's mode on every module it holds afterwards: a new module says
+        # training, which would leave the policy's dropout and the like on
+        step.training = False
+        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the tracer's constant shape checks; torch's deprecation of this exporter
+            torch.onnx.export(step, (sample.clone(), [f.clone() for f in film]), buffer, dynamo=False,
+                              input_names=names, output_names=["out"], opset_version=17)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3  # errors only
+        session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+        wanted = {i.name for i in session.get_inputs()}  # an input the graph does not read is left out
+        return session, [(i, n) for i, n in enumerate(names) if n in wanted]
+
+
 def make_denoiser(model: nn.Module, backend: Backend):
-    """The step function :meth:`DP3Policy.sample` calls: ``None`` for eager (the model itself), a
-    :class:`TracedDenoiser` for ``traced``."""
+    """The step function :meth:`DP3Policy.sample` calls: ``None`` for eager (the model itself), an
+    :class:`OnnxDenoiser` for ``onnx``, a :class:`TracedDenoiser` for ``traced``."""
     if backend == "eager":
         return None
+    if backend == "onnx":
+        import importlib.util
+
+        if importlib.util.find_spec("onnxruntime") is None or importlib.util.find_spec("onnx") is None:
+            raise ValueError("inference 'onnx' needs the onnxruntime and onnx packages (dependencies of t3dp: "
+                             "reinstall it), or choose inference 'traced'")
+        return OnnxDenoiser(model)
     if backend == "traced":
         return TracedDenoiser(model)
     raise ValueError(f"inference backend must be one of {', '.join(BACKENDS)}, got {backend!r}")

@@ -50,7 +50,7 @@
     on_refusal: hold             # rejected instruction / refused embedding: hold the arm | keep the previous one
     seed: 0                      # DDIM noise seed per chunk; -1 = fresh noise
     torch_threads: 1             # policy intra-op threads (leave cores to perception)
-    inference: traced            # denoiser: traced (TorchScript, ~2x faster, bit-identical at cpu widths) or eager
+    inference: onnx              # denoiser: onnx (ONNX Runtime, fastest on a CPU), traced (TorchScript, bit-identical at cpu widths) or eager
     watch_nodes: perception      # liveliness watched (/t3dp/alive/<node>, 0.5 s lease): a dead one is reported; perception,language adds the language node
     status_period_s: 2.0
     autostart: true
