@@ -592,6 +592,7 @@ def test_bench_graph_runs_perception_and_the_policy_as_t3dp_up_does(bundles):
 
     out = bench_graph(bundle=bundles["none"], frames=12, duration_s=4.0)
     assert out["processes"].startswith("player | perception | policy") and out["perception_max_rate_hz"] == 10.0
+    assert (out["camera"], out["inference"]) == ("424x240", "onnx")  # the robot's depth profile and denoiser
     assert out["chunks"] >= 2 and out["p50_ms"] > 0 and out["observations"] > 0
     assert out["clouds_played"] == out["perception_clouds"] + out["throttled_clouds"] + out["dropped_clouds"], out
     # two of three turned away by stamp; a loaded machine's late, bunched clouds (or DDS overwrites) shift that a bit

@@ -11,6 +11,7 @@ import platform
 from typing import Callable
 
 from t3dp.cli import CommandError
+from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND
 from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES, ROBOT_DEPTH_PROFILE
 from t3dp_core.tasks import TASKS
 
@@ -136,6 +137,8 @@ def _graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan-every", type=int, default=-1,
                    help="the policy's replan_every (-1: the bundle's n_action_steps, as deployed; 1: every observation)")
     p.add_argument("--threads", type=int, default=1, help="the policy's torch threads")
+    p.add_argument("--inference", default=DEFAULT_BACKEND, choices=BACKENDS,
+                   help=f"the policy's denoiser backend (default {DEFAULT_BACKEND}, the node's)")
     p.add_argument("--max-state-age-ms", type=float, default=100.0, help="perception's joint-state pairing window [ms]")
     p.add_argument("--perception-max-rate-hz", type=float, default=None,
                    help="perception's max_rate_hz (default: the deployed 10 Hz; 0 = every cloud of the 30 Hz replay)")
@@ -159,7 +162,7 @@ def _graph(args: argparse.Namespace) -> dict:
     return bench_graph(bag=args.bag, bundle=args.bundle, rate_hz=args.rate_hz, frames=args.frames, loops=args.loops,
                        duration_s=args.duration_s, replan_every=args.replan_every,
                        joint_states_per_frame=args.joint_states_per_frame, camera=args.camera,
-                       torch_threads=args.threads, max_state_age_ms=args.max_state_age_ms,
+                       torch_threads=args.threads, inference=args.inference, max_state_age_ms=args.max_state_age_ms,
                        **({} if args.perception_max_rate_hz is None else {"max_rate_hz": args.perception_max_rate_hz}),
                        in_process=args.in_process, progress=not args.json)
 

@@ -2,6 +2,7 @@
 
     t3dp bench graph --json                       # bag recorded from the twin here, untrained cpu-preset bundle
     t3dp bench graph --camera 640x480 --json      # the same with 6.1 MB clouds instead of the robot's 2.0 MB
+    t3dp bench graph --inference traced --json    # the policy's denoiser as a TorchScript trace (default onnx)
     t3dp bench graph --bag bags/pill_000 --bundle runs/pill/policy_fine/bundle --rate-hz 30
 
 What runs
@@ -68,6 +69,7 @@ import numpy as np
 
 from t3dp_core.deploy.perception import DEFAULT_MAX_RATE_HZ
 from t3dp_core.paths import TWIN_CALIBRATION_FILE
+from t3dp_core.models.backend import DEFAULT_BACKEND, Backend
 from t3dp_core.pointcloud.synthetic import ROBOT_DEPTH_PROFILE
 from t3dp_nodes.transport import use_shm_profile
 
@@ -236,7 +238,8 @@ def process_cpu_s(proc: Any) -> float:
 def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLike | None = None, rate_hz: float = 30.0,
                 frames: int = 90, duration_s: float = 60.0, loops: int | None = None, torch_threads: int = 1,
                 max_state_age_ms: float = 100.0, max_rate_hz: float = DEFAULT_MAX_RATE_HZ, replan_every: int = -1,
-                joint_states_per_frame: int = 8, camera: str = ROBOT_DEPTH_PROFILE, in_process: bool = False,
+                joint_states_per_frame: int = 8, camera: str = ROBOT_DEPTH_PROFILE, inference: Backend = DEFAULT_BACKEND,
+                in_process: bool = False,
                 workdir: str | os.PathLike | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the bench (see the module docstring) and return its figures.
 
@@ -254,6 +257,8 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
         replan_every: the policy's ``replan_every`` (-1: the bundle's ``n_action_steps``, as deployed; 1: a
             chunk for every observation, a stress test of the policy's newest-wins hand-off).
         torch_threads: the policy's intra-op threads.
+        inference: the policy node's denoiser backend (:data:`t3dp_core.models.backend.BACKENDS`; default the
+            node's own).
         in_process: perception and the policy in this process (as ``t3dp up --single-process``); False (the
             default): each in its own process, started as ``t3dp up`` starts them
             (:class:`t3dp_nodes.supervisor.Supervisor`; their logs under ``workdir/logs``).
@@ -286,7 +291,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             raise BenchGraphError(f"loops must be >= 1, got {loops}")
         result = _run(bag_path, bundle_path, play_rate=play_rate, loops=loops, torch_threads=torch_threads,
                       replan_every=replan_every, max_state_age_ms=max_state_age_ms, max_rate_hz=max_rate_hz,
-                      in_process=in_process, progress=progress,
+                      inference=inference, in_process=in_process, progress=progress,
                       log_dir=work / "logs")
         result.update({
             "bag": str(bag_path) if bag is not None else f"twin reach, {frames} {camera} frames (recorded by the bench)",
@@ -295,6 +300,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
             "rate_hz": rate_hz,
             "fastdds_profile": profile,
             "torch_threads": torch_threads,
+            "inference": inference,
             "max_state_age_ms": max_state_age_ms,
             "perception_max_rate_hz": max_rate_hz,
             "processes": "player | perception + policy (single process)" if in_process
@@ -309,7 +315,7 @@ def bench_graph(*, bag: str | os.PathLike | None = None, bundle: str | os.PathLi
 
 
 def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_threads: int, replan_every: int,
-         max_state_age_ms: float, max_rate_hz: float, in_process: bool, progress: bool,
+         max_state_age_ms: float, max_rate_hz: float, inference: Backend, in_process: bool, progress: bool,
          log_dir: Path) -> dict[str, Any]:
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
@@ -328,7 +334,8 @@ def _run(bag: Path, bundle_path: Path, *, play_rate: float, loops: int, torch_th
     needs_condition = int(meta.get("cond_dim", 0) or 0) > 0
     perception_params = {"max_state_age_ms": float(max_state_age_ms), "max_rate_hz": float(max_rate_hz),
                          "calibration_file": str(TWIN_CALIBRATION_FILE)}
-    policy_params = {"bundle": str(bundle_path), "torch_threads": int(torch_threads), "max_observation_age_ms": 1000.0,
+    policy_params = {"bundle": str(bundle_path), "torch_threads": int(torch_threads), "inference": inference,
+                     "max_observation_age_ms": 1000.0,
                      "replan_every": int(replan_every)}
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
