@@ -293,9 +293,11 @@ def test_ema_moves_toward_online_weights() -> None:
 # ------------------------------------------------------------------------------------------ bench
 def test_bench_policy_smoke() -> None:
     res = bench_policy(preset="cpu", iters=2, warmup=1, threads=1, cond_dim=256)
-    assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "baseline_p50_ms", "baseline_p99_ms", "speedup", "max_abs_diff",
-                        "trace_s", "matmul_convs", "params", "threads", "horizon", "inference_steps", "iters"}
+    assert set(res) == {"preset", "p50_ms", "p99_ms", "mean_ms", "traced_p50_ms", "baseline_p50_ms", "baseline_p99_ms",
+                        "speedup", "max_abs_diff", "trace_s", "inference", "matmul_convs", "params", "threads", "horizon",
+                        "inference_steps", "iters"}
     assert res["preset"] == "cpu" and res["iters"] == 2 and res["threads"] == 1
+    assert res["inference"] == "onnx" and res["traced_p50_ms"] > 0  # the deployed backend, the trace beside it
     # the optimised path gives DP3's actions (batched FiLM: float32 rounding only); no matmul convs at this width
     assert res["max_abs_diff"] < 1e-4 and res["matmul_convs"] == 0
     assert res["speedup"] == pytest.approx(res["baseline_p50_ms"] / res["p50_ms"])
