@@ -46,7 +46,8 @@ DEPTH_PROFILES: dict[str, Intrinsics] = {
 }
 #: The profile the robot's camera runs with (docs/robot.md's launch line, ``t3dp bench graph``'s default): the
 #: D435i's native 424x240 mode, 2.0 MB per cloud against 6.1 MB at 640x480. Session 20, on a 2-core machine: the
-#: graph's p99 61.5-103.4 ms (10 of 11 runs within 100) against 138.7-326.3 ms, and a bundle trained on 640x480 clouds kept its dev-split
+#: graph's p99 within 100 ms in 13 of 15 runs (57.0-218.9; all 5 with the ONNX Runtime denoiser) against none of 5 (138.7-326.3),
+#: and a bundle trained on 640x480 clouds kept its dev-split
 #: success (90.0 against 93.3 %, paired -3.3 [-10.0, +0.0]): after the crop, the 4 mm voxel filter and the
 #: 512-point sampling the policy sees nearly the same points (docs/deployment.md, "Latency").
 ROBOT_DEPTH_PROFILE = "424x240"
