@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from t3dp_core.models import onnx_cpu
 from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND, Backend
 
 __all__ = [
@@ -197,7 +198,7 @@ class OnnxDenoiser:
                 self._traced = TracedDenoiser(self.model)
             return self._traced(sample, film)
         key = (tuple(sample.shape), sample.dtype, tuple(tuple(f.shape) for f in film))
-        version = tuple(p._version for p in self._params)
+        version = onnx_cpu.weights_version(self._params)
         entry = self._sessions.get(key)
         if entry is None or entry[0] != version:
             with self._lock:
@@ -213,8 +214,6 @@ class OnnxDenoiser:
         import io
         import warnings
 
-        import onnxruntime as ort
-
         if self.model.training:
             raise RuntimeError("OnnxDenoiser: the model is in training mode; call .eval() first")
         type(self).exports += 1
@@ -228,12 +227,7 @@ class OnnxDenoiser:
             warnings.simplefilter("ignore")  # the tracer's constant shape checks; torch's deprecation of this exporter
             torch.onnx.export(step, (sample.clone(), [f.clone() for f in film]), buffer, dynamo=False,
                               input_names=names, output_names=["out"], opset_version=17)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # errors only
-        session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+        session = onnx_cpu.cpu_session(buffer.getvalue())
         wanted = {i.name for i in session.get_inputs()}  # an input the graph does not read is left out
         return session, [(i, n) for i, n in enumerate(names) if n in wanted]
 
@@ -244,9 +238,7 @@ def make_denoiser(model: nn.Module, backend: Backend):
     if backend == "eager":
         return None
     if backend == "onnx":
-        import importlib.util
-
-        if importlib.util.find_spec("onnxruntime") is None or importlib.util.find_spec("onnx") is None:
+        if not onnx_cpu.available():
             raise ValueError("inference 'onnx' needs the onnxruntime and onnx packages (dependencies of t3dp: "
                              "reinstall it), or choose inference 'traced'")
         return OnnxDenoiser(model)

@@ -53,6 +53,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from t3dp_core.models import onnx_cpu
+
 __all__ = [
     "TextEncoderConfig",
     "TextEncoding",
@@ -84,8 +86,7 @@ TextInference = Literal["onnx", "traced", "eager"]
 def default_text_inference() -> TextInference:
     """``onnx`` where ONNX Runtime and the ``onnx`` exporter package are installed (the project's dependencies),
     else ``traced``."""
-    found = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
-    return "onnx" if found else "traced"
+    return "onnx" if onnx_cpu.available() else "traced"
 
 
 #: How numerals in an instruction reach the transformer (:attr:`TextEncoderConfig.numbers`).
@@ -778,13 +779,6 @@ def _trace_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor)
 _ONNX: "weakref.WeakKeyDictionary[nn.Module, dict[bool, _OnnxTransformer]]" = weakref.WeakKeyDictionary()
 
 
-def _weights_version(params: Sequence[Tensor]) -> tuple[int, ...]:
-    """Changes whenever one of ``params`` is written in place (``load_text_state_dict``, ``merge_lora``): the
-    exported graph holds a copy of the weights, so a new version means a new export. (Over a list kept from the
-    export: walking the module tree for its parameters costs ~4 ms a call.)"""
-    return tuple(p._version for p in params)
-
-
 class _OnnxTransformer:
     """``model`` exported to ONNX (opset 17, the sequence length dynamic) and run by ONNX Runtime on the CPU with
     torch's thread count. Why: ONNX Runtime fuses attention, layer norm and GELU into single kernels; on a 2-core
@@ -795,21 +789,14 @@ class _OnnxTransformer:
     exports = 0
 
     def __init__(self, model: nn.Module, inputs: Tensor, attention_mask: Tensor, *, cache_key: str | None) -> None:
-        import onnxruntime as ort
-
         self.params = list(model.parameters())
-        self.version = _weights_version(self.params)
+        self.version = onnx_cpu.weights_version(self.params)
         path = _onnx_cache_dir() / f"{cache_key}.onnx" if cache_key is not None else None
         graph = _read_cached(path)
         if graph is None:
             graph = self._export(model, inputs, attention_mask)
             _write_cached(path, graph)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # errors only
-        self.session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+        self.session = onnx_cpu.cpu_session(graph)
 
     @classmethod
     def _export(cls, model: nn.Module, inputs: Tensor, attention_mask: Tensor) -> bytes:
@@ -840,7 +827,7 @@ def _onnx_transformer(model: nn.Module, inputs: Tensor, attention_mask: Tensor,
     with _EXPORT_LOCK:
         per_kind = _ONNX.setdefault(model, {})
         session = per_kind.get(kind)
-        if session is None or session.version != _weights_version(session.params):
+        if session is None or session.version != onnx_cpu.weights_version(session.params):
             session = per_kind[kind] = _OnnxTransformer(model, inputs, attention_mask, cache_key=cache_key())
     return session
 
