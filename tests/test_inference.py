@@ -101,6 +101,14 @@ def test_the_onnx_denoiser_gives_the_eager_actions_within_rounding_and_follows_n
         _sample(policy, _obs(policy.cfg, batch=2), 0, OnnxDenoiser(policy.model))
 
 
+def test_the_onnx_backend_without_onnx_runtime_is_refused_with_what_to_do(monkeypatch):
+    from t3dp_core.models import onnx_cpu
+
+    monkeypatch.setattr(onnx_cpu, "available", lambda: False)
+    with pytest.raises(ValueError, match="needs the onnxruntime and onnx packages.*or choose inference 'traced'"):
+        make_denoiser(_policy().model, "onnx")
+
+
 def test_an_unknown_backend_is_refused_by_name():
     with pytest.raises(ValueError, match="onnx, traced, eager"):
         make_denoiser(_policy().model, "compiled")
