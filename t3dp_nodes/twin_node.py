@@ -275,12 +275,12 @@ class TwinNode(Node):
         self._ready.clear()
         self._thread = threading.Thread(target=self._run, name="t3dp-twin", daemon=True)
         _STARTED.add(self)
-        self._thread.start()
         try:
+            self._thread.start()
             ready = self._ready.wait(timeout=60.0)
         except BaseException:
-            # Ctrl-C while the thread builds the scene and the EGL context: stop it before the process exits (a
-            # daemon thread inside MuJoCo / EGL at interpreter exit is a SIGSEGV), then let the interrupt go on
+            # Ctrl-C while the thread starts or builds the scene and the EGL context: stop it before the process
+            # exits (a daemon thread inside MuJoCo / EGL at interpreter exit is a SIGSEGV), then let the interrupt go on
             self.stop()
             raise
         if not ready or self._error is not None:
@@ -292,7 +292,7 @@ class TwinNode(Node):
         thread, self._thread = self._thread, None
         if thread is not None:
             self._stop.set()
-            thread.join(timeout=10.0)
+            join_thread(thread, timeout_s=10.0)
 
     def destroy_node(self) -> None:
         self.stop()
@@ -434,6 +434,24 @@ class TwinNode(Node):
 _STARTED: "weakref.WeakSet[TwinNode]" = weakref.WeakSet()
 
 
+def join_thread(thread: threading.Thread, *, timeout_s: float, launch_s: float = 1.0) -> None:
+    """Join ``thread`` [s], which a Ctrl-C inside ``Thread.start()`` may have left not started or still starting.
+
+    ``Thread.join`` raises ``RuntimeError`` on a thread whose start has not been acknowledged yet: that is retried for
+    up to ``launch_s`` (a thread that was launched acknowledges within milliseconds, then sees the stop event); a
+    thread that never started is given up on after that, as there is nothing to stop.
+    """
+    give_up = time.monotonic() + launch_s
+    while True:
+        try:
+            thread.join(timeout=timeout_s)
+            return
+        except RuntimeError:
+            if time.monotonic() >= give_up:
+                return
+            time.sleep(0.005)
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the twin alone (the rest of the graph elsewhere) until Ctrl-C; exit 1 on invalid parameters."""
     # MuJoCo and the renderer load before the node exists: a Ctrl-C that comes once the node is in the ROS graph
@@ -453,7 +471,7 @@ def main(args: list[str] | None = None) -> int:
             node.stop()
 
 
-__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "main"]
+__all__ = ["EpisodeResult", "TwinNode", "TwinNodeError", "join_thread", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

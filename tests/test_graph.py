@@ -514,6 +514,25 @@ def test_a_twin_start_puts_the_object_there_and_a_bad_one_is_refused_by_name(ctx
                                                    Parameter("autostart", value=False)])
 
 
+def test_a_ctrl_c_inside_the_sim_threads_start_still_stops_the_twin_cleanly(ctx):
+    """Ctrl-C can land inside ``Thread.start()``: ``stop()`` (from ``main()``'s cleanup) then meets a thread not
+    started, or still starting; it must return without raising (an exit 1 on Ctrl-C) and stop one that does start."""
+    from t3dp_nodes.twin_node import TwinNode
+
+    twin = TwinNode(context=ctx, parameter_overrides=[Parameter("task", value="move_pill_bottle"),
+                                                      Parameter("autostart", value=False)])
+    try:
+        twin._thread = threading.Thread(target=lambda: None)  # assigned; the interrupt came before it started
+        twin.stop()
+        late = threading.Thread(target=lambda: twin._stop.wait(30.0))
+        twin._thread = late
+        threading.Timer(0.1, late.start).start()  # launched, its start not yet acknowledged when stop() comes
+        twin.stop()
+        assert late.ident is not None and not late.is_alive()
+    finally:
+        twin.destroy_node()
+
+
 #: A twin whose scene takes a second to build (the EGL context on a loaded machine): it says "building" when the
 #: sim thread is inside it, and after ``main()`` returns it says which of its threads are still running.
 _SLOW_TWIN = """
