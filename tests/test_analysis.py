@@ -172,3 +172,21 @@ def test_seed_table_pools_the_seeds_each_split_has_and_pairs_only_common_seeds(t
     assert "dev" not in pair and pair["heldout"]["seeds"] == [0] and pair["heldout"]["diff"] == 0.5  # seed 0 only
     assert rows[2].startswith("| A | 0, 1 | s1 50.0 | 50.0 % [50.0, 50.0] | s0 100.0 / s1 75.0 | 87.5 %")
     assert rows[-1].startswith("| A - B | - | +50.0 [")
+
+
+def test_episodes_split_by_their_distance_to_the_nearest_training_target():
+    """Near (within the radius of a training target) vs far: how a policy that only retrieves is told apart."""
+    from t3dp_core.analysis.tables import by_nearest_training_target
+
+    train = np.array([[0.20, 0.00, 0.05], [0.30, 0.10, 0.05]])
+    eps = [{"spec": [0.21, 0.00, 0.05], "success": True}, {"spec": [0.21, 0.00, 0.05], "success": False},
+           {"spec": [0.30, 0.12, 0.05], "success": True},  # 2.0 cm from the second: near
+           {"spec": [0.25, 0.05, 0.05], "success": False}]  # 7.1 cm from both: far
+    out = by_nearest_training_target(eps, train, radius_m=0.025)
+    assert out["near"] == {"episodes": 3, "specs": 2, "success": pytest.approx(2 / 3)}
+    assert out["far"] == {"episodes": 1, "specs": 1, "success": 0.0}
+    assert by_nearest_training_target(eps[:1], train, radius_m=0.025)["far"] == {"episodes": 0, "specs": 0, "success": None}
+    with pytest.raises(ValueError, match="3 values, the training targets 2"):
+        by_nearest_training_target(eps, train[:, :2], radius_m=0.025)
+    with pytest.raises(ValueError, match="radius_m"):
+        by_nearest_training_target(eps, train, radius_m=0.0)

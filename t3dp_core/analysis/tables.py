@@ -2,6 +2,7 @@
 
     rows, data = seed_table(runs, pairs)      # runs: variant -> seed -> file stem; pairs: (A, B) variants
     print_seed_table(runs, pairs, markdown=True)   # what a results/*/table.py prints (JSON without markdown)
+    by_nearest_training_target(episodes, train_specs, radius_m=0.025)   # interpolation vs retrieval
 
 A stem names two evaluation files, ``<stem>_dev.json`` and ``<stem>_heldout.json`` (``t3dp sim eval --json``);
 a missing file is a seed that split does not have. Success carries its 95 % interval, a difference is paired per
@@ -16,9 +17,11 @@ import json
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
+
 from t3dp_core.analysis.stats import paired_difference, success_interval
 
-__all__ = ["SPLITS", "episodes", "print_seed_table", "seed_table"]
+__all__ = ["SPLITS", "by_nearest_training_target", "episodes", "print_seed_table", "seed_table"]
 
 SPLITS = ("dev", "heldout")
 
@@ -78,3 +81,30 @@ def print_seed_table(runs: Mapping[str, Mapping[int, str | Path]], pairs: Sequen
     """Print :func:`seed_table`'s markdown rows, or its numbers as indented JSON."""
     rows, out = seed_table(runs, pairs)
     print("\n".join(rows) if markdown else json.dumps(out, indent=1, default=float))
+
+
+def by_nearest_training_target(episodes: Sequence[Mapping[str, Any]], train_specs: np.ndarray, *, radius_m: float
+                               ) -> dict[str, dict[str, Any]]:
+    """Success of the episodes whose target lies within ``radius_m`` [m] of a training target (``"near"``: going to
+    the nearest trained behaviour already succeeds) and of the rest (``"far"``: only interpolation succeeds).
+
+    ``episodes``: ``per_spec`` of an evaluation (each with ``spec`` [m] and ``success``); ``train_specs`` (N, d) [m].
+    Each part: ``episodes``, ``specs`` (distinct specifications) and ``success`` (a fraction; None when empty). The
+    success threshold of the task is the natural radius: a policy that only retrieves its training behaviours
+    succeeds near and fails far; one that interpolates succeeds in both."""
+    if not radius_m > 0:
+        raise ValueError(f"radius_m must be > 0, got {radius_m}")
+    train = np.asarray(train_specs, float)
+    if train.ndim != 2 or train.shape[0] == 0:
+        raise ValueError(f"train_specs must be (N, d) with N >= 1, got shape {train.shape}")
+    out: dict[str, dict[str, Any]] = {}
+    parts: dict[str, list[Mapping[str, Any]]] = {"near": [], "far": []}
+    for e in episodes:
+        spec = np.asarray(e["spec"], float)
+        if spec.shape != train.shape[1:]:
+            raise ValueError(f"episode spec {list(spec)} has {spec.size} values, the training targets {train.shape[1]}")
+        parts["near" if np.linalg.norm(train - spec, axis=1).min() <= radius_m else "far"].append(e)
+    for name, eps in parts.items():
+        out[name] = {"episodes": len(eps), "specs": len({tuple(e["spec"]) for e in eps}),
+                     "success": float(np.mean([bool(e["success"]) for e in eps])) if eps else None}
+    return out
