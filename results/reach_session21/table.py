@@ -1,0 +1,46 @@
+"""python table.py [--markdown | --nearest]: reach at the state-floor recipe (seed 0): the oracle,
+`fine_num`, `global_num`, the paper's `fine` and `global`, raw MiniLM and DP3 without language, dev and held-out
+with 95 % intervals, then the paired differences the docs report; ``--nearest``: held-out success of the episodes whose target lies
+within the success threshold (2.5 cm) of a training target and of the rest. Run from this folder
+(t3dp_core.analysis.tables)."""
+import sys
+from pathlib import Path
+
+from t3dp_core.analysis.tables import by_nearest_training_target, episodes, print_seed_table
+from t3dp_core.tasks import get_task
+
+HERE = Path(__file__).resolve().parent
+#: variant -> seed -> file stem (``<stem>_dev.json`` / ``<stem>_heldout.json``)
+RUNS = {
+    "oracle (spec)": {0: HERE / "r_spec_s0"},
+    "fine_num": {0: HERE / "r_num_s0"},
+    "global_num": {0: HERE / "r_global_num_s0"},
+    "fine (T3DP)": {0: HERE / "r_fine_s0"},
+    "global (T2DA)": {0: HERE / "r_global_s0"},
+    "raw": {0: HERE / "r_raw_s0"},
+    "none (DP3)": {0: HERE / "r_none_s0"},
+}
+PAIRS = [("oracle (spec)", "fine_num"), ("oracle (spec)", "fine (T3DP)"), ("fine_num", "fine (T3DP)"),
+         ("fine_num", "global_num"), ("fine (T3DP)", "global (T2DA)"), ("global (T2DA)", "raw"),
+         ("raw", "none (DP3)"), ("global_num", "global (T2DA)")]
+
+
+
+
+def print_nearest() -> None:
+    task = get_task("reach")
+    print(f"| held out | within {100 * task.success_threshold:g} cm of a training target | farther |\n|---|---|---|")
+    for variant, seeds in RUNS.items():
+        for seed, stem in seeds.items():
+            if (eps := episodes(stem, "heldout")) is not None:
+                p = by_nearest_training_target(eps, task.splits()["train"], radius_m=task.success_threshold)
+                cells = [f"{100 * p[k]['success']:.1f} % of {p[k]['episodes']}" for k in ("near", "far")]
+                print(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    if "--nearest" in sys.argv:
+        print_nearest()
+    else:
+        have = {k: v for k, v in RUNS.items() if Path(f"{v[0]}_heldout.json").is_file()}  # not evaluated: no row
+        print_seed_table(have, [(a, b) for a, b in PAIRS if a in have and b in have], markdown="--markdown" in sys.argv)
