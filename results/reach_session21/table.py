@@ -25,15 +25,14 @@ PAIRS = [("oracle (spec)", "fine_num"), ("oracle (spec)", "fine (T3DP)"), ("fine
          ("raw", "none (DP3)"), ("global_num", "global (T2DA)")]
 
 
-
-
 def print_nearest() -> None:
     task = get_task("reach")
+    train = task.splits()["train"]
     print(f"| held out | within {100 * task.success_threshold:g} cm of a training target | farther |\n|---|---|---|")
     for variant, seeds in RUNS.items():
         for seed, stem in seeds.items():
             if (eps := episodes(stem, "heldout")) is not None:
-                p = by_nearest_training_target(eps, task.splits()["train"], radius_m=task.success_threshold)
+                p = by_nearest_training_target(eps, train, radius_m=task.success_threshold)
                 cells = [f"{100 * p[k]['success']:.1f} % of {p[k]['episodes']}" for k in ("near", "far")]
                 print(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
 
@@ -42,5 +41,4 @@ if __name__ == "__main__":
     if "--nearest" in sys.argv:
         print_nearest()
     else:
-        have = {k: v for k, v in RUNS.items() if Path(f"{v[0]}_heldout.json").is_file()}  # not evaluated: no row
-        print_seed_table(have, [(a, b) for a, b in PAIRS if a in have and b in have], markdown="--markdown" in sys.argv)
+        print_seed_table(RUNS, PAIRS, markdown="--markdown" in sys.argv)
