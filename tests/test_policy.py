@@ -351,3 +351,37 @@ def test_precision_auto_picks_bf16_only_where_the_cpu_computes_it() -> None:
         assert (x @ x).dtype == torch.bfloat16
     with autocast("fp32"):
         assert (x @ x).dtype == torch.float32
+
+
+def test_a_standardised_condition_is_centred_and_scaled_on_the_training_instructions_and_travels_with_the_checkpoint(tmp_path) -> None:
+    """cond_standardize: a condition whose instructions differ by a few percent of its norm (frozen MiniLM) reaches
+    the U-Net centred and at unit spread; the same shift and gain are applied after a save and load, and a
+    condition the fit never saw is mapped by the same affine map (not re-fitted)."""
+    from t3dp_core.checkpoint import load_weights, read_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = small_cfg(cond_standardize=True)
+    policy = DP3Policy(cfg).eval()
+    g = torch.Generator().manual_seed(3)
+    base = 5.0 * torch.randn(cfg.cond_dim, generator=g)
+    train = base + 0.05 * torch.randn(6, cfg.cond_dim, generator=g)
+    policy.fit_condition_scale(torch.cat([train, train[:2]]))  # repeated instructions count once
+    obs = make_obs(cfg, 6)
+    out = policy.global_condition(obs["point_cloud"], obs["state"], train)[:, -cfg.cond_dim:]
+    torch.testing.assert_close(out.mean(0), torch.zeros(cfg.cond_dim), atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.pow(2).mean().sqrt(), torch.tensor(1.0), atol=1e-5, rtol=0)
+    unseen = (train[0] + train[1]) / 2
+    one = policy.global_condition(obs["point_cloud"][:1], obs["state"][:1], unseen[None])[0, -cfg.cond_dim:]
+    torch.testing.assert_close(one, (out[0] + out[1]) / 2, atol=1e-5, rtol=0)
+
+    config, tensors, _, _ = read_checkpoint(save_checkpoint(tmp_path / "ckpt", model=policy, config=cfg), DP3Config)
+    assert config.cond_standardize
+    loaded = DP3Policy(config).eval()
+    load_weights(loaded, tensors)
+    torch.testing.assert_close(loaded.global_condition(obs["point_cloud"], obs["state"], train), policy.global_condition(
+        obs["point_cloud"], obs["state"], train), atol=0, rtol=0)
+    with pytest.raises(ValueError, match=">= 2 distinct"):
+        policy.fit_condition_scale(train[:1].repeat(3, 1))
+    with pytest.raises(ValueError, match="cond_standardize=False"):
+        DP3Policy(small_cfg()).fit_condition_scale(train)
+    assert "cond_shift" not in DP3Policy(small_cfg()).state_dict()  # bundles made without it load as before

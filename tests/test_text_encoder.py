@@ -481,3 +481,46 @@ def test_fine_num_variant_saves_and_loads_its_value_encoder(tmp_path: Path) -> N
     assert loaded.encoder is not None and loaded.encoder.config.numbers == "value"
     assert loaded.fingerprint == cond.fingerprint
     np.testing.assert_allclose(loaded.embed(PLACE.format(31)), cond.embed(PLACE.format(31)), atol=1e-5)
+
+
+def test_value_mode_with_a_direction_per_numeral_moves_the_kth_numeral_along_the_kth_direction(minilm_value: TextEncoder) -> None:
+    """number_directions K: numeral k (reading order) moves along direction min(k, K-1). With the second
+    direction zeroed the second and later numerals stop mattering and the first still does; with one shared
+    direction every numeral moves along it."""
+    with pytest.raises(ValueError, match="number_directions"):
+        TextEncoderConfig(numbers="value", number_directions=0)
+    enc = TextEncoder.from_config(TextEncoderConfig(numbers="value", number_directions=2))
+    assert enc.number_embed is not None and tuple(enc.number_embed.shape) == (2, enc.hidden_size)
+    assert enc.fingerprint() != TextEncoder.from_config(TextEncoderConfig(numbers="value")).fingerprint()
+    three = "Move the gripper to x {} cm, y {} cm, z {} cm."
+    with torch.no_grad():
+        enc.number_embed[1].zero_()
+    e = lambda *v: enc.embed([three.format(*v)])[0]  # noqa: E731
+    torch.testing.assert_close(e(30, 5, 10), e(30, -20, 25), atol=0, rtol=0)
+    assert (e(30, 5, 10) - e(12, 5, 10)).norm() > 0.01
+    shared = minilm_value
+    assert (shared.embed([three.format(30, 5, 10)])[0] - shared.embed([three.format(30, -20, 10)])[0]).norm() > 0.01
+
+    sd = enc.text_state_dict()
+    fresh = TextEncoder.from_config(TextEncoderConfig(numbers="value", number_directions=2))
+    fresh.load_text_state_dict(sd)
+    assert fresh.fingerprint() == enc.fingerprint()
+    with pytest.raises(ValueError, match="number.embed"):
+        TextEncoder.from_config(TextEncoderConfig(numbers="value")).load_text_state_dict(sd)
+
+
+def test_raw_num_variant_reads_numbers_by_value_untrained_and_reloads_the_same_direction(tmp_path: Path) -> None:
+    """raw_num trains nothing: its checkpoint holds no tensors, and a reload rebuilds the seeded number
+    direction exactly (the fingerprint check would refuse anything else)."""
+    from t3dp_core.models.condition import TextConditioner, build_conditioner
+
+    cond = build_conditioner("raw_num")
+    assert cond.encoder is not None and cond.encoder.config.numbers == "value" and not cond.encoder.has_lora
+    assert cond.cond_dim == cond.encoder.hidden_size  # the pooled tokens, not the projection
+    saved = cond.save(tmp_path / "text")
+    assert not (saved / "text.safetensors").exists()
+    loaded = TextConditioner.load(saved)
+    assert loaded.fingerprint == cond.fingerprint
+    np.testing.assert_array_equal(loaded.embed(PLACE.format(31)), cond.embed(PLACE.format(31)))
+    a, b, mid = (cond.embed(PLACE.format(v)) for v in (20, 30, 25))
+    assert np.linalg.norm(mid - (a + b) / 2) < 0.25 * np.linalg.norm(b - a)  # smooth in the number before any training

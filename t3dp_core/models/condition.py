@@ -11,6 +11,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``soft``   | pretrained + LoRA     | as ``fine``, L_global with soft targets from the demos' outcomes | projected pooled tokens (256) |
 | ``fine_num`` | as ``fine``, numerals read by value | as ``fine`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``global_num`` | as ``global``, numerals read by value | as ``global`` (and the numbers' direction) | projected pooled tokens (256) |
+| ``raw_num`` | pretrained, numerals read by value | nothing (the numbers' direction is its seeded initialisation) | masked-mean pooled tokens (384) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -30,7 +31,10 @@ tokens an unseen number is an unseen token, and alignment learns 17-20 training 
 condition is a smooth function of the number, which is what the oracle shows a policy needs to interpolate. It
 needs no task parser: any numeral in any instruction is read the same way, and the template decides what it means.
 ``global_num`` is its ablation without the local term: what ``fine_num`` - ``global_num`` measures is the paper's
-token-by-segment alignment once numerals are read by value.
+token-by-segment alignment once numerals are read by value. ``raw_num`` is the ablation of all alignment: the
+frozen encoder reading numerals by value along a direction nobody trained (a linear read-out of the target from
+its pooled tokens errs 0.1-0.5 cm on reach and move_pill_bottle before any training, against 1.8-3.3 cm for the
+trained ``fine_num``: stage II's contrastive separation bends the smooth map the value reading starts from).
 
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
 variants, ``text.safetensors`` (LoRA + projection tensors).

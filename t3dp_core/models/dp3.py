@@ -137,6 +137,13 @@ class DP3Config:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction_type: str = "sample"
+    #: Centre the language condition on the training instructions' mean and scale it by one gain so its
+    #: per-dimension RMS spread about that mean is 1 (buffers ``cond_shift``, ``cond_gain``, set by stage III from
+    #: the training conditions; one gain keeps the condition's geometry). A text side whose instructions differ
+    #: by a few percent of its norm (frozen MiniLM: spread 0.55 about a mean of norm 5.3 on reach) then reaches
+    #: the FiLM layers at the scale the oracle's condition has, instead of as a small perturbation of a constant.
+    #: False (default): the condition as given (every bundle before session 22).
+    cond_standardize: bool = False
 
     def __post_init__(self) -> None:
         positive = ("horizon", "n_obs_steps", "obs_stride", "n_action_steps", "action_dim", "state_dim", "num_points",
@@ -339,6 +346,27 @@ class DP3Policy(nn.Module):
             n_groups=cfg.n_groups,
         )
         self.noise_scheduler = build_noise_scheduler(cfg)
+        if cfg.cond_standardize and cfg.cond_dim > 0:
+            self.register_buffer("cond_shift", torch.zeros(cfg.cond_dim))
+            self.register_buffer("cond_gain", torch.ones(1))
+
+    def fit_condition_scale(self, conditions: Tensor) -> None:
+        """Set ``cond_shift`` / ``cond_gain`` (:attr:`DP3Config.cond_standardize`) from the (K, cond_dim) conditions
+        of the K distinct training instructions. Raises ValueError when the policy does not standardise its
+        condition, or the conditions are not K >= 2 distinct finite rows of cond_dim."""
+        if not hasattr(self, "cond_shift"):
+            raise ValueError("fit_condition_scale: this policy has cond_standardize=False (or cond_dim 0)")
+        conditions = torch.as_tensor(conditions, dtype=torch.float32)
+        if conditions.dim() != 2 or conditions.shape[1] != self.cfg.cond_dim or not torch.isfinite(conditions).all():
+            raise ValueError(f"fit_condition_scale needs finite (K, {self.cfg.cond_dim}) conditions, got {tuple(conditions.shape)}")
+        unique = torch.unique(conditions, dim=0)
+        mean = unique.mean(0)
+        spread = float((unique - mean).pow(2).mean().sqrt())
+        if len(unique) < 2 or spread == 0.0:
+            raise ValueError(f"fit_condition_scale needs >= 2 distinct conditions, got {len(unique)}")
+        with torch.no_grad():
+            self.cond_shift.copy_(mean.to(self.cond_shift))
+            self.cond_gain.fill_(1.0 / spread)
 
     # ----------------------------------------------------------------------------------------- helpers
     @property
@@ -382,6 +410,8 @@ class DP3Policy(nn.Module):
         point_cloud, state, cond = self._check_obs(point_cloud, state, cond)
         feat = self.obs_encoder(point_cloud, state)
         if cond is not None:
+            if hasattr(self, "cond_shift"):
+                cond = (cond - self.cond_shift.to(cond.dtype)) * self.cond_gain.to(cond.dtype)
             feat = torch.cat([feat, cond], dim=-1)
         return feat
 

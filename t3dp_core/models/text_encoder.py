@@ -122,6 +122,11 @@ class TextEncoderConfig:
         token (the tokenizer's mask token) whose input embedding is shifted by ``value / number_scale`` times a
         learned vector, so the encoding varies smoothly with the number and an unseen number lies between seen ones.
     number_scale: the numbers' scale in ``value`` mode (50: instructions in cm span about +-50).
+    number_directions: how many learned directions ``value`` mode moves placeholders along (not in the paper). 1
+        (default): one shared direction; the encoder's mean pooling then sums every numeral of an instruction onto
+        that direction to first order (x + y + z), and only attention's context tells the axes apart. K > 1: the
+        k-th numeral in reading order moves along direction min(k, K - 1), so with K >= the template's numeral
+        count each axis reaches the pooled condition along its own direction (a task's template fixes the order).
     """
 
     model: str = "minilm"
@@ -134,6 +139,7 @@ class TextEncoderConfig:
     init_seed: int = 0
     numbers: Numbers = "tokens"
     number_scale: float = 50.0
+    number_directions: int = 1
 
     def __post_init__(self) -> None:
         if not self.model:
@@ -142,7 +148,7 @@ class TextEncoderConfig:
             raise ValueError(f"TextEncoderConfig.numbers must be one of {get_args(Numbers)}, got {self.numbers!r}")
         if not self.number_scale > 0.0:
             raise ValueError(f"TextEncoderConfig.number_scale must be > 0, got {self.number_scale}")
-        for name in ("max_length", "proj_dim", "lora_r", "lora_alpha"):
+        for name in ("max_length", "proj_dim", "lora_r", "lora_alpha", "number_directions"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TextEncoderConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.lora_dropout < 1.0:
@@ -364,15 +370,17 @@ class TextEncoder(nn.Module):
             self.proj.bias.copy_(torch.empty_like(self.proj.bias).uniform_(-bound, bound, generator=gen))
             self.proj.to(dtype)
         #: ``numbers: value``: the placeholder token's id and the learned direction its embedding moves along with
-        #: the numeral's value (initialised at the mean norm of the word embeddings, seeded by ``init_seed``).
+        #: the numeral's value (initialised at the mean norm of the word embeddings, seeded by ``init_seed``):
+        #: shape (D,) with one direction, (number_directions, D) with several.
         self.number_token_id: int | None = None
         self.number_embed: nn.Parameter | None = None
         if self.config.numbers == "value":
             self.number_token_id = self._placeholder_id(tokenizer)
             with torch.no_grad():
                 words = self.hf_model.get_input_embeddings().weight
-                direction = torch.randn(self.hidden_size, generator=gen)
-                direction *= words.norm(dim=1).mean().item() / direction.norm()
+                k = self.config.number_directions
+                direction = torch.randn((k, self.hidden_size) if k > 1 else (self.hidden_size,), generator=gen)
+                direction *= words.norm(dim=1).mean().item() / direction.norm(dim=-1, keepdim=True)
             self.number_embed = nn.Parameter(direction.to(words.dtype))
         self._base_digest: str | None = None
         self.has_lora = False
@@ -488,16 +496,21 @@ class TextEncoder(nn.Module):
             "attention_mask": batch["attention_mask"].to(self.device),
         }
         if self.number_token_id is not None:
-            out["number_values"] = self._number_values(out["input_ids"], values)
+            out["number_values"], out["number_order"] = self._number_values(out["input_ids"], values)
         return out
 
-    def _number_values(self, input_ids: Tensor, values: list[list[float]]) -> Tensor:
-        """(B, M) each numeral's value at its placeholder token, 0 elsewhere (a numeral truncated away is dropped)."""
+    def _number_values(self, input_ids: Tensor, values: list[list[float]]) -> tuple[Tensor, Tensor]:
+        """(B, M) each numeral's value at its placeholder token, 0 elsewhere (a numeral truncated away is dropped),
+        and (B, M) the index of the direction it moves along: its reading order, capped at number_directions - 1
+        (0 off the placeholders, where the value is 0)."""
         dense = torch.zeros(input_ids.shape, dtype=torch.float32)
+        order = torch.zeros(input_ids.shape, dtype=torch.int64)
+        last = self.config.number_directions - 1
         for row, (ids, vals) in enumerate(zip(input_ids.cpu(), values)):
             where = (ids == self.number_token_id).nonzero().flatten()[: len(vals)]
             dense[row, where] = torch.tensor(vals[: len(where)], dtype=torch.float32)
-        return dense.to(self.device)
+            order[row, where] = torch.arange(len(where)).clamp_max(last)
+        return dense.to(self.device), order.to(self.device)
 
     def encode(self, texts: Sequence[str]) -> TextEncoding:
         """Encode B instructions; see :class:`TextEncoding` for the shapes."""
@@ -510,8 +523,11 @@ class TextEncoder(nn.Module):
         if self.number_embed is not None:
             # numbers: value: the transformer reads input embeddings, the placeholders moved along number_embed
             words = model.get_input_embeddings()(batch["input_ids"])
-            shift = (batch["number_values"] / self.config.number_scale).to(words.dtype)
-            inputs: Tensor = words + shift.unsqueeze(-1) * self.number_embed
+            shift = (batch["number_values"] / self.config.number_scale).to(words.dtype).unsqueeze(-1)
+            if self.number_embed.dim() == 1:
+                inputs: Tensor = words + shift * self.number_embed
+            else:  # the k-th numeral along direction min(k, K - 1)
+                inputs = words + shift * self.number_embed[batch["number_order"]]
         else:
             inputs = batch["input_ids"]
         single = self._single_inference(batch["input_ids"])
@@ -697,7 +713,8 @@ class TextEncoder(nn.Module):
             "proj_dim": self.config.proj_dim,
             "lora": [self.config.lora_r, self.config.lora_alpha] if self.has_lora else None,
             "base_weights_sha256": self._ensure_base_digest(),
-        } | ({"numbers": ["value", self.config.number_scale]} if self.number_embed is not None else {})
+        } | ({"numbers": ["value", self.config.number_scale]} if self.number_embed is not None else {}) | (
+            {"number_directions": self.config.number_directions} if self.config.number_directions > 1 else {})
 
     def fingerprint(self) -> str:
         """16-hex-digit sha256 over :meth:`identity` and the exact LoRA and projection tensor values.

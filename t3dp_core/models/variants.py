@@ -44,6 +44,9 @@ VARIANTS: dict[str, Variant] = {
     # beyond the paper: global with numerals read by value, the ablation of fine_num's local term (does the
     # token-by-segment alignment still matter once numbers are read by value?)
     "global_num": Variant("global_num", uses_text=True, trains_text=True, local_loss=False, projected=True, numbers="value"),
+    # beyond the paper: raw with numerals read by value, nothing trained (the numbers' direction stays its seeded
+    # initialisation): the ablation of all alignment once numbers are read by value
+    "raw_num": Variant("raw_num", uses_text=True, trains_text=False, local_loss=False, projected=False, numbers="value"),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 

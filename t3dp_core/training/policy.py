@@ -50,6 +50,8 @@ class PolicyStageConfig:
     obs_stride: int | None = None
     #: Override the preset's point frame (None: the preset's; see DP3Config.point_frame).
     point_frame: str | None = None
+    #: Standardise the language condition on the training instructions' (:attr:`DP3Config.cond_standardize`).
+    cond_standardize: bool = False
     batch_size: int = 128
     steps: int = 3000
     val_fraction: float = 0.15
@@ -236,6 +238,8 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
         overrides["obs_stride"] = int(config.obs_stride)
     if config.point_frame is not None:
         overrides["point_frame"] = str(config.point_frame)
+    if config.cond_standardize and conditioner.cond_dim > 0:
+        overrides["cond_standardize"] = True
     cfg = make_config(config.preset, **overrides)
     sampler_kw = sampler_kwargs(cfg)
     train = SequenceBatches.from_dataset(dataset, train_eps, sampler_kw=sampler_kw, normalizer=normalizer, conditions=conditions,
@@ -246,7 +250,10 @@ def train_policy(*, dataset: DemoDataset, text: str | Path | None, out: str | Pa
     val_batch = val.batch(val_rng.choice(len(val.sampler), size=min(256, len(val.sampler)), replace=False), config.device)
 
     precision = resolve_precision(config.precision, device=config.device)
-    policy = DP3Policy(cfg).to(config.device)
+    policy = DP3Policy(cfg)
+    if cfg.cond_standardize:
+        policy.fit_condition_scale(torch.from_numpy(np.stack([conditions[e] for e in train_eps])))
+    policy = policy.to(config.device)
     optimizer = build_optimizer(policy, config.optim)
     scheduler = build_lr_scheduler(optimizer, config.optim, total_steps=config.steps)
     ema = build_ema(policy, config.optim)
