@@ -329,3 +329,38 @@ def test_condition_noise_is_scaled_to_the_nearest_instruction_and_reproducible(t
         weights[name] = load_file(str(Path(r.extra["bundle"]) / "policy.safetensors"))
     differs = lambda x, y: any(not np.array_equal(x[k], y[k]) for k in x)  # noqa: E731
     assert differs(weights["plain"], weights["noisy"]) and not differs(weights["noisy"], weights["noisy_again"])
+
+
+@pytest.mark.slow
+def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_that(toy, tmp_path):
+    """readout: stage II trains nothing by gradient and needs no stage I; it fits a linear map from the frozen
+    pooled tokens to each demonstration's final tool point, and the bundle's condition of a training instruction
+    is that outcome in [-1, 1] over the training range, tiled; an unfitted read-out is refused by name."""
+    from t3dp_core.kinematics.piper import tool_position
+    from t3dp_core.models.condition import ConditionError, TextConditioner, build_conditioner
+    from t3dp_core.models.readout import OUTCOME_TILE
+    from t3dp_core.training.align import train_align
+
+    cfg = tiny_pipeline()
+    a = train_align(dataset=toy, behavior=tmp_path / "unused", out=tmp_path / "a", progress=False,
+                    config=dataclasses.replace(cfg.align, variant="readout"))
+    assert a.extra["instructions"] == len(toy.episodes) and a.extra["train_readout_cm"] < 0.5
+    cond = TextConditioner.load(a.best)
+    assert cond.cond_dim == OUTCOME_TILE * 3 and cond.fingerprint == a.extra["fingerprint"]
+    ep = toy.episode(3)
+    outcome = tool_position(ep.state[-1])[0]
+    unit = 2 * (outcome - cond.readout.low) / (cond.readout.high - cond.readout.low) - 1
+    np.testing.assert_allclose(cond.embed(ep.meta.instruction), np.tile(unit, OUTCOME_TILE), atol=0.02)
+    p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p", progress=False,
+                     config=dataclasses.replace(cfg.policy, variant="readout", steps=10))
+    bundle = PolicyBundle.load(p.extra["bundle"])
+    assert bundle.config.cond_dim == OUTCOME_TILE * 3
+    np.testing.assert_array_equal(bundle.condition(ep.meta.instruction), cond.embed(ep.meta.instruction))
+    unfitted = build_conditioner("readout")
+    with pytest.raises(ConditionError, match="read-out is not fitted"):
+        unfitted.embed(ep.meta.instruction)
+    with pytest.raises(ConditionError, match="read-out is not fitted"):
+        unfitted.save(tmp_path / "unfitted")
+    (a.best / "text.safetensors").unlink()
+    with pytest.raises(ConditionError, match="needs text.safetensors"):
+        TextConditioner.load(a.best)

@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--task", required=True, choices=tuple(TASKS))
     run.add_argument("--seeds", type=int, nargs="+", default=[0])
     # literals (importing t3dp_sim.experiment would load torch at start-up); a test keeps them equal to VARIANT_ORDER
-    variants = ["none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "spec"]
+    variants = ["none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "readout", "spec"]
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
     run.add_argument("--budget", default="cpu",

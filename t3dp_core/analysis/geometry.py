@@ -46,14 +46,15 @@ def knn_preservation(specs: np.ndarray, embeddings: np.ndarray, *, k: int = 3) -
 
 def specification_readout_cm(train_specs: np.ndarray, train_embeddings: np.ndarray, specs: np.ndarray, embeddings: np.ndarray) -> float:
     """Mean error [cm] of the specification [m] read back from held-out conditions by a ridge fit on training ones."""
-    from sklearn.linear_model import RidgeCV
+    from t3dp_core.models.readout import fit_ridge
 
     train_specs, train_embeddings = np.asarray(train_specs, float), np.asarray(train_embeddings, float)
     if train_specs.shape[0] != train_embeddings.shape[0] or train_specs.shape[0] < 3:
         raise ValueError(f"the read-out needs >= 3 training pairs, got {train_specs.shape[0]} specifications and "
                          f"{train_embeddings.shape[0]} embeddings")
-    model = RidgeCV(alphas=np.logspace(-4, 3, 15)).fit(train_embeddings, train_specs)
-    return float(np.linalg.norm(model.predict(np.asarray(embeddings, float)) - np.asarray(specs, float), axis=1).mean() * 100.0)
+    weight, bias, _ = fit_ridge(train_embeddings, train_specs)
+    predicted = np.asarray(embeddings, float) @ weight.T + bias
+    return float(np.linalg.norm(predicted - np.asarray(specs, float), axis=1).mean() * 100.0)
 
 
 def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int = 3, train_specs: np.ndarray | None = None,

@@ -12,6 +12,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``fine_num`` | as ``fine``, numerals read by value | as ``fine`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``global_num`` | as ``global``, numerals read by value | as ``global`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``raw_num`` | pretrained, numerals read by value | nothing (the numbers' direction is its seeded initialisation) | masked-mean pooled tokens (384) |
+| ``readout`` | as ``raw_num`` | a ridge map from the pooled tokens to where the demos' tool ended | the predicted outcome in [-1, 1], tiled (48) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -36,8 +37,12 @@ frozen encoder reading numerals by value along a direction nobody trained (a lin
 its pooled tokens errs 0.1-0.5 cm on reach and move_pill_bottle before any training, against 1.8-3.3 cm for the
 trained ``fine_num``: stage II's contrastive separation bends the smooth map the value reading starts from).
 
+``readout`` (beyond the paper, :mod:`t3dp_core.models.readout`) keeps ``raw_num``'s frozen encoder and fits, in
+stage II, a linear map from its pooled tokens to the outcome each training demonstration reached; the policy gets
+that prediction encoded as the oracle encodes the parsed target. It reads no parser and no labels but the demos.
+
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
-variants, ``text.safetensors`` (LoRA + projection tensors).
+variants, ``text.safetensors`` (LoRA + projection tensors; for ``readout`` the read-out's).
 """
 
 from __future__ import annotations
@@ -53,6 +58,8 @@ from safetensors.torch import save_file
 from t3dp_core.checkpoint import read_json, read_safetensors
 
 from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.models.readout import KEYS as READOUT_KEYS
+from t3dp_core.models.readout import OutcomeReadout
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
 from t3dp_core.models.variants import VARIANTS, Variant
 from t3dp_core.tasks import TaskSpec, get_task
@@ -78,7 +85,8 @@ def get_variant(name: str) -> Variant:
 class TextConditioner:
     """Instruction -> condition vector for one variant (frozen; inference only)."""
 
-    def __init__(self, variant: Variant, encoder: TextEncoder | None, *, task: str | None = None) -> None:
+    def __init__(self, variant: Variant, encoder: TextEncoder | None, *, task: str | None = None,
+                 readout: OutcomeReadout | None = None) -> None:
         if variant.uses_text and encoder is None:
             raise ConditionError(f"variant {variant.name!r} needs a text encoder")
         if variant.reads_spec and task is None:
@@ -86,7 +94,15 @@ class TextConditioner:
         self.variant = variant
         self.encoder = encoder
         self.task: TaskSpec | None = get_task(task) if variant.reads_spec and task is not None else None
+        #: ``readout``: the fitted outcome read-out (None until stage II fits it, :meth:`with_readout`).
+        self.readout = readout if variant.reads_outcome else None
         self._cache: dict[str, np.ndarray] = {}
+
+    def with_readout(self, readout: OutcomeReadout) -> TextConditioner:
+        """This ``readout`` conditioner with its fitted read-out (same encoder)."""
+        if not self.variant.reads_outcome:
+            raise ConditionError(f"variant {self.variant.name!r} has no outcome read-out")
+        return TextConditioner(self.variant, self.encoder, readout=readout)
 
     @property
     def cond_dim(self) -> int:
@@ -94,6 +110,10 @@ class TextConditioner:
             return SPEC_TILE * self.task.dim
         if self.encoder is None:
             return 0
+        if self.variant.reads_outcome:
+            if self.readout is None:
+                raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
+            return self.readout.cond_dim
         return self.encoder.config.proj_dim if self.variant.projected else self.encoder.hidden_size
 
     @property
@@ -104,6 +124,12 @@ class TextConditioner:
         encoder = self.encoder.fingerprint() if self.encoder is not None else ""
         if self.task is not None:
             encoder = f"{self.task.name}:{self.task.spec_low}:{self.task.spec_high}:{SPEC_TILE}"
+        if self.readout is not None:
+            h = hashlib.sha256()
+            for key, t in self.readout.state_dict().items():
+                h.update(key.encode())
+                h.update(t.numpy().tobytes())
+            encoder = f"{encoder}:readout:{h.hexdigest()}"
         return hashlib.sha256(f"{self.variant.name}:{encoder}".encode()).hexdigest()[:16]
 
     def embed(self, instruction: str) -> np.ndarray:
@@ -121,6 +147,11 @@ class TextConditioner:
             return self._cache[instruction]
         if self.encoder is None:
             return np.zeros(0, np.float32)
+        if self.variant.reads_outcome and instruction not in self._cache:
+            if self.readout is None:
+                raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
+            pooled = self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy()
+            self._cache[instruction] = self.readout.condition(pooled)
         if instruction not in self._cache:
             vec = self.encoder.embed([instruction], projected=self.variant.projected)[0]
             self._cache[instruction] = vec.detach().cpu().numpy().astype(np.float32)
@@ -137,6 +168,10 @@ class TextConditioner:
             meta["has_lora"] = bool(self.encoder.has_lora)
             if self.variant.trains_text:
                 save_file(self.encoder.text_state_dict(), str(directory / TEXT_WEIGHTS))
+            elif self.variant.reads_outcome:
+                if self.readout is None:
+                    raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
+                save_file(self.readout.state_dict(), str(directory / TEXT_WEIGHTS))
         (directory / TEXT_META).write_text(json.dumps(meta, indent=2))
         return directory
 
@@ -162,7 +197,16 @@ class TextConditioner:
                 encoder.load_text_state_dict(read_safetensors(weights))
             if merge_lora:
                 encoder.merge_lora()
-        out = cls(variant, encoder, task=meta.get("task") if variant.reads_spec else None)
+        readout = None
+        if variant.reads_outcome:
+            weights = directory / TEXT_WEIGHTS
+            if not weights.is_file():
+                raise ConditionError(f"{directory}: variant {variant.name!r} needs {TEXT_WEIGHTS} (its outcome read-out)")
+            try:
+                readout = OutcomeReadout.from_state_dict({k: v for k, v in read_safetensors(weights).items() if k in READOUT_KEYS})
+            except ValueError as exc:
+                raise ConditionError(f"{weights}: {exc}") from None
+        out = cls(variant, encoder, task=meta.get("task") if variant.reads_spec else None, readout=readout)
         if out.fingerprint != meta["fingerprint"]:
             raise ConditionError(
                 f"{directory}: the loaded text encoder has fingerprint {out.fingerprint} but the checkpoint was saved "

@@ -22,6 +22,9 @@ class Variant:
     #: How the text encoder reads numerals (``TextEncoderConfig.numbers``; ``value`` for ``fine_num``, not in the
     #: paper); the variant's choice overrides the text config's.
     numbers: str = "tokens"
+    #: The condition is the demonstrated outcome read out of the frozen text features by a linear map fitted in
+    #: stage II (``readout``; :mod:`t3dp_core.models.readout`).
+    reads_outcome: bool = False
 
     @property
     def needs_behavior(self) -> bool:
@@ -47,6 +50,10 @@ VARIANTS: dict[str, Variant] = {
     # beyond the paper: raw with numerals read by value, nothing trained (the numbers' direction stays its seeded
     # initialisation): the ablation of all alignment once numbers are read by value
     "raw_num": Variant("raw_num", uses_text=True, trains_text=False, local_loss=False, projected=False, numbers="value"),
+    # beyond the paper: raw_num's pooled tokens read out linearly into where the demonstrations ended (a ridge map
+    # fitted in stage II), handed to the policy in the oracle's encoding; only language at run time
+    "readout": Variant("readout", uses_text=True, trains_text=False, local_loss=False, projected=False, numbers="value",
+                       reads_outcome=True),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 

@@ -31,6 +31,7 @@ from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.alignment_losses import AlignmentLoss, AlignmentLossConfig, global_infonce, outcome_targets
 from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
 from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
+from t3dp_core.models.readout import OutcomeReadout
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
 from t3dp_core.training import distributed
@@ -87,10 +88,35 @@ def encode_demonstrations(dataset: DemoDataset, episodes: list[int], behavior_di
             normalizer.normalize("reward", ep.reward[:, None])[:, 0],
         )
         spec_id = ep.meta.spec_id if ep.meta.spec_id >= 0 else specs.setdefault((ep.meta.task, ep.meta.spec), len(specs))
-        outcome = torch.as_tensor(tool_position(ep.state[-1])[0], dtype=torch.float32)
+        outcome = torch.as_tensor(demonstration_outcomes(dataset, [e])[0], dtype=torch.float32)
         feats.append(BehaviorFeatures(out.embedding[0], out.state_action_hidden[0][out.state_action_mask[0]], ep.meta.instruction, int(spec_id),
                                       outcome))
     return feats
+
+
+def demonstration_outcomes(dataset: DemoDataset, episodes: list[int]) -> np.ndarray:
+    """(N, 3) where each episode's tool ended [m], in base_link (forward kinematics of its last joint state)."""
+    last = dataset.array("state")[np.asarray(dataset.episode_ends, np.int64)[episodes] - 1]
+    return np.stack([tool_position(q)[0] for q in last]).astype(np.float64)
+
+
+def _fit_outcome_readout(*, dataset: DemoDataset, conditioner: TextConditioner, out: Path, t0: float) -> StageResult:
+    """Stage II of ``readout``: a ridge map from the frozen pooled tokens of each training demonstration's
+    instruction to where its tool ended, fitted on every demonstration of the train split (the penalty by
+    leave-one-out CV), written as the text checkpoint ``out/best``."""
+    episodes = dataset.episode_indices(split="train")
+    instructions = [dataset.episodes[e].instruction for e in episodes]
+    pooled = {t: conditioner.encoder.embed([t], projected=False)[0].detach().cpu().numpy() for t in dict.fromkeys(instructions)}
+    features = np.stack([pooled[t] for t in instructions])
+    outcomes = demonstration_outcomes(dataset, episodes)
+    readout, alpha = OutcomeReadout.fit(features, outcomes)
+    fitted = conditioner.with_readout(readout)
+    fitted.save(out / "best")
+    error_cm = float(np.linalg.norm(readout.predict(features) - outcomes, axis=1).mean() * 100.0)
+    return StageResult(stage="align", best=out / "best", last=None, metric=METRIC, best_metric=None, best_step=None, steps=0,
+                       seconds=time.perf_counter() - t0,
+                       extra={"variant": fitted.variant.name, "fingerprint": fitted.fingerprint, "demonstrations": len(episodes),
+                              "instructions": len(pooled), "ridge_alpha": alpha, "train_readout_cm": error_cm})
 
 
 def _batch(feats: list[BehaviorFeatures]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -157,6 +183,8 @@ def _train_align_main(*, dataset: DemoDataset, behavior: str | Path, out: Path, 
     variant = get_variant(config.variant)
     conditioner = build_conditioner(variant.name, config.text, task=dataset.episodes[dataset.episode_indices(split="train")[0]].task
                                     if variant.reads_spec else None)
+    if variant.reads_outcome:
+        return _fit_outcome_readout(dataset=dataset, conditioner=conditioner, out=out, t0=t0)
     if not variant.trains_text:
         conditioner.save(out / "best")
         return StageResult(stage="align", best=out / "best", last=None, metric=METRIC, best_metric=None, best_step=None, steps=0,

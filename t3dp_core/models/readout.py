@@ -1,0 +1,100 @@
+"""The ``readout`` variant's text side (ours, not the paper's): a linear read-out of the demonstrated outcome.
+
+Frozen MiniLM reading numerals by value (``TextEncoderConfig.numbers: value``) already holds the target almost
+linearly: a ridge fit from its pooled tokens to the target errs 0.1-0.5 cm on unseen reach and move_pill_bottle
+instructions before any training, while contrastive alignment (stage II of ``fine`` / ``fine_num``) bends that map
+(1.8-3.3 cm on reach), and a policy handed the whole 384-d vector learns its 20 training instructions apart in
+directions the target does not explain. ``readout`` fits, in stage II, a ridge map from the pooled tokens of each
+training instruction to where its demonstration's tool ended (forward kinematics of the last joint state, in
+``base_link`` [m]: the outcome the ``soft`` variant also uses), and hands the policy that predicted outcome in the
+oracle's encoding (scaled to [-1, 1] over the training outcomes' range, tiled). It needs no task parser and no
+labels beyond the demonstrations: at run time it reads only language.
+
+The ridge penalty is chosen by leave-one-out cross-validation over ``ALPHAS`` (scikit-learn's ``RidgeCV``, the
+one the geometry read-out uses: :func:`t3dp_core.analysis.geometry.specification_readout_cm`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+#: Ridge penalties tried by leave-one-out cross-validation.
+ALPHAS = np.logspace(-4, 3, 15)
+#: Copies of each normalised outcome value in the condition (as the oracle's :data:`condition.SPEC_TILE`).
+OUTCOME_TILE = 16
+#: The encoding's range per outcome dimension: the training outcomes' min-max widened by this fraction on each
+#: side, and at least ``MIN_RANGE_M`` (a dimension the demonstrations barely vary, the placement tasks' final
+#: tool height, is not blown up to [-1, 1]).
+MARGIN = 0.1
+MIN_RANGE_M = 0.02
+#: text.safetensors keys.
+KEYS = ("readout.weight", "readout.bias", "readout.low", "readout.high")
+
+
+def fit_ridge(features: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Ridge fit ``targets ~ features @ W.T + b`` with the penalty chosen by leave-one-out CV over :data:`ALPHAS`:
+    (W (K, D), b (K,), alpha). Raises ValueError for fewer than 3 rows or mismatched rows."""
+    from sklearn.linear_model import RidgeCV
+
+    features, targets = np.asarray(features, np.float64), np.asarray(targets, np.float64)
+    if features.ndim != 2 or targets.ndim != 2 or features.shape[0] != targets.shape[0] or features.shape[0] < 3:
+        raise ValueError(f"a ridge read-out needs >= 3 matching rows, got features {features.shape} and targets {targets.shape}")
+    model = RidgeCV(alphas=ALPHAS).fit(features, targets)
+    return np.asarray(model.coef_, np.float64), np.asarray(model.intercept_, np.float64), float(model.alpha_)
+
+
+@dataclass(frozen=True)
+class OutcomeReadout:
+    """Pooled text features (D,) -> predicted outcome [m] (K,) -> condition (OUTCOME_TILE * K,) in [-1, 1] over
+    [low, high] (values outside it are not clipped: an instruction beyond the training range reads beyond)."""
+
+    weight: np.ndarray  # (K, D)
+    bias: np.ndarray  # (K,)
+    low: np.ndarray  # (K,) [m]
+    high: np.ndarray  # (K,) [m]
+
+    def __post_init__(self) -> None:
+        k = self.weight.shape[0] if self.weight.ndim == 2 else -1
+        if k < 1 or any(np.shape(a) != (k,) for a in (self.bias, self.low, self.high)):
+            raise ValueError(f"OutcomeReadout: weight must be (K, D) with bias, low, high (K,), got {self.weight.shape}, "
+                             f"{np.shape(self.bias)}, {np.shape(self.low)}, {np.shape(self.high)}")
+        if not all(np.isfinite(a).all() for a in (self.weight, self.bias, self.low, self.high)) or not (self.high > self.low).all():
+            raise ValueError("OutcomeReadout: non-finite values, or high not above low")
+
+    @property
+    def cond_dim(self) -> int:
+        return OUTCOME_TILE * self.weight.shape[0]
+
+    @classmethod
+    def fit(cls, features: np.ndarray, outcomes: np.ndarray) -> tuple[OutcomeReadout, float]:
+        """Fit on (N, D) features and the (N, K) outcomes [m] of N demonstrations: (read-out, ridge alpha)."""
+        weight, bias, alpha = fit_ridge(features, outcomes)
+        outcomes = np.asarray(outcomes, np.float64)
+        lo, hi = outcomes.min(0), outcomes.max(0)
+        mid, half = (lo + hi) / 2, np.maximum((hi - lo) * (1 + 2 * MARGIN), MIN_RANGE_M) / 2
+        return cls(weight, bias, mid - half, mid + half), alpha
+
+    def predict(self, features: np.ndarray) -> np.ndarray:
+        """(..., D) -> (..., K) predicted outcome [m] in base_link."""
+        return np.asarray(features, np.float64) @ self.weight.T + self.bias
+
+    def condition(self, features: np.ndarray) -> np.ndarray:
+        """(D,) -> (cond_dim,) float32: the predicted outcome in [-1, 1] over [low, high], tiled."""
+        unit = 2.0 * (self.predict(features) - self.low) / (self.high - self.low) - 1.0
+        return np.tile(unit, OUTCOME_TILE).astype(np.float32)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {key: torch.from_numpy(np.ascontiguousarray(a, np.float64)) for key, a in zip(KEYS, (self.weight, self.bias, self.low, self.high))}
+
+    @classmethod
+    def from_state_dict(cls, tensors: dict[str, torch.Tensor]) -> OutcomeReadout:
+        missing = [k for k in KEYS if k not in tensors]
+        if missing:
+            raise ValueError(f"the outcome read-out lacks {missing}")
+        return cls(*(tensors[k].detach().cpu().numpy().astype(np.float64) for k in KEYS))
+
+
+__all__ = ["OutcomeReadout", "fit_ridge"]
