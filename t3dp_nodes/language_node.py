@@ -75,6 +75,9 @@ class Embedder:
     embed: Embed
     fingerprint: str
     name: str = ""
+    #: What the text side read from an instruction, logged when it is accepted (the ``readout`` variant's
+    #: predicted outcome); None: nothing readable.
+    describe: Callable[[str], str | None] | None = None
 
 
 #: Embedders a spare built before it was promoted (:func:`standby`), by ``text_encoder`` value.
@@ -129,7 +132,7 @@ def _build_embedder(name: str) -> Embedder:
             raise EmbedderError(f"{name!r} is a variant {conditioner.variant.name!r} bundle: it takes no instruction")
         if conditioner.encoder is not None:
             conditioner.encoder.warm_up()  # the trace of a new instruction's encoding, made at start-up
-        return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name)
+        return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name, describe=conditioner.describe)
 
     try:
         encoder = TextEncoder.from_config(TextEncoderConfig(model=name))
@@ -227,6 +230,7 @@ class LanguageNode(ReleasingNode):
         declare_parameters(self, PARAMS)
         self._factory = embedder_factory
         self.logic: LanguageLogic | None = None
+        self._describe: Callable[[str], str | None] | None = None
         self.status: StatusReporter | None = None
         self._status_pub = None
         self._emb_pub = None
@@ -237,6 +241,7 @@ class LanguageNode(ReleasingNode):
         try:
             values = read_parameters(self, PARAMS)
             embedder = self._factory(values["text_encoder"])
+            self._describe = embedder.describe
             self.logic = LanguageLogic(
                 get_task(values["task"]),
                 embed=embedder.embed,
@@ -276,7 +281,7 @@ class LanguageNode(ReleasingNode):
         if self._status_pub is not None:
             self.destroy_publisher(self._status_pub)
         self._emb_pub = self._status_pub = None
-        self.logic = None  # frees the encoder
+        self.logic = self._describe = None  # frees the encoder
         if self.status is not None:
             self.status.close()  # its /diagnostics heartbeat and liveliness beacon
         self.status = None
@@ -305,7 +310,9 @@ class LanguageNode(ReleasingNode):
                 instruction=result.embedding.instruction,
             )
         )
-        self.status.info(f"instruction accepted: {result.instruction!r}", key=f"accepted:{result.instruction}")
+        read = self._describe(result.instruction) if self._describe is not None else None
+        self.status.info(f"instruction accepted: {result.instruction!r}" + (f"; {read}" if read else ""),
+                         key=f"accepted:{result.instruction}")
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1092,6 +1092,19 @@ def test_an_unpaired_cloud_is_freed_as_soon_as_its_result_is_dropped(scene):
             gc.enable()
 
 
+def test_language_logs_what_a_readable_text_side_read_when_it_accepts_an_instruction(ctx):
+    """The readout variant's text side says what it read (its predicted outcome); the node logs it with the
+    acceptance, so an operator sees "x 31 cm" read as 31.0 before the arm moves."""
+    fake = Embedder(embed=lambda text: np.ones(4, np.float32), fingerprint="0123", name="fake",
+                    describe=lambda text: "read as the tool ending at (31.0, -4.0, 9.5) cm in base_link")
+    rig = LanguageRig(ctx, fake)
+    try:
+        rig.pub.publish(String(data=GOOD))
+        rig.h.wait_status("language", f"instruction accepted: {GOOD!r}; read as the tool ending at (31.0, -4.0, 9.5) cm")
+    finally:
+        rig.close()
+
+
 def test_every_node_cycles_through_its_lifecycle(ctx):
     fake = Embedder(embed=lambda text: np.ones(4, np.float32), fingerprint="0123", name="fake")
     nodes = [PerceptionNode(context=ctx, parameter_overrides=[Parameter("calibration_file", value=TWIN_CALIBRATION)]),

@@ -351,6 +351,10 @@ def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_
     outcome = tool_position(ep.state[-1])[0]
     unit = 2 * (outcome - cond.readout.low) / (cond.readout.high - cond.readout.low) - 1
     np.testing.assert_allclose(cond.embed(ep.meta.instruction), np.tile(unit, OUTCOME_TILE), atol=0.02)
+    read = cond.describe(ep.meta.instruction)  # what the language node logs when it accepts the instruction
+    numbers = [float(v) for v in read[read.index("(") + 1:read.index(")")].split(",")]
+    np.testing.assert_allclose(numbers, 100 * outcome, atol=0.2)
+    assert build_conditioner("spec", task="move_pill_bottle").describe(ep.meta.instruction) is None
     p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p", progress=False,
                      config=dataclasses.replace(cfg.policy, variant="readout", steps=10))
     bundle = PolicyBundle.load(p.extra["bundle"])

@@ -157,6 +157,16 @@ class TextConditioner:
             self._cache[instruction] = vec.detach().cpu().numpy().astype(np.float32)
         return self._cache[instruction]
 
+    def describe(self, instruction: str) -> str | None:
+        """What ``readout`` read from ``instruction`` (the predicted outcome, for an operator's log), None for the
+        other variants (their condition is not a readable quantity)."""
+        if self.readout is None:
+            return None
+        k = self.readout.weight.shape[0]
+        unit = self.embed(instruction)[:k].astype(np.float64)
+        outcome = self.readout.low + (unit + 1.0) / 2.0 * (self.readout.high - self.readout.low)
+        return "read as the tool ending at (" + ", ".join(f"{100 * v:.1f}" for v in outcome) + ") cm in base_link"
+
     def save(self, directory: str | os.PathLike) -> Path:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,31 @@
+action_margin: 0.1
+batch_size: 32
+cond_noise: 0.0
+control_period_s: null
+device: cpu
+down_dims: []
+eval_every: 500
+obs_stride: null
+optim:
+  betas:
+  - 0.95
+  - 0.999
+  ema_inv_gamma: 1.0
+  ema_max_decay: 0.9999
+  ema_min_decay: 0.0
+  ema_power: 0.75
+  ema_update_after_step: 0
+  eps: 1.0e-08
+  lr: 0.0003
+  lr_scheduler: cosine
+  lr_warmup_steps: 100
+  use_ema: true
+  weight_decay: 1.0e-06
+point_frame: null
+precision: auto
+preset: cpu
+seed: 0
+snapshot_steps: []
+steps: 5000
+val_fraction: 0.15
+variant: spec

@@ -1,0 +1,40 @@
+variant: raw_num
+preset: cpu
+down_dims: []
+obs_stride: null
+point_frame: null
+batch_size: 32
+steps: 5000
+val_fraction: 0.15
+eval_every: 500
+seed: 0
+device: cpu
+control_period_s: null
+precision: auto
+action_margin: 0.1
+state_min_range:
+- 0.2
+- 0.2
+- 0.2
+- 0.2
+- 0.2
+- 0.2
+- 0.01
+snapshot_steps: []
+cond_noise: 1.0
+cond_standardize: true
+optim:
+  lr: 0.0003
+  betas:
+  - 0.95
+  - 0.999
+  eps: 1.0e-08
+  weight_decay: 1.0e-06
+  lr_scheduler: cosine
+  lr_warmup_steps: 100
+  use_ema: true
+  ema_inv_gamma: 1.0
+  ema_power: 0.75
+  ema_max_decay: 0.9999
+  ema_min_decay: 0.0
+  ema_update_after_step: 0
