@@ -984,9 +984,13 @@ def test_bag_play_waits_for_discovery_and_stops_when_a_driver_appears(ctx):
             BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"])  # made right away: discovery pending
     finally:
         driver.send_signal(signal.SIGINT)  # a clean exit announces that its participant leaves
-        driver.wait(timeout=20)
-    wait_until(lambda: not node.get_subscriptions_info_by_topic("/joint_ctrl_single"), timeout=20.0,
-               what="the killed driver to leave the graph")
+        try:
+            driver.wait(timeout=20)
+        except subprocess.TimeoutExpired:  # the stand-in's own rclpy teardown hung once in 3 fresh-clone runs
+            driver.kill()  # then its participant leaves when its DDS lease expires (20 s): waited for below
+            driver.wait()
+    wait_until(lambda: not node.get_subscriptions_info_by_topic("/joint_ctrl_single"), timeout=45.0,
+               what="the stopped driver to leave the graph")
     player = BagPlayer(node, twin_bag, allow_commands=["/joint_ctrl_single"], loops=0)
     late = _driver_process(1.0)
     guard = threading.Timer(60.0, player.stop)  # a driver that never comes would leave play looping
