@@ -59,14 +59,14 @@ from t3dp_core.checkpoint import read_json, read_safetensors
 
 from t3dp_core.config import config_to_dict, load_config
 from t3dp_core.models.readout import KEYS as READOUT_KEYS
-from t3dp_core.models.readout import OutcomeReadout
+from t3dp_core.models.readout import OUTCOME_TILE, OutcomeReadout, box_condition, box_value
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
 from t3dp_core.models.variants import VARIANTS, Variant
 from t3dp_core.tasks import TaskSpec, get_task
 
 
 #: Copies of each normalised specification value in the ``spec`` condition (cond_dim = SPEC_TILE * task dim).
-SPEC_TILE = 16
+SPEC_TILE = OUTCOME_TILE
 
 TEXT_META = "text.json"
 TEXT_WEIGHTS = "text.safetensors"
@@ -98,6 +98,11 @@ class TextConditioner:
         self.readout = readout if variant.reads_outcome else None
         self._cache: dict[str, np.ndarray] = {}
 
+    def _fitted_readout(self) -> OutcomeReadout:
+        if self.readout is None:
+            raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
+        return self.readout
+
     def with_readout(self, readout: OutcomeReadout) -> TextConditioner:
         """This ``readout`` conditioner with its fitted read-out (same encoder)."""
         if not self.variant.reads_outcome:
@@ -111,9 +116,7 @@ class TextConditioner:
         if self.encoder is None:
             return 0
         if self.variant.reads_outcome:
-            if self.readout is None:
-                raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
-            return self.readout.cond_dim
+            return self._fitted_readout().cond_dim
         return self.encoder.config.proj_dim if self.variant.projected else self.encoder.hidden_size
 
     @property
@@ -141,17 +144,13 @@ class TextConditioner:
         if self.task is not None:
             if instruction not in self._cache:
                 spec = self.task.parse_instruction(instruction, check_feasible=False)
-                low, high = np.asarray(self.task.spec_low), np.asarray(self.task.spec_high)
-                unit = 2.0 * (spec - low) / (high - low) - 1.0
-                self._cache[instruction] = np.tile(unit, SPEC_TILE).astype(np.float32)
+                self._cache[instruction] = box_condition(spec, np.asarray(self.task.spec_low), np.asarray(self.task.spec_high))
             return self._cache[instruction]
         if self.encoder is None:
             return np.zeros(0, np.float32)
         if self.variant.reads_outcome and instruction not in self._cache:
-            if self.readout is None:
-                raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
             pooled = self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy()
-            self._cache[instruction] = self.readout.condition(pooled)
+            self._cache[instruction] = self._fitted_readout().condition(pooled)
         if instruction not in self._cache:
             vec = self.encoder.embed([instruction], projected=self.variant.projected)[0]
             self._cache[instruction] = vec.detach().cpu().numpy().astype(np.float32)
@@ -162,9 +161,7 @@ class TextConditioner:
         other variants (their condition is not a readable quantity)."""
         if self.readout is None:
             return None
-        k = self.readout.weight.shape[0]
-        unit = self.embed(instruction)[:k].astype(np.float64)
-        outcome = self.readout.low + (unit + 1.0) / 2.0 * (self.readout.high - self.readout.low)
+        outcome = box_value(self.embed(instruction), self.readout.low, self.readout.high)
         return "read as the tool ending at (" + ", ".join(f"{100 * v:.1f}" for v in outcome) + ") cm in base_link"
 
     def save(self, directory: str | os.PathLike) -> Path:
@@ -179,9 +176,7 @@ class TextConditioner:
             if self.variant.trains_text:
                 save_file(self.encoder.text_state_dict(), str(directory / TEXT_WEIGHTS))
             elif self.variant.reads_outcome:
-                if self.readout is None:
-                    raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
-                save_file(self.readout.state_dict(), str(directory / TEXT_WEIGHTS))
+                save_file(self._fitted_readout().state_dict(), str(directory / TEXT_WEIGHTS))
         (directory / TEXT_META).write_text(json.dumps(meta, indent=2))
         return directory
 

@@ -23,7 +23,8 @@ import torch
 
 #: Ridge penalties tried by leave-one-out cross-validation.
 ALPHAS = np.logspace(-4, 3, 15)
-#: Copies of each normalised outcome value in the condition (as the oracle's :data:`condition.SPEC_TILE`).
+#: Copies of each normalised value in a box condition (:func:`box_condition`: the oracle's parsed target and
+#: ``readout``'s predicted outcome), so a few numbers weigh like a wide condition in the FiLM layers.
 OUTCOME_TILE = 16
 #: The encoding's range per outcome dimension: the training outcomes' min-max widened by this fraction on each
 #: side, and at least ``MIN_RANGE_M`` (a dimension the demonstrations barely vary, the placement tasks' final
@@ -44,6 +45,20 @@ def fit_ridge(features: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np
         raise ValueError(f"a ridge read-out needs >= 3 matching rows, got features {features.shape} and targets {targets.shape}")
     model = RidgeCV(alphas=ALPHAS).fit(features, targets)
     return np.asarray(model.coef_, np.float64), np.asarray(model.intercept_, np.float64), float(model.alpha_)
+
+
+def box_condition(value: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(K,) ``value`` in [-1, 1] over the box [low, high] (not clipped), tiled :data:`OUTCOME_TILE` times: float32
+    (OUTCOME_TILE * K,). The encoding the oracle gives the parsed target and ``readout`` its predicted outcome."""
+    unit = 2.0 * (np.asarray(value, np.float64) - low) / (np.asarray(high, np.float64) - low) - 1.0
+    return np.tile(unit, OUTCOME_TILE).astype(np.float32)
+
+
+def box_value(condition: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The (K,) value a :func:`box_condition` encodes (its first K entries mapped back onto [low, high])."""
+    low = np.asarray(low, np.float64)
+    unit = np.asarray(condition, np.float64)[: low.shape[0]]
+    return low + (unit + 1.0) / 2.0 * (np.asarray(high, np.float64) - low)
 
 
 @dataclass(frozen=True)
@@ -83,8 +98,7 @@ class OutcomeReadout:
 
     def condition(self, features: np.ndarray) -> np.ndarray:
         """(D,) -> (cond_dim,) float32: the predicted outcome in [-1, 1] over [low, high], tiled."""
-        unit = 2.0 * (self.predict(features) - self.low) / (self.high - self.low) - 1.0
-        return np.tile(unit, OUTCOME_TILE).astype(np.float32)
+        return box_condition(self.predict(features), self.low, self.high)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {key: torch.from_numpy(np.ascontiguousarray(a, np.float64)) for key, a in zip(KEYS, (self.weight, self.bias, self.low, self.high))}
@@ -97,4 +111,4 @@ class OutcomeReadout:
         return cls(*(tensors[k].detach().cpu().numpy().astype(np.float64) for k in KEYS))
 
 
-__all__ = ["OutcomeReadout", "fit_ridge"]
+__all__ = ["OutcomeReadout", "box_condition", "box_value", "fit_ridge"]
