@@ -190,3 +190,19 @@ def test_episodes_split_by_their_distance_to_the_nearest_training_target():
         by_nearest_training_target(eps, train[:, :2], radius_m=0.025)
     with pytest.raises(ValueError, match="radius_m"):
         by_nearest_training_target(eps, train, radius_m=0.0)
+
+
+def test_nearest_rows_tabulate_every_run_with_a_held_out_file(tmp_path):
+    """The results tables' --nearest rows: one per run that has a held-out file, the task's threshold as the
+    radius, "-" where a part has no episode."""
+    import json
+
+    from t3dp_core.analysis.tables import nearest_rows
+    from t3dp_core.tasks import get_task
+
+    train = get_task("reach").splits()["train"]
+    near = {"spec": list(train[0]), "success": True}
+    (tmp_path / "a_heldout.json").write_text(json.dumps({"per_spec": [near, dict(near, success=False)]}))
+    rows = nearest_rows({"A": {0: tmp_path / "a", 1: tmp_path / "missing"}}, task="reach")
+    assert rows == ["| held out | within 2.5 cm of a training target | farther |", "|---|---|---|",
+                    "| A, seed 0 | 50.0 % of 2 | - |"]

@@ -6,8 +6,7 @@ within the success threshold (2.5 cm) of a training target and of the rest. Run 
 import sys
 from pathlib import Path
 
-from t3dp_core.analysis.tables import by_nearest_training_target, episodes, print_seed_table
-from t3dp_core.tasks import get_task
+from t3dp_core.analysis.tables import nearest_rows, print_seed_table
 
 HERE = Path(__file__).resolve().parent
 #: variant -> seed -> file stem (``<stem>_dev.json`` / ``<stem>_heldout.json``)
@@ -25,20 +24,8 @@ PAIRS = [("oracle (spec)", "fine_num"), ("oracle (spec)", "fine (T3DP)"), ("fine
          ("raw", "none (DP3)"), ("global_num", "global (T2DA)")]
 
 
-def print_nearest() -> None:
-    task = get_task("reach")
-    train = task.splits()["train"]
-    print(f"| held out | within {100 * task.success_threshold:g} cm of a training target | farther |\n|---|---|---|")
-    for variant, seeds in RUNS.items():
-        for seed, stem in seeds.items():
-            if (eps := episodes(stem, "heldout")) is not None:
-                p = by_nearest_training_target(eps, train, radius_m=task.success_threshold)
-                cells = [f"{100 * p[k]['success']:.1f} % of {p[k]['episodes']}" for k in ("near", "far")]
-                print(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
-
-
 if __name__ == "__main__":
     if "--nearest" in sys.argv:
-        print_nearest()
+        print("\n".join(nearest_rows(RUNS, task="reach")))
     else:
         print_seed_table(RUNS, PAIRS, markdown="--markdown" in sys.argv)

@@ -10,8 +10,7 @@ import runpy
 import sys
 from pathlib import Path
 
-from t3dp_core.analysis.tables import by_nearest_training_target, episodes, print_seed_table
-from t3dp_core.tasks import get_task
+from t3dp_core.analysis.tables import nearest_rows, print_seed_table
 
 HERE = Path(__file__).resolve().parent
 R = HERE.parent
@@ -41,21 +40,9 @@ PAIRS = {
 }
 
 
-def print_nearest(name: str) -> None:
-    task = get_task(name)
-    train = task.splits()["train"]
-    print(f"| held out | within {100 * task.success_threshold:g} cm of a training target | farther |\n|---|---|---|")
-    for variant, seeds in RUNS[name].items():
-        for seed, stem in seeds.items():
-            if (eps := episodes(stem, "heldout")) is not None:
-                p = by_nearest_training_target(eps, train, radius_m=task.success_threshold)
-                cells = [f"{100 * p[k]['success']:.1f} % of {p[k]['episodes']}" if p[k]["episodes"] else "-" for k in ("near", "far")]
-                print(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
-
-
 if __name__ == "__main__":
     task = sys.argv[sys.argv.index("--task") + 1] if "--task" in sys.argv else "reach"
     if "--nearest" in sys.argv:
-        print_nearest(task)
+        print("\n".join(nearest_rows(RUNS[task], task=task)))
     else:
         print_seed_table(RUNS[task], PAIRS[task], markdown="--markdown" in sys.argv)

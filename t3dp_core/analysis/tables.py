@@ -3,6 +3,7 @@
     rows, data = seed_table(runs, pairs)      # runs: variant -> seed -> file stem; pairs: (A, B) variants
     print_seed_table(runs, pairs, markdown=True)   # what a results/*/table.py prints (JSON without markdown)
     by_nearest_training_target(episodes, train_specs, radius_m=0.025)   # interpolation vs retrieval
+    nearest_rows(runs, task="reach")          # its markdown table for every run's held-out file
 
 A stem names two evaluation files, ``<stem>_dev.json`` and ``<stem>_heldout.json`` (``t3dp sim eval --json``);
 a missing file is a seed that split does not have. Success carries its 95 % interval, a difference is paired per
@@ -21,7 +22,7 @@ import numpy as np
 
 from t3dp_core.analysis.stats import paired_difference, success_interval
 
-__all__ = ["SPLITS", "by_nearest_training_target", "episodes", "print_seed_table", "seed_table"]
+__all__ = ["SPLITS", "by_nearest_training_target", "episodes", "nearest_rows", "print_seed_table", "seed_table"]
 
 SPLITS = ("dev", "heldout")
 
@@ -108,3 +109,21 @@ def by_nearest_training_target(episodes: Sequence[Mapping[str, Any]], train_spec
         out[name] = {"episodes": len(eps), "specs": len({tuple(e["spec"]) for e in eps}),
                      "success": float(np.mean([bool(e["success"]) for e in eps])) if eps else None}
     return out
+
+
+def nearest_rows(runs: Mapping[str, Mapping[int, str | Path]], *, task: str) -> list[str]:
+    """Markdown rows of :func:`by_nearest_training_target` for every run's held-out file (a run without one is
+    skipped), the radius the task's success threshold and the training targets its train split."""
+    from t3dp_core.tasks import get_task
+
+    spec = get_task(task)
+    train = spec.splits()["train"]
+    rows = [f"| held out | within {100 * spec.success_threshold:g} cm of a training target | farther |", "|---|---|---|"]
+    for variant, seeds in runs.items():
+        for seed, stem in seeds.items():
+            if (eps := episodes(stem, "heldout")) is not None:
+                parts = by_nearest_training_target(eps, train, radius_m=spec.success_threshold)
+                cells = [f"{100 * parts[k]['success']:.1f} % of {parts[k]['episodes']}" if parts[k]["episodes"] else "-"
+                         for k in ("near", "far")]
+                rows.append(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
+    return rows
