@@ -206,3 +206,33 @@ def test_nearest_rows_tabulate_every_run_with_a_held_out_file(tmp_path):
     rows = nearest_rows({"A": {0: tmp_path / "a", 1: tmp_path / "missing"}}, task="reach")
     assert rows == ["| held out | within 2.5 cm of a training target | farther |", "|---|---|---|",
                     "| A, seed 0 | 50.0 % of 2 | - |"]
+
+
+def test_ranking_reads_the_pooled_point_estimates_along_the_order(tmp_path):
+    """Issue 15's ranking check (none < raw < global < fine held out): a tie or a drop breaks it; a variant
+    without that split's file leaves it undecided."""
+    import json
+
+    from t3dp_core.analysis.tables import ranking
+
+    def write(stem: str, wins: list[bool]) -> None:
+        per_spec = [{"spec_id": i, "success": w} for i, w in enumerate(wins)]
+        (tmp_path / f"{stem}_heldout.json").write_text(json.dumps({"per_spec": per_spec}))
+
+    write("n", [False] * 4)
+    write("r", [True, False, False, False])
+    write("g0", [True, True, False, False])
+    write("g1", [True, True, True, True])  # pooled with g0: 75 %
+    write("f", [True, True, True, False])
+    runs = {"none": {0: tmp_path / "n"}, "raw": {0: tmp_path / "r"}, "global": {0: tmp_path / "g0", 1: tmp_path / "g1"},
+            "fine": {0: tmp_path / "f"}, "spec": {0: tmp_path / "missing"}}
+    out = ranking(runs, ["none", "raw", "global", "fine"])
+    assert out["rates"] == {"none": 0.0, "raw": 0.25, "global": 0.75, "fine": 0.75}
+    assert out["holds"] is False and out["broken_at"] == [("global", "fine")]
+    assert out["line"] == "none 0.0 < raw 25.0 < global 75.0 = fine 75.0"
+    assert ranking(runs, ["none", "raw", "fine"])["holds"] is True
+    undecided = ranking(runs, ["raw", "spec"])
+    assert undecided["holds"] is None and undecided["line"] == "raw 25.0 ? spec -"
+    assert ranking(runs, ["spec", "fine", "raw"])["holds"] is False  # a measured drop decides it
+    with pytest.raises(ValueError, match="order must name"):
+        ranking(runs, ["none", "nope"])

@@ -368,3 +368,45 @@ def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_
     (a.best / "text.safetensors").unlink()
     with pytest.raises(ConditionError, match="needs text.safetensors"):
         TextConditioner.load(a.best)
+
+
+def test_the_recipe_budget_is_the_configuration_the_tables_were_trained_with():
+    """`t3dp train all --budget recipe` reproduces the runs behind docs/results.md since session 15: the files they
+    were trained with (language variants: fine600_all.yaml; the oracle and readout: pol_spec_floor.yaml)."""
+    from t3dp_core.config import config_to_dict, load_config
+    from t3dp_core.training.budgets import get_budget
+
+    recipe = get_budget("recipe")
+    for variant, path in (("fine", "results/reach_session21/fine600_all.yaml"), ("fine_num", "results/reach_session21/num600_all.yaml")):
+        used = load_config(PipelineConfig, REPO / path)
+        assert config_to_dict(recipe.behavior) == config_to_dict(used.behavior)
+        assert config_to_dict(dataclasses.replace(recipe.align, variant=variant)) == config_to_dict(used.align)
+        assert config_to_dict(recipe.policy_config(variant)) == config_to_dict(used.policy)
+    oracle = load_config(PolicyStageConfig, REPO / "results/readout_session22/pol_spec_floor.yaml")
+    for variant in ("spec", "readout"):  # a box-encoded target is not blurred; everything else as the language variants
+        assert config_to_dict(recipe.policy_config(variant)) == config_to_dict(dataclasses.replace(oracle, variant=variant))
+    assert recipe.policy_config("raw").cond_noise == 1.0
+
+
+def test_per_variant_stage3_options_are_checked_and_read_from_yaml(tmp_path):
+    """policy_by_variant: a misspelt variant or option is named with the nearest real one; a value its
+    PolicyStageConfig refuses is refused when the config is made, not when that variant's stage III starts."""
+    from t3dp_core.config import ConfigError, load_config
+    from t3dp_core.training.pipeline import PipelineConfigError
+
+    path = tmp_path / "p.yaml"
+    path.write_text("policy:\n  cond_noise: 1.0\npolicy_by_variant:\n  spec:\n    cond_noise: 0.0\n")
+    cfg = load_config(PipelineConfig, path)
+    assert cfg.policy_config("spec").cond_noise == 0.0 and cfg.policy_config("fine").cond_noise == 1.0
+    assert cfg.policy_config("spec").variant == "spec"
+    with pytest.raises(PipelineConfigError, match="unknown variant 'spce' \\(did you mean 'spec'\\?\\)"):
+        PipelineConfig(policy_by_variant={"spce": {"cond_noise": 0.0}})
+    with pytest.raises(PipelineConfigError, match="spec: unknown stage III option 'cond_nois' \\(did you mean 'cond_noise'\\?\\)"):
+        PipelineConfig(policy_by_variant={"spec": {"cond_nois": 0.0}})
+    with pytest.raises(PipelineConfigError, match="cond_noise must be in \\[0, 10\\]"):
+        PipelineConfig(policy_by_variant={"spec": {"cond_noise": 20.0}})
+    with pytest.raises(PipelineConfigError, match="unknown stage III option 'variant'"):  # the key is the variant
+        PipelineConfig(policy_by_variant={"spec": {"variant": "fine"}})
+    path.write_text("policy_by_variant:\n  spec: 0.0\n")
+    with pytest.raises((ConfigError, PipelineConfigError)):
+        load_config(PipelineConfig, path)

@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
     run.add_argument("--budget", default="cpu",
                      help="optimisation budget of every stage: a name of t3dp_core.training.budgets.BUDGETS (cpu, "
-                          "cpu_long_stage3, paper, ...); an unknown name is refused with the list")
+                          "recipe: the tables since session 15, paper, ...); an unknown name is refused with the list")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
     run.add_argument("--starts", type=int, default=1, help="evaluation start configurations per specification (3: the powered tables)")

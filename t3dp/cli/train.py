@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(al, out_help="run folder")
     al.add_argument("--variant", choices=list(VARIANTS), default="fine")
     al.add_argument("--budget", default=None,
-                    help="the stages' budget: a name of t3dp_core.training.budgets.BUDGETS (cpu, cpu_long_stage3, paper, "
+                    help="the stages' budget: a name of t3dp_core.training.budgets.BUDGETS (recipe: the results tables, cpu, paper, "
                          "...); --config replaces it")
     al.set_defaults(func=_all)
 

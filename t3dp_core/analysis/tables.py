@@ -4,6 +4,7 @@
     print_seed_table(runs, pairs, markdown=True)   # what a results/*/table.py prints (JSON without markdown)
     by_nearest_training_target(episodes, train_specs, radius_m=0.025)   # interpolation vs retrieval
     nearest_rows(runs, task="reach")          # its markdown table for every run's held-out file
+    ranking(runs, ["none", "raw", "global", "fine"])   # does pooled held-out success rise along that order?
 
 A stem names two evaluation files, ``<stem>_dev.json`` and ``<stem>_heldout.json`` (``t3dp sim eval --json``);
 a missing file is a seed that split does not have. Success carries its 95 % interval, a difference is paired per
@@ -22,7 +23,7 @@ import numpy as np
 
 from t3dp_core.analysis.stats import paired_difference, success_interval
 
-__all__ = ["SPLITS", "by_nearest_training_target", "episodes", "nearest_rows", "print_seed_table", "seed_table"]
+__all__ = ["SPLITS", "by_nearest_training_target", "episodes", "nearest_rows", "print_seed_table", "ranking", "seed_table"]
 
 SPLITS = ("dev", "heldout")
 
@@ -127,3 +128,27 @@ def nearest_rows(runs: Mapping[str, Mapping[int, str | Path]], *, task: str) -> 
                          for k in ("near", "far")]
                 rows.append(f"| {variant}, seed {seed} | " + " | ".join(cells) + " |")
     return rows
+
+
+def ranking(runs: Mapping[str, Mapping[int, str | Path]], order: Sequence[str], *, split: str = "heldout"
+            ) -> dict[str, Any]:
+    """Whether pooled ``split`` success rises strictly along ``order`` (e.g. the paper's none < raw < global <
+    fine), read off the point estimates: ``{"rates": {variant: rate or None}, "holds": bool | None, "broken_at":
+    [(A, B), ...], "line": "none 5.0 < raw 33.3 < global 40.0 > fine 25.0"}``. ``holds`` is False when a step
+    between two measured neighbours falls or ties, else None when a variant has no ``split`` file. Point
+    estimates only: whether a step is significant is the paired table's question."""
+    if len(order) < 2 or any(v not in runs for v in order):
+        raise ValueError(f"ranking: order must name >= 2 of the runs' variants {list(runs)}, got {list(order)}")
+    rates: dict[str, float | None] = {}
+    for variant in order:
+        have = _have(runs, variant, split)
+        rates[variant] = success_interval([x for e in have.values() for x in e])["rate"] if have else None
+    broken, line = [], order[0] + (f" {100 * rates[order[0]]:.1f}" if rates[order[0]] is not None else " -")
+    for a, b in zip(order, order[1:]):
+        ra, rb = rates[a], rates[b]
+        sign = "?" if ra is None or rb is None else "<" if rb > ra else ">" if rb < ra else "="
+        if sign in "=>":
+            broken.append((a, b))
+        line += f" {sign} {b}" + (f" {100 * rb:.1f}" if rb is not None else " -")
+    holds = False if broken else None if any(r is None for r in rates.values()) else True
+    return {"rates": rates, "holds": holds, "broken_at": broken, "line": line}

@@ -10,8 +10,10 @@ seed and variant (``behavior_dir``), and ``runs/seed<k>/<variant>/{align,policy}
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from t3dp_core.data import DemoDataset
 from t3dp_core.models.condition import get_variant
@@ -21,11 +23,42 @@ from t3dp_core.training.loop import StageResult
 from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
 
+class PipelineConfigError(ValueError):
+    """A :class:`PipelineConfig` names an unknown variant or stage III option in ``policy_by_variant``."""
+
+
 @dataclass
 class PipelineConfig:
     behavior: BehaviorTrainConfig = field(default_factory=BehaviorTrainConfig)
     align: AlignTrainConfig = field(default_factory=AlignTrainConfig)
     policy: PolicyStageConfig = field(default_factory=PolicyStageConfig)
+    #: Stage III options that differ for some variants: variant -> {PolicyStageConfig field: value}, applied over
+    #: ``policy`` (e.g. ``{"spec": {"cond_noise": 0.0}}``: a condition that is already the exact target is not
+    #: blurred). Everything else is the same for every variant.
+    policy_by_variant: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from t3dp_core.config import unknown_keys
+        from t3dp_core.models.variants import VARIANTS
+
+        fields = [f.name for f in dataclasses.fields(PolicyStageConfig) if f.name not in ("variant", "seed")]
+        problems = unknown_keys(self.policy_by_variant, VARIANTS, kind="variant")
+        for variant, options in self.policy_by_variant.items():
+            if not isinstance(options, dict):
+                problems.append(f"{variant!r} must map to stage III options, got {type(options).__name__}")
+            else:
+                problems += [f"{variant}: {p}" for p in unknown_keys(options, fields, kind="stage III option")]
+        if problems:
+            raise PipelineConfigError("PipelineConfig.policy_by_variant: " + "; ".join(problems))
+        for variant in self.policy_by_variant:  # each variant's stage III options are valid (PolicyStageConfig checks)
+            self.policy_config(variant)
+
+    def policy_config(self, variant: str) -> PolicyStageConfig:
+        """Stage III's config for ``variant``: ``policy`` with that variant's ``policy_by_variant`` options."""
+        try:
+            return replace(self.policy, **self.policy_by_variant.get(variant, {}), variant=variant)
+        except (TypeError, ValueError) as exc:
+            raise PipelineConfigError(f"PipelineConfig.policy_by_variant[{variant!r}]: {exc}") from None
 
 
 def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, variant: str, seed: int | None = None,
@@ -40,7 +73,7 @@ def train_all(*, dataset: DemoDataset, out: str | Path, config: PipelineConfig, 
     ``resume``: each stage continues from its ``last`` checkpoint (weights, optimiser, schedule) where one exists;
     a finished stage I is reused either way (``reuse_behavior``)."""
     out = Path(out)
-    b_cfg, a_cfg, p_cfg = config.behavior, replace(config.align, variant=variant), replace(config.policy, variant=variant)
+    b_cfg, a_cfg, p_cfg = config.behavior, replace(config.align, variant=variant), config.policy_config(variant)
     if seed is not None:
         b_cfg, a_cfg, p_cfg = replace(b_cfg, seed=seed), replace(a_cfg, seed=seed), replace(p_cfg, seed=seed)
     behavior_dir = Path(behavior_dir) if behavior_dir is not None else out / "behavior"
