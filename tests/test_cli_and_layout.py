@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import pkgutil
 import subprocess
@@ -150,6 +152,39 @@ def test_train_all_refuses_steps_and_offers_the_budgets(tmp_path, capsys):
     assert get_budget("cpu_long_stage3").policy.steps == 3000 and set(BUDGETS) >= {"cpu", "paper"}
     with pytest.raises(UnknownBudgetError, match="choose from cpu"):
         get_budget("huge")
+
+
+def test_train_all_without_a_budget_trains_the_recipe_the_tables_were_made_with(monkeypatch, capsys):
+    """No --budget and no --config: the ``recipe`` budget (not PipelineConfig's bare defaults)."""
+    import t3dp_core.data
+    import t3dp_core.training.pipeline as pipeline
+    from t3dp.cli import main
+    from t3dp_core.training.budgets import get_budget
+
+    seen = {}
+
+    def fake_train_all(*, config, variant, **_):
+        seen["config"], seen["variant"] = config, variant
+        stage = type("Stage", (), {"best": "a/best", "best_metric": 0.1})
+        return {"bundle": "b", "align": stage, "policy": stage}
+
+    monkeypatch.setattr(pipeline, "train_all", fake_train_all)
+    monkeypatch.setattr(t3dp_core.data, "DemoDataset", lambda path: path)
+    assert main(["train", "all", "--dataset", "d.zarr", "--out", "o", "--variant", "readout"]) == 0
+    assert seen["config"] == get_budget("recipe") and seen["variant"] == "readout"
+    assert main(["train", "all", "--dataset", "d.zarr", "--out", "o", "--budget", "cpu"]) == 0
+    assert seen["config"] == get_budget("cpu")
+    import t3dp_core.training.policy as policy  # one stage alone: its part of the recipe, the variant's options included
+
+    class Result:
+        def to_dict(self):
+            return {}
+
+    monkeypatch.setattr(policy, "train_policy", lambda *, config, **_: seen.update(stage=config) or Result())
+    assert main(["train", "policy", "--dataset", "d.zarr", "--out", "o", "--variant", "spec", "--seed", "2"]) == 0
+    assert seen["stage"] == dataclasses.replace(get_budget("recipe").policy_config("spec"), seed=2)
+    assert seen["stage"].cond_noise == 0.0 and seen["stage"].steps == 5000
+    capsys.readouterr()
 
 
 def test_a_damaged_bundle_is_one_line_naming_the_file(tmp_path, capsys):

@@ -195,6 +195,73 @@ def test_point_encoder_permutation_invariant_and_dim() -> None:
         enc(torch.randn(3, 100, 6))
 
 
+def _grads(module: torch.nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
+    module.zero_grad()
+    loss.backward()
+    return [p.grad.clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize("encoder", ["dp3", "pointnet"])
+def test_the_winning_points_backward_gives_the_dense_values_and_gradients(encoder: str) -> None:
+    """Stage I's and III's point encoders backpropagate through each cloud's winning points only
+    (t3dp_core.models.pointpool): the same pooled features and the same parameter gradients as the dense pass,
+    also for clouds with duplicated points (tied winners) and with fewer winners than others."""
+    from t3dp_core.models.behavior import PointNetEncoder
+
+    torch.manual_seed(0)
+    enc = DP3PointEncoder(out_dim=32, hidden_dims=(16, 32, 48)) if encoder == "dp3" else PointNetEncoder((16, 32, 48))
+    pts = torch.rand(4, 200, 3) * 0.4
+    pts[1, 100:] = pts[1, :100]  # every point twice: each winner is tied with its copy
+    pts[2, 1:] = pts[2, 0]  # one point 200 times: a single distinct winner
+    weight = torch.randn(enc(pts).shape)
+
+    def run(sparse: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        if encoder == "dp3":
+            enc.sparse_backward = sparse
+            out = enc(pts)
+        else:
+            from t3dp_core.models.pointpool import max_pool_mlp
+            out = max_pool_mlp(enc.mlp, pts, sparse_backward=sparse)
+        return out.detach(), _grads(enc, (out * weight).sum() + out.square().sum())
+
+    dense, g_dense = run(False)
+    sparse, g_sparse = run(True)
+    torch.testing.assert_close(sparse, dense, rtol=0, atol=0)
+    for a, b in zip(g_sparse, g_dense):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert any(g.abs().sum() > 0 for g in g_sparse)
+
+
+def test_winner_points_are_every_channels_argmax_in_order() -> None:
+    from t3dp_core.models.pointpool import winner_points
+
+    pts = torch.arange(12, dtype=torch.float32).reshape(1, 4, 3)
+    feats = torch.tensor([[[0.0, 5.0], [3.0, 1.0], [1.0, 2.0], [0.5, 0.0]]])  # point 1 wins channel 0, point 0 channel 1
+    torch.testing.assert_close(winner_points(pts, feats), pts[:, [0, 1]])
+    two = torch.cat([pts, pts]), torch.cat([feats, torch.tensor([[[9.0, 9.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])])
+    out = winner_points(*two)  # the second cloud has one winner: filled with its next point, which wins nothing
+    torch.testing.assert_close(out[1], pts[0, [0, 1]])
+    assert out.shape == (2, 2, 3)
+
+
+def test_without_autograd_the_encoder_pools_densely() -> None:
+    """Inference (and a frozen encoder) runs the plain max: one MLP pass, no winner search."""
+    from t3dp_core.models.pointpool import max_pool_mlp
+
+    calls = []
+    mlp = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU())
+    mlp.register_forward_hook(lambda *_: calls.append(1))
+    pts = torch.rand(2, 50, 3)
+    with torch.no_grad():
+        max_pool_mlp(mlp, pts)
+    mlp.requires_grad_(False)
+    max_pool_mlp(mlp, pts)
+    assert len(calls) == 2
+    mlp.requires_grad_(True)
+    max_pool_mlp(mlp, pts)
+    assert len(calls) == 4  # the winner search, then the autograd pass
+
+
 # -------------------------------------------------------------------------------------- training
 @pytest.mark.slow
 def test_tiny_overfit_on_cond_dependent_actions() -> None:

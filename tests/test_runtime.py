@@ -97,3 +97,17 @@ def test_bench_clouds_times_a_nodes_take_of_camera_clouds_with_both_allocators()
     assert out["speedup"] == round(out["baseline_cpu_ms_per_cloud"] / out["cpu_ms_per_cloud"], 2)
     with pytest.raises(ValueError, match="rate_hz"):
         bench_clouds(rate_hz=0.0)
+
+
+def test_bench_train_times_the_baseline_and_the_optimised_step_in_one_run():
+    """``t3dp bench train --json``: both paths' samples/s from fresh processes and their ratio, with what each
+    path does (the baseline is the step before the optimisations: dense point backward, AdamW loop)."""
+    from t3dp_core.bench.training import bench_train
+
+    out = bench_train(steps=1, rounds=1, warmup=0)
+    assert out["baseline_samples_per_s"] > 0 and out["samples_per_s"] > 0
+    assert out["speedup"] == pytest.approx(out["samples_per_s"] / out["baseline_samples_per_s"], rel=0.02)
+    assert out["baseline"]["point_backward"] == "every point" and out["optimised"]["point_backward"] == "winning points"
+    assert out["baseline"]["adamw"] == "loop" and out["optimised"]["adamw"] == "fused"
+    with pytest.raises(ValueError, match="steps"):
+        bench_train(steps=0)

@@ -3,9 +3,9 @@
     t3dp train behavior --dataset demos.zarr --out runs/pill/behavior [--config stage1.yaml]
     t3dp train align --variant fine --behavior runs/pill/behavior/best --dataset demos.zarr --out runs/pill/align_fine
     t3dp train policy --variant fine --text runs/pill/align_fine/best --dataset demos.zarr --out runs/pill/policy_fine
-    t3dp train all --variant fine --dataset demos.zarr --out runs/pill [--budget cpu_long_stage3 | --config pipeline.yaml] [--resume]
+    t3dp train all --variant fine --dataset demos.zarr --out runs/pill [--budget recipe | --config pipeline.yaml] [--resume]
 
-Every stage takes ``--config`` (YAML of its dataclass), ``--seed`` and ``--steps``, shows a progress bar and
+Every stage takes ``--config`` (YAML of its dataclass; without it, its part of the ``recipe`` budget), ``--seed`` and ``--steps``, shows a progress bar and
 writes config.yaml, loss.csv and loss.png beside its checkpoints, and prints its result as one JSON line
 (t3dp_core.training.loop.StageResult.to_dict). Runs under ``torchrun`` unchanged.
 """
@@ -17,11 +17,15 @@ import json
 
 from t3dp_core.models.variants import VARIANTS
 
+#: ``t3dp train all``'s budget without --budget or --config: the configuration the results tables were trained with.
+DEFAULT_BUDGET = "recipe"
+
 
 def _common(p: argparse.ArgumentParser, *, out_help: str) -> None:
     p.add_argument("--dataset", required=True, help="demonstration dataset (.zarr)")
     p.add_argument("--out", required=True, help=out_help)
-    p.add_argument("--config", default=None, help="YAML of the stage's config dataclass")
+    p.add_argument("--config", default=None, help="YAML of the stage's config dataclass (default: its part of the "
+                                                  f"{DEFAULT_BUDGET!r} budget, t3dp_core.training.budgets)")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last (weights, optimiser, schedule)")
@@ -49,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(al, out_help="run folder")
     al.add_argument("--variant", choices=list(VARIANTS), default="fine")
     al.add_argument("--budget", default=None,
-                    help="the stages' budget: a name of t3dp_core.training.budgets.BUDGETS (recipe: the results tables, cpu, paper, "
-                         "...); --config replaces it")
+                    help="the stages' budget: a name of t3dp_core.training.budgets.BUDGETS (default recipe: the configuration "
+                         "the results tables were trained with; cpu, paper, ...); --config replaces it")
     al.set_defaults(func=_all)
 
 
@@ -59,12 +63,22 @@ def _overrides(args: argparse.Namespace, **extra) -> dict:
     return {k: v for k, v in pairs.items() if v is not None}
 
 
+def _source(args: argparse.Namespace, section) -> str | dict:
+    """A stage's config: --config, else its section of the :data:`DEFAULT_BUDGET` budget (``section(budget)``)."""
+    if args.config is not None:
+        return args.config
+    from t3dp_core.config import config_to_dict
+    from t3dp_core.training.budgets import get_budget
+
+    return config_to_dict(section(get_budget(DEFAULT_BUDGET)))
+
+
 def _behavior(args: argparse.Namespace) -> int:
     from t3dp_core.config import load_config
     from t3dp_core.data import DemoDataset
     from t3dp_core.training.behavior import BehaviorTrainConfig, train_behavior
 
-    config = load_config(BehaviorTrainConfig, args.config, **_overrides(args))
+    config = load_config(BehaviorTrainConfig, _source(args, lambda b: b.behavior), **_overrides(args))
     print(json.dumps(train_behavior(dataset=DemoDataset(args.dataset), out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
@@ -77,7 +91,7 @@ def _align(args: argparse.Namespace) -> int:
 
     if VARIANTS[args.variant].trains_text and not args.behavior:
         raise CommandError(f"--variant {args.variant} needs --behavior (a stage I checkpoint)")
-    config = load_config(AlignTrainConfig, args.config, **_overrides(args, variant=args.variant))
+    config = load_config(AlignTrainConfig, _source(args, lambda b: b.align), **_overrides(args, variant=args.variant))
     print(json.dumps(train_align(dataset=DemoDataset(args.dataset), behavior=args.behavior, out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
@@ -87,7 +101,8 @@ def _policy(args: argparse.Namespace) -> int:
     from t3dp_core.data import DemoDataset
     from t3dp_core.training.policy import PolicyStageConfig, train_policy
 
-    config = load_config(PolicyStageConfig, args.config, **_overrides(args, variant=args.variant, preset=args.preset))
+    config = load_config(PolicyStageConfig, _source(args, lambda b: b.policy_config(args.variant)),
+                         **_overrides(args, variant=args.variant, preset=args.preset))
     print(json.dumps(train_policy(dataset=DemoDataset(args.dataset), text=args.text, out=args.out, config=config, resume=args.resume).to_dict()))
     return 0
 
@@ -107,7 +122,7 @@ def _all(args: argparse.Namespace) -> int:
     from t3dp_core.training.budgets import UnknownBudgetError, get_budget
 
     try:
-        config = load_config(PipelineConfig, args.config) if args.budget is None else get_budget(args.budget)
+        config = load_config(PipelineConfig, args.config) if args.config is not None else get_budget(args.budget or DEFAULT_BUDGET)
     except UnknownBudgetError as exc:
         raise CommandError(exc.args[0]) from None
     result = train_all(dataset=DemoDataset(args.dataset), out=args.out, config=config, variant=args.variant, seed=args.seed,

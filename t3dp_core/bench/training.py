@@ -6,10 +6,13 @@ Both paths train the same network (preset widths, cond_dim 256) on the same synt
 clouds of ``num_points`` points, 20 episodes of 150 frames; the speed does not depend on the values):
 
 * **baseline** - the step as it was: fp32 eager, batch 32, the batch gathered sample by sample in Python,
-  the EMA updated parameter by parameter;
+  the EMA updated parameter by parameter, AdamW as a loop over the parameters, the point encoder's max-pool
+  backpropagated through every point;
 * **optimised** - :func:`t3dp_core.training.policy.train_step` as ``train_policy`` runs it: the precision
   ``auto`` resolves to (bf16 autocast only where the CPU computes bf16 natively, see
-  :mod:`t3dp_core.precision`), one vectorised gather per batch, the fused (``foreach``) EMA, at ``batch_size``.
+  :mod:`t3dp_core.precision`), one vectorised gather per batch, the fused (``foreach``) EMA, the fused AdamW, the point encoder's
+  backward over each cloud's winning points only (:mod:`t3dp_core.models.pointpool`: the same gradients), at
+  ``batch_size``.
 
 * and the optimised path's process runs with :func:`t3dp_core.runtime.tune_allocator`.
 
@@ -29,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from t3dp_core.models.dp3 import DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
+from t3dp_core.models.dp3 import DP3PointEncoder, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
 from t3dp_core.precision import cpu_bf16_native, resolve_precision
 from t3dp_core.runtime import tune_allocator
 from t3dp_core.training.policy import SequenceBatches, sampler_kwargs, train_step
@@ -70,7 +73,10 @@ def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int
     rng = np.random.default_rng(seed)
     optim_cfg = PolicyTrainConfig()
     policy = DP3Policy(cfg).train()
-    optimizer = build_optimizer(policy, optim_cfg)
+    for module in policy.modules():
+        if isinstance(module, DP3PointEncoder):
+            module.sparse_backward = path == "optimised"
+    optimizer = build_optimizer(policy, optim_cfg, fused=path == "optimised")
     scheduler = build_lr_scheduler(optimizer, optim_cfg, total_steps=10**6)
     ema = build_ema(policy, optim_cfg)
     ema.foreach = path == "optimised"
@@ -110,10 +116,10 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
         "params": int(sum(p.numel() for p in DP3Policy(cfg).parameters())),
         "baseline_samples_per_s": round(base, 1),
         "baseline": {"precision": "fp32", "batch_size": BASELINE_BATCH, "gather": "per-sample loop", "ema": "per-parameter",
-                     "allocator": "glibc defaults"},
+                     "allocator": "glibc defaults", "adamw": "loop", "point_backward": "every point"},
         "samples_per_s": round(opt, 1),
         "optimised": {"precision": resolved, "batch_size": batch_size, "gather": "vectorised", "ema": "foreach",
-                      "allocator": "tune_allocator"},
+                      "allocator": "tune_allocator", "adamw": "fused", "point_backward": "winning points"},
         "speedup": round(opt / base, 3),
         "bf16_native": cpu_bf16_native(),
         "threads": threads,

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from t3dp_core.models.pointpool import max_pool_mlp
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
 __all__ = [
@@ -206,7 +207,8 @@ class PointNetEncoder(nn.Module):
     """PointNet: a shared per-point MLP (Linear -> LayerNorm -> ReLU per layer) followed by max-pooling.
 
     Input (N, P, 3) xyz [m]; output (N, dims[-1]). ``chunk`` > 0 processes at most ``chunk`` clouds at a time
-    (results are identical; under ``torch.no_grad`` peak memory drops accordingly).
+    (results are identical; under ``torch.no_grad`` peak memory drops accordingly). While it trains, the backward
+    pass runs over each cloud's winning points only (:func:`t3dp_core.models.pointpool.max_pool_mlp`).
     """
 
     def __init__(self, dims: tuple[int, ...], *, in_dim: int = 3) -> None:
@@ -224,8 +226,8 @@ class PointNetEncoder(nn.Module):
             raise ValueError(f"points must have shape (N, P, 3), got {tuple(points.shape)}")
         n = points.shape[0]
         if chunk <= 0 or n <= chunk:
-            return self.mlp(points).amax(dim=1)
-        return torch.cat([self.mlp(points[i : i + chunk]).amax(dim=1) for i in range(0, n, chunk)], dim=0)
+            return max_pool_mlp(self.mlp, points)
+        return torch.cat([max_pool_mlp(self.mlp, points[i : i + chunk]) for i in range(0, n, chunk)], dim=0)
 
 
 class StateTokenizer(nn.Module):

@@ -40,6 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from t3dp_core.models.pointpool import max_pool_mlp
+
 from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.ddim import DDIMScheduler
 from t3dp_core.models.ema import EMA
@@ -280,14 +282,16 @@ class DP3PointEncoder(nn.Module):
         self.out_dim = out_dim
         self.mlp = nn.Sequential(*layers)
         self.final_projection = nn.Sequential(nn.Linear(prev, out_dim), nn.LayerNorm(out_dim))
+        #: Backward through each cloud's winning points only (:mod:`t3dp_core.models.pointpool`: the same values
+        #: and gradients); False is the dense pass (``t3dp bench train``'s baseline).
+        self.sparse_backward = True
 
     def forward(self, points: Tensor) -> Tensor:
         if points.ndim != 3 or points.shape[-1] != self.in_channels or points.shape[1] < 1:
             raise ValueError(
                 f"DP3PointEncoder: points must have shape (B, N, {self.in_channels}) with N >= 1, got {tuple(points.shape)}"
             )
-        features = self.mlp(points)  # (B, N, 256)
-        pooled = features.max(dim=1).values  # (B, 256)
+        pooled = max_pool_mlp(self.mlp, points, sparse_backward=self.sparse_backward)  # (B, 256)
         return self.final_projection(pooled)
 
 
@@ -503,13 +507,16 @@ class DP3Policy(nn.Module):
 
 
 # --------------------------------------------------------------------------------------- optimisation
-def build_optimizer(policy: nn.Module, cfg: PolicyTrainConfig | None = None) -> torch.optim.AdamW:
-    """AdamW over all trainable parameters (lr 1e-4, betas (0.95, 0.999), weight decay 1e-6 by default)."""
+def build_optimizer(policy: nn.Module, cfg: PolicyTrainConfig | None = None, *, fused: bool = True) -> torch.optim.AdamW:
+    """AdamW over all trainable parameters (lr 1e-4, betas (0.95, 0.999), weight decay 1e-6 by default), fused: one
+    kernel over every parameter instead of a loop of small ops (the same update to float rounding; 25 -> 4 ms a
+    step for the ``cpu`` preset on one core here). A run resumed from a checkpoint of an unfused optimiser stays
+    unfused (the saved parameter groups carry the flag); ``fused=False`` is the loop (``t3dp bench train``'s baseline)."""
     cfg = cfg or PolicyTrainConfig()
     params = [p for p in policy.parameters() if p.requires_grad]
     if not params:
         raise ValueError("build_optimizer: the policy has no trainable parameters")
-    return torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay, fused=fused)
 
 
 def lr_lambda(name: str, *, warmup_steps: int, total_steps: int) -> Callable[[int], float]:

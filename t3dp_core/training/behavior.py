@@ -96,7 +96,7 @@ def train_behavior(*, dataset: DemoDataset, out: str | Path, config: BehaviorTra
     val_batch = val.batch(np.random.default_rng(config.seed + 1), config.val_windows, config.device)
 
     model = BehaviorModel(config.encoder, config.decoder).to(config.device)  # same init on every rank (same seed)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)  # one kernel (dp3.build_optimizer)
     ddp = ctx.wrap(model)  # forward == loss(batch)
     per_rank = config.batch_size // ctx.world_size or 1
 
