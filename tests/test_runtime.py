@@ -109,5 +109,8 @@ def test_bench_train_times_the_baseline_and_the_optimised_step_in_one_run():
     assert out["speedup"] == pytest.approx(out["samples_per_s"] / out["baseline_samples_per_s"], rel=0.02)
     assert out["baseline"]["point_backward"] == "every point" and out["optimised"]["point_backward"] == "winning points"
     assert out["baseline"]["adamw"] == "loop" and out["optimised"]["adamw"] == "fused"
+    stage1 = out["stage1"]  # stage I's step, timed the same way
+    assert stage1["baseline_windows_per_s"] > 0 and stage1["windows_per_s"] > 0 and stage1["batch_size"] == 16
+    assert stage1["speedup"] == pytest.approx(stage1["windows_per_s"] / stage1["baseline_windows_per_s"], rel=0.02)
     with pytest.raises(ValueError, match="steps"):
         bench_train(steps=0)

@@ -93,7 +93,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"), help="the optimised path's precision")
 
 
-@bench("train", "stage III training throughput [samples/s]: the optimised step against the plain one", _train_args)
+@bench("train", "stage III (and stage I) training throughput [samples/s]: the optimised step against the plain one", _train_args)
 def _train(args: argparse.Namespace) -> dict:
     from t3dp_core.models.dp3 import PRESETS
     from t3dp_core.bench.preprocess import pin_to_one_core

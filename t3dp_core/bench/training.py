@@ -1,20 +1,25 @@
-"""Stage III training throughput: today's optimised step against the plain one, in the same run.
+"""Stage III (and stage I) training throughput: today's optimised step against the plain one, in the same run.
 
-    t3dp bench train --json          # {"samples_per_s", "baseline_samples_per_s", "speedup", "precision", ...}
+    t3dp bench train --json          # {"samples_per_s", "baseline_samples_per_s", "speedup", "precision", ...,
+                                     #  "stage1": {"windows_per_s", "baseline_windows_per_s", "speedup", ...}}
 
 Both paths train the same network (preset widths, cond_dim 256) on the same synthetic sequences (random
-clouds of ``num_points`` points, 20 episodes of 150 frames; the speed does not depend on the values):
+clouds of ``num_points`` points in a 0.4 m cube, 20 episodes of 150 frames). The speed depends on the values
+only through the number of points that win a channel of the point encoder's max-pool (the optimised backward
+runs over those): up to ~70 of 512 per cloud on these random clouds, 35-50 on move_pill_bottle's camera clouds
+at initialisation and after training, so the figure is not flattered by the synthetic data.
 
 * **baseline** - the step as it was: fp32 eager, batch 32, the batch gathered sample by sample in Python,
   the EMA updated parameter by parameter, AdamW as a loop over the parameters, the point encoder's max-pool
   backpropagated through every point;
 * **optimised** - :func:`t3dp_core.training.policy.train_step` as ``train_policy`` runs it: the precision
   ``auto`` resolves to (bf16 autocast only where the CPU computes bf16 natively, see
-  :mod:`t3dp_core.precision`), one vectorised gather per batch, the fused (``foreach``) EMA, the fused AdamW, the point encoder's
-  backward over each cloud's winning points only (:mod:`t3dp_core.models.pointpool`: the same gradients), at
-  ``batch_size``.
+  :mod:`t3dp_core.precision`), one vectorised gather per batch, the fused (``foreach``) EMA, the fused AdamW,
+  the point encoder's backward over each cloud's winning points only (:mod:`t3dp_core.models.pointpool`: the
+  same gradients), at ``batch_size``; and the process runs with :func:`t3dp_core.runtime.tune_allocator`.
 
-* and the optimised path's process runs with :func:`t3dp_core.runtime.tune_allocator`.
+``stage1``: stage I's step (the default behaviour encoder and reward decoder, 16 windows of 8 frames and a query
+each), baseline the dense point backward and the AdamW loop, optimised the winning points and the fused AdamW.
 
 The two alternate in rounds (baseline block, optimised block, ...), each block in a fresh process, so that drift
 in the machine's speed hits both; each figure is the median over rounds of samples per second. Threads: ``torch.set_num_threads(threads)``.
@@ -40,6 +45,8 @@ from t3dp_core.training.policy import SequenceBatches, sampler_kwargs, train_ste
 __all__ = ["bench_train"]
 
 BASELINE_BATCH = 32
+#: Stage I's batch of windows (the ``cpu`` and ``recipe`` budgets').
+BEHAVIOR_BATCH = 16
 
 
 def _synthetic(cfg, *, episodes: int = 20, frames: int = 150, seed: int = 0) -> SequenceBatches:
@@ -91,6 +98,40 @@ def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int
     return steps * batch / (time.perf_counter() - t0)
 
 
+def _measure_behavior(*, path: str, steps: int, warmup: int, threads: int, seed: int, window: int = 8,
+                      batch_size: int = BEHAVIOR_BATCH) -> float:
+    """Windows per second of one stage I step (the default encoder and decoder, ``window`` frames + a query)."""
+    from t3dp_core.models.behavior import BehaviorModel, PointNetEncoder
+
+    if path == "optimised":
+        tune_allocator()
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    model = BehaviorModel().train()
+    for module in model.modules():
+        if isinstance(module, PointNetEncoder):
+            module.sparse_backward = path == "optimised"
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-6, fused=path == "optimised")
+    cfg, g = model.encoder.config, torch.Generator().manual_seed(seed)
+
+    def batch() -> dict[str, torch.Tensor]:
+        b, w = batch_size, window
+        return {"window_point_cloud": torch.rand(b, w, cfg.num_points, 3, generator=g) * 0.4,
+                "window_state": torch.rand(b, w, cfg.state_dim, generator=g), "window_action": torch.rand(b, w, cfg.action_dim, generator=g),
+                "window_reward": torch.rand(b, w, generator=g), "query_point_cloud": torch.rand(b, cfg.num_points, 3, generator=g) * 0.4,
+                "query_state": torch.rand(b, cfg.state_dim, generator=g), "query_action": torch.rand(b, cfg.action_dim, generator=g),
+                "query_reward": torch.rand(b, generator=g)}
+
+    for i in range(warmup + steps):
+        if i == warmup:
+            t0 = time.perf_counter()
+        loss = model(batch())
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return steps * batch_size / (time.perf_counter() - t0)
+
+
 def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, rounds: int = 3, warmup: int = 2,
                 threads: int = 1, precision: str = "auto") -> dict[str, Any]:
     """Samples per second of the baseline and optimised stage III steps (see the module docstring).
@@ -102,6 +143,7 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
         raise ValueError("bench_train: steps, rounds, threads and batch_size must be >= 1 and warmup >= 0")
     resolved = resolve_precision(precision)
     rates: dict[str, list[float]] = {"baseline": [], "optimised": []}
+    stage1: dict[str, list[float]] = {"baseline": [], "optimised": []}
     for r in range(rounds):
         for path in rates:
             kw = {"path": path, "preset": preset, "batch_size": batch_size, "steps": steps, "warmup": warmup,
@@ -109,7 +151,12 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
             out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
                                  capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
             rates[path].append(float(out.stdout.strip().splitlines()[-1]))
+            kw = {"stage": "behavior", "path": path, "steps": steps, "warmup": warmup, "threads": threads, "seed": r}
+            out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
+                                 capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+            stage1[path].append(float(out.stdout.strip().splitlines()[-1]))
     base, opt = float(np.median(rates["baseline"])), float(np.median(rates["optimised"]))
+    base1, opt1 = float(np.median(stage1["baseline"])), float(np.median(stage1["optimised"]))
     cfg = make_config(preset, cond_dim=256)
     return {
         "preset": preset,
@@ -126,8 +173,11 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
         "steps_per_block": steps,
         "rounds": rounds,
         "rates": {k: [round(v, 1) for v in vs] for k, vs in rates.items()},
+        "stage1": {"batch_size": BEHAVIOR_BATCH, "baseline_windows_per_s": round(base1, 1), "windows_per_s": round(opt1, 1),
+                   "speedup": round(opt1 / base1, 3), "rates": {k: [round(v, 1) for v in vs] for k, vs in stage1.items()}},
     }
 
 
 if __name__ == "__main__":  # one timed block (see bench_train)
-    print(_measure(**json.loads(sys.argv[1])))
+    _kw = json.loads(sys.argv[1])
+    print(_measure_behavior(**_kw) if _kw.pop("stage", "policy") == "behavior" else _measure(**_kw))

@@ -220,14 +220,17 @@ class PointNetEncoder(nn.Module):
             prev = d
         self.mlp = nn.Sequential(*layers)
         self.out_dim = prev
+        #: False: backpropagate through every point (``t3dp bench train``'s baseline); the same gradients.
+        self.sparse_backward = True
 
     def forward(self, points: Tensor, *, chunk: int = 0) -> Tensor:
         if points.ndim != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, P, 3), got {tuple(points.shape)}")
         n = points.shape[0]
         if chunk <= 0 or n <= chunk:
-            return max_pool_mlp(self.mlp, points)
-        return torch.cat([max_pool_mlp(self.mlp, points[i : i + chunk]) for i in range(0, n, chunk)], dim=0)
+            return max_pool_mlp(self.mlp, points, sparse_backward=self.sparse_backward)
+        return torch.cat([max_pool_mlp(self.mlp, points[i : i + chunk], sparse_backward=self.sparse_backward)
+                          for i in range(0, n, chunk)], dim=0)
 
 
 class StateTokenizer(nn.Module):

@@ -5,14 +5,14 @@
 Through a max-pool only the point that wins a channel receives that channel's gradient, and the per-point MLP
 computes each point on its own (Linear, LayerNorm over the point's own features, ReLU): every other point's
 activations take no part in the backward pass. So while the MLP trains, :func:`max_pool_mlp` runs it once
-without autograd over every point to find each cloud's winners (at most C of N; 50-150 of 512 in practice),
+without autograd over every point to find each cloud's winners (at most C of N; 35-50 of 512 on move_pill_bottle),
 then again with autograd over those only, and pools that. The result is the same value, and the same gradient
 (float summation order aside), at about half the cost of stage III's point encoder on this CPU
 (``t3dp bench train``: the baseline path pools densely). Without autograd (inference, a frozen encoder) it is
 the plain dense max.
 
-Written here rather than taken from a library: the trick is the exactness argument above, four tensor ops, and
-no point-cloud library we could use (PyTorch3D, torch-points3d) ships it for a CPU-only install.
+Written here rather than taken from a library: the trick is the exactness argument above and four tensor ops,
+and we know of no maintained point-cloud library for a CPU-only install that provides it.
 """
 
 from __future__ import annotations
