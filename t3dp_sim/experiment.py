@@ -1,13 +1,14 @@
 """The unseen-specification experiment on the twin: DP3 (none) vs raw vs global (T2DA) vs fine (T3DP).
 
-    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu|cpu_long_stage1|cpu_all_demos|paper] [--out results/move_pill_bottle]
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget recipe|cpu|cpu_long_stage1|cpu_all_demos|paper] [--out results/move_pill_bottle]
 
 1. Demonstrations: the expert's demos of the 20 training specifications, :data:`DEMO_STARTS` (3) per
    specification from different object starts (``demo_starts=1``: one, start i, as the earlier tables) — made
    once, reused after (``OUT/data``). Held-out specifications get expert runs WITHOUT rendering only for the action
    probe (their instructions never reach training; ``OUT/data/<task>_probe<sources>.npz``, made once).
 2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
-   encoder, demos, splits and optimisation budget (``BUDGETS``).
+   encoder, demos, splits and optimisation budget (``BUDGETS``; ``recipe`` by default, whose only per-variant
+   option is that the box-encoded conditions of ``spec`` and ``readout`` are not blurred).
 3. Closed-loop evaluation of every bundle on the 20 held-out specifications (and the 20 training ones).
 4. Representation geometry (Spearman, kNN@3) of the held-out instructions for raw / global / fine, and the
    same-state action probe (state only / global / fine).
@@ -122,7 +123,7 @@ def probe_data(task: str, *, sources: int = 4) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_experiment(*, task: str, out: str | Path, seeds: tuple[int, ...] = (0,), variants: tuple[str, ...] = VARIANT_ORDER,
-                   budget: str | PipelineConfig = "cpu", episodes: int | None = None, eval_train: bool = True,
+                   budget: str | PipelineConfig = "recipe", episodes: int | None = None, eval_train: bool = True,
                    starts: int = 1, workers: int = 1, max_steps: int | None = None, probe_steps: int = 1500,
                    probe_sources: int = 4, demo_starts: int = DEMO_STARTS, progress: bool = True) -> dict:
     """Run the experiment (see the module docstring); returns the summary written to ``OUT/results.json``.

@@ -1,13 +1,13 @@
 """``t3dp experiment run --task T``: the unseen-specification experiment on the twin (see t3dp_sim.experiment).
 
-    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget cpu] [--episodes 20] [--starts 3 --workers 2] [--out results/move_pill_bottle]
+    t3dp experiment run --task move_pill_bottle [--seeds 0 1 2] [--budget recipe|cpu] [--episodes 20] [--starts 3 --workers 2] [--out results/move_pill_bottle]
 """
 
 from __future__ import annotations
 
-
 import argparse
 
+from t3dp.cli.train import DEFAULT_BUDGET
 from t3dp_core.tasks import TASKS
 
 
@@ -22,9 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     variants = ["none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "readout", "spec"]
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
-    run.add_argument("--budget", default="cpu",
-                     help="optimisation budget of every stage: a name of t3dp_core.training.budgets.BUDGETS (cpu, "
-                          "recipe: the tables since session 15, paper, ...); an unknown name is refused with the list")
+    run.add_argument("--budget", default=DEFAULT_BUDGET,
+                     help="optimisation budget of every stage: a name of t3dp_core.training.budgets.BUDGETS (default "
+                          "recipe: the tables since session 15, hours per seed here; cpu: the first tables, minutes per "
+                          "variant; paper, ...); an unknown name is refused with the list")
     run.add_argument("--episodes", type=int, default=None, help="evaluation episodes per split (default: all 20)")
     run.add_argument("--no-train-eval", action="store_true", help="skip the training-split evaluation (held-out and dev only)")
     run.add_argument("--starts", type=int, default=1, help="evaluation start configurations per specification (3: the powered tables)")

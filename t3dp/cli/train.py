@@ -17,7 +17,8 @@ import json
 
 from t3dp_core.models.variants import VARIANTS
 
-#: ``t3dp train all``'s budget without --budget or --config: the configuration the results tables were trained with.
+#: The budget of ``t3dp train all`` (and each stage's config) without --budget or --config, and of ``t3dp experiment
+#: run`` without --budget: the configuration the results tables were trained with (t3dp_core.training.budgets).
 DEFAULT_BUDGET = "recipe"
 
 
