@@ -405,6 +405,9 @@ def test_per_variant_stage3_options_are_checked_and_read_from_yaml(tmp_path):
         PipelineConfig(policy_by_variant={"spec": {"cond_nois": 0.0}})
     with pytest.raises(PipelineConfigError, match="cond_noise must be in \\[0, 10\\]"):
         PipelineConfig(policy_by_variant={"spec": {"cond_noise": 20.0}})
+    assert PipelineConfig(policy_by_variant={"spec": {"down_dims": [8, 16]}}).policy_config("spec").down_dims == (8, 16)
+    with pytest.raises(PipelineConfigError, match="policy_by_variant\\['spec'\\]"):
+        PipelineConfig(policy_by_variant={"spec": {"cond_noise": "lots"}})
     with pytest.raises(PipelineConfigError, match="unknown stage III option 'variant'"):  # the key is the variant
         PipelineConfig(policy_by_variant={"spec": {"variant": "fine"}})
     path.write_text("policy_by_variant:\n  spec: 0.0\n")

@@ -54,10 +54,16 @@ class PipelineConfig:
             self.policy_config(variant)
 
     def policy_config(self, variant: str) -> PolicyStageConfig:
-        """Stage III's config for ``variant``: ``policy`` with that variant's ``policy_by_variant`` options."""
+        """Stage III's config for ``variant``: ``policy`` with that variant's ``policy_by_variant`` options (typed and
+        checked as a YAML config is: a list for a tuple field is cast, a wrong type or range refused)."""
+        from t3dp_core.config import ConfigError, config_to_dict, load_config
+
+        options = self.policy_by_variant.get(variant)
+        if not options:
+            return replace(self.policy, variant=variant)
         try:
-            return replace(self.policy, **self.policy_by_variant.get(variant, {}), variant=variant)
-        except (TypeError, ValueError) as exc:
+            return load_config(PolicyStageConfig, {**config_to_dict(self.policy), **options, "variant": variant})
+        except ConfigError as exc:
             raise PipelineConfigError(f"PipelineConfig.policy_by_variant[{variant!r}]: {exc}") from None
 
 
