@@ -1,11 +1,12 @@
-"""python table.py [--task reach | move_pill_bottle | move_stapler] [--markdown | --nearest]: where every variant
+"""python table.py [--task reach | move_pill_bottle | move_stapler] [--markdown | --nearest] | --summary: where every variant
 stands at the current recipe (the state floor, 5 demonstrations per training specification, 600-step stage II,
 5000-step stage III, one period of latency; sessions 15-23), one table per task over every training seed
 measured, dev and held-out with 95 % intervals; the paired differences issue 15 asks for (the best language
 variant against the oracle and against `global`, `fine` - `global`); and the paper's ranking none < raw <
 global < fine on the held-out point estimates. Without ``--task`` every task is printed. The runs are read from
 their sessions' folders (this one holds session 23's: `readout` on move_pill_bottle seeds 1-2, and move_stapler's
-`readout`, `raw` and `none` at seed 0). Run from this folder (t3dp_core.analysis.tables)."""
+`readout`, `raw` and `none` at seed 0). ``--summary``: one row per variant, the pooled held-out success on each
+task (the number of training seeds in brackets). Run from this folder (t3dp_core.analysis.tables)."""
 import runpy
 import sys
 from pathlib import Path
@@ -45,7 +46,25 @@ def report(task: str, *, markdown: bool) -> None:
         print(task, rank["line"], verdict)
 
 
+def summary() -> None:
+    """One row per variant, one column per task: pooled held-out success [95 %] (training seeds)."""
+    data = {t: seed_table(RUNS[t], [])[1]["variants"] for t in RUNS}
+    variants = list(dict.fromkeys(v for t in RUNS for v in RUNS[t]))
+    print("| held out, pooled over seeds | " + " | ".join(RUNS) + " |\n|---|" + "---|" * len(RUNS))
+    for v in variants:
+        cells = []
+        for t in RUNS:
+            rec = data[t].get(v, {}).get("heldout")
+            pooled = rec["pooled"] if rec else None
+            cells.append(f"{100 * pooled['rate']:.1f} % [{100 * pooled['low']:.1f}, {100 * pooled['high']:.1f}] "
+                         f"({len(rec['per_seed'])})" if pooled else "-")
+        print(f"| {v} | " + " | ".join(cells) + " |")
+
+
 if __name__ == "__main__":
+    if "--summary" in sys.argv:
+        summary()
+        sys.exit()
     tasks = [sys.argv[sys.argv.index("--task") + 1]] if "--task" in sys.argv else list(RUNS)
     for t in tasks:
         if "--nearest" in sys.argv:
