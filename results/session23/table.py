@@ -5,7 +5,7 @@ measured, dev and held-out with 95 % intervals; the paired differences issue 15 
 variant against the oracle and against `global`, `fine` - `global`); and the paper's ranking none < raw <
 global < fine on the held-out point estimates. Without ``--task`` every task is printed. The runs are read from
 their sessions' folders (this one holds session 23's: `readout` on move_pill_bottle seeds 1-2, and move_stapler's
-`readout`, `raw` and `none` at seed 0). ``--summary``: one row per variant, the pooled held-out success on each
+`readout` at seeds 0-1, `raw` and `none` at seed 0). ``--summary``: one row per variant, the pooled held-out success on each
 task (the number of training seeds in brackets). Run from this folder (t3dp_core.analysis.tables)."""
 import runpy
 import sys
@@ -24,7 +24,7 @@ RUNS = {
     "move_pill_bottle": {**S22["move_pill_bottle"],
                          "readout": {0: R / "readout_session22/p_readout_s0", 1: HERE / "p_readout_s1", 2: HERE / "p_readout_s2"},
                          "none (DP3)": {}},
-    "move_stapler": {"oracle (spec)": S19["oracle (spec)"], "readout": {0: HERE / "s_readout_s0"},
+    "move_stapler": {"oracle (spec)": S19["oracle (spec)"], "readout": {0: HERE / "s_readout_s0", 1: HERE / "s_readout_s1"},
                      "fine_num": S19["fine_num"], "fine (T3DP)": S19["fine (T3DP)"], "global (T2DA)": S19["global (T2DA)"],
                      "raw": {0: HERE / "s_raw_s0"}, "none (DP3)": {0: HERE / "s_none_s0"}},
 }
