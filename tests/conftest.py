@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import random
 
@@ -25,6 +26,22 @@ if _worker:
 else:
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + _base % 100))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+_worker_index = int(_worker.lstrip("gw")) if _worker else 0
+_worker_count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_modules = itertools.count(1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ros_domain_per_module():
+    """A ROS domain of its own per test module too (the worker's domains never meet another worker's): a process an
+    earlier module started that is still leaving the graph (a node shutting down, a subprocess in its last seconds,
+    a twin publishing joint states) cannot publish into a later module's topics. Two fresh-clone runs had the first
+    bridge test of tests/test_nodes.py see stale joint states although the file passes alone: such a leftover is
+    the likely cause."""
+    previous = os.environ["ROS_DOMAIN_ID"]
+    os.environ["ROS_DOMAIN_ID"] = str(1 + (_base + _worker_index + _worker_count * next(_modules)) % 100)
+    yield
+    os.environ["ROS_DOMAIN_ID"] = previous
 
 
 @pytest.fixture
