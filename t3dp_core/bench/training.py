@@ -40,13 +40,14 @@ import torch
 from t3dp_core.models.dp3 import DP3PointEncoder, DP3Policy, PolicyTrainConfig, build_ema, build_lr_scheduler, build_optimizer, make_config
 from t3dp_core.precision import cpu_bf16_native, resolve_precision
 from t3dp_core.runtime import tune_allocator
+from t3dp_core.training.budgets import get_budget
 from t3dp_core.training.policy import SequenceBatches, sampler_kwargs, train_step
 
 __all__ = ["bench_train"]
 
 BASELINE_BATCH = 32
-#: Stage I's batch of windows (the ``cpu`` and ``recipe`` budgets').
-BEHAVIOR_BATCH = 16
+#: Stage I's settings the stage I block trains with (batch 16 windows of 8 frames, its learning rate): the recipe's.
+STAGE1 = get_budget("recipe").behavior
 
 
 def _synthetic(cfg, *, episodes: int = 20, frames: int = 150, seed: int = 0) -> SequenceBatches:
@@ -69,20 +70,28 @@ def _loop_batch(data: SequenceBatches, which: np.ndarray) -> dict[str, torch.Ten
             "cond": torch.stack([data._cond[e] for e in eps])}
 
 
-def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int, threads: int, precision: str, seed: int) -> float:
-    """Samples per second of one path in this process (run in a fresh child per block by :func:`bench_train`)."""
+def _prepare(model: torch.nn.Module, *, path: str, threads: int) -> torch.nn.Module:
+    """One block's process settings and ``model`` in training mode with its point encoders' backward of ``path``
+    (the optimised path: winning points and :func:`tune_allocator`; the baseline: every point, glibc defaults)."""
+    from t3dp_core.models.behavior import PointNetEncoder
+
     if path == "optimised":
         tune_allocator()
     torch.set_num_threads(threads)
+    for module in model.modules():
+        if isinstance(module, (DP3PointEncoder, PointNetEncoder)):
+            module.sparse_backward = path == "optimised"
+    return model.train()
+
+
+def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int, threads: int, precision: str, seed: int) -> float:
+    """Samples per second of one path in this process (run in a fresh child per block by :func:`bench_train`)."""
     torch.manual_seed(seed)
     cfg = make_config(preset, cond_dim=256)
     data = _synthetic(cfg)
     rng = np.random.default_rng(seed)
     optim_cfg = PolicyTrainConfig()
-    policy = DP3Policy(cfg).train()
-    for module in policy.modules():
-        if isinstance(module, DP3PointEncoder):
-            module.sparse_backward = path == "optimised"
+    policy = _prepare(DP3Policy(cfg), path=path, threads=threads)
     optimizer = build_optimizer(policy, optim_cfg, fused=path == "optimised")
     scheduler = build_lr_scheduler(optimizer, optim_cfg, total_steps=10**6)
     ema = build_ema(policy, optim_cfg)
@@ -98,24 +107,18 @@ def _measure(*, path: str, preset: str, batch_size: int, steps: int, warmup: int
     return steps * batch / (time.perf_counter() - t0)
 
 
-def _measure_behavior(*, path: str, steps: int, warmup: int, threads: int, seed: int, window: int = 8,
-                      batch_size: int = BEHAVIOR_BATCH) -> float:
-    """Windows per second of one stage I step (the default encoder and decoder, ``window`` frames + a query)."""
-    from t3dp_core.models.behavior import BehaviorModel, PointNetEncoder
+def _measure_behavior(*, path: str, steps: int, warmup: int, threads: int, seed: int) -> float:
+    """Windows per second of one stage I step: the default encoder and decoder at :data:`STAGE1`'s batch, window
+    and optimiser settings."""
+    from t3dp_core.models.behavior import BehaviorModel
 
-    if path == "optimised":
-        tune_allocator()
-    torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    model = BehaviorModel().train()
-    for module in model.modules():
-        if isinstance(module, PointNetEncoder):
-            module.sparse_backward = path == "optimised"
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-6, fused=path == "optimised")
+    model = _prepare(BehaviorModel(), path=path, threads=threads)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=STAGE1.lr, weight_decay=STAGE1.weight_decay, fused=path == "optimised")
     cfg, g = model.encoder.config, torch.Generator().manual_seed(seed)
 
     def batch() -> dict[str, torch.Tensor]:
-        b, w = batch_size, window
+        b, w = STAGE1.batch_size, STAGE1.window
         return {"window_point_cloud": torch.rand(b, w, cfg.num_points, 3, generator=g) * 0.4,
                 "window_state": torch.rand(b, w, cfg.state_dim, generator=g), "window_action": torch.rand(b, w, cfg.action_dim, generator=g),
                 "window_reward": torch.rand(b, w, generator=g), "query_point_cloud": torch.rand(b, cfg.num_points, 3, generator=g) * 0.4,
@@ -129,7 +132,14 @@ def _measure_behavior(*, path: str, steps: int, warmup: int, threads: int, seed:
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    return steps * batch_size / (time.perf_counter() - t0)
+    return steps * STAGE1.batch_size / (time.perf_counter() - t0)
+
+
+def _block(kw: dict[str, Any], *, threads: int) -> float:
+    """The rate one timed block prints, run in a fresh process (see :func:`bench_train`)."""
+    out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, rounds: int = 3, warmup: int = 2,
@@ -146,15 +156,10 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
     stage1: dict[str, list[float]] = {"baseline": [], "optimised": []}
     for r in range(rounds):
         for path in rates:
-            kw = {"path": path, "preset": preset, "batch_size": batch_size, "steps": steps, "warmup": warmup,
-                  "threads": threads, "precision": precision, "seed": r}
-            out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
-                                 capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-            rates[path].append(float(out.stdout.strip().splitlines()[-1]))
-            kw = {"stage": "behavior", "path": path, "steps": steps, "warmup": warmup, "threads": threads, "seed": r}
-            out = subprocess.run([sys.executable, "-m", "t3dp_core.bench.training", json.dumps(kw)], check=True,
-                                 capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-            stage1[path].append(float(out.stdout.strip().splitlines()[-1]))
+            common = {"path": path, "steps": steps, "warmup": warmup, "threads": threads, "seed": r}
+            rates[path].append(_block({**common, "preset": preset, "batch_size": batch_size, "precision": precision},
+                                      threads=threads))
+            stage1[path].append(_block({**common, "stage": "behavior"}, threads=threads))
     base, opt = float(np.median(rates["baseline"])), float(np.median(rates["optimised"]))
     base1, opt1 = float(np.median(stage1["baseline"])), float(np.median(stage1["optimised"]))
     cfg = make_config(preset, cond_dim=256)
@@ -173,7 +178,7 @@ def bench_train(*, preset: str = "cpu", batch_size: int = 32, steps: int = 10, r
         "steps_per_block": steps,
         "rounds": rounds,
         "rates": {k: [round(v, 1) for v in vs] for k, vs in rates.items()},
-        "stage1": {"batch_size": BEHAVIOR_BATCH, "baseline_windows_per_s": round(base1, 1), "windows_per_s": round(opt1, 1),
+        "stage1": {"batch_size": STAGE1.batch_size, "baseline_windows_per_s": round(base1, 1), "windows_per_s": round(opt1, 1),
                    "speedup": round(opt1 / base1, 3), "rates": {k: [round(v, 1) for v in vs] for k, vs in stage1.items()}},
     }
 

@@ -40,11 +40,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from t3dp_core.models.pointpool import max_pool_mlp
-
 from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.ddim import DDIMScheduler
 from t3dp_core.models.ema import EMA
+from t3dp_core.models.pointpool import max_pool_mlp
 from t3dp_core.models.unet1d import ConditionalUnet1D
 from t3dp_core.robot import ACTION_DIM, STATE_DIM
 
