@@ -11,7 +11,14 @@ scenes) and the evaluators share one definition.
 
 Location format: integer centimetres, "x 31 cm, y -4 cm" (other formats - metres, millimetres, polar - were
 considered; this one reads as the paper's templates do, and every integer is one MiniLM token; it is fixed per
-task).
+task). Every demonstration's instruction uses the task's ``template`` (phrasing :data:`TRAINED_PHRASING`), and it
+is the only one :meth:`TaskSpec.parse_instruction` (so the language node) accepts. ``TaskSpec.phrasings`` are
+other wordings of the same numbers that no demonstration uses, for measuring what a text side makes of them
+(``t3dp sim eval --phrasing``, ``t3dp bundle geometry --phrasing``):
+
+    >>> task.format_instruction((0.31, -0.04), phrasing="swapped")
+    'Pick up the pill bottle and place it at y -4 cm, x 31 cm.'
+
 Specifications are in ``base_link`` [m]: the object's final centre on the table (placement tasks) or the tool
 point (reach). The feasible region is a box intersected with a maximum radius from the base axis, derived from
 the PiPer's straight-down reachability (t3dp_core.kinematics: carry height <= 0.10 m needs r <= 0.36 m).
@@ -29,6 +36,10 @@ NUM_HELDOUT = 20
 NUM_DEV = 10
 #: The most training specifications a coverage run takes (:meth:`Task.coverage`): the 20 and 20 more.
 MAX_COVERAGE = 40
+
+
+#: The phrasing of every demonstration's instruction: the task's ``template``.
+TRAINED_PHRASING = "template"
 
 
 class InstructionError(ValueError):
@@ -60,17 +71,36 @@ class TaskSpec:
     nominal_start: tuple[float, float] = (0.27, -0.15)
     start_jitter: float = 0.015
     start_yaw_range: float = 0.0  # [rad], +- around 0
+    #: (name, template) pairs: other wordings with the same placeholders that no demonstration uses (see the
+    #: module doc); :meth:`parse_instruction` does not accept them.
+    phrasings: tuple[tuple[str, str], ...] = ()
 
     @property
     def dim(self) -> int:
         return len(self.spec_names)
 
-    def format_instruction(self, spec) -> str:
+    @property
+    def phrasing_names(self) -> tuple[str, ...]:
+        """:data:`TRAINED_PHRASING` first, then the names of :attr:`phrasings`."""
+        return (TRAINED_PHRASING, *(name for name, _ in self.phrasings))
+
+    def phrasing_template(self, phrasing: str = TRAINED_PHRASING) -> str:
+        """The template of ``phrasing`` (one of :attr:`phrasing_names`); ValueError naming them otherwise."""
+        if phrasing == TRAINED_PHRASING:
+            return self.template
+        for name, template in self.phrasings:
+            if name == phrasing:
+                return template
+        raise ValueError(f"{self.name}: unknown phrasing {phrasing!r}; choose from {', '.join(self.phrasing_names)}")
+
+    def format_instruction(self, spec, *, phrasing: str = TRAINED_PHRASING) -> str:
+        """The instruction asking for ``spec`` [m], numbers in integer cm, in ``phrasing`` (default the template)."""
+        template = self.phrasing_template(phrasing)
         spec = np.asarray(spec, dtype=float).reshape(-1)
         if spec.size != self.dim:
             raise ValueError(f"{self.name}: spec must have {self.dim} values ({', '.join(self.spec_names)}), got {spec.size}")
         cm = {n: int(round(v * 100)) for n, v in zip(self.spec_names, spec)}
-        return self.template.format(**cm)
+        return template.format(**cm)
 
     def _pattern(self) -> re.Pattern:
         escaped = re.escape(self.template)
@@ -236,6 +266,13 @@ def _fps(points: np.ndarray, k: int) -> list[int]:
     return [start, *_continue_fps(points, [start], k - 1)]
 
 
+def _placement_phrasings(noun: str) -> tuple[tuple[str, str], ...]:
+    """The untrained phrasings of a placement task: other words, the numbers in the other order, no unit."""
+    return (("reworded", f"Put the {noun} down at x {{x}} cm, y {{y}} cm."),
+            ("swapped", f"Pick up the {noun} and place it at y {{y}} cm, x {{x}} cm."),
+            ("terse", f"{noun} to x {{x}}, y {{y}}"))
+
+
 TASKS: dict[str, TaskSpec] = {
     "move_pill_bottle": TaskSpec(
         name="move_pill_bottle",
@@ -246,6 +283,7 @@ TASKS: dict[str, TaskSpec] = {
         max_radius=0.355,
         success_threshold=0.03,
         object_name="pill_bottle",
+        phrasings=_placement_phrasings("pill bottle"),
     ),
     "move_stapler": TaskSpec(
         name="move_stapler",
@@ -257,6 +295,7 @@ TASKS: dict[str, TaskSpec] = {
         success_threshold=0.03,
         object_name="stapler",
         start_yaw_range=0.35,
+        phrasings=_placement_phrasings("stapler"),
     ),
     "reach": TaskSpec(
         name="reach",
@@ -266,8 +305,15 @@ TASKS: dict[str, TaskSpec] = {
         spec_high=(0.34, 0.14, 0.10),
         max_radius=0.355,
         success_threshold=0.025,
+        phrasings=(("reworded", "Bring the gripper to x {x} cm, y {y} cm, z {z} cm."),
+                   ("swapped", "Move the gripper to z {z} cm, x {x} cm, y {y} cm."),
+                   ("terse", "gripper to x {x}, y {y}, z {z}")),
     ),
 }
+
+
+#: Every phrasing any task has (the CLI's choices); :meth:`TaskSpec.phrasing_names` are one task's.
+PHRASINGS: tuple[str, ...] = tuple(dict.fromkeys(n for t in TASKS.values() for n in t.phrasing_names))
 
 
 def get_task(name: str) -> TaskSpec:

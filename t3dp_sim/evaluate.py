@@ -56,7 +56,7 @@ from t3dp_core.deploy.bridge import BridgeConfig
 from t3dp_core.deploy.planner import InferenceError, PlannerConfig
 from t3dp_core.observation import Observation as PolicyObservation
 from t3dp_core.pointcloud import decode_xyz
-from t3dp_core.tasks import get_task
+from t3dp_core.tasks import TRAINED_PHRASING, InstructionError, get_task
 from t3dp_sim.demos import DEPTH_PROFILES, REPEAT_SEED_STRIDE, START_SEEDS, Job, make_env, split_jobs
 from t3dp_sim.env import OUTCOMES, SETTLE_STEPS, TwinEnv
 from t3dp_sim.env import Observation as TwinObservation
@@ -123,9 +123,9 @@ def _first_placement(per_spec: list[dict[str, Any]], threshold_m: float) -> dict
 def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, seed: int, settle_steps: int,
                  skip_unread: bool, latencies: list[float], recorder=None, offset_ns: int = 0,
                  planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
-                 latency_steps: int = 0) -> dict[str, Any]:
+                 latency_steps: int = 0, phrasing: str = TRAINED_PHRASING) -> dict[str, Any]:
     """One closed-loop episode (the module docstring's protocol); appends each chunk's latency [ms]."""
-    instruction = task_spec.format_instruction(job.spec)
+    instruction = task_spec.format_instruction(job.spec, phrasing=phrasing)
     planner_cfg = replace(planner or PlannerConfig(), seed=_planner_seed(seed, job))
     loop = ExecutionLoop.for_bundle(bundle, planner=planner_cfg, bridge=bridge, latency_steps=latency_steps)
     embedding = None
@@ -214,7 +214,7 @@ def _worker_episode(job: Job) -> tuple[dict[str, Any], list[float], int]:
     w, latencies = _WORKER, []
     entry = _run_episode(w["bundle"], w["env"], w["task_spec"], job, seed=w["kw"]["seed"], settle_steps=w["kw"]["settle_steps"],
                          planner=w["kw"]["planner"], bridge=w["kw"]["bridge"], latency_steps=w["kw"]["latency_steps"],
-                         skip_unread=w["skip_unread"], latencies=latencies)
+                         phrasing=w["kw"]["phrasing"], skip_unread=w["skip_unread"], latencies=latencies)
     return entry, latencies, w["env"].max_steps
 
 
@@ -223,7 +223,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                     record: str | os.PathLike | None = None, progress: bool = True, max_steps: int | None = None,
                     settle_steps: int = SETTLE_STEPS, check_task: bool = True, render_every_step: bool = False,
                     planner: PlannerConfig | None = None, bridge: BridgeConfig | None = None,
-                    latency_steps: int = ROBOT_LATENCY_STEPS, camera: str = "640x480") -> dict[str, Any]:
+                    latency_steps: int = ROBOT_LATENCY_STEPS, camera: str = "640x480",
+                    phrasing: str = TRAINED_PHRASING) -> dict[str, Any]:
     """Run ``bundle`` closed loop on the split's specifications (see the module docstring for the protocol).
 
     Args:
@@ -252,6 +253,9 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         camera: the D435i depth profile the twin renders (:data:`t3dp_sim.demos.DEPTH_PROFILES`; default the
             640x480 the demonstrations are recorded with): to check that a bundle keeps its success at the
             profile the robot's camera runs.
+        phrasing: the wording of each episode's instruction (:attr:`t3dp_core.tasks.TaskSpec.phrasing_names`;
+            default the template every demonstration used): what a bundle's text side makes of a wording it never
+            saw. The robot's language node accepts only the template.
 
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
@@ -282,6 +286,13 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         raise EvaluationError(f"starts and workers must be >= 1, got {starts} and {workers}")
     if camera not in DEPTH_PROFILES:
         raise EvaluationError(f"unknown camera profile {camera!r}; choose from {', '.join(DEPTH_PROFILES)}")
+    if phrasing not in task_spec.phrasing_names:
+        raise EvaluationError(f"{task} has no phrasing {phrasing!r}; choose from {', '.join(task_spec.phrasing_names)}")
+    if phrasing != TRAINED_PHRASING and bundle.config.cond_dim > 0:
+        try:  # the oracle's condition is the template's parse: it takes no other wording
+            bundle.condition(task_spec.format_instruction(task_spec.splits()[split][0], phrasing=phrasing))
+        except InstructionError as exc:
+            raise EvaluationError(f"variant {bundle.meta.get('variant')!r} cannot read the {phrasing!r} phrasing: {exc}") from None
     if record is not None and workers > 1:
         raise EvaluationError("a Rerun recording needs workers=1 (episodes follow each other on one timeline)")
     jobs = split_jobs(task, split, starts=starts)
@@ -310,6 +321,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
 
             kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
                   "planner": planner, "bridge": bridge, "latency_steps": latency_steps, "inference": bundle.inference,
+                  "phrasing": phrasing,
                   "camera": camera}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
@@ -325,7 +337,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
                 offset_ns = 0
                 for job in jobs:
                     done(_run_episode(bundle, env, task_spec, job, seed=seed, settle_steps=settle_steps, skip_unread=skip_unread,
-                                      planner=planner, bridge=bridge, latency_steps=latency_steps,
+                                      planner=planner, bridge=bridge, latency_steps=latency_steps, phrasing=phrasing,
                                       latencies=latencies, recorder=recorder, offset_ns=offset_ns))
                     offset_ns += (env.max_steps + 10) * period_ns
                 used_max_steps = env.max_steps
@@ -363,6 +375,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         "bundle": str(bundle.path),
         "fingerprint": bundle.fingerprint,
         "camera": camera,
+        "phrasing": phrasing,
     }
 
 

@@ -142,10 +142,30 @@ def test_bundle_geometry_reads_a_text_side_on_a_split_and_refuses_what_it_cannot
     report = json.loads(capsys.readouterr().out)
     assert report["variant"] == "spec" and report["split"] == "dev" and report["specifications"] == 10
     assert report["readout_cm"] < 0.1 and report["spearman"] > 0.5  # cosine distances of a linear code: ordered, not equal
+    assert cli(["bundle", "geometry", str(tmp_path / "text"), "--task", "move_pill_bottle", "--phrasing", "swapped"]) == 1
+    assert "does not follow the template" in capsys.readouterr().err  # the oracle's parser reads the template only
     assert cli(["bundle", "geometry", str(tmp_path / "text")]) == 1  # no bundle.json: the task must be named
     assert "--task" in capsys.readouterr().err
     assert cli(["bundle", "geometry", str(tmp_path), "--task", "move_pill_bottle"]) == 1
     assert "text.json" in capsys.readouterr().err
+
+
+def test_the_read_out_of_an_untrained_phrasing_is_the_one_fitted_on_the_template():
+    """``condition_geometry(..., phrasing=P)``: the read-out is fitted on the training instructions as demonstrated
+    (the template) and scored on the split in P, so a text side that reads the numbers by their position gets the
+    held-out targets back in the template and misses them (x and y exchanged) in the swapped wording."""
+    import re
+
+    from t3dp_core.analysis.geometry import condition_geometry
+
+    def by_position(text: str) -> np.ndarray:
+        return np.array([float(v) for v in re.findall(r"-?\d+", text)])
+
+    same = condition_geometry(by_position, task="move_pill_bottle", split="heldout")
+    swapped = condition_geometry(by_position, task="move_pill_bottle", split="heldout", phrasing="swapped")
+    assert same["readout_cm"] < 0.01 and swapped["readout_cm"] > 3.0
+    with pytest.raises(ValueError, match="unknown phrasing"):
+        condition_geometry(by_position, task="reach", split="dev", phrasing="polite")
 
 
 def test_seed_table_pools_the_seeds_each_split_has_and_pairs_only_common_seeds(tmp_path):

@@ -21,6 +21,7 @@ from t3dp_core.training.behavior import BehaviorTrainConfig
 from t3dp_core.training.pipeline import PipelineConfig, train_all
 from t3dp_core.training.policy import PolicyStageConfig
 from t3dp_sim.demos import record_demos
+from t3dp_core.tasks import get_task
 from t3dp_sim.evaluate import EvaluationError, evaluate_bundle, format_report
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -135,6 +136,27 @@ def test_wiring_errors_are_refused(bundle_path):
         evaluate_bundle(bundle_path, task="move_pill_bottle", episodes=1, progress=False)
     with pytest.raises(EvaluationError, match="episodes must be"):
         evaluate_bundle(bundle_path, task="reach", episodes=0, progress=False)
+    with pytest.raises(EvaluationError, match="reach has no phrasing 'polite'; choose from template, reworded"):
+        evaluate_bundle(bundle_path, task="reach", episodes=1, phrasing="polite", progress=False)
+
+
+def test_an_untrained_phrasing_reaches_the_policy_as_its_instruction(bundle_path, monkeypatch):
+    """``--phrasing``: every episode's instruction is the other wording, and the policy is conditioned on it (another
+    condition, so another chunk from the same seeds); the oracle, whose condition is the template's parse, is refused
+    before any episode runs."""
+    from t3dp_core.models.condition import build_conditioner
+
+    kw = dict(task="reach", split="heldout", episodes=1, max_steps=6, progress=False)
+    plain = evaluate_bundle(bundle_path, **kw)
+    swapped = evaluate_bundle(bundle_path, phrasing="swapped", **kw)
+    assert plain["phrasing"] == "template" and swapped["phrasing"] == "swapped"
+    spec = get_task("reach").splits()["heldout"][0]
+    assert swapped["per_spec"][0]["instruction"] == get_task("reach").format_instruction(spec, phrasing="swapped")
+    assert swapped["per_spec"][0]["final_error_cm"] != plain["per_spec"][0]["final_error_cm"]
+    oracle = PolicyBundle.load(bundle_path)
+    monkeypatch.setattr(oracle, "condition", build_conditioner("spec", task="reach").embed)  # the oracle's text side
+    with pytest.raises(EvaluationError, match="cannot read the 'swapped' phrasing"):
+        evaluate_bundle(oracle, phrasing="swapped", **kw)
 
 
 @pytest.mark.slow

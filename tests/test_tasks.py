@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from t3dp_core.tasks import TASKS, InstructionError, get_task, plot_splits
+from t3dp_core.tasks import PHRASINGS, TASKS, TRAINED_PHRASING, InstructionError, get_task, plot_splits
 
 
 @pytest.mark.parametrize("name", list(TASKS))
@@ -77,6 +77,31 @@ def test_instruction_round_trip(name):
     task = get_task(name)
     for spec in task.splits()["heldout"]:
         np.testing.assert_allclose(task.parse_instruction(task.format_instruction(spec)), spec)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_every_phrasing_states_the_same_numbers_and_only_the_template_is_accepted(name):
+    """The untrained phrasings (``t3dp sim eval --phrasing``) carry every number of the specification in integer
+    cm, each a distinct wording; the parser, so the robot's language node, still refuses all but the template."""
+    task = get_task(name)
+    assert task.phrasing_names[0] == TRAINED_PHRASING and set(task.phrasing_names) <= set(PHRASINGS)
+    spec = task.splits()["heldout"][3]
+    cm = [str(int(round(v * 100))) for v in spec]
+    texts = {p: task.format_instruction(spec, phrasing=p) for p in task.phrasing_names}
+    assert texts[TRAINED_PHRASING] == task.format_instruction(spec) and len(set(texts.values())) == len(texts) == 4
+    for phrasing, text in texts.items():
+        assert all(f" {v}" in text for v in cm), (phrasing, text)
+        if phrasing == TRAINED_PHRASING:
+            np.testing.assert_allclose(task.parse_instruction(text), spec)
+        else:
+            with pytest.raises(InstructionError, match="does not follow the template"):
+                task.parse_instruction(text)
+    def axis_order(text: str) -> list[str]:
+        return sorted(task.spec_names, key=lambda n: text.index(f"{n} {cm[task.spec_names.index(n)]}"))
+
+    assert axis_order(texts["swapped"]) != axis_order(texts[TRAINED_PHRASING]) == list(task.spec_names)
+    with pytest.raises(ValueError, match="unknown phrasing 'polite'; choose from template, reworded"):
+        task.format_instruction(spec, phrasing="polite")
 
 
 def test_instruction_errors_name_the_problem():

@@ -2,13 +2,15 @@
 ``t3dp bundle geometry B``: how its text side lays out a split's specifications.
 
     t3dp bundle info runs/pill/policy_fine/bundle [--json]
-    t3dp bundle geometry runs/pill/align_fine/best --task move_pill_bottle --split dev [--json]
+    t3dp bundle geometry runs/pill/align_fine/best --task move_pill_bottle --split dev [--phrasing swapped] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+
+from t3dp_core.tasks import PHRASINGS, TRAINED_PHRASING
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     geo.add_argument("path", help="a bundle folder or a text checkpoint folder (text.json)")
     geo.add_argument("--task", default=None, help="the task whose instructions are embedded (default: the bundle's)")
     geo.add_argument("--split", default="dev", choices=("train", "dev", "heldout"))
+    geo.add_argument("--phrasing", default=TRAINED_PHRASING, choices=PHRASINGS,
+                     help="the wording of the split's instructions (t3dp_core.tasks; default the template every "
+                          "demonstration used); the read-out is fitted on the training instructions' template")
     geo.add_argument("--json", action="store_true")
     geo.set_defaults(func=_geometry)
 
@@ -49,7 +54,7 @@ def _geometry(args: argparse.Namespace) -> int:
     from t3dp_core.analysis.geometry import condition_geometry
     from t3dp_core.checkpoint import read_json
     from t3dp_core.models.condition import TextConditioner
-    from t3dp_core.tasks import TASKS
+    from t3dp_core.tasks import TASKS, InstructionError
 
     path = Path(args.path)
     task = args.task
@@ -61,8 +66,12 @@ def _geometry(args: argparse.Namespace) -> int:
     cond = TextConditioner.load(path)
     if cond.cond_dim == 0:
         raise CommandError(f"{path}: variant {cond.variant.name!r} gives no condition")
+    try:
+        geometry = condition_geometry(cond.embed, task=task, split=args.split, phrasing=args.phrasing)
+    except (ValueError, InstructionError) as exc:  # an unknown phrasing; the oracle's parser refusing an untrained one
+        raise CommandError(str(exc)) from None
     report = {"path": str(path), "variant": cond.variant.name, "fingerprint": cond.fingerprint, "task": task, "split": args.split,
-              **condition_geometry(cond.embed, task=task, split=args.split)}
+              "phrasing": args.phrasing, **geometry}
     if args.json:
         print(json.dumps(report))
         return 0

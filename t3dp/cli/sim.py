@@ -22,7 +22,7 @@ from t3dp_core.deploy.bridge import SCHEDULES
 from t3dp_core.deploy.planner import CONSISTENCY_ON
 from t3dp_core.models.backend import BACKENDS, DEFAULT_BACKEND
 from t3dp_core.pointcloud.synthetic import DEPTH_PROFILES
-from t3dp_core.tasks import TASKS
+from t3dp_core.tasks import PHRASINGS, TASKS, TRAINED_PHRASING
 
 TASK_CHOICES = tuple(TASKS)
 SPLIT_CHOICES = ("train", "heldout", "dev")
@@ -99,6 +99,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--camera", default=CAMERA_CHOICES[0], choices=CAMERA_CHOICES,
                    help="depth profile the twin renders (default 640x480, the demonstrations' own): a bundle's success "
                         "at the profile the robot's camera runs")
+    e.add_argument("--phrasing", default=TRAINED_PHRASING, choices=PHRASINGS,
+                   help="the wording of each episode's instruction (t3dp_core.tasks; default the template every "
+                        "demonstration used; the others no demonstration used, and the robot's language node refuses)")
     e.add_argument("--rrd", default=None, help="write a Rerun recording (.rrd)")
     e.add_argument("--json", action="store_true", help="print the report as one JSON object, no progress bar")
     e.set_defaults(func=_eval)
@@ -179,7 +182,7 @@ def _eval(args: argparse.Namespace) -> int:
         report = evaluate_bundle(bundle, task=args.task, split=args.split, episodes=args.episodes, seed=args.seed,
                                  starts=args.starts, workers=args.workers, record=args.rrd, progress=not args.json,
                                  max_steps=args.max_steps, planner=planner, bridge=bridge, camera=args.camera,
-                                 **({} if args.latency_steps is None else {"latency_steps": args.latency_steps}))
+                                 phrasing=args.phrasing, **({} if args.latency_steps is None else {"latency_steps": args.latency_steps}))
     except EvaluationError as exc:
         raise CommandError(str(exc)) from None
     if args.json:

@@ -70,20 +70,25 @@ def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int 
     return out
 
 
-def condition_geometry(embed: Callable[[str], np.ndarray], *, task: str, split: str, k: int = 3) -> dict[str, float]:
-    """:func:`specification_geometry` of the conditions ``embed`` gives the task's instructions of ``split`` (the
-    read-out fitted on the training split's instructions). ``embed``: instruction -> condition vector, e.g.
+def condition_geometry(embed: Callable[[str], np.ndarray], *, task: str, split: str, k: int = 3,
+                       phrasing: str = "template") -> dict[str, float]:
+    """:func:`specification_geometry` of the conditions ``embed`` gives the task's instructions of ``split`` in
+    ``phrasing`` (:attr:`t3dp_core.tasks.TaskSpec.phrasing_names`), the read-out fitted on the training split's
+    instructions in the trained phrasing (the template): how far a text side's trained reading carries to a wording
+    no demonstration used. ``embed``: instruction -> condition vector, e.g.
     :meth:`t3dp_core.models.condition.TextConditioner.embed`."""
-    from t3dp_core.tasks import get_task
+    from t3dp_core.tasks import TRAINED_PHRASING, get_task
 
     spec = get_task(task)
     splits = spec.splits()
     if split not in splits:
         raise ValueError(f"unknown split {split!r}; choose from {', '.join(splits)}")
 
-    def conditions(specs: np.ndarray) -> np.ndarray:
-        return np.stack([np.asarray(embed(spec.format_instruction(s)), float).reshape(-1) for s in specs])
+    spec.phrasing_template(phrasing)  # an unknown phrasing fails before anything is embedded
+
+    def conditions(specs: np.ndarray, wording: str) -> np.ndarray:
+        return np.stack([np.asarray(embed(spec.format_instruction(s, phrasing=wording)), float).reshape(-1) for s in specs])
 
     train = splits["train"]
-    return specification_geometry(splits[split], conditions(splits[split]), k=k, train_specs=train,
-                                  train_embeddings=conditions(train))
+    return specification_geometry(splits[split], conditions(splits[split], phrasing), k=k, train_specs=train,
+                                  train_embeddings=conditions(train, TRAINED_PHRASING))
