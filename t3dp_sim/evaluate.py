@@ -34,7 +34,10 @@ the bridge runs out its chunk and holds, and the next observation is planned at 
 per episode (``refusals``, the first message under ``error``; ``errors`` counts the episodes with any), as are the
 ticks that held (``holds``; ``idle_ticks``: those after the first command, i.e. the control loop waiting for a chunk or
 the watchdog), and ``boundary_step_rad`` is the largest arm-joint change between the last command of one chunk and
-the first of the next [rad]. A bundle that cannot run on the twin's observations at all (a predict error: wrong
+the first of the next [rad]. A joint state the bridge refuses (the twin's fingers forced open past the gripper's
+limit and tolerance, say) is handled as the bridge node handles it: the bridge holds until a reading within the
+limits comes and the episode goes on; counted as ``state_rejections`` (the first message under ``error`` unless a
+refusal came first). A bundle that cannot run on the twin's observations at all (a predict error: wrong
 observation or condition shapes) raises :class:`EvaluationError`, since every episode would hit it.
 """
 
@@ -139,12 +142,15 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         target = np.r_[job.spec, 0.0][:3] if task_spec.dim == 2 else np.asarray(job.spec)
         recorder.target(target, stamp_ns=offset_ns, label=instruction)
     period_ns = int(round(env.control_period_s * 1e9))
-    streak, refusals, holds, first_refusal = 0, 0, 0, None
+    streak, refusals, holds, first_refusal, state_rejections = 0, 0, 0, None, 0
     placement = PlacementWatch()
     idle, boundary_step, prev = 0, 0.0, None  # holds between the first and the last command; arm step at chunk switches
     while env.steps < env.max_steps and streak < settle_steps:
         out = loop.step(state=obs.state, now_ns=obs.stamp_ns,
                         observation=_policy_obs(obs) if obs.points is not None else None)
+        if out.state_rejected is not None:
+            state_rejections += 1
+            first_refusal = first_refusal or f"bridge: {out.state_rejected}"
         if out.refusal is not None:
             if isinstance(out.refusal, InferenceError):
                 raise EvaluationError(f"the bundle cannot run on the twin's observations: {out.refusal}") from out.refusal
@@ -180,7 +186,7 @@ def _run_episode(bundle: PolicyBundle, env: TwinEnv, task_spec, job: Job, *, see
         "spec_id": job.spec_id, "repeat": job.repeat, "spec": [float(v) for v in job.spec], "instruction": instruction,
         "success": bool(env.success()), "final_error_cm": env.final_error() * 100.0,
         "length": env.steps, "outcome": env.outcome(lifted=placement.lifted), "holds": holds, "refusals": refusals,
-        "idle_ticks": idle, "boundary_step_rad": boundary_step,
+        "state_rejections": state_rejections, "idle_ticks": idle, "boundary_step_rad": boundary_step,
         "first_place_error_cm": None if placement.first_error_m is None else placement.first_error_m * 100.0,
     }
     if first_refusal is not None:
@@ -260,7 +266,8 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
     Returns:
         JSON-serialisable ``{"task", "split", "variant", "episodes", "starts", "success_rate", "success_ci95",
         "mean_final_error_cm", "mean_episode_length", "per_spec": [{"spec_id", "repeat", "spec", "instruction",
-        "success", "final_error_cm", "length", "outcome", "first_place_error_cm", "error"?}], "policy_ms_p50",
+        "success", "final_error_cm", "length", "outcome", "first_place_error_cm", "holds", "refusals", "state_rejections",
+        "error"?}], "policy_ms_p50",
         "policy_ms_p90", "policy_calls", "errors", "outcomes", "first_placement", "start_seed", "max_steps",
         "bundle", "fingerprint", "camera"}``; ``first_place_error_cm`` is where the object first came to rest after a lift
         (None: never placed; :class:`PlacementWatch`), ``first_placement`` its summary; final errors in cm, lengths in control

@@ -153,6 +153,29 @@ def test_a_refused_chunk_publishes_nothing_and_the_next_observation_is_planned()
     assert all(np.all(np.isfinite(r.command.positions)) for r in out if r.command is not None)
 
 
+def test_an_impossible_joint_state_holds_the_arm_and_the_loop_goes_on_as_the_bridge_node_does():
+    """The twin's fingers forced open past the gripper's limit and tolerance: the bridge refuses the reading and holds,
+    dropping its chunk (the twin evaluation used to end with the error); once the reading is within the limits, the
+    next chunk planned after it (at the planner's next replan, 8 periods on) moves the arm again. NaN positions are
+    refused and the last good reading stands."""
+    loop = ExecutionLoop.for_bundle(FakeBundle())
+    loop.start()
+    q = HOME.copy()
+    assert loop.step(state=q, now_ns=0, observation=obs(0, q)).command is not None
+    forced = q.copy()
+    forced[6] = 0.0755  # [m]: the gripper's limit is 0.07, its tolerance 0.005
+    out = loop.step(state=forced, now_ns=PERIOD_NS, observation=obs(1, forced))
+    assert "impossible joint state" in out.state_rejected and "gripper" in out.state_rejected
+    assert out.command is None and out.hold_reason is HoldReason.STATE_OUT_OF_LIMITS
+    back = [loop.step(state=q, now_ns=k * PERIOD_NS, observation=obs(k, q)) for k in range(2, 10)]
+    assert all(r.state_rejected is None for r in back)
+    assert [r.command is not None for r in back] == [False] * 6 + [True] * 2  # held until the chunk planned at step 8
+    nan = q.copy()
+    nan[0] = np.nan
+    out = loop.step(state=nan, now_ns=10 * PERIOD_NS)
+    assert "NaN" in out.state_rejected and out.command is not None  # ignored: the last good reading stands
+
+
 def test_a_conditioned_bundle_plans_only_with_its_own_embedding():
     bundle = FakeBundle(cond_dim=4)
     loop = ExecutionLoop.for_bundle(bundle)

@@ -8,7 +8,10 @@ and enable.
 
 Per control period the caller passes the measured joint state and, when it rendered one, the observation
 (both stamped ``now_ns``, the sim clock [ns]); :meth:`ExecutionLoop.step` returns the command to send or
-``None`` (hold: the arm servos to the last command it received, as the PiPer driver does).
+``None`` (hold: the arm servos to the last command it received, as the PiPer driver does). A joint state the
+bridge refuses (outside the position limits by more than its tolerance, NaN, the wrong size) is what the bridge
+node makes of it: reported (``LoopStep.state_rejected``), and for an impossible reading the bridge holds, dropping
+its motion, until a reading within the limits comes; the loop goes on.
 
     loop = ExecutionLoop.for_bundle(bundle, planner=PlannerConfig(seed=7))
     loop.start(embedding)                      # enable the bridge, hand over the instruction
@@ -29,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from t3dp_core.deploy.bridge import BridgeConfig, BridgeLogic, Command, HoldReason, make_chunk
+from t3dp_core.deploy.bridge import BridgeConfig, BridgeLogic, Command, HoldReason, StateRejectedError, make_chunk
 from t3dp_core.deploy.embedding import InstructionEmbedding
 from t3dp_core.deploy.planner import ChunkResult, PlannerConfig, PlannerError, PolicyLogic
 from t3dp_core.observation import Observation
@@ -46,12 +49,14 @@ class LoopStep:
     command: the command sent (None: hold, see ``hold_reason``).
     chunk: the chunk planned this period, if any.
     refusal: the planner's refusal this period (no chunk), if any: a :class:`PlannerError`.
+    state_rejected: why the bridge refused this period's joint state, if it did (:class:`StateRejectedError`).
     """
 
     command: Command | None
     chunk: ChunkResult | None = None
     refusal: PlannerError | None = None
     hold_reason: HoldReason | None = None
+    state_rejected: str | None = None
 
 
 def bridge_config_for(bundle) -> BridgeConfig:
@@ -108,7 +113,11 @@ class ExecutionLoop:
         """One control period at ``now_ns`` [ns]: the joint state to the bridge, the observation (if any) to the
         planner, a new chunk (if planned) to the bridge, then the bridge's tick."""
         now_ns = int(now_ns)
-        self.bridge.on_joint_state(state, now_ns)
+        state_rejected = None
+        try:
+            self.bridge.on_joint_state(state, now_ns)
+        except StateRejectedError as exc:  # as the bridge node: reported, and the bridge holds on an impossible one
+            state_rejected = str(exc)
         chunk, refusal = None, None
         if observation is not None:
             try:
@@ -131,7 +140,7 @@ class ExecutionLoop:
                                             control_rate_hz=self.bridge.config.control_rate_hz, first_at_zero=True),
                                  now_ns)
         command = self.bridge.tick(now_ns)
-        return LoopStep(command=command, chunk=chunk, refusal=refusal,
+        return LoopStep(command=command, chunk=chunk, refusal=refusal, state_rejected=state_rejected,
                         hold_reason=None if command is not None else self.bridge.hold_reason)
 
 
