@@ -25,6 +25,8 @@ from typing import Callable
 import numpy as np
 from scipy.stats import spearmanr
 
+from t3dp_core.tasks import TRAINED_PHRASING
+
 
 def _pairwise(x: np.ndarray, metric: str) -> np.ndarray:
     if metric == "cosine":
@@ -71,13 +73,13 @@ def specification_geometry(specs: np.ndarray, embeddings: np.ndarray, *, k: int 
 
 
 def condition_geometry(embed: Callable[[str], np.ndarray], *, task: str, split: str, k: int = 3,
-                       phrasing: str = "template") -> dict[str, float]:
+                       phrasing: str = TRAINED_PHRASING) -> dict[str, float]:
     """:func:`specification_geometry` of the conditions ``embed`` gives the task's instructions of ``split`` in
     ``phrasing`` (:attr:`t3dp_core.tasks.TaskSpec.phrasing_names`), the read-out fitted on the training split's
     instructions in the trained phrasing (the template): how far a text side's trained reading carries to a wording
     no demonstration used. ``embed``: instruction -> condition vector, e.g.
     :meth:`t3dp_core.models.condition.TextConditioner.embed`."""
-    from t3dp_core.tasks import TRAINED_PHRASING, get_task
+    from t3dp_core.tasks import get_task
 
     spec = get_task(task)
     splits = spec.splits()
