@@ -462,6 +462,11 @@ class BridgeRig:
         assert self.client.wait_for_service(timeout_sec=5.0)
         self.h.node.create_timer(0.02, self._publish_state)
         self.h.spin_until(lambda: self.h.node.count_publishers("/joint_ctrl_single"), what="command publisher")
+        # A chunk published before discovery has matched this bridge's subscription is lost (volatile QoS). The
+        # publisher's own count can be met by another test's bridge still leaving the graph (a fresh-clone run under
+        # load never got its chunk's commands), so wait on the receiving side: this bridge sees the rig's publisher.
+        chunk_sub = self.node._entities["chunk_sub"]
+        self.h.spin_until(lambda: chunk_sub.get_publisher_count() > 0, timeout=10.0, what="the bridge's chunk subscription")
         # A chunk that arrives before the first joint state is dropped (BridgeLogic: no state, no motion), so wait
         # for the bridge to hold a reading: a positive signal, not a sleep (CI failed on this under load).
         self.h.spin_until(lambda: self.node.logic.measured is not None, timeout=10.0, what="the bridge's first joint state")
