@@ -293,8 +293,10 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
         raise EvaluationError(f"starts and workers must be >= 1, got {starts} and {workers}")
     if camera not in DEPTH_PROFILES:
         raise EvaluationError(f"unknown camera profile {camera!r}; choose from {', '.join(DEPTH_PROFILES)}")
-    if phrasing not in task_spec.phrasing_names:
-        raise EvaluationError(f"{task} has no phrasing {phrasing!r}; choose from {', '.join(task_spec.phrasing_names)}")
+    try:
+        task_spec.phrasing_template(phrasing)
+    except ValueError as exc:  # an unknown phrasing, named with the task's
+        raise EvaluationError(str(exc)) from None
     if phrasing != TRAINED_PHRASING and bundle.config.cond_dim > 0:
         try:  # the oracle's condition is the template's parse: it takes no other wording
             bundle.condition(task_spec.format_instruction(task_spec.splits()[split][0], phrasing=phrasing))
@@ -328,8 +330,7 @@ def evaluate_bundle(bundle: PolicyBundle | str | os.PathLike, *, task: str, spli
 
             kw = {"seed": seed, "max_steps": max_steps, "settle_steps": settle_steps, "render_every_step": render_every_step,
                   "planner": planner, "bridge": bridge, "latency_steps": latency_steps, "inference": bundle.inference,
-                  "phrasing": phrasing,
-                  "camera": camera}
+                  "phrasing": phrasing, "camera": camera}
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(str(bundle.path), task, kw)) as pool:
                 for entry, lat, used_max_steps in pool.map(_worker_episode, jobs):

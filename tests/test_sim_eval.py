@@ -136,7 +136,7 @@ def test_wiring_errors_are_refused(bundle_path):
         evaluate_bundle(bundle_path, task="move_pill_bottle", episodes=1, progress=False)
     with pytest.raises(EvaluationError, match="episodes must be"):
         evaluate_bundle(bundle_path, task="reach", episodes=0, progress=False)
-    with pytest.raises(EvaluationError, match="reach has no phrasing 'polite'; choose from template, reworded"):
+    with pytest.raises(EvaluationError, match="reach: unknown phrasing 'polite'; choose from template, reworded"):
         evaluate_bundle(bundle_path, task="reach", episodes=1, phrasing="polite", progress=False)
 
 

@@ -37,8 +37,8 @@ LABEL = {"spec": "oracle (spec)", "fine": "fine (T3DP)", "global": "global (T2DA
 for _f in sorted(S24.glob("*_heldout.json")):
     _p, _rest = _f.name.split("_", 1)
     _v, _k = _rest.removesuffix("_heldout.json").rsplit("_s", 1)
-    _row = RUNS[TASK_PREFIX[_p]].setdefault(LABEL.get(_v, _v), {})
-    RUNS[TASK_PREFIX[_p]][LABEL.get(_v, _v)] = {**_row, int(_k): S24 / _f.name.removesuffix("_heldout.json")}
+    _rows, _label = RUNS[TASK_PREFIX[_p]], LABEL.get(_v, _v)
+    _rows[_label] = {**_rows.get(_label, {}), int(_k): S24 / _f.name.removesuffix("_heldout.json")}
 PAIRS = {task: [("oracle (spec)", "readout"), ("oracle (spec)", "fine_num"), ("readout", "fine_num"),
                 ("readout", "global (T2DA)"), ("fine_num", "global (T2DA)"), ("fine (T3DP)", "global (T2DA)"),
                 ("global (T2DA)", "raw"), ("raw", "none (DP3)")] for task in RUNS}
