@@ -74,6 +74,9 @@ class TaskSpec:
     #: (name, template) pairs: other wordings with the same placeholders that no demonstration uses (see the
     #: module doc); :meth:`parse_instruction` does not accept them.
     phrasings: tuple[tuple[str, str], ...] = ()
+    #: What every wording of the task names (the object moved, "gripper" for reach): a text side that reads any
+    #: wording (``slots``) is still given only instructions that name it (:meth:`check_subject`).
+    subject: str = ""
 
     @property
     def dim(self) -> int:
@@ -92,6 +95,12 @@ class TaskSpec:
             if name == phrasing:
                 return template
         raise ValueError(f"{self.name}: unknown phrasing {phrasing!r}; choose from {', '.join(self.phrasing_names)}")
+
+    def check_subject(self, text: str) -> None:
+        """InstructionError unless ``text`` names :attr:`subject` (a whole-word, case-insensitive match), so an
+        instruction for another object is refused even where the wording is free."""
+        if self.subject and re.search(rf"\b{re.escape(self.subject)}\b", text, re.IGNORECASE) is None:
+            raise InstructionError(f"{self.name}: instruction {text!r} does not name the {self.subject}")
 
     def format_instruction(self, spec, *, phrasing: str = TRAINED_PHRASING) -> str:
         """The instruction asking for ``spec`` [m], numbers in integer cm, in ``phrasing`` (default the template)."""
@@ -284,6 +293,7 @@ TASKS: dict[str, TaskSpec] = {
         success_threshold=0.03,
         object_name="pill_bottle",
         phrasings=_placement_phrasings("pill bottle"),
+        subject="pill bottle",
     ),
     "move_stapler": TaskSpec(
         name="move_stapler",
@@ -296,6 +306,7 @@ TASKS: dict[str, TaskSpec] = {
         object_name="stapler",
         start_yaw_range=0.35,
         phrasings=_placement_phrasings("stapler"),
+        subject="stapler",
     ),
     "reach": TaskSpec(
         name="reach",
@@ -308,6 +319,7 @@ TASKS: dict[str, TaskSpec] = {
         phrasings=(("reworded", "Bring the gripper to x {x} cm, y {y} cm, z {z} cm."),
                    ("swapped", "Move the gripper to z {z} cm, x {x} cm, y {y} cm."),
                    ("terse", "gripper to x {x}, y {y}, z {z}")),
+        subject="gripper",
     ),
 }
 

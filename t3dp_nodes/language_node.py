@@ -4,7 +4,11 @@ Input ``/t3dp/instruction`` (std_msgs/String) from any reliable publisher, latch
 language node still gets the last instruction) or not (``ros2 topic pub`` defaults):
 :data:`t3dp_nodes.qos.INSTRUCTION_SUBSCRIPTIONS`. The same text again within :data:`DUPLICATE_WINDOW_S` is taken for
 the same sample delivered through the second subscription and ignored. Each instruction is checked with the task's ``parse_instruction`` (param ``task``, one of
-:data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification.
+:data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification. A text
+side that reads the numbers in any wording that names them (a ``slots`` bundle) checks instead
+(:meth:`t3dp_core.models.condition.TextConditioner.check_instruction`): the instruction must name the task's
+subject (``TaskSpec.subject``: "pill bottle", "stapler", "gripper"), its read-out must know the words naming each
+number, and read a place inside the range its demonstrations covered.
 Accepted instructions are embedded with the text side named by param ``text_encoder``: a policy bundle folder
 (its trained text side and fingerprint: what the policy accepts) or an encoder (``"minilm"`` by default: the
 projected, LoRA-free c_l of :meth:`TextEncoder.embed`) and published on ``/t3dp/instruction_embedding``
@@ -78,6 +82,9 @@ class Embedder:
     #: What the text side read from an instruction, logged when it is accepted (the ``readout`` variant's
     #: predicted outcome); None: nothing readable.
     describe: Callable[[str], str | None] | None = None
+    #: The text side's own check of an instruction (raises InstructionError), taken instead of the task's template
+    #: (a ``slots`` bundle: :meth:`TextConditioner.check_instruction`); None: the template decides.
+    check: Callable[[str], None] | None = None
 
 
 #: Embedders a spare built before it was promoted (:func:`standby`), by ``text_encoder`` value.
@@ -132,7 +139,8 @@ def _build_embedder(name: str) -> Embedder:
             raise EmbedderError(f"{name!r} is a variant {conditioner.variant.name!r} bundle: it takes no instruction")
         if conditioner.encoder is not None:
             conditioner.encoder.warm_up()  # the trace of a new instruction's encoding, made at start-up
-        return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name, describe=conditioner.describe)
+        return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name, describe=conditioner.describe,
+                        check=conditioner.check_instruction if conditioner.reads_wording else None)
 
     try:
         encoder = TextEncoder.from_config(TextEncoderConfig(model=name))
@@ -157,12 +165,16 @@ class LanguageResult:
 
 
 class LanguageLogic:
-    """Check + embed + cache; ROS-free. ``embed`` maps one instruction to a (D,) vector."""
+    """Check + embed + cache; ROS-free. ``embed`` maps one instruction to a (D,) vector; ``check`` (raises
+    InstructionError) replaces the task's template check (:attr:`Embedder.check`), with the task's subject still
+    required (:meth:`TaskSpec.check_subject`)."""
 
-    def __init__(self, task: TaskSpec, *, embed: Embed, fingerprint: str, cache_size: int = 64) -> None:
+    def __init__(self, task: TaskSpec, *, embed: Embed, fingerprint: str, cache_size: int = 64,
+                 check: Callable[[str], None] | None = None) -> None:
         if cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {cache_size}")
         self.task = task
+        self._text_check = check
         self._embed = embed
         self.fingerprint = fingerprint
         self.cache_size = cache_size
@@ -178,7 +190,11 @@ class LanguageLogic:
         """Check ``text`` against the task and embed it (or return the cached embedding)."""
         instruction = self.normalise(text)
         try:
-            self.task.parse_instruction(instruction)
+            if self._text_check is None:
+                self.task.parse_instruction(instruction)
+            else:  # the text side reads the wording; the instruction must still be about this task's object
+                self.task.check_subject(instruction)
+                self._text_check(instruction)
         except InstructionError as exc:
             return LanguageResult(instruction, None, str(exc))
         hit = self._cache.get(instruction)
@@ -247,6 +263,7 @@ class LanguageNode(ReleasingNode):
                 embed=embedder.embed,
                 fingerprint=embedder.fingerprint,
                 cache_size=values["cache_size"],
+                check=embedder.check,
             )
         except (ParameterValidationError, EmbedderError, ValueError, KeyError) as exc:
             self.get_logger().error(f"configure failed: {exc}")

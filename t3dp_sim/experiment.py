@@ -8,7 +8,7 @@
    probe (their instructions never reach training; ``OUT/data/<task>_probe<sources>.npz``, made once).
 2. Stage I once (seed 0); for every seed and variant, stages II and III with the same frozen behaviour
    encoder, demos, splits and optimisation budget (``BUDGETS``; ``recipe`` by default, whose only per-variant
-   option is that the box-encoded conditions of ``spec`` and ``readout`` are not blurred).
+   option is that the box-encoded conditions of ``spec``, ``readout`` and ``slots`` are not blurred).
 3. Closed-loop evaluation of every bundle on the 20 held-out specifications (and the 20 training ones).
 4. Representation geometry (Spearman, kNN@3) of the held-out instructions for raw / global / fine, and the
    same-state action probe (state only / global / fine).
@@ -37,13 +37,14 @@ from t3dp_core.training.budgets import BUDGETS  # noqa: F401 - re-exported: resu
 from t3dp_core.training.common import read_loss_csv
 from t3dp_core.training.pipeline import PipelineConfig
 
-VARIANT_ORDER = ("none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "readout", "spec")
+VARIANT_ORDER = ("none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "readout", "slots", "spec")
 VARIANT_NAMES = {"none": "DP3 (none)", "raw": "raw language", "global": "global (T2DA)", "fine": "fine (T3DP)",
                  "soft": "soft (outcome targets)", "fine_num": "fine, numbers by value", "global_num": "global, numbers by value",
-                 "raw_num": "raw, numbers by value", "readout": "outcome read-out", "spec": "oracle (spec)"}
+                 "raw_num": "raw, numbers by value", "readout": "outcome read-out",
+                 "slots": "numeral read-out", "spec": "oracle (spec)"}
 #: Paired held-out differences every table reports (a - b per specification, pooled over seeds).
 PAIRED = (("fine", "global"), ("fine", "raw"), ("global", "raw"), ("soft", "fine"), ("fine_num", "fine"), ("fine_num", "global_num"),
-          ("global_num", "raw_num"), ("readout", "raw_num"), ("spec", "readout"), ("spec", "fine"))
+          ("global_num", "raw_num"), ("readout", "raw_num"), ("slots", "readout"), ("spec", "readout"), ("spec", "fine"))
 #: Evaluation seed of training seed k: EVAL_SEED_OFFSET + k, so no evaluation seed is a training seed.
 EVAL_SEED_OFFSET = 1000
 
@@ -382,7 +383,8 @@ def plot_results(summary: dict, out: Path, *, task: str) -> None:
     shown = [g for g in bar_groups if all(g[0] in summary["variants"][v] for v in vs)]
     width = 0.8 / len(shown)
     palette = {"none": "0.6", "raw": "tab:gray", "global": "tab:blue", "fine": "tab:orange", "soft": "tab:red", "fine_num": "tab:purple",
-               "global_num": "tab:cyan", "raw_num": "tab:olive", "readout": "tab:brown", "spec": "tab:green"}
+               "global_num": "tab:cyan", "raw_num": "tab:olive", "readout": "tab:brown", "slots": "tab:pink",
+               "spec": "tab:green"}
     colours = [palette[v] for v in vs]
     for k, (split, label, alpha_drop, hatch) in enumerate(shown):
         means = [summary["variants"][v][split]["success_rate"]["mean"] * 100 for v in vs]

@@ -1000,6 +1000,34 @@ def test_language_logic_without_ros():
     assert "non-finite" in bad.on_instruction(GOOD).error
 
 
+def test_language_takes_any_wording_a_slots_text_side_reads_and_refuses_what_it_cannot(tmp_path):
+    """A slots bundle's text side, not the task's template, decides what the language node takes: the numbers in
+    another order or wording give the template's embedding; numbers named by words it never saw name numbers, or
+    read outside the range its demonstrations covered, are refused with why. Other text sides keep the template."""
+    from t3dp_core.models.condition import build_conditioner
+    from t3dp_core.models.readout import OutcomeReadout
+    from t3dp_nodes.language_node import LanguageLogic
+
+    cond = build_conditioner("slots")
+    read = [cond.readout_inputs(TASK.format_instruction(s)) for s in TASK.splits()["train"]]
+    readout, _ = OutcomeReadout.fit(np.stack([f for f, _ in read]), TASK.splits()["train"], contexts=[i for _, i in read])
+    cond.with_readout(readout).save(tmp_path / "text")
+    embedder = build_embedder(str(tmp_path / "text"))
+    assert embedder.check is not None
+    logic = LanguageLogic(TASK, embed=embedder.embed, fingerprint=embedder.fingerprint, check=embedder.check)
+    swapped = logic.on_instruction(TASK.format_instruction((0.31, -0.04), phrasing="swapped"))
+    np.testing.assert_allclose(swapped.embedding.vector, logic.on_instruction(GOOD).embedding.vector, atol=1e-5)
+    assert logic.on_instruction("pill bottle to x 31, y -4").embedding is not None
+    res = logic.on_instruction("Place the pill bottle with x at 31 cm and y at -4 cm.")
+    assert res.embedding is None and "named by 'at', 'at'" in res.error
+    res = logic.on_instruction("Pick up the stapler and place it at x 31 cm, y -4 cm.")  # another task's object
+    assert res.embedding is None and "does not name the pill bottle" in res.error
+    res = logic.on_instruction("Pick up the pill bottle and place it at x 60 cm, y -4 cm.")
+    assert res.embedding is None and "x = 60.0 cm is outside the range the demonstrations covered" in res.error
+    template_only = LanguageLogic(TASK, embed=lambda t: np.ones(4), fingerprint="abc1")
+    assert "does not follow the template" in template_only.on_instruction("pill bottle to x 31, y -4").error
+
+
 def test_perception_logic_pairs_the_state_at_or_before_the_cloud_as_the_dataset_does(scene):
     from t3dp_core.pointcloud import CloudPreprocessor
     from t3dp_core.deploy.perception import PerceptionLogic, StaleStateError

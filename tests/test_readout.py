@@ -32,3 +32,71 @@ def test_the_readout_recovers_a_linear_map_encodes_the_training_range_and_round_
         OutcomeReadout.fit(features[:2], outcomes[:2])
     with pytest.raises(ValueError, match="high not above low"):
         OutcomeReadout(readout.weight, readout.bias, readout.high, readout.low)
+
+
+@pytest.fixture(scope="module")
+def fitted_on_template():
+    """``readout`` and ``slots`` conditioners of frozen MiniLM, their read-outs fitted (as stage II fits them) on the
+    template's move_pill_bottle training instructions, to the specifications [m]."""
+    from t3dp_core.models.condition import build_conditioner
+    from t3dp_core.tasks import get_task
+
+    task = get_task("move_pill_bottle")
+    train = task.splits()["train"]
+    out = {}
+    for variant in ("readout", "slots"):
+        cond = build_conditioner(variant)
+        read = [cond.readout_inputs(task.format_instruction(s)) for s in train]
+        contexts = None if read[0][1] is None else [ids for _, ids in read]
+        readout, _ = OutcomeReadout.fit(np.stack([f for f, _ in read]), train, contexts=contexts)
+        out[variant] = cond.with_readout(readout)
+    return task, out
+
+
+def _read_cm(cond, task, specs, phrasing) -> float:
+    from t3dp_core.models.readout import box_value
+
+    read = np.stack([box_value(cond.embed(task.format_instruction(s, phrasing=phrasing)), cond.readout.low, cond.readout.high)
+                     for s in specs])
+    return float(np.linalg.norm(read - specs, axis=1).mean() * 100)
+
+
+def test_slots_reads_every_wording_that_names_the_numbers_as_the_template_and_readout_does_not(fitted_on_template) -> None:
+    """Fitted on template instructions only, ``slots`` reads the dev specifications within 0.1 cm in every phrasing
+    (other words, the other order, no unit): each numeral is read with the word naming it. ``readout``'s pooled
+    tokens read the same instructions centimetres off outside the template (why ``slots`` exists)."""
+    task, conds = fitted_on_template
+    dev = task.splits()["dev"]
+    for phrasing in task.phrasing_names:
+        assert _read_cm(conds["slots"], task, dev, phrasing) < 0.1, phrasing
+    assert _read_cm(conds["readout"], task, dev, "template") < 0.5
+    assert min(_read_cm(conds["readout"], task, dev, p) for p in task.phrasing_names[1:]) > 2.0
+
+
+@pytest.mark.parametrize("instruction, named", [
+    ("Place the pill bottle with x at 30 cm and y at 2 cm.", "'at', 'at'"),  # the words naming them are not x, y
+    ("Place the pill bottle at x 30 cm.", "'x'"),  # one coordinate missing
+    ("Place the pill bottle at x 30 cm, y 2 cm, x 25 cm.", "'x', 'y', 'x'"),  # one twice
+])
+def test_slots_refuses_an_instruction_whose_numbers_it_cannot_assign_naming_the_words(fitted_on_template, instruction, named) -> None:
+    from t3dp_core.models.readout import UnreadInstructionError
+    from t3dp_core.tasks import InstructionError
+
+    _, conds = fitted_on_template
+    with pytest.raises(UnreadInstructionError, match=f"named by {named}, but those of the training instructions by 'x', 'y'"):
+        conds["slots"].embed(instruction)
+    assert issubclass(UnreadInstructionError, InstructionError)  # what the evaluator and the nodes catch
+
+
+def test_a_slots_text_side_round_trips_with_the_words_it_accepts(fitted_on_template, tmp_path) -> None:
+    from t3dp_core.models.condition import TextConditioner
+    from t3dp_core.models.readout import UnreadInstructionError
+
+    task, conds = fitted_on_template
+    conds["slots"].save(tmp_path / "text")
+    again = TextConditioner.load(tmp_path / "text")
+    assert again.variant.name == "slots" and again.fingerprint == conds["slots"].fingerprint
+    instruction = task.format_instruction(task.splits()["heldout"][0], phrasing="swapped")
+    np.testing.assert_array_equal(again.embed(instruction), conds["slots"].embed(instruction))
+    with pytest.raises(UnreadInstructionError):
+        again.embed("Place the pill bottle at x 30 cm.")

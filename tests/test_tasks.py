@@ -82,7 +82,11 @@ def test_instruction_round_trip(name):
 @pytest.mark.parametrize("name", list(TASKS))
 def test_every_phrasing_states_the_same_numbers_and_only_the_template_is_accepted(name):
     """The untrained phrasings (``t3dp sim eval --phrasing``) carry every number of the specification in integer
-    cm, each a distinct wording; the parser, so the robot's language node, still refuses all but the template."""
+    cm, each a distinct wording and each naming the task's subject; the parser, so the robot's language node, still
+    refuses all but the template; another task's instruction does not name the subject."""
+    other = next(t for t in TASKS.values() if t.subject != get_task(name).subject)
+    with pytest.raises(InstructionError, match=f"does not name the {get_task(name).subject}"):
+        get_task(name).check_subject(other.format_instruction(other.splits()["heldout"][0]))
     task = get_task(name)
     assert task.phrasing_names[0] == TRAINED_PHRASING and set(task.phrasing_names) <= set(PHRASINGS)
     spec = task.splits()["heldout"][3]
@@ -91,6 +95,7 @@ def test_every_phrasing_states_the_same_numbers_and_only_the_template_is_accepte
     assert texts[TRAINED_PHRASING] == task.format_instruction(spec) and len(set(texts.values())) == len(texts) == 4
     for phrasing, text in texts.items():
         assert all(f" {v}" in text for v in cm), (phrasing, text)
+        task.check_subject(text)  # every wording names the task's subject (what a free-wording text side requires)
         if phrasing == TRAINED_PHRASING:
             np.testing.assert_allclose(task.parse_instruction(text), spec)
         else:

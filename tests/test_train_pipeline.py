@@ -332,10 +332,12 @@ def test_condition_noise_is_scaled_to_the_nearest_instruction_and_reproducible(t
 
 
 @pytest.mark.slow
-def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_that(toy, tmp_path):
-    """readout: stage II trains nothing by gradient and needs no stage I; it fits a linear map from the frozen
-    pooled tokens to each demonstration's final tool point, and the bundle's condition of a training instruction
-    is that outcome in [-1, 1] over the training range, tiled; an unfitted read-out is refused by name."""
+@pytest.mark.parametrize("variant", ["readout", "slots"])
+def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_that(toy, tmp_path, variant):
+    """readout / slots: stage II trains nothing by gradient and needs no stage I; it fits a linear map from the frozen
+    text features (pooled tokens / each numeral with the word before it) to each demonstration's final tool point,
+    and the bundle's condition of a training instruction is that outcome in [-1, 1] over the training range,
+    tiled; an unfitted read-out is refused by name."""
     from t3dp_core.kinematics.piper import tool_position
     from t3dp_core.models.condition import ConditionError, TextConditioner, build_conditioner
     from t3dp_core.models.readout import OUTCOME_TILE
@@ -343,24 +345,25 @@ def test_readout_stage2_fits_where_the_demos_ended_and_its_bundle_conditions_on_
 
     cfg = tiny_pipeline()
     a = train_align(dataset=toy, behavior=tmp_path / "unused", out=tmp_path / "a", progress=False,
-                    config=dataclasses.replace(cfg.align, variant="readout"))
+                    config=dataclasses.replace(cfg.align, variant=variant))
     assert a.extra["instructions"] == len(toy.episodes) and a.extra["train_readout_cm"] < 0.5
     cond = TextConditioner.load(a.best)
     assert cond.cond_dim == OUTCOME_TILE * 3 and cond.fingerprint == a.extra["fingerprint"]
     ep = toy.episode(3)
     outcome = tool_position(ep.state[-1])[0]
     unit = 2 * (outcome - cond.readout.low) / (cond.readout.high - cond.readout.low) - 1
-    np.testing.assert_allclose(cond.embed(ep.meta.instruction), np.tile(unit, OUTCOME_TILE), atol=0.02)
+    # slots' features span only each coordinate's value and offset, so it does not fit the expert's placement noise
+    np.testing.assert_allclose(cond.embed(ep.meta.instruction), np.tile(unit, OUTCOME_TILE), atol=0.02 if variant == "readout" else 0.05)
     read = cond.describe(ep.meta.instruction)  # what the language node logs when it accepts the instruction
     numbers = [float(v) for v in read[read.index("(") + 1:read.index(")")].split(",")]
     np.testing.assert_allclose(numbers, 100 * outcome, atol=0.2)
     assert build_conditioner("spec", task="move_pill_bottle").describe(ep.meta.instruction) is None
     p = train_policy(dataset=toy, text=a.best, out=tmp_path / "p", progress=False,
-                     config=dataclasses.replace(cfg.policy, variant="readout", steps=10))
+                     config=dataclasses.replace(cfg.policy, variant=variant, steps=10))
     bundle = PolicyBundle.load(p.extra["bundle"])
     assert bundle.config.cond_dim == OUTCOME_TILE * 3
     np.testing.assert_array_equal(bundle.condition(ep.meta.instruction), cond.embed(ep.meta.instruction))
-    unfitted = build_conditioner("readout")
+    unfitted = build_conditioner(variant)
     with pytest.raises(ConditionError, match="read-out is not fitted"):
         unfitted.embed(ep.meta.instruction)
     with pytest.raises(ConditionError, match="read-out is not fitted"):
@@ -383,7 +386,7 @@ def test_the_recipe_budget_is_the_configuration_the_tables_were_trained_with():
         assert config_to_dict(dataclasses.replace(recipe.align, variant=variant)) == config_to_dict(used.align)
         assert config_to_dict(recipe.policy_config(variant)) == config_to_dict(used.policy)
     oracle = load_config(PolicyStageConfig, REPO / "results/readout_session22/pol_spec_floor.yaml")
-    for variant in ("spec", "readout"):  # a box-encoded target is not blurred; everything else as the language variants
+    for variant in ("spec", "readout", "slots"):  # a box-encoded target is not blurred; everything else as the language variants
         assert config_to_dict(recipe.policy_config(variant)) == config_to_dict(dataclasses.replace(oracle, variant=variant))
     assert recipe.policy_config("raw").cond_noise == 1.0
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from t3dp.cli.train import DEFAULT_BUDGET
+from t3dp_core.models.variants import VARIANTS
 from t3dp_core.tasks import TASKS
 
 
@@ -18,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run = esub.add_parser("run", help="make/reuse demos, train all variants, evaluate, analyse, write results/")
     run.add_argument("--task", required=True, choices=tuple(TASKS))
     run.add_argument("--seeds", type=int, nargs="+", default=[0])
-    # literals (importing t3dp_sim.experiment would load torch at start-up); a test keeps them equal to VARIANT_ORDER
-    variants = ["none", "raw", "global", "fine", "soft", "fine_num", "global_num", "raw_num", "readout", "spec"]
+    # the registry's order (torch-free; t3dp_sim.experiment would load torch at start-up); a test keeps it VARIANT_ORDER
+    variants = list(VARIANTS)
     run.add_argument("--variants", nargs="+", default=variants, choices=variants,
                      help="spec is the oracle ceiling (the parsed numbers, not language)")
     run.add_argument("--budget", default=DEFAULT_BUDGET,

@@ -13,6 +13,7 @@ Variants (all share one frozen behaviour encoder and one optimisation budget):
 | ``global_num`` | as ``global``, numerals read by value | as ``global`` (and the numbers' direction) | projected pooled tokens (256) |
 | ``raw_num`` | pretrained, numerals read by value | nothing (the numbers' direction is its seeded initialisation) | masked-mean pooled tokens (384) |
 | ``readout`` | as ``raw_num`` | a ridge map from the pooled tokens to where the demos' tool ended | the predicted outcome in [-1, 1], tiled (48) |
+| ``slots``  | ``raw_num``'s word table | a ridge map from each numeral and the word before it to the outcome | as ``readout`` (48) |
 | ``spec``   | - (the task's parser) | nothing                           | the parsed spec in [-1, 1] over the feasible box, tiled :data:`SPEC_TILE` x |
 
 ``spec`` is the **oracle ceiling**, not a method: it reads the numbers out of the instruction with the task's
@@ -40,9 +41,14 @@ trained ``fine_num``: stage II's contrastive separation bends the smooth map the
 ``readout`` (beyond the paper, :mod:`t3dp_core.models.readout`) keeps ``raw_num``'s frozen encoder and fits, in
 stage II, a linear map from its pooled tokens to the outcome each training demonstration reached; the policy gets
 that prediction encoded as the oracle encodes the parsed target. It reads no parser and no labels but the demos.
+``slots`` (also ours) fits the same read-out on what names each number instead of the pooled tokens: each
+numeral's value paired with the input embedding of the word just before it. Fitted on template instructions it
+reads the numbers in any order or wording that names them by the same words, so its text side, not the task's
+template, decides which instructions the language node takes (:meth:`TextConditioner.check_instruction`), and it
+refuses numbers named by words it never saw name numbers.
 
 A text checkpoint folder holds ``text.json`` (variant, TextEncoderConfig, fingerprint) and, for trained
-variants, ``text.safetensors`` (LoRA + projection tensors; for ``readout`` the read-out's).
+variants, ``text.safetensors`` (LoRA + projection tensors; for ``readout`` and ``slots`` the read-out's).
 """
 
 from __future__ import annotations
@@ -58,11 +64,11 @@ from safetensors.torch import save_file
 from t3dp_core.checkpoint import read_json, read_safetensors
 
 from t3dp_core.config import config_to_dict, load_config
+from t3dp_core.models.readout import CONTEXTS_KEY, OUTCOME_TILE, OutcomeReadout, box_condition, box_value, numeral_word_features
 from t3dp_core.models.readout import KEYS as READOUT_KEYS
-from t3dp_core.models.readout import OUTCOME_TILE, OutcomeReadout, box_condition, box_value
 from t3dp_core.models.text_encoder import TextEncoder, TextEncoderConfig
 from t3dp_core.models.variants import VARIANTS, Variant
-from t3dp_core.tasks import TaskSpec, get_task
+from t3dp_core.tasks import InstructionError, TaskSpec, get_task
 
 
 #: Copies of each normalised specification value in the ``spec`` condition (cond_dim = SPEC_TILE * task dim).
@@ -103,6 +109,16 @@ class TextConditioner:
             raise ConditionError(f"variant {self.variant.name!r}: the outcome read-out is not fitted (stage II fits it)")
         return self.readout
 
+    def readout_inputs(self, instruction: str) -> tuple[np.ndarray, list[int] | None]:
+        """What the outcome read-out reads from ``instruction`` (the variant's ``readout_features``): the feature
+        vector and, for ``numeral_words``, the token ids of the words naming its numbers (None for ``pooled``)."""
+        if self.encoder is None or not self.variant.reads_outcome:
+            raise ConditionError(f"variant {self.variant.name!r} has no outcome read-out")
+        if self.variant.readout_features == "numeral_words":
+            ids, words, values = self.encoder.numeral_words(instruction)
+            return numeral_word_features(words, values, scale=self.encoder.config.number_scale), ids
+        return self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy(), None
+
     def with_readout(self, readout: OutcomeReadout) -> TextConditioner:
         """This ``readout`` conditioner with its fitted read-out (same encoder)."""
         if not self.variant.reads_outcome:
@@ -139,7 +155,8 @@ class TextConditioner:
         """(cond_dim,) float32 condition for one instruction (cached).
 
         ``spec``: raises :class:`t3dp_core.tasks.InstructionError` for an instruction its task cannot parse
-        (feasibility is the language node's check, not the condition's).
+        (feasibility is the language node's check, not the condition's); ``slots``: its subclass
+        :class:`t3dp_core.models.readout.UnreadInstructionError` for one whose numbers other words name.
         """
         if self.task is not None:
             if instruction not in self._cache:
@@ -149,12 +166,38 @@ class TextConditioner:
         if self.encoder is None:
             return np.zeros(0, np.float32)
         if self.variant.reads_outcome and instruction not in self._cache:
-            pooled = self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy()
-            self._cache[instruction] = self._fitted_readout().condition(pooled)
+            readout = self._fitted_readout()
+            features, ids = self.readout_inputs(instruction)
+            if ids is not None:
+                readout.check_contexts(ids, instruction=instruction, name=self.encoder.tokenizer.convert_ids_to_tokens)
+            self._cache[instruction] = readout.condition(features)
         if instruction not in self._cache:
             vec = self.encoder.embed([instruction], projected=self.variant.projected)[0]
             self._cache[instruction] = vec.detach().cpu().numpy().astype(np.float32)
         return self._cache[instruction]
+
+    @property
+    def reads_wording(self) -> bool:
+        """Whether this text side reads an instruction's numbers in any wording that names them (``slots``), so it,
+        not the task's template, decides which instructions it takes (:meth:`check_instruction`)."""
+        return self.readout is not None and self.variant.readout_features == "numeral_words"
+
+    def check_instruction(self, instruction: str) -> None:
+        """``slots``: raise :class:`t3dp_core.tasks.InstructionError` unless the read-out can read ``instruction``
+        (:class:`t3dp_core.models.readout.UnreadInstructionError` naming the words) and reads it inside the range
+        the demonstrations covered (:attr:`OutcomeReadout.low` .. ``high``: the training outcomes' range widened
+        by :data:`t3dp_core.models.readout.MARGIN` on each side) - the check the template's parse and feasibility
+        are for the other variants. A no-op for a text side that does not read wording."""
+        if not self.reads_wording:
+            return
+        readout = self._fitted_readout()
+        outcome = box_value(self.embed(instruction), readout.low, readout.high)
+        outside = [(k, v, lo, hi) for k, (v, lo, hi) in enumerate(zip(outcome, readout.low, readout.high)) if not lo <= v <= hi]
+        if outside:
+            k, v, lo, hi = outside[0]
+            raise InstructionError(f"instruction {instruction!r} reads as the tool ending at {_cm(outcome)} cm in base_link: "
+                                   f"coordinate {'xyz'[k] if k < 3 else k} = {100 * v:.1f} cm is outside the range the "
+                                   f"demonstrations covered, {100 * lo:.1f} .. {100 * hi:.1f} cm")
 
     def describe(self, instruction: str) -> str | None:
         """What ``readout`` read from ``instruction`` (the predicted outcome, for an operator's log), None for the
@@ -162,7 +205,7 @@ class TextConditioner:
         if self.readout is None:
             return None
         outcome = box_value(self.embed(instruction), self.readout.low, self.readout.high)
-        return "read as the tool ending at (" + ", ".join(f"{100 * v:.1f}" for v in outcome) + ") cm in base_link"
+        return f"read as the tool ending at {_cm(outcome)} cm in base_link"
 
     def save(self, directory: str | os.PathLike) -> Path:
         directory = Path(directory)
@@ -208,7 +251,7 @@ class TextConditioner:
             if not weights.is_file():
                 raise ConditionError(f"{directory}: variant {variant.name!r} needs {TEXT_WEIGHTS} (its outcome read-out)")
             try:
-                readout = OutcomeReadout.from_state_dict({k: v for k, v in read_safetensors(weights).items() if k in READOUT_KEYS})
+                readout = OutcomeReadout.from_state_dict({k: v for k, v in read_safetensors(weights).items() if k in (*READOUT_KEYS, CONTEXTS_KEY)})
             except ValueError as exc:
                 raise ConditionError(f"{weights}: {exc}") from None
         out = cls(variant, encoder, task=meta.get("task") if variant.reads_spec else None, readout=readout)
@@ -218,6 +261,11 @@ class TextConditioner:
                 f"with {meta['fingerprint']} (different base weights or a damaged file)"
             )
         return out
+
+
+def _cm(point: np.ndarray) -> str:
+    """A point [m] as ``(x, y, z)`` in cm, one decimal."""
+    return "(" + ", ".join(f"{100 * v:.1f}" for v in point) + ")"
 
 
 def build_conditioner(variant: str, text_config: TextEncoderConfig | None = None, *, task: str | None = None) -> TextConditioner:

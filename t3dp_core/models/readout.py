@@ -12,14 +12,32 @@ labels beyond the demonstrations: at run time it reads only language.
 
 The ridge penalty is chosen by leave-one-out cross-validation over ``ALPHAS`` (scikit-learn's ``RidgeCV``, the
 one the geometry read-out uses: :func:`t3dp_core.analysis.geometry.specification_readout_cm`).
+
+What the ridge reads (:data:`ReadoutFeatures`, the variant's ``readout_features``): ``readout`` reads the pooled
+contextual tokens, which hold the numbers linearly only in the wording it was fitted on (a reworded, reordered or
+terse instruction reads 3-34 cm off on the dev split: results/session25). ``slots`` (also ours) reads each numeral's
+value paired with the input embedding of the word just before it (:func:`numeral_word_features`): the map learns
+from the demonstrations which word names which coordinate, and is blind to the numerals' order and the other
+words. Contextual embeddings of those words were screened too and carry the numerals' position into the fit (the
+swapped order reads 2.6-3.0 cm off). A ``slots`` read-out keeps the words it saw name numbers
+(:attr:`OutcomeReadout.contexts`) and refuses an instruction whose numbers are named by other words, or by more or
+fewer of them, rather than guess (:class:`UnreadInstructionError`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
+
+from t3dp_core.tasks import InstructionError
+
+#: What a read-out's ridge reads: ``pooled`` the frozen encoder's mean contextual token (``readout``),
+#: ``numeral_words`` each numeral's value with the word before it (``slots``; :func:`numeral_word_features`).
+ReadoutFeatures = Literal["pooled", "numeral_words"]
 
 #: Ridge penalties tried by leave-one-out cross-validation.
 ALPHAS = np.logspace(-4, 3, 15)
@@ -33,6 +51,35 @@ MARGIN = 0.1
 MIN_RANGE_M = 0.02
 #: text.safetensors keys.
 KEYS = ("readout.weight", "readout.bias", "readout.low", "readout.high")
+#: text.safetensors key of a ``slots`` read-out's accepted context words (optional).
+CONTEXTS_KEY = "readout.contexts"
+
+
+class UnreadInstructionError(InstructionError):
+    """An instruction whose numbers a ``slots`` read-out cannot assign: named by words that never named a number in
+    the training instructions, or by more or fewer of them."""
+
+
+def numeral_word_features(words: np.ndarray, values: np.ndarray, *, scale: float) -> np.ndarray:
+    """(n, H) unit input embeddings of the word before each numeral and (n,) the numerals' values -> (2H,) float64:
+    ``[sum_i values_i / scale * words_i, sum_i words_i]``. A ridge over it is linear in each numeral's value with a
+    slope and an offset set by the word that names it, whatever the numerals' order or the other words."""
+    words, values = np.asarray(words, np.float64), np.asarray(values, np.float64)
+    if words.ndim != 2 or values.shape != (words.shape[0],):
+        raise ValueError(f"numeral_word_features: words must be (n, H) with values (n,), got {words.shape} and {values.shape}")
+    return np.concatenate([(values[:, None] / scale * words).sum(0), words.sum(0)])
+
+
+def context_key(ids: Sequence[int]) -> tuple[int, ...]:
+    """The order-free key of an instruction's context words (token ids, sorted)."""
+    return tuple(sorted(int(i) for i in ids))
+
+
+def contexts_array(keys: Sequence[tuple[int, ...]]) -> np.ndarray:
+    """Distinct context keys -> (M, n_max) int64, padded with -1 (the form saved in text.safetensors)."""
+    keys = sorted(set(keys))
+    width = max((len(k) for k in keys), default=0)
+    return np.array([list(k) + [-1] * (width - len(k)) for k in keys], np.int64).reshape(len(keys), width)
 
 
 def fit_ridge(features: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -70,6 +117,9 @@ class OutcomeReadout:
     bias: np.ndarray  # (K,)
     low: np.ndarray  # (K,) [m]
     high: np.ndarray  # (K,) [m]
+    #: ``slots``: (M, n) token ids of the words that named the numbers of the training instructions, one sorted row
+    #: per distinct set (-1 padded; :func:`contexts_array`); None for ``readout`` (no check).
+    contexts: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         k = self.weight.shape[0] if self.weight.ndim == 2 else -1
@@ -78,19 +128,40 @@ class OutcomeReadout:
                              f"{np.shape(self.bias)}, {np.shape(self.low)}, {np.shape(self.high)}")
         if not all(np.isfinite(a).all() for a in (self.weight, self.bias, self.low, self.high)) or not (self.high > self.low).all():
             raise ValueError("OutcomeReadout: non-finite values, or high not above low")
+        if self.contexts is not None and (self.contexts.ndim != 2 or self.contexts.shape[0] < 1):
+            raise ValueError(f"OutcomeReadout: contexts must be (M >= 1, n) token ids, got {self.contexts.shape}")
 
     @property
     def cond_dim(self) -> int:
         return OUTCOME_TILE * self.weight.shape[0]
 
     @classmethod
-    def fit(cls, features: np.ndarray, outcomes: np.ndarray) -> tuple[OutcomeReadout, float]:
-        """Fit on (N, D) features and the (N, K) outcomes [m] of N demonstrations: (read-out, ridge alpha)."""
+    def fit(cls, features: np.ndarray, outcomes: np.ndarray, *,
+            contexts: Sequence[Sequence[int]] | None = None) -> tuple[OutcomeReadout, float]:
+        """Fit on (N, D) features and the (N, K) outcomes [m] of N demonstrations: (read-out, ridge alpha).
+        ``contexts`` (``slots``): each demonstration's instruction's context-word ids, kept for :meth:`check_contexts`."""
         weight, bias, alpha = fit_ridge(features, outcomes)
         outcomes = np.asarray(outcomes, np.float64)
         lo, hi = outcomes.min(0), outcomes.max(0)
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) * (1 + 2 * MARGIN), MIN_RANGE_M) / 2
-        return cls(weight, bias, mid - half, mid + half), alpha
+        kept = None if contexts is None else contexts_array([context_key(c) for c in contexts])
+        return cls(weight, bias, mid - half, mid + half, kept), alpha
+
+    def check_contexts(self, ids: Sequence[int], *, instruction: str, name: Callable[[int], str]) -> None:
+        """Raise :class:`UnreadInstructionError` unless the words naming ``instruction``'s numbers (token ids ``ids``,
+        ``name`` spells one) are, in any order, a set that named the numbers of a training instruction. No-op
+        without :attr:`contexts`."""
+        if self.contexts is None:
+            return
+        key = context_key(ids)
+        accepted = [tuple(int(i) for i in row if i >= 0) for row in self.contexts]
+        if key in accepted:
+            return
+        spell = lambda k: ", ".join(repr(name(i)) for i in k) or "none"  # noqa: E731
+        raise UnreadInstructionError(
+            f"instruction {instruction!r}: its numbers are named by {spell(list(ids))}, but those of the training "
+            f"instructions by {' or '.join(spell(k) for k in accepted)} (each once, in any order); the read-out cannot "
+            "tell which quantity each number sets")
 
     def predict(self, features: np.ndarray) -> np.ndarray:
         """(..., D) -> (..., K) predicted outcome [m] in base_link."""
@@ -101,14 +172,20 @@ class OutcomeReadout:
         return box_condition(self.predict(features), self.low, self.high)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {key: torch.from_numpy(np.ascontiguousarray(a, np.float64)) for key, a in zip(KEYS, (self.weight, self.bias, self.low, self.high))}
+        out = {key: torch.from_numpy(np.ascontiguousarray(a, np.float64)) for key, a in zip(KEYS, (self.weight, self.bias, self.low, self.high))}
+        if self.contexts is not None:
+            out[CONTEXTS_KEY] = torch.from_numpy(np.ascontiguousarray(self.contexts, np.int64))
+        return out
 
     @classmethod
     def from_state_dict(cls, tensors: dict[str, torch.Tensor]) -> OutcomeReadout:
         missing = [k for k in KEYS if k not in tensors]
         if missing:
             raise ValueError(f"the outcome read-out lacks {missing}")
-        return cls(*(tensors[k].detach().cpu().numpy().astype(np.float64) for k in KEYS))
+        contexts = tensors.get(CONTEXTS_KEY)
+        return cls(*(tensors[k].detach().cpu().numpy().astype(np.float64) for k in KEYS),
+                   None if contexts is None else contexts.detach().cpu().numpy().astype(np.int64))
 
 
-__all__ = ["OutcomeReadout", "box_condition", "box_value", "fit_ridge"]
+__all__ = ["CONTEXTS_KEY", "OutcomeReadout", "ReadoutFeatures", "UnreadInstructionError", "box_condition", "box_value",
+           "context_key", "fit_ridge", "numeral_word_features"]

@@ -554,6 +554,22 @@ class TextEncoder(nn.Module):
     def forward(self, texts: Sequence[str]) -> TextEncoding:
         return self.encode(texts)
 
+    def numeral_words(self, text: str) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """``numbers: value``: for each numeral of ``text`` in reading order, the token id of the word just before it
+        (the start token for a leading numeral), that word's input embedding scaled to unit norm (n, D) and the
+        numeral's value (n,). No transformer runs: the embeddings are the word table's, blind to position."""
+        if self.number_token_id is None:
+            raise ValueError("numeral_words needs TextEncoderConfig.numbers='value'")
+        batch = self.tokenize([text])
+        ids = batch["input_ids"][0]
+        where = (ids == self.number_token_id).nonzero().flatten()
+        before = ids[where - 1]
+        with torch.no_grad():
+            words = self.hf_model.get_input_embeddings().weight[before].double()
+            words = words / words.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        values = batch["number_values"][0, where].double()
+        return [int(i) for i in before], words.cpu().numpy(), values.cpu().numpy()
+
     def warm_up(self) -> None:
         """Export (``onnx``, ~2 s) or trace (``traced``, ~1 s) the single-instruction path now, so that the first
         real instruction does not pay it."""

@@ -25,6 +25,9 @@ class Variant:
     #: The condition is the demonstrated outcome read out of the frozen text features by a linear map fitted in
     #: stage II (``readout``; :mod:`t3dp_core.models.readout`).
     reads_outcome: bool = False
+    #: What that read-out's ridge reads (:data:`t3dp_core.models.readout.ReadoutFeatures`): the pooled tokens
+    #: (``readout``) or each numeral's value with the word before it (``slots``).
+    readout_features: str = "pooled"
 
     @property
     def needs_behavior(self) -> bool:
@@ -54,6 +57,11 @@ VARIANTS: dict[str, Variant] = {
     # fitted in stage II), handed to the policy in the oracle's encoding; only language at run time
     "readout": Variant("readout", uses_text=True, trains_text=False, local_loss=False, projected=False, numbers="value",
                        reads_outcome=True),
+    # beyond the paper: readout whose ridge reads each numeral's value with the word just before it, so the map
+    # learns which word names which coordinate and reads the numbers in any order or wording that names them so;
+    # it refuses instructions whose numbers other words name
+    "slots": Variant("slots", uses_text=True, trains_text=False, local_loss=False, projected=False, numbers="value",
+                     reads_outcome=True, readout_features="numeral_words"),
     "spec": Variant("spec", uses_text=False, trains_text=False, local_loss=False, projected=False, reads_spec=True),
 }
 

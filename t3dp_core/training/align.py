@@ -101,22 +101,24 @@ def demonstration_outcomes(dataset: DemoDataset, episodes: list[int]) -> np.ndar
 
 
 def _fit_outcome_readout(*, dataset: DemoDataset, conditioner: TextConditioner, out: Path, t0: float) -> StageResult:
-    """Stage II of ``readout``: a ridge map from the frozen pooled tokens of each training demonstration's
-    instruction to where its tool ended, fitted on every demonstration of the train split (the penalty by
+    """Stage II of ``readout`` / ``slots``: a ridge map from what the variant reads of each training demonstration's
+    instruction (:meth:`TextConditioner.readout_inputs`: the frozen pooled tokens, or each numeral with the word
+    before it) to where its tool ended, fitted on every demonstration of the train split (the penalty by
     leave-one-out CV), written as the text checkpoint ``out/best``."""
     episodes = dataset.episode_indices(split="train")
     instructions = [dataset.episodes[e].instruction for e in episodes]
-    pooled = {t: conditioner.encoder.embed([t], projected=False)[0].detach().cpu().numpy() for t in dict.fromkeys(instructions)}
-    features = np.stack([pooled[t] for t in instructions])
+    read = {t: conditioner.readout_inputs(t) for t in dict.fromkeys(instructions)}
+    features = np.stack([read[t][0] for t in instructions])
     outcomes = demonstration_outcomes(dataset, episodes)
-    readout, alpha = OutcomeReadout.fit(features, outcomes)
+    contexts = [read[t][1] for t in instructions]
+    readout, alpha = OutcomeReadout.fit(features, outcomes, contexts=None if contexts[0] is None else contexts)
     fitted = conditioner.with_readout(readout)
     fitted.save(out / "best")
     error_cm = float(np.linalg.norm(readout.predict(features) - outcomes, axis=1).mean() * 100.0)
     return StageResult(stage="align", best=out / "best", last=None, metric=METRIC, best_metric=None, best_step=None, steps=0,
                        seconds=time.perf_counter() - t0,
                        extra={"variant": fitted.variant.name, "fingerprint": fitted.fingerprint, "demonstrations": len(episodes),
-                              "instructions": len(pooled), "ridge_alpha": alpha, "train_readout_cm": error_cm})
+                              "instructions": len(read), "ridge_alpha": alpha, "train_readout_cm": error_cm})
 
 
 def _batch(feats: list[BehaviorFeatures]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -45,13 +45,14 @@ BUDGETS: dict[str, PipelineConfig] = {
     # the 5-demo data of ``DEMO_STARTS``: stage II 600 steps (the text side's dev read-out 2.08 cm against 3.26 at
     # 150, session 12), stage III 5000 steps (``cpu_5demo``), the condition blurred by its nearest-neighbour
     # spacing (``cond_noise`` 1: ``fine``'s dev success +6.7 points, session 11, one seed; kept since) except where
-    # the condition is the target itself in the box encoding (the oracle ``spec``, ``readout``), which is never
+    # the condition is the target itself in the box encoding (the oracle ``spec``, ``readout``, ``slots``), which is never
     # blurred. The state normaliser's floor is PolicyStageConfig's default. It is the files the tables were trained
     # with (results/reach_session21/fine600_all.yaml, results/readout_session22/pol_spec_floor.yaml):
     # tests/test_train_pipeline.py checks that. ~25 min of stage III per variant on one core here.
     "recipe": replace(_CPU, align=replace(_CPU.align, steps=600),
                       policy=replace(_CPU.policy, steps=5000, eval_every=500, cond_noise=1.0),
-                      policy_by_variant={"spec": {"cond_noise": 0.0}, "readout": {"cond_noise": 0.0}}),
+                      policy_by_variant={"spec": {"cond_noise": 0.0}, "readout": {"cond_noise": 0.0},
+                                         "slots": {"cond_noise": 0.0}}),
     "paper": PipelineConfig(
         behavior=BehaviorTrainConfig(batch_size=128, steps=500 * 25, device="cuda"),
         align=AlignTrainConfig(batch_size=128, steps=375, device="cuda"),
