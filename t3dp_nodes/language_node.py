@@ -137,7 +137,7 @@ def _build_embedder(name: str) -> Embedder:
             raise EmbedderError(f"cannot load the text side of {name!r}: {exc}") from exc
         if conditioner.cond_dim == 0:
             raise EmbedderError(f"{name!r} is a variant {conditioner.variant.name!r} bundle: it takes no instruction")
-        if conditioner.encoder is not None:
+        if conditioner.encoder is not None and not conditioner.reads_wording:  # slots runs no transformer
             conditioner.encoder.warm_up()  # the trace of a new instruction's encoding, made at start-up
         return Embedder(embed=conditioner.embed, fingerprint=conditioner.fingerprint, name=name, describe=conditioner.describe,
                         check=conditioner.check_instruction if conditioner.reads_wording else None)

@@ -1,8 +1,8 @@
 """python phrasing_table.py: `slots` against `readout` when the instruction is worded otherwise. Held out, 20
 episodes per row (one start per specification, evaluation seed 1000; the template's row is the first start of
 the bundle's 3-start file: the same episodes). Each `slots` bundle is paired per specification with the `readout`
-bundle of the same task and training seed (session 24's phrasing runs, ../session24/phrasing), and with its own
-template row. Run from this folder."""
+bundle of the same task and training seed (session 24's phrasing runs, ../session24/phrasing; none on reach), and with
+its own template row. Run from this folder."""
 import json
 from pathlib import Path
 
@@ -13,7 +13,8 @@ R = HERE.parent
 S24 = R / "session24/phrasing"
 #: slots bundle -> (task, its readout twin, that twin's template file)
 BUNDLES = {"p_slots_s1": ("move_pill_bottle", "p_readout_s1", R / "session23/p_readout_s1_heldout.json"),
-           "s_slots_s0": ("move_stapler", "s_readout_s0", R / "session23/s_readout_s0_heldout.json")}
+           "s_slots_s0": ("move_stapler", "s_readout_s0", R / "session23/s_readout_s0_heldout.json"),
+           "r_slots_s0": ("reach", "r_readout_s0", R / "readout_session22/r_readout_s0_heldout.json")}
 PHRASINGS = ("template", "reworded", "swapped", "terse")
 
 
