@@ -1,8 +1,8 @@
 """python phrasing_table.py: `slots` against `readout` when the instruction is worded otherwise. Held out, 20
 episodes per row (one start per specification, evaluation seed 1000; the template's row is the first start of
 the bundle's 3-start file: the same episodes). Each `slots` bundle is paired per specification with the `readout`
-bundle of the same task and training seed (session 24's phrasing runs, ../session24/phrasing; none on reach), and with
-its own template row. Run from this folder."""
+bundle of the same task and training seed (session 24's phrasing runs, ../session24/phrasing, and this session's
+`s_readout_s0` reworded / terse runs; none on reach), and with its own template row. Run from this folder."""
 import json
 from pathlib import Path
 
@@ -42,7 +42,9 @@ def main() -> None:
             eps = base if phrasing == "template" else first_start(HERE / f"{name}_heldout_{phrasing}.json")
             if eps is None:
                 continue
-            other = first_start(twin_template if phrasing == "template" else S24 / f"{twin}_heldout_{phrasing}.json")
+            twin_file = f"{twin}_heldout_{phrasing}.json"
+            other = first_start(twin_template if phrasing == "template" else
+                                S24 / twin_file if (S24 / twin_file).is_file() else HERE / twin_file)
             outcomes = ", ".join(f"{k} {sum(e['outcome'] == k for e in eps)}" for k in sorted({e["outcome"] for e in eps}))
             print(f"| {name} ({task}) | {phrasing} | {fmt(success_interval(eps))} | "
                   f"{'' if phrasing == 'template' else diff(eps, base)} | {outcomes} | "
