@@ -14,7 +14,8 @@ S24 = R / "session24/phrasing"
 #: slots bundle -> (task, its readout twin, that twin's template file)
 BUNDLES = {"p_slots_s1": ("move_pill_bottle", "p_readout_s1", R / "session23/p_readout_s1_heldout.json"),
            "s_slots_s0": ("move_stapler", "s_readout_s0", R / "session23/s_readout_s0_heldout.json"),
-           "r_slots_s0": ("reach", "r_readout_s0", R / "readout_session22/r_readout_s0_heldout.json")}
+           "r_slots_s0": ("reach", "r_readout_s0", R / "readout_session22/r_readout_s0_heldout.json"),
+           "r_slots_s1": ("reach", "r_readout_s1", R / "readout_session22/r_readout_s1_heldout.json")}
 PHRASINGS = ("template", "reworded", "swapped", "terse")
 
 
