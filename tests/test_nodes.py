@@ -1005,13 +1005,10 @@ def test_language_takes_any_wording_a_slots_text_side_reads_and_refuses_what_it_
     another order or wording give the template's embedding; numbers named by words it never saw name numbers, or
     read outside the range its demonstrations covered, are refused with why. Other text sides keep the template."""
     from t3dp_core.models.condition import build_conditioner
-    from t3dp_core.models.readout import OutcomeReadout
     from t3dp_nodes.language_node import LanguageLogic
 
-    cond = build_conditioner("slots")
-    read = [cond.readout_inputs(TASK.format_instruction(s)) for s in TASK.splits()["train"]]
-    readout, _ = OutcomeReadout.fit(np.stack([f for f, _ in read]), TASK.splits()["train"], contexts=[i for _, i in read])
-    cond.with_readout(readout).save(tmp_path / "text")
+    train = TASK.splits()["train"]
+    build_conditioner("slots").fit_readout([TASK.format_instruction(s) for s in train], train)[0].save(tmp_path / "text")
     embedder = build_embedder(str(tmp_path / "text"))
     assert embedder.check is not None
     logic = LanguageLogic(TASK, embed=embedder.embed, fingerprint=embedder.fingerprint, check=embedder.check)

@@ -43,14 +43,8 @@ def fitted_on_template():
 
     task = get_task("move_pill_bottle")
     train = task.splits()["train"]
-    out = {}
-    for variant in ("readout", "slots"):
-        cond = build_conditioner(variant)
-        read = [cond.readout_inputs(task.format_instruction(s)) for s in train]
-        contexts = None if read[0][1] is None else [ids for _, ids in read]
-        readout, _ = OutcomeReadout.fit(np.stack([f for f, _ in read]), train, contexts=contexts)
-        out[variant] = cond.with_readout(readout)
-    return task, out
+    instructions = [task.format_instruction(s) for s in train]
+    return task, {variant: build_conditioner(variant).fit_readout(instructions, train)[0] for variant in ("readout", "slots")}
 
 
 def _read_cm(cond, task, specs, phrasing) -> float:

@@ -56,6 +56,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,18 @@ class TextConditioner:
             ids, words, values = self.encoder.numeral_words(instruction)
             return numeral_word_features(words, values, scale=self.encoder.config.number_scale), ids
         return self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy(), None
+
+    def fit_readout(self, instructions: Sequence[str], outcomes: np.ndarray) -> tuple[TextConditioner, dict[str, float]]:
+        """Stage II of ``readout`` / ``slots``: the read-out fitted from what this variant reads of each instruction
+        (:meth:`readout_inputs`, each distinct one read once) to its (N, K) outcome [m] (the penalty by leave-one-out
+        CV). Returns this conditioner with it (:meth:`with_readout`) and the fit's figures: ``instructions``
+        (distinct), ``ridge_alpha``, ``train_readout_cm`` (mean error on the fitted rows)."""
+        read = {t: self.readout_inputs(t) for t in dict.fromkeys(instructions)}
+        features = np.stack([read[t][0] for t in instructions])
+        contexts = [read[t][1] for t in instructions]
+        readout, alpha = OutcomeReadout.fit(features, outcomes, contexts=None if contexts[0] is None else contexts)
+        error_cm = float(np.linalg.norm(readout.predict(features) - np.asarray(outcomes, np.float64), axis=1).mean() * 100.0)
+        return self.with_readout(readout), {"instructions": len(read), "ridge_alpha": alpha, "train_readout_cm": error_cm}
 
     def with_readout(self, readout: OutcomeReadout) -> TextConditioner:
         """This ``readout`` conditioner with its fitted read-out (same encoder)."""

@@ -31,7 +31,6 @@ from t3dp_core.kinematics.piper import tool_position
 from t3dp_core.models.alignment_losses import AlignmentLoss, AlignmentLossConfig, global_infonce, outcome_targets
 from t3dp_core.models.behavior import BehaviorModel, encode_trajectory
 from t3dp_core.models.condition import TextConditioner, build_conditioner, get_variant
-from t3dp_core.models.readout import OutcomeReadout
 from t3dp_core.models.text_encoder import TextEncoderConfig
 from t3dp_core.training.behavior import BehaviorTrainConfig
 from t3dp_core.training import distributed
@@ -107,18 +106,11 @@ def _fit_outcome_readout(*, dataset: DemoDataset, conditioner: TextConditioner, 
     leave-one-out CV), written as the text checkpoint ``out/best``."""
     episodes = dataset.episode_indices(split="train")
     instructions = [dataset.episodes[e].instruction for e in episodes]
-    read = {t: conditioner.readout_inputs(t) for t in dict.fromkeys(instructions)}
-    features = np.stack([read[t][0] for t in instructions])
-    outcomes = demonstration_outcomes(dataset, episodes)
-    contexts = [read[t][1] for t in instructions]
-    readout, alpha = OutcomeReadout.fit(features, outcomes, contexts=None if contexts[0] is None else contexts)
-    fitted = conditioner.with_readout(readout)
+    fitted, fit = conditioner.fit_readout(instructions, demonstration_outcomes(dataset, episodes))
     fitted.save(out / "best")
-    error_cm = float(np.linalg.norm(readout.predict(features) - outcomes, axis=1).mean() * 100.0)
     return StageResult(stage="align", best=out / "best", last=None, metric=METRIC, best_metric=None, best_step=None, steps=0,
                        seconds=time.perf_counter() - t0,
-                       extra={"variant": fitted.variant.name, "fingerprint": fitted.fingerprint, "demonstrations": len(episodes),
-                              "instructions": len(read), "ridge_alpha": alpha, "train_readout_cm": error_cm})
+                       extra={"variant": fitted.variant.name, "fingerprint": fitted.fingerprint, "demonstrations": len(episodes), **fit})
 
 
 def _batch(feats: list[BehaviorFeatures]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
