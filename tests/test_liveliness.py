@@ -232,12 +232,22 @@ def test_bridge_reports_a_killed_upstream_node_within_1_s_holds_and_recovers(ctx
         stub = start_stub(role)
         back = rig.h.wait_status("bridge", f"{role} node is back", timeout=15.0)
         assert back.level is Level.INFO and "resuming on its next chunk" in back.reason
-        rig.h.spin_until(lambda: any(s.name == "t3dp/bridge" and s.level == DiagnosticStatus.OK
-                                     for _, m in diags[len(diags) - 1:] for s in m.status), timeout=15.0,
-                         what="diagnostics OK again")  # a correctness check: a loaded machine may publish late
+        quiet_until = time.monotonic() + 0.5
+        rig.h.spin_until(lambda: time.monotonic() > quiet_until, timeout=1.0, what="half a second")
         assert len(rig.cmds) == n  # back, but nothing moves before a fresh chunk
-        rig.chunk_pub.publish(rig.chunk(ramp(step=0.002) + (rig.q - HOME)))
-        rig.h.spin_until(lambda: len(rig.cmds) >= n + 3, what="commands of the next chunk")
+        # the policy is back: it sends a chunk every half second, as a live one would, until the bridge commands
+        # again and its diagnostics say OK (the last 4 s of reports are in the summary: a loaded machine's stale
+        # joint-state warning can hold it at WARN for a while, and a silent policy turns it WARN again after 3 s)
+        i_diag, next_chunk = len(diags), [0.0]
+
+        def resumed() -> bool:
+            if time.monotonic() >= next_chunk[0]:
+                rig.chunk_pub.publish(rig.chunk(ramp(step=0.002) + (rig.q - HOME)))
+                next_chunk[0] = time.monotonic() + 0.5
+            ok = any(s.name == "t3dp/bridge" and s.level == DiagnosticStatus.OK for _, m in diags[i_diag:] for s in m.status)
+            return ok and len(rig.cmds) >= n + 3
+
+        rig.h.spin_until(resumed, timeout=15.0, what="commands of the next chunks and diagnostics OK again")
         # each loss said once and each return once (a stub starved of CPU past its 0.5 s lease is a second loss)
         losses = sum(said(m) for _, m in status)
         assert losses >= 1 and sum(f"{role} node is back" in m.data for _, m in status) == losses
