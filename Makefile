@@ -17,8 +17,8 @@ lint: setup
 	@$(VENV)/bin/lint-imports --no-cache > /dev/null || $(VENV)/bin/lint-imports --no-cache
 
 # one pytest worker per core (pytest-xdist), a file per worker at a time: module fixtures are built once, and each
-# worker has a ROS domain of its own (tests/conftest.py)
-PYTEST = $(VENV)/bin/python -m pytest -q -n auto --dist loadfile
+# worker has a ROS domain of its own; the longest files first (tests/conftest.py LONGEST_FIRST, kept in that order)
+PYTEST = $(VENV)/bin/python -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
 test: lint
 	@$(PYTEST)

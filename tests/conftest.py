@@ -71,9 +71,10 @@ def ctx():
     rclpy.shutdown(context=context)
 
 
-#: Test files by how long they run (longest first, from ``--durations``): pytest-xdist's ``--dist loadfile`` hands
-#: out whole files in collection order, so the long ones go first and the short ones fill in at the end; in
-#: alphabetical order tests/test_train_pipeline.py (about 3 minutes) started last and one worker ran alone.
+#: Test files by how long they run (longest first, from ``--durations``): pytest-xdist's ``--dist loadfile
+#: --no-loadscope-reorder`` (the Makefile) hands out whole files in collection order, so the long ones go first and
+#: the short ones fill in at the end. xdist's default order, most tests first, left tests/test_install.py (three
+#: tests, 90 s) to run alone at the end.
 LONGEST_FIRST = ("test_train_pipeline.py", "test_sim_eval.py", "test_experiment.py", "test_install.py",
                  "test_graph.py", "test_up.py", "test_text_encoder.py", "test_runtime.py", "test_bench_soak.py",
                  "test_analysis.py", "test_bridge.py", "test_liveliness.py", "test_sim_demos.py")
