@@ -27,6 +27,7 @@ the PiPer's straight-down reachability (t3dp_core.kinematics: carry height <= 0.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,8 @@ MAX_COVERAGE = 40
 
 #: The phrasing of every demonstration's instruction: the task's ``template``.
 TRAINED_PHRASING = "template"
+#: The unit every template gives its numbers in (integer centimetres).
+UNIT = "cm"
 
 
 class InstructionError(ValueError):
@@ -97,10 +100,36 @@ class TaskSpec:
         raise ValueError(f"{self.name}: unknown phrasing {phrasing!r}; choose from {', '.join(self.phrasing_names)}")
 
     def check_subject(self, text: str) -> None:
-        """InstructionError unless ``text`` names :attr:`subject` (a whole-word, case-insensitive match), so an
-        instruction for another object is refused even where the wording is free."""
-        if self.subject and re.search(rf"\b{re.escape(self.subject)}\b", text, re.IGNORECASE) is None:
+        """InstructionError unless ``text`` names :attr:`subject` and no other task's object (whole words,
+        case-insensitive), so an instruction for another object is refused even where the wording is free
+        ("the pill bottle next to the stapler" is not the stapler task's)."""
+        def names(subject: str) -> bool:
+            return re.search(rf"\b{re.escape(subject)}\b", text, re.IGNORECASE) is not None
+
+        if self.subject and not names(self.subject):
             raise InstructionError(f"{self.name}: instruction {text!r} does not name the {self.subject}")
+        others = [t.subject for t in TASKS.values() if t.object_name and t.subject and t.subject != self.subject]
+        named = [o for o in others if names(o)]
+        if named:
+            raise InstructionError(f"{self.name}: instruction {text!r} names the {named[0]}, another task's object")
+
+    def check_named_numbers(self, named: Sequence[tuple[str, float, str]], *, instruction: str = "") -> None:
+        """InstructionError unless ``named`` - each numeral of an instruction as (word before, value, token after),
+        :meth:`t3dp_core.models.condition.TextConditioner.named_numbers` - is this task's specification: each of
+        :attr:`spec_names` names one number, each number is followed by :data:`UNIT` or by no word (punctuation,
+        the end: "x 31, y -4"), and the values [cm] are feasible (:meth:`check_feasible`). The check the template's
+        parse makes, for a text side that reads any wording (``slots``)."""
+        what = f"{self.name}: instruction {instruction!r}" if instruction else self.name
+        words = [w for w, _, _ in named]
+        if sorted(words) != sorted(self.spec_names):
+            raise InstructionError(f"{what}: its numbers are named by {', '.join(map(repr, words)) or 'nothing'}, "
+                                   f"not by {', '.join(map(repr, self.spec_names))} once each")
+        for word, value, after in named:
+            special = after[:1] + after[-1:] in ("[]", "<>")  # the tokenizer's end token ([SEP], <|endoftext|>)
+            if after != UNIT and not special and any(c.isalnum() for c in after):
+                raise InstructionError(f"{what}: {word} {value:g} is followed by {after!r}: give the numbers in {UNIT}")
+        by_name = {w: v for w, v, _ in named}
+        self.check_feasible([by_name[n] / 100.0 for n in self.spec_names])
 
     def format_instruction(self, spec, *, phrasing: str = TRAINED_PHRASING) -> str:
         """The instruction asking for ``spec`` [m], numbers in integer cm, in ``phrasing`` (default the template)."""

@@ -7,8 +7,10 @@ the same sample delivered through the second subscription and ignored. Each inst
 :data:`t3dp_core.tasks.TASKS`): it must follow the task's template and ask for a feasible specification. A text
 side that reads the numbers in any wording that names them (a ``slots`` bundle) checks instead
 (:meth:`t3dp_core.models.condition.TextConditioner.check_instruction`): the instruction must name the task's
-subject (``TaskSpec.subject``: "pill bottle", "stapler", "gripper"), its read-out must know the words naming each
-number, and read a place inside the range its demonstrations covered.
+subject (``TaskSpec.subject``: "pill bottle", "stapler", "gripper") and no other task's object, its read-out must
+know the words naming each number, the numbers must be the task's specification in cm and feasible
+(``TaskSpec.check_named_numbers``: the template path's feasibility check), and read a place inside the range its
+demonstrations covered.
 Accepted instructions are embedded with the text side named by param ``text_encoder``: a policy bundle folder
 (its trained text side and fingerprint: what the policy accepts) or an encoder (``"minilm"`` by default: the
 projected, LoRA-free c_l of :meth:`TextEncoder.embed`) and published on ``/t3dp/instruction_embedding``
@@ -82,9 +84,9 @@ class Embedder:
     #: What the text side read from an instruction, logged when it is accepted (the ``readout`` variant's
     #: predicted outcome); None: nothing readable.
     describe: Callable[[str], str | None] | None = None
-    #: The text side's own check of an instruction (raises InstructionError), taken instead of the task's template
-    #: (a ``slots`` bundle: :meth:`TextConditioner.check_instruction`); None: the template decides.
-    check: Callable[[str], None] | None = None
+    #: The text side's own check of an instruction for a task (raises InstructionError), taken instead of the task's
+    #: template (a ``slots`` bundle: :meth:`TextConditioner.check_instruction`); None: the template decides.
+    check: Callable[[str, TaskSpec], None] | None = None
 
 
 #: Embedders a spare built before it was promoted (:func:`standby`), by ``text_encoder`` value.
@@ -170,7 +172,7 @@ class LanguageLogic:
     required (:meth:`TaskSpec.check_subject`)."""
 
     def __init__(self, task: TaskSpec, *, embed: Embed, fingerprint: str, cache_size: int = 64,
-                 check: Callable[[str], None] | None = None) -> None:
+                 check: Callable[[str, TaskSpec], None] | None = None) -> None:
         if cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {cache_size}")
         self.task = task
@@ -194,7 +196,7 @@ class LanguageLogic:
                 self.task.parse_instruction(instruction)
             else:  # the text side reads the wording; the instruction must still be about this task's object
                 self.task.check_subject(instruction)
-                self._text_check(instruction)
+                self._text_check(instruction, self.task)
         except InstructionError as exc:
             return LanguageResult(instruction, None, str(exc))
         hit = self._cache.get(instruction)

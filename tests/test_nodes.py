@@ -1004,8 +1004,14 @@ def test_language_takes_any_wording_a_slots_text_side_reads_and_refuses_what_it_
     """A slots bundle's text side, not the task's template, decides what the language node takes: the numbers in
     another order or wording give the template's embedding; numbers named by words it never saw name numbers, or
     read outside the range its demonstrations covered, are refused with why. Other text sides keep the template."""
-    from t3dp_core.models.condition import build_conditioner
+    from t3dp_core.models.condition import TextConditioner, build_conditioner
+    from t3dp_core.tasks import InstructionError
     from t3dp_nodes.language_node import LanguageLogic
+
+    def TEMPLATE_ONLY_ERROR(text: str) -> str:  # noqa: N802
+        with pytest.raises(InstructionError) as info:
+            TASK.parse_instruction(text)
+        return str(info.value)
 
     train = TASK.splits()["train"]
     build_conditioner("slots").fit_readout([TASK.format_instruction(s) for s in train], train)[0].save(tmp_path / "text")
@@ -1019,8 +1025,21 @@ def test_language_takes_any_wording_a_slots_text_side_reads_and_refuses_what_it_
     assert res.embedding is None and "named by 'at', 'at'" in res.error
     res = logic.on_instruction("Pick up the stapler and place it at x 31 cm, y -4 cm.")  # another task's object
     assert res.embedding is None and "does not name the pill bottle" in res.error
+    # what the template's parse refuses, this path refuses too: an infeasible place, another unit, the placeholder
     res = logic.on_instruction("Pick up the pill bottle and place it at x 60 cm, y -4 cm.")
-    assert res.embedding is None and "x = 60.0 cm is outside the range the demonstrations covered" in res.error
+    assert res.embedding is None and "x = 60 cm is outside the feasible range 20 .. 34 cm" in res.error
+    res = logic.on_instruction("Pick up the pill bottle and place it at x 34 cm, y 16 cm.")  # in the box, out of reach
+    assert res.embedding is None and "37.6 cm from the base axis; the arm reaches 36 cm" in res.error
+    assert "the arm reaches" in TEMPLATE_ONLY_ERROR("Pick up the pill bottle and place it at x 34 cm, y 16 cm.")
+    res = logic.on_instruction("pill bottle to x 25 mm, y 5 mm")
+    assert res.embedding is None and "x 25 is followed by 'mm': give the numbers in cm" in res.error
+    res = logic.on_instruction("Pick up the pill bottle and place it at x [MASK] cm, y 31 cm.")
+    assert res.embedding is None and "holds '[MASK]'" in res.error
+    res = logic.on_instruction("Pick up the stapler next to the pill bottle and place it at x 31 cm, y -4 cm.")
+    assert res.embedding is None and "names the stapler, another task's object" in res.error
+    conditioner = TextConditioner.load(tmp_path / "text")  # the read-out's own range check, without the task's
+    with pytest.raises(InstructionError, match="x = 60.0 cm is outside the range the demonstrations covered"):
+        conditioner.check_instruction("Pick up the pill bottle and place it at x 60 cm, y -4 cm.")
     template_only = LanguageLogic(TASK, embed=lambda t: np.ones(4), fingerprint="abc1")
     assert "does not follow the template" in template_only.on_instruction("pill bottle to x 31, y -4").error
 

@@ -94,3 +94,23 @@ def test_a_slots_text_side_round_trips_with_the_words_it_accepts(fitted_on_templ
     np.testing.assert_array_equal(again.embed(instruction), conds["slots"].embed(instruction))
     with pytest.raises(UnreadInstructionError):
         again.embed("Place the pill bottle at x 30 cm.")
+
+
+def test_a_slots_read_out_without_the_words_it_accepts_is_refused_fitted_or_loaded(fitted_on_template, tmp_path) -> None:
+    """Without its context words a slots read-out would read numbers named by any word and refuse nothing: neither
+    a read-out fitted without them nor a saved text side that lost them is taken."""
+    from dataclasses import replace
+
+    from safetensors.numpy import load_file, save_file
+
+    from t3dp_core.models.condition import ConditionError, TextConditioner
+    from t3dp_core.models.readout import CONTEXTS_KEY
+
+    _, conds = fitted_on_template
+    with pytest.raises(ConditionError, match="must keep the words that named"):
+        conds["slots"].with_readout(replace(conds["slots"].readout, contexts=None))
+    conds["slots"].save(tmp_path / "text")
+    weights = next((tmp_path / "text").glob("*.safetensors"))
+    save_file({k: v for k, v in load_file(weights).items() if k != CONTEXTS_KEY}, weights)
+    with pytest.raises(ConditionError, match="must keep the words that named"):
+        TextConditioner.load(tmp_path / "text")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -146,3 +148,24 @@ def test_an_episode_target_comes_from_the_spec_else_the_instruction_else_the_fir
             task.resolve_target(spec=spec)
     with pytest.raises(InstructionError, match="template"):
         task.resolve_target(instruction="go somewhere")
+
+
+def test_named_numbers_are_checked_as_the_template_parse_checks_them():
+    """What a free-wording text side reads (word before, value, token after per numeral) must be the task's
+    specification, in cm, and feasible; another task's object named beside this one is refused."""
+    pill, reach = get_task("move_pill_bottle"), get_task("reach")
+    pill.check_named_numbers([("y", -4.0, "cm"), ("x", 31.0, "cm")])  # any order
+    pill.check_named_numbers([("x", 31.0, ","), ("y", -4.0, "[SEP]")])  # no unit: the terse wording
+    reach.check_named_numbers([("x", 30.0, "cm"), ("y", 0.0, "cm"), ("z", 5.0, "<|endoftext|>")])
+    cases = [([("x", 31.0, "cm")], "named by 'x', not by 'x', 'y' once each"),
+             ([("x", 31.0, "cm"), ("x", 25.0, "cm")], "named by 'x', 'x'"),
+             ([("x", 25.0, "mm"), ("y", 5.0, "mm")], "x 25 is followed by 'mm': give the numbers in cm"),
+             ([("x", 60.0, "cm"), ("y", -4.0, "cm")], "x = 60 cm is outside the feasible range 20 .. 34 cm"),
+             ([("x", 34.0, "cm"), ("y", 16.0, "cm")], "37.6 cm from the base axis")]
+    for named, why in cases:
+        with pytest.raises(InstructionError, match=re.escape(why)):
+            pill.check_named_numbers(named, instruction="it")
+    with pytest.raises(InstructionError, match="names the pill bottle, another task's object"):
+        get_task("move_stapler").check_subject("Pick up the pill bottle next to the stapler and place it at x 31 cm, y -4 cm.")
+    with pytest.raises(InstructionError, match="names the stapler, another task's object"):
+        reach.check_subject("Move the gripper to the stapler at x 30 cm, y 0 cm, z 5 cm.")

@@ -34,7 +34,7 @@ def contextual(text: str) -> dict[str, np.ndarray]:
 
 
 def features(text: str) -> dict[str, np.ndarray]:
-    ids, words, values = enc.numeral_words(text)
+    ids, words, values, _ = enc.numeral_words(text)
     return {"pooled (readout)": enc.embed([text], projected=False)[0].numpy(), **contextual(text),
             "word before, word table (slots)": numeral_word_features(words, values, scale=enc.config.number_scale)}
 

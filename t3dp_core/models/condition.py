@@ -98,6 +98,10 @@ class TextConditioner:
             raise ConditionError(f"variant {variant.name!r} needs a text encoder")
         if variant.reads_spec and task is None:
             raise ConditionError(f"variant {variant.name!r} needs the task whose instructions it parses")
+        if variant.reads_outcome and variant.readout_features == "numeral_words" and readout is not None and readout.contexts is None:
+            # without them it would read numbers named by any word, and refuse nothing
+            raise ConditionError(f"variant {variant.name!r}: its read-out must keep the words that named the training "
+                                 "instructions' numbers (OutcomeReadout.fit(contexts=...), readout.contexts in text.safetensors)")
         self.variant = variant
         self.encoder = encoder
         self.task: TaskSpec | None = get_task(task) if variant.reads_spec and task is not None else None
@@ -116,8 +120,8 @@ class TextConditioner:
         if self.encoder is None or not self.variant.reads_outcome:
             raise ConditionError(f"variant {self.variant.name!r} has no outcome read-out")
         if self.variant.readout_features == "numeral_words":
-            ids, words, values = self.encoder.numeral_words(instruction)
-            return numeral_word_features(words, values, scale=self.encoder.config.number_scale), ids
+            read = self.encoder.numeral_words(instruction)
+            return numeral_word_features(read.words, read.values, scale=self.encoder.config.number_scale), read.before
         return self.encoder.embed([instruction], projected=False)[0].detach().cpu().numpy(), None
 
     def fit_readout(self, instructions: Sequence[str], outcomes: np.ndarray) -> tuple[TextConditioner, dict[str, float]]:
@@ -195,16 +199,30 @@ class TextConditioner:
         not the task's template, decides which instructions it takes (:meth:`check_instruction`)."""
         return self.readout is not None and self.variant.readout_features == "numeral_words"
 
-    def check_instruction(self, instruction: str) -> None:
+    def named_numbers(self, instruction: str) -> list[tuple[str, float, str]]:
+        """``slots``: each numeral of ``instruction`` in reading order as (the word before it, its value, the token
+        after it), the words spelled as the tokenizer's tokens (``("x", 31.0, "cm")``; ``"[SEP]"`` after a
+        trailing numeral)."""
+        if not self.reads_wording:
+            raise ConditionError(f"variant {self.variant.name!r} does not read numbers by the words that name them")
+        read = self.encoder.numeral_words(instruction)
+        spell = self.encoder.tokenizer.convert_ids_to_tokens
+        return [(spell(b), float(v), spell(a)) for b, v, a in zip(read.before, read.values, read.after)]
+
+    def check_instruction(self, instruction: str, task: TaskSpec | None = None) -> None:
         """``slots``: raise :class:`t3dp_core.tasks.InstructionError` unless the read-out can read ``instruction``
         (:class:`t3dp_core.models.readout.UnreadInstructionError` naming the words) and reads it inside the range
         the demonstrations covered (:attr:`OutcomeReadout.low` .. ``high``: the training outcomes' range widened
-        by :data:`t3dp_core.models.readout.MARGIN` on each side) - the check the template's parse and feasibility
-        are for the other variants. A no-op for a text side that does not read wording."""
+        by :data:`t3dp_core.models.readout.MARGIN` on each side, and at least ``MIN_RANGE_M``); with ``task``, also
+        unless its numbers, by the words that name them, are a feasible specification in the task's unit
+        (:meth:`TaskSpec.check_named_numbers`) - together the check the template's parse and feasibility are for
+        the other variants. A no-op for a text side that does not read wording."""
         if not self.reads_wording:
             return
         readout = self._fitted_readout()
-        outcome = box_value(self.embed(instruction), readout.low, readout.high)
+        outcome = box_value(self.embed(instruction), readout.low, readout.high)  # refuses numbers named by other words
+        if task is not None:
+            task.check_named_numbers(self.named_numbers(instruction), instruction=instruction)
         outside = [(k, v, lo, hi) for k, (v, lo, hi) in enumerate(zip(outcome, readout.low, readout.high)) if not lo <= v <= hi]
         if outside:
             k, v, lo, hi = outside[0]

@@ -44,7 +44,7 @@ import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal, Sequence, get_args
+from typing import Any, Callable, Iterator, Literal, NamedTuple, Sequence, get_args
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never touch the network (also pass local_files_only everywhere)
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -104,6 +104,15 @@ def split_numerals(text: str, placeholder: str) -> tuple[str, list[float]]:
     """
     values = [float(m.group()) for m in _NUMERAL.finditer(text)]
     return _NUMERAL.sub(placeholder, text), values
+
+
+class NumeralWords(NamedTuple):
+    """:meth:`TextEncoder.numeral_words`: per numeral of an instruction, in reading order."""
+
+    before: list[int]  # token id of the word before it
+    words: np.ndarray  # (n, D) that word's unit input embedding
+    values: np.ndarray  # (n,) the numeral's value
+    after: list[int]  # token id just after it
 
 
 @dataclass
@@ -496,6 +505,12 @@ class TextEncoder(nn.Module):
             "attention_mask": batch["attention_mask"].to(self.device),
         }
         if self.number_token_id is not None:
+            for text, ids, vals in zip(texts, out["input_ids"], values):
+                if int((ids == self.number_token_id).sum()) > len(vals):  # the text spelled the placeholder itself
+                    from t3dp_core.tasks import InstructionError
+
+                    raise InstructionError(f"instruction {text!r} holds {self.tokenizer.mask_token!r}, the token that "
+                                           "stands for a numeral here: it cannot be read")
             out["number_values"], out["number_order"] = self._number_values(out["input_ids"], values)
         return out
 
@@ -554,21 +569,22 @@ class TextEncoder(nn.Module):
     def forward(self, texts: Sequence[str]) -> TextEncoding:
         return self.encode(texts)
 
-    def numeral_words(self, text: str) -> tuple[list[int], np.ndarray, np.ndarray]:
+    def numeral_words(self, text: str) -> NumeralWords:
         """``numbers: value``: for each numeral of ``text`` in reading order, the token id of the word just before it
-        (the start token for a leading numeral), that word's input embedding scaled to unit norm (n, D) and the
-        numeral's value (n,). No transformer runs: the embeddings are the word table's, blind to position."""
+        (the start token for a leading numeral), that word's input embedding scaled to unit norm (n, D), the
+        numeral's value (n,) and the token id just after it (the unit, if any; the end token for a trailing
+        numeral). No transformer runs: the embeddings are the word table's, blind to position."""
         if self.number_token_id is None:
             raise ValueError("numeral_words needs TextEncoderConfig.numbers='value'")
         batch = self.tokenize([text])
         ids = batch["input_ids"][0]
         where = (ids == self.number_token_id).nonzero().flatten()
-        before = ids[where - 1]
+        before, after = ids[where - 1], ids[(where + 1).clamp_max(ids.shape[0] - 1)]
         with torch.no_grad():
             words = self.hf_model.get_input_embeddings().weight[before].double()
             words = words / words.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         values = batch["number_values"][0, where].double()
-        return [int(i) for i in before], words.cpu().numpy(), values.cpu().numpy()
+        return NumeralWords([int(i) for i in before], words.cpu().numpy(), values.cpu().numpy(), [int(i) for i in after])
 
     def warm_up(self) -> None:
         """Export (``onnx``, ~2 s) or trace (``traced``, ~1 s) the single-instruction path now, so that the first
