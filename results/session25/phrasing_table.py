@@ -15,7 +15,10 @@ S24 = R / "session24/phrasing"
 BUNDLES = {"p_slots_s1": ("move_pill_bottle", "p_readout_s1", R / "session23/p_readout_s1_heldout.json"),
            "s_slots_s0": ("move_stapler", "s_readout_s0", R / "session23/s_readout_s0_heldout.json"),
            "r_slots_s0": ("reach", "r_readout_s0", R / "readout_session22/r_readout_s0_heldout.json"),
-           "r_slots_s1": ("reach", "r_readout_s1", R / "readout_session22/r_readout_s1_heldout.json")}
+           "r_slots_s1": ("reach", "r_readout_s1", R / "readout_session22/r_readout_s1_heldout.json"),
+           "r_slots_s2": ("reach", "r_readout_s2", R / "readout_session22/r_readout_s2_heldout.json")}
+#: where each bundle's own files are (session 26 ran r_slots_s2)
+FOLDER = {"r_slots_s2": R / "session26"}
 PHRASINGS = ("template", "reworded", "swapped", "terse")
 
 
@@ -36,11 +39,12 @@ def main() -> None:
     print("| bundle | phrasing | `slots` held out (20) | - its template | outcomes | `readout` same seed | `slots` - `readout` |")
     print("|---|---|---|---|---|---|---|")
     for name, (task, twin, twin_template) in BUNDLES.items():
-        base = first_start(HERE / f"{name}_heldout.json")
+        here = FOLDER.get(name, HERE)
+        base = first_start(here / f"{name}_heldout.json")
         if base is None:
             continue
         for phrasing in PHRASINGS:
-            eps = base if phrasing == "template" else first_start(HERE / f"{name}_heldout_{phrasing}.json")
+            eps = base if phrasing == "template" else first_start(here / f"{name}_heldout_{phrasing}.json")
             if eps is None:
                 continue
             twin_file = f"{twin}_heldout_{phrasing}.json"
