@@ -116,8 +116,8 @@ class TaskSpec:
     def check_named_numbers(self, named: Sequence[tuple[str, float, str]], *, instruction: str = "") -> None:
         """InstructionError unless ``named`` - each numeral of an instruction as (word before, value, token after),
         :meth:`t3dp_core.models.condition.TextConditioner.named_numbers` - is this task's specification: each of
-        :attr:`spec_names` names one number, each number is followed by :data:`UNIT` or by no word (punctuation,
-        the end: "x 31, y -4"), and the values [cm] are feasible (:meth:`check_feasible`). The check the template's
+        :attr:`spec_names` names one number, each number is followed by :data:`UNIT` or by no word (punctuation, or
+        ``""``: the end, "x 31, y -4"), and the values [cm] are feasible (:meth:`check_feasible`). The check the template's
         parse makes, for a text side that reads any wording (``slots``)."""
         what = f"{self.name}: instruction {instruction!r}" if instruction else self.name
         words = [w for w, _, _ in named]
@@ -125,8 +125,7 @@ class TaskSpec:
             raise InstructionError(f"{what}: its numbers are named by {', '.join(map(repr, words)) or 'nothing'}, "
                                    f"not by {', '.join(map(repr, self.spec_names))} once each")
         for word, value, after in named:
-            special = after[:1] + after[-1:] in ("[]", "<>")  # the tokenizer's end token ([SEP], <|endoftext|>)
-            if after != UNIT and not special and any(c.isalnum() for c in after):
+            if after != UNIT and any(c.isalnum() for c in after):
                 raise InstructionError(f"{what}: {word} {value:g} is followed by {after!r}: give the numbers in {UNIT}")
         by_name = {w: v for w, v, _ in named}
         self.check_feasible([by_name[n] / 100.0 for n in self.spec_names])

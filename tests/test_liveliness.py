@@ -232,8 +232,7 @@ def test_bridge_reports_a_killed_upstream_node_within_1_s_holds_and_recovers(ctx
         stub = start_stub(role)
         back = rig.h.wait_status("bridge", f"{role} node is back", timeout=15.0)
         assert back.level is Level.INFO and "resuming on its next chunk" in back.reason
-        quiet_until = time.monotonic() + 0.5
-        rig.h.spin_until(lambda: time.monotonic() > quiet_until, timeout=1.0, what="half a second")
+        rig.h.spin_for(0.5)
         assert len(rig.cmds) == n  # back, but nothing moves before a fresh chunk
         # the policy is back: it sends a chunk every half second, as a live one would, until the bridge commands
         # again and its diagnostics say OK (the last 4 s of reports are in the summary: a loaded machine's stale

@@ -155,8 +155,8 @@ def test_named_numbers_are_checked_as_the_template_parse_checks_them():
     specification, in cm, and feasible; another task's object named beside this one is refused."""
     pill, reach = get_task("move_pill_bottle"), get_task("reach")
     pill.check_named_numbers([("y", -4.0, "cm"), ("x", 31.0, "cm")])  # any order
-    pill.check_named_numbers([("x", 31.0, ","), ("y", -4.0, "[SEP]")])  # no unit: the terse wording
-    reach.check_named_numbers([("x", 30.0, "cm"), ("y", 0.0, "cm"), ("z", 5.0, "<|endoftext|>")])
+    pill.check_named_numbers([("x", 31.0, ","), ("y", -4.0, "")])  # no unit: the terse wording ("": its end)
+    reach.check_named_numbers([("x", 30.0, "cm"), ("y", 0.0, "cm"), ("z", 5.0, "")])
     cases = [([("x", 31.0, "cm")], "named by 'x', not by 'x', 'y' once each"),
              ([("x", 31.0, "cm"), ("x", 25.0, "cm")], "named by 'x', 'x'"),
              ([("x", 25.0, "mm"), ("y", 5.0, "mm")], "x 25 is followed by 'mm': give the numbers in cm"),

@@ -201,12 +201,17 @@ class TextConditioner:
 
     def named_numbers(self, instruction: str) -> list[tuple[str, float, str]]:
         """``slots``: each numeral of ``instruction`` in reading order as (the word before it, its value, the token
-        after it), the words spelled as the tokenizer's tokens (``("x", 31.0, "cm")``; ``"[SEP]"`` after a
-        trailing numeral)."""
+        after it), the words spelled as the tokenizer's tokens (``("x", 31.0, "cm")``); a special token (the end
+        after a trailing numeral, the start before a leading one) is ``""``."""
         if not self.reads_wording:
             raise ConditionError(f"variant {self.variant.name!r} does not read numbers by the words that name them")
         read = self.encoder.numeral_words(instruction)
-        spell = self.encoder.tokenizer.convert_ids_to_tokens
+        tok = self.encoder.tokenizer
+        special = set(tok.all_special_ids) - {self.encoder.number_token_id}
+
+        def spell(i: int) -> str:
+            return "" if i in special else tok.convert_ids_to_tokens(i)
+
         return [(spell(b), float(v), spell(a)) for b, v, a in zip(read.before, read.values, read.after)]
 
     def check_instruction(self, instruction: str, task: TaskSpec | None = None) -> None:

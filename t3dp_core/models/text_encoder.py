@@ -54,6 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from t3dp_core.models import onnx_cpu
+from t3dp_core.tasks import InstructionError
 
 __all__ = [
     "TextEncoderConfig",
@@ -507,8 +508,6 @@ class TextEncoder(nn.Module):
         if self.number_token_id is not None:
             for text, ids, vals in zip(texts, out["input_ids"], values):
                 if int((ids == self.number_token_id).sum()) > len(vals):  # the text spelled the placeholder itself
-                    from t3dp_core.tasks import InstructionError
-
                     raise InstructionError(f"instruction {text!r} holds {self.tokenizer.mask_token!r}, the token that "
                                            "stands for a numeral here: it cannot be read")
             out["number_values"], out["number_order"] = self._number_values(out["input_ids"], values)
