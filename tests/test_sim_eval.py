@@ -101,7 +101,10 @@ def test_several_starts_in_parallel_workers_give_the_in_process_episodes(bundle_
     serial = evaluate_bundle(bundle_path, **kw)
     parallel = evaluate_bundle(bundle_path, workers=2, **kw)
     assert serial["episodes"] == 4 and [(e["spec_id"], e["repeat"]) for e in serial["per_spec"]] == [(0, 0), (0, 1), (1, 0), (1, 1)]
-    assert [(e["final_error_cm"], e["length"]) for e in parallel["per_spec"]] == [(e["final_error_cm"], e["length"]) for e in serial["per_spec"]]
+    # Same jobs and seeds; a worker runs torch on one thread, this process on all cores, so sums may round in
+    # another order (seen in CI: 17.2607269 vs 17.2607277 cm). Same episodes up to that: 10 um, same lengths.
+    assert [e["length"] for e in parallel["per_spec"]] == [e["length"] for e in serial["per_spec"]]
+    assert [e["final_error_cm"] for e in parallel["per_spec"]] == pytest.approx([e["final_error_cm"] for e in serial["per_spec"]], abs=1e-3)
     assert serial["per_spec"][0]["final_error_cm"] != serial["per_spec"][1]["final_error_cm"]  # other sampling seeds
     assert all(e["outcome"] in ("success", "off_target") for e in serial["per_spec"])  # reach has no object
     assert sum(serial["outcomes"].values()) == 4
