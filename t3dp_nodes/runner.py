@@ -206,10 +206,12 @@ def run_node(make_node: Callable[[], Node], *, name: str, args: list[str] | None
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RCLError:
+    except RuntimeError:  # RCLError is one
         if rclpy.ok():
             raise
-        # the context was shut down by Ctrl-C while configuring or activating (see above): a clean stop
+        # the context was shut down by Ctrl-C while configuring or activating (see above), or while the executor
+        # took a message: rclpy then raises "Unable to convert call argument '0' to Python object" from the
+        # subscription the shutdown destroyed (seen in `make demo`'s perception node). A clean stop either way.
     finally:
         executor.shutdown()
         _run_exit_hooks(node, code)

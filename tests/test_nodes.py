@@ -906,6 +906,34 @@ def test_ctrl_c_that_shut_the_context_while_a_node_starts_is_a_clean_exit_0():
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
 
 
+def test_ctrl_c_that_shut_the_context_while_the_executor_takes_a_message_is_a_clean_exit_0():
+    """Ctrl-C shuts the context down while the executor takes a message (the perception node at the end of a
+    demo): rclpy raises a RuntimeError from the destroyed subscription. A stop, not a crash; while the context is
+    up the same error is a crash and is not hidden."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, rclpy\n"
+        "from rclpy.node import Node\n"
+        "from t3dp_nodes.runner import run_node\n"
+        "SHUT = sys.argv[1] == 'shut'\n"
+        "def make():\n"
+        "    node = Node('perception')\n"
+        "    def take():\n"
+        "        if SHUT:\n"
+        "            rclpy.try_shutdown()  # what rclpy's SIGINT handler does\n"
+        "        raise RuntimeError(\"Unable to convert call argument '0' to Python object\")\n"
+        "    node.create_timer(0.01, take)\n"
+        "    return node\n"
+        "sys.exit(run_node(make, name='perception', args=[], lifecycle=False))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, "shut"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    out = subprocess.run([sys.executable, "-c", code, "up"], capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "Unable to convert call argument" in out.stderr
+
+
 def test_a_misspelled_parameter_is_refused_with_the_nearest_name():
     from t3dp_nodes.bridge_node import PARAMS
     from t3dp_nodes.params import unknown_names
