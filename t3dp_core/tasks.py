@@ -29,6 +29,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -139,20 +140,28 @@ class TaskSpec:
         cm = {n: int(round(v * 100)) for n, v in zip(self.spec_names, spec)}
         return template.format(**cm)
 
-    def _pattern(self) -> re.Pattern:
-        escaped = re.escape(self.template)
+    def _pattern(self, phrasing: str = TRAINED_PHRASING) -> re.Pattern:
+        escaped = re.escape(self.phrasing_template(phrasing))
         for n in self.spec_names:
             escaped = escaped.replace(re.escape("{" + n + "}"), rf"(?P<{n}>[+-]?\d+)")
         return re.compile(r"^\s*" + escaped + r"\s*$", re.IGNORECASE)
 
-    def parse_instruction(self, text: str, *, check_feasible: bool = True) -> np.ndarray:
-        """The specification [m] an instruction asks for; InstructionError naming the problem otherwise."""
+    def parse_instruction(self, text: str, *, check_feasible: bool = True,
+                          phrasings: Literal["template", "known"] = "template") -> np.ndarray:
+        """The specification [m] an instruction asks for; InstructionError naming the problem otherwise.
+
+        ``phrasings="template"`` parses the template only (what the language node accepts for a bundle that reads
+        only the template); ``"known"`` also each of :attr:`phrasings` (the twin, judging an episode whose
+        instruction a ``slots`` bundle took in another wording)."""
         if not isinstance(text, str) or not text.strip():
             raise InstructionError(f"{self.name}: empty instruction")
-        m = self._pattern().match(text)
+        names = (TRAINED_PHRASING,) if phrasings == "template" else self.phrasing_names
+        m = next((m for m in (self._pattern(p).match(text) for p in names) if m is not None), None)
         if m is None:
             example = self.format_instruction(np.add(self.spec_low, self.spec_high) / 2)
-            raise InstructionError(f"{self.name}: instruction {text!r} does not follow the template, e.g. {example!r}")
+            which = "the template" if phrasings == "template" else "the template or any of the task's phrasings"
+            hint = "" if phrasings == "template" else f" (or give the target itself as a spec '{', '.join(self.spec_names)}' [m])"
+            raise InstructionError(f"{self.name}: instruction {text!r} does not follow {which}, e.g. {example!r}{hint}")
         spec = np.array([int(m.group(n)) / 100.0 for n in self.spec_names])
         if check_feasible:
             self.check_feasible(spec)
@@ -171,12 +180,13 @@ class TaskSpec:
         return values
 
     def resolve_target(self, *, spec: str = "", instruction: str = "") -> np.ndarray:
-        """An episode's target [m]: from ``spec`` (``"x,y[,z]"``), else ``instruction``, else the first training
-        specification; InstructionError when the one given is bad."""
+        """An episode's target [m]: from ``spec`` (``"x,y[,z]"``), else ``instruction`` (in the template or one of
+        :attr:`phrasings`; for any other wording give ``spec``), else the first training specification;
+        InstructionError when the one given is bad."""
         if spec.strip():
             return self.parse_spec(spec)
         if instruction.strip():
-            return self.parse_instruction(" ".join(instruction.split()))
+            return self.parse_instruction(" ".join(instruction.split()), phrasings="known")
         return np.asarray(self.splits()["train"][0], dtype=np.float64)
 
     def feasible(self, spec) -> bool:

@@ -38,7 +38,8 @@ Time and stepping
 
 Episodes
     The target (for success and final error) is ``spec`` (``"x,y"`` for placements, ``"x,y,z"`` for reach [m,
-    base_link]) or, when empty, the one ``instruction`` asks for (the task's template), or, when both are empty,
+    base_link]) or, when empty, the one ``instruction`` asks for (in the task's template or one of its phrasings; give
+    ``spec`` for any other wording), or, when both are empty,
     the task's first training specification. The object starts at ``start`` (``"x,y,yaw"``) or, when empty, at a
     point drawn from the task's start region with the episode's seed. An episode lasts ``episode_s`` of sim time (0: the task's
     :data:`t3dp_sim.env.DEFAULT_MAX_STEPS` x :data:`~t3dp_sim.env.CONTROL_PERIOD_S`), or, with ``end_on_success`` (default), until the task has been

@@ -146,8 +146,17 @@ def test_an_episode_target_comes_from_the_spec_else_the_instruction_else_the_fir
     for spec, problem in (("0.3;0.1", "comma-separated"), ("0.3", "needs 2 values"), ("0.9,0.0", "outside")):
         with pytest.raises(InstructionError, match=problem):
             task.resolve_target(spec=spec)
-    with pytest.raises(InstructionError, match="template"):
+    with pytest.raises(InstructionError, match="template or any of the task's phrasings.*give the target itself as a spec"):
         task.resolve_target(instruction="go somewhere")
+    # the twin judges an episode in any of the task's phrasings (a slots bundle takes them), the node the template only
+    for phrasing in task.phrasing_names:
+        text = task.format_instruction([0.25, -0.05], phrasing=phrasing)
+        np.testing.assert_allclose(task.resolve_target(instruction=text), [0.25, -0.05])
+        if phrasing != TRAINED_PHRASING:
+            with pytest.raises(InstructionError, match="does not follow the template, e"):
+                task.parse_instruction(text)
+    with pytest.raises(InstructionError, match="outside"):  # feasibility holds in every phrasing
+        task.resolve_target(instruction=task.format_instruction([0.45, 0.0], phrasing="terse"))
 
 
 def test_named_numbers_are_checked_as_the_template_parse_checks_them():
