@@ -10,7 +10,7 @@ editable checkout (``pip install -e .``, what ``make`` sets up), ``pip install .
   ``pyproject.toml``; the build follows the links).
 
 The paths below are absolute, with the links of ``_data`` resolved (in the checkout ``SHIPPED_BUNDLE`` is
-``<checkout>/bundles/move_pill_bottle_fine_num``, as before; installed it is inside ``site-packages/t3dp_core/_data``).
+``<checkout>/bundles/move_pill_bottle_slots``, as before; installed it is inside ``site-packages/t3dp_core/_data``).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def _checkout_root() -> Path | None:
 #: None when installed from a wheel or ``pip install .``. Nothing t3dp runs may need it.
 REPO_ROOT: Path | None = _checkout_root()
 #: The bundle ``t3dp demo`` runs (``bundles/``).
-SHIPPED_BUNDLE = _data_path("bundles/move_pill_bottle_fine_num")
+SHIPPED_BUNDLE = _data_path("bundles/move_pill_bottle_slots")
 #: Calibration files (``calibration/``); the twin's D435i is ``twin_d435i.yaml`` (the only one that ships).
 CALIBRATION_DIR = _data_path("calibration/")
 TWIN_CALIBRATION_FILE = CALIBRATION_DIR / "twin_d435i.yaml"
@@ -55,7 +55,7 @@ DEMO_PARAMS_OVERLAY = _data_path("config/demo.yaml")
 #: Everything that ships, by its name under ``t3dp_core/_data/`` (= its path in the checkout). A folder ships
 #: with every file in it. ``[tool.setuptools.package-data]`` lists the same names (tests/test_install.py).
 SHIPPED_PATHS: dict[str, Path] = {
-    "bundles/move_pill_bottle_fine_num": SHIPPED_BUNDLE,
+    "bundles/move_pill_bottle_slots": SHIPPED_BUNDLE,
     "calibration/twin_d435i.yaml": TWIN_CALIBRATION_FILE,
     "config/fastdds_shm.xml": FASTDDS_PROFILE,
     "config/params.yaml": PARAMS_FILE,

@@ -269,7 +269,7 @@ def test_runtime_imports_no_diffusers_and_the_policy_node_no_transformers() -> N
     code = ("import sys; import t3dp_core.bundle, t3dp_core.training.policy, t3dp_core.bench.training, t3dp_core.models.dp3; "
             "from t3dp_nodes.policy_node import load_bundle; b = load_bundle(t3dp_core.paths.SHIPPED_BUNDLE); "
             "bad = [m for m in ('diffusers', 'torch._dynamo', 'transformers') if m in sys.modules]; print(bad); "
-            "assert b.config.cond_dim == 256 and b.condition('move the pill bottle to x 30 cm, y 5 cm').shape == (256,); "
+            "assert b.config.cond_dim > 0 and b.condition('move the pill bottle to x 30 cm, y 5 cm').shape == (b.config.cond_dim,); "
             "assert 'transformers' in sys.modules; sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", "import t3dp_core.paths; " + code], cwd=REPO, capture_output=True, text=True,
                          timeout=300)

@@ -121,7 +121,7 @@ def test_an_installed_wheel_finds_its_files_in_itself(wheel, tmp_path):
         where = Path(where)
         assert where == package / "_data" / name and where.exists() and not where.is_symlink(), (name, where)
         assert REPO not in where.resolve().parents, (name, where)
-    installed_bundle = Path(got["shipped"]["bundles/move_pill_bottle_fine_num"])
+    installed_bundle = Path(got["shipped"]["bundles/move_pill_bottle_slots"])
     for f in paths.SHIPPED_BUNDLE.iterdir():
         assert _sha((installed_bundle / f.name).read_bytes()) == _sha(f.read_bytes()), f.name
     # end to end, cheaply: the installed command loads the installed bundle (the demo's default) from outside the checkout

@@ -171,13 +171,11 @@ def test_params_file_sections_are_merged_per_node(tmp_path):
     assert file_params(PARAMS_FILE, "bridge")["control_rate_hz"] == 10.0
 
 
-def test_params_files_layer_in_order_and_the_demo_overlay_changes_only_the_twins_clock(tmp_path, monkeypatch):
+def test_params_files_layer_in_order_and_the_demo_overlay_changes_only_the_twins_clock(tmp_path):
     """``t3dp up --config A --config B`` (and GraphOptions.config as a sequence): B's values win, A's others stay,
     as ros2 launch layers parameter files; every child gets the files in that order, its own overrides last.
     ``t3dp demo`` is the shipped params file with config/demo.yaml over it, and that overlay changes one value."""
-    import t3dp_nodes.graph as graph_mod
-    from t3dp.cli.demo import _closed_loop
-    from t3dp_core.paths import DEMO_PARAMS_OVERLAY, SHIPPED_BUNDLE
+    from t3dp_core.paths import DEMO_PARAMS_OVERLAY
     from t3dp_nodes.graph import params_files
     from t3dp_nodes.supervisor import NODE_MODULES, NodeProcess, Supervisor
 
@@ -195,6 +193,20 @@ def test_params_files_layer_in_order_and_the_demo_overlay_changes_only_the_twins
     files = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--params-file"]
     assert files == [str(PARAMS_FILE), str(DEMO_PARAMS_OVERLAY), str(tmp_path / "t.yaml")]
 
+
+def test_the_demo_runs_the_shipped_bundle_in_the_template_then_in_a_wording_it_never_saw(tmp_path, monkeypatch):
+    """``t3dp demo``'s closed loop: each episode the shipped params with the demo overlay; the twin is given the
+    episode's start and specification; the shipped ``slots`` bundle gets the first instruction in the template and
+    the second in an untrained phrasing (what the language node takes from it, and the template-only bundles do not)."""
+    import numpy as np
+
+    import t3dp_nodes.graph as graph_mod
+    from t3dp.cli.demo import _closed_loop
+    from t3dp_core.paths import DEMO_PARAMS_OVERLAY, SHIPPED_BUNDLE
+    from t3dp_core.tasks import get_task
+    from t3dp_nodes.graph import params_files
+    from t3dp_sim.demos import split_jobs
+
     seen = []
 
     class Result:
@@ -206,14 +218,20 @@ def test_params_files_layer_in_order_and_the_demo_overlay_changes_only_the_twins
 
     monkeypatch.setattr(graph_mod, "run_graph", lambda options, log: seen.append(options) or Result())
     (tmp_path / "demo").mkdir()
-    _closed_loop(tmp_path / "demo", SHIPPED_BUNDLE, episodes=1)
-    (options,) = seen
-    assert params_files(options.config) == (PARAMS_FILE, DEMO_PARAMS_OVERLAY)
-    assert set(options.overrides) == {"twin"} and set(options.overrides["twin"]) == {"start"}  # the episode's start only
+    _closed_loop(tmp_path / "demo", SHIPPED_BUNDLE, episodes=2)
+    assert len(seen) == 2 and all(params_files(o.config) == (PARAMS_FILE, DEMO_PARAMS_OVERLAY) for o in seen)
+    # the twin gets the episode's start and its specification (so it judges by the numbers, not the wording) only
+    assert all(set(o.overrides) == {"twin"} and set(o.overrides["twin"]) == {"start", "spec"} for o in seen)
+    # the shipped bundle (slots) reads any wording: the first episode in the template, the second in another one
+    task, jobs = get_task("move_pill_bottle"), split_jobs("move_pill_bottle", "heldout")[:2]
+    assert [o.instruction for o in seen] == [task.format_instruction(jobs[0].spec),
+                                             task.format_instruction(jobs[1].spec, phrasing=task.phrasing_names[1])]
+    assert seen[0].instruction != task.format_instruction(jobs[1].spec, phrasing=task.phrasing_names[1])
+    for o, job in zip(seen, jobs):
+        assert np.allclose([float(v) for v in o.overrides["twin"]["spec"].split(",")], job.spec, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------------ graph
-@pytest.mark.slow
 @pytest.mark.slow
 def test_ctrl_c_during_the_bring_up_leaves_no_child_alive(bundle, robot_params, tmp_path):
     up = Up(["--config", str(robot_params), "--bundle", str(bundle)], tmp_path)

@@ -170,7 +170,7 @@ def _graph(args: argparse.Namespace) -> dict:
 def _soak_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, required=True, help="length of the run [min] after the bring-up (the issue: 30)")
     p.add_argument("--task", default="move_pill_bottle", choices=tuple(TASKS), help="the twin's task")
-    p.add_argument("--bundle", default=None, help="policy bundle (default: the shipped bundles/move_pill_bottle_fine_num)")
+    p.add_argument("--bundle", default=None, help="policy bundle (default: the shipped bundles/move_pill_bottle_slots)")
     p.add_argument("--sample-s", type=float, default=10.0, help="RSS sampling period [s]")
     p.add_argument("--window-s", type=float, default=60.0, help="latency / command window [s]")
     p.add_argument("--warmup-s", type=float, default=None,

@@ -2,9 +2,10 @@
 
 1. Preprocessing: the twin camera's 640x480 realsense-layout cloud -> the policy's 512 points in base_link
    (the function the perception node and the dataset builder share), with its latency.
-2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_fine_num``) drives the MuJoCo twin through the
+2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_slots``) drives the MuJoCo twin through the
    full ROS 2 graph (twin node -> perception -> policy <- language; policy -> bridge -> twin) on held-out
-   instructions it never saw in training. Per episode it prints the final error and success, and the graph
+   instructions it never saw in training: the first in the task's template, the next in wordings no demonstration
+   used (``TaskSpec.phrasings``), since the shipped ``slots`` bundle reads the numbers by the words that name them. Per episode it prints the final error and success, and the graph
    latency; it records an MCAP bag (the graph's topics without the raw cloud) and a Rerun ``.rrd``.
 
     t3dp demo [--out outputs/demo] [--episodes 2]
@@ -86,24 +87,33 @@ def _preprocessing(out: Path) -> None:
 
 def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
     from t3dp_core.bundle import PolicyBundle
-    from t3dp_core.tasks import get_task
+    from t3dp_core.tasks import TRAINED_PHRASING, get_task
     from t3dp_nodes.bag_tools import GRAPH_TOPICS
     from t3dp_nodes.graph import GraphOptions, run_graph
     from t3dp_sim.demos import split_jobs
 
-    info = PolicyBundle.load(bundle).info()
+    loaded = PolicyBundle.load(bundle)
+    info = loaded.info()
     task = get_task(info["task"])
     print(f"[closed loop] bundle {bundle.name}: task {task.name}, variant {info['variant']}, fingerprint {info['fingerprint']}")
+    # a bundle that reads numbers in any wording (slots) gets episode k in the task's k-th phrasing (the template
+    # first, then wordings it was never trained on); any other bundle reads the template only
+    reads_wording = loaded.conditioner.cond_dim > 0 and loaded.conditioner.reads_wording
+    phrasings = task.phrasing_names if reads_wording else (TRAINED_PHRASING,)
     topics = tuple(t for t in GRAPH_TOPICS if t != graph.CLOUD)
     results = []
     # the twin evaluator's held-out episodes: specification k with its own start (t3dp sim eval --split heldout)
     for k, job in enumerate(split_jobs(task.name, "heldout")[:episodes]):
-        instruction = task.format_instruction(job.spec)
+        phrasing = phrasings[k % len(phrasings)]
+        instruction = task.format_instruction(job.spec, phrasing=phrasing)
         start = "" if job.start is None else ",".join(f"{v:.6f}" for v in job.start)
-        print(f"[closed loop] episode {k + 1}/{episodes} (held-out): {instruction!r}" + (f", object start {start}" if start else ""))
-        # the shipped parameters with the demo's overlay (config/demo.yaml: only the twin's clock differs)
+        print(f"[closed loop] episode {k + 1}/{episodes} (held-out, {phrasing} wording): {instruction!r}"
+              + (f", object start {start}" if start else ""))
+        # the shipped parameters with the demo's overlay (config/demo.yaml: only the twin's clock differs); the twin
+        # is given the specification itself, so it judges the episode by the numbers, not by parsing the wording
+        spec = ",".join(f"{v:.6f}" for v in job.spec)
         res = run_graph(GraphOptions(config=(PARAMS_FILE, DEMO_PARAMS_OVERLAY), bundle=bundle, twin=task.name,
-                                     instruction=instruction, episodes=1, overrides={"twin": {"start": start}},
+                                     instruction=instruction, episodes=1, overrides={"twin": {"start": start, "spec": spec}},
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
                                      bag_topics=topics), log=lambda s: None)
         for line in res.summary_lines(first_episode=k + 1):  # one twin episode per run_graph call

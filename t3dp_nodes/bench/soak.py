@@ -10,7 +10,7 @@ What runs
     published, the bridge enabled, and the twin evaluating episodes back to back for the whole run (``episodes``
     0: at the end of each episode, every ``DEFAULT_MAX_STEPS`` x 0.1 s of sim time -- 24 s for move_pill_bottle --
     the twin resets the scene and starts the next; its time line continues). A node that dies is restarted as
-    ``t3dp up`` restarts it (and counted). The bundle defaults to the shipped one (``bundles/move_pill_bottle_fine_num``).
+    ``t3dp up`` restarts it (and counted). The bundle defaults to the shipped one (``bundles/move_pill_bottle_slots``).
     The run lasts ``minutes`` of wall time from the moment the bridge is enabled (the bring-up is not counted);
     then the graph is stopped as ``t3dp up`` stops it. This process also holds a probe node (an rclpy context of
     its own) that only listens: ``/clock``, ``/t3dp/action_chunk``, ``/joint_ctrl_single``, ``/t3dp/status``.
@@ -484,7 +484,7 @@ def bench_soak(*, minutes: float, task: str = "move_pill_bottle", bundle: str | 
     Args:
         minutes: length of the run [min of wall time] from the bridge's enabling (the issue: 30).
         task: the twin's task (its instruction is published, its episodes run back to back).
-        bundle: policy bundle (default: the shipped ``bundles/move_pill_bottle_fine_num``).
+        bundle: policy bundle (default: the shipped ``bundles/move_pill_bottle_slots``).
         sample_s: RSS sampling period [s].
         window_s: latency / command window [s].
         warmup_s: start RSS = the first sample at or after this [s from the start of the run]; default
