@@ -2,11 +2,12 @@
 
 1. Preprocessing: the twin camera's 640x480 realsense-layout cloud -> the policy's 512 points in base_link
    (the function the perception node and the dataset builder share), with its latency.
-2. Closed loop: the shipped T3DP bundle (``bundles/move_pill_bottle_slots``) drives the MuJoCo twin through the
-   full ROS 2 graph (twin node -> perception -> policy <- language; policy -> bridge -> twin) on held-out
+2. Closed loop: the shipped bundle (``bundles/move_pill_bottle_slots``, variant ``slots``) drives the MuJoCo twin
+   through the full ROS 2 graph (twin node -> perception -> policy <- language; policy -> bridge -> twin) on held-out
    instructions it never saw in training: the first in the task's template, the next in wordings no demonstration
-   used (``TaskSpec.phrasings``), since the shipped ``slots`` bundle reads the numbers by the words that name them. Per episode it prints the final error and success, and the graph
-   latency; it records an MCAP bag (the graph's topics without the raw cloud) and a Rerun ``.rrd``.
+   used (``TaskSpec.phrasings``), since a ``slots`` bundle reads the numbers by the words that name them (a bundle
+   that reads only the template gets the template every episode). Per episode it prints the final error and
+   success, and the graph latency; it records an MCAP bag (the graph's topics without the raw cloud) and a Rerun ``.rrd``.
 
     t3dp demo [--out outputs/demo] [--episodes 2]
     rerun outputs/demo/demo.rrd
