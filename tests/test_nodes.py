@@ -446,6 +446,10 @@ class BridgeRig:
 
     def __init__(self, ctx, *, names: tuple[str, ...] = JOINT_NAMES, **overrides) -> None:
         self.names = names  # the fake driver's joint names
+        # The fake driver's 50 Hz states come from a timer on the test's one executor, which stalls for more than
+        # the shipped 100 ms under load (a suite beside two training runs held on "joint state is stale" in 5
+        # tests); tests of staleness itself pass their own state_timeout_ms.
+        overrides.setdefault("state_timeout_ms", 500.0)
         self.node = BridgeNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         configure_activate(self.node)
         self.h = Harness(ctx, self.node)
