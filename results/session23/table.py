@@ -7,7 +7,7 @@ global < fine on the held-out point estimates. Without ``--task`` every task is 
 their sessions' folders (this one holds session 23's: `readout` on move_pill_bottle seeds 1-2, and move_stapler's
 `readout` at seeds 0-1, `raw` and `none` at seed 0). ``--summary``: one row per variant, the pooled held-out success on each
 task (the number of training seeds in brackets). Session 24's runs (``../session24``) are added as they are found
-there, and those of later sessions (``../session25``, ``../session26``). Run from this folder (t3dp_core.analysis.tables)."""
+there, and those of later sessions (``../session25`` .. ``../session27``). Run from this folder (t3dp_core.analysis.tables)."""
 import runpy
 import sys
 from pathlib import Path
@@ -29,9 +29,9 @@ RUNS = {
                      "fine_num": S19["fine_num"], "fine (T3DP)": S19["fine (T3DP)"], "global (T2DA)": S19["global (T2DA)"],
                      "raw": {0: HERE / "s_raw_s0"}, "none (DP3)": {0: HERE / "s_none_s0"}},
 }
-#: sessions 24-26's runs (``../session24`` ..., files ``<p>_<variant>_s<k>_{dev,heldout}.json``, p = r / p / s): more
+#: sessions 24-27's runs (``../session24`` ..., files ``<p>_<variant>_s<k>_{dev,heldout}.json``, p = r / p / s): more
 #: seeds of the rows that had fewer than three, and session 25's ``slots``
-LATER_SESSIONS = ("session24", "session25", "session26")
+LATER_SESSIONS = ("session24", "session25", "session26", "session27")
 TASK_PREFIX = {"r": "reach", "p": "move_pill_bottle", "s": "move_stapler"}
 LABEL = {"spec": "oracle (spec)", "fine": "fine (T3DP)", "global": "global (T2DA)", "none": "none (DP3)"}
 for _f in sorted(f for d in LATER_SESSIONS for f in (R / d).glob("*_heldout.json")):

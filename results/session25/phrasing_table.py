@@ -16,9 +16,13 @@ BUNDLES = {"p_slots_s1": ("move_pill_bottle", "p_readout_s1", R / "session23/p_r
            "s_slots_s0": ("move_stapler", "s_readout_s0", R / "session23/s_readout_s0_heldout.json"),
            "r_slots_s0": ("reach", "r_readout_s0", R / "readout_session22/r_readout_s0_heldout.json"),
            "r_slots_s1": ("reach", "r_readout_s1", R / "readout_session22/r_readout_s1_heldout.json"),
-           "r_slots_s2": ("reach", "r_readout_s2", R / "readout_session22/r_readout_s2_heldout.json")}
-#: where each bundle's own files are (session 26 ran r_slots_s2)
-FOLDER = {"r_slots_s2": R / "session26"}
+           "r_slots_s2": ("reach", "r_readout_s2", R / "readout_session22/r_readout_s2_heldout.json"),
+           "p_slots_s0": ("move_pill_bottle", "p_readout_s0", R / "readout_session22/p_readout_s0_heldout.json"),
+           "p_slots_s2": ("move_pill_bottle", "p_readout_s2", R / "session23/p_readout_s2_heldout.json"),
+           "s_slots_s1": ("move_stapler", "s_readout_s1", R / "session23/s_readout_s1_heldout.json"),
+           "s_slots_s2": ("move_stapler", "s_readout_s2", R / "session25/s_readout_s2_heldout.json")}
+#: where each bundle's own files are (session 26 ran r_slots_s2, session 27 the other placement seeds)
+FOLDER = {"r_slots_s2": R / "session26", **{n: R / "session27" for n in ("p_slots_s0", "p_slots_s2", "s_slots_s1", "s_slots_s2")}}
 PHRASINGS = ("template", "reworded", "swapped", "terse")
 
 
