@@ -96,7 +96,10 @@ class GraphOptions:
     bundle: policy bundle folder; None = the params file's ``policy.bundle`` (with the twin and none named there: the
         shipped bundle when it was trained on the twin's task).
     twin: task of the twin to run (None: real sensors / driver).
-    instruction: published on ``/t3dp/instruction`` (and the twin's target when given).
+    instruction: published on ``/t3dp/instruction`` (and the twin's target when given, unless ``target`` is).
+    target: the twin's episode target ``"x,y"`` (placements) or ``"x,y,z"`` (reach) [m, base_link]; None: the one
+        ``instruction`` asks for, which the twin parses in the task's template or one of its phrasings (an
+        instruction in any other wording, which a ``slots`` bundle may take, needs ``target``).
     duration_s: wall-time limit of the run after bring-up [s]; 0 = none.
     episodes: twin episodes (None: the params file's ``twin.episodes``).
     rrd: Rerun recording file (starts the viz node).
@@ -118,6 +121,7 @@ class GraphOptions:
     bundle: str | Path | None = None
     twin: str | None = None
     instruction: str | None = None
+    target: str | None = None
     duration_s: float = 0.0
     episodes: int | None = None
     rrd: str | Path | None = None
@@ -217,10 +221,12 @@ def _language_overrides(options: GraphOptions, meta: dict[str, Any], bundle: str
 
 
 def _twin_overrides(options: GraphOptions) -> dict[str, Any]:
-    """The twin node's overrides from ``--twin``, ``--instruction`` and ``--episodes``."""
+    """The twin node's overrides from ``--twin``, ``--instruction``, ``--target`` and ``--episodes``."""
     over: dict[str, Any] = {"task": options.twin}
     if options.instruction:
         over["instruction"] = options.instruction
+    if options.target:
+        over["spec"] = options.target
     if options.episodes is not None:
         over["episodes"] = int(options.episodes)
     return over
@@ -503,13 +509,13 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     text = options.instruction
     if sim:
         params["twin"] = node_params("twin", _twin_overrides(options))
+        values = {**in_file["twin"], **params["twin"]}
+        try:  # the twin's target, checked before bring-up (the twin node would refuse it at configure)
+            spec = get_task(options.twin).resolve_target(spec=str(values.get("spec") or ""),
+                                                         instruction=str(values.get("instruction") or ""))
+        except InstructionError as exc:
+            raise GraphError(f"twin: {exc}") from None
         if text is None and with_language:
-            values = {**in_file["twin"], **params["twin"]}
-            try:
-                spec = get_task(options.twin).resolve_target(spec=str(values.get("spec") or ""),
-                                                             instruction=str(values.get("instruction") or ""))
-            except InstructionError as exc:
-                raise GraphError(f"twin: {exc}") from None
             text = get_task(options.twin).format_instruction(spec)
     period = float(meta.get("control_period_s", 0.1))
     bridge_hz = float({**in_file["bridge"], **params["bridge"]}.get("control_rate_hz", 10.0))

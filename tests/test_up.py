@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -404,3 +405,28 @@ def test_up_with_the_twin_and_no_bundle_runs_the_shipped_one_for_its_task_only(t
     params.write_text("/**/policy:\n  ros__parameters:\n    bundle: mine\n")
     options = GraphOptions(twin="move_pill_bottle", config=params)
     assert _with_default_bundle(options, log=said.append) == options and len(said) == 1
+
+
+def test_the_twins_target_is_checked_before_bring_up_and_a_free_wording_needs_target(tmp_path, capsys):
+    """``t3dp up --twin T --instruction TEXT``: the twin parses TEXT's target in the template or one of the task's
+    phrasings; any other wording (which a ``slots`` bundle may take) needs ``--target``. A target the twin cannot
+    use is a GraphError before any node starts, naming the fix."""
+    from t3dp.cli import main as cli
+    from t3dp_core.paths import SHIPPED_BUNDLE
+    from t3dp_nodes.graph import GraphError, GraphOptions, _twin_overrides, run_graph
+
+    free = "pill bottle over at x 20, y -6"
+    for options, problem in ((GraphOptions(twin="move_pill_bottle", instruction=free), "give the target itself as a spec"),
+                             (GraphOptions(twin="move_pill_bottle", instruction=free, target="0.9,0.0"), "outside"),
+                             (GraphOptions(twin="move_pill_bottle", target="0.2"), "needs 2 values")):
+        with pytest.raises(GraphError, match=problem):
+            run_graph(replace(options, bundle=str(SHIPPED_BUNDLE), log_dir=tmp_path / "logs"), log=lambda s: None)
+        assert not list((tmp_path / "logs").glob("*.log"))  # no node was started
+    over = _twin_overrides(GraphOptions(twin="move_pill_bottle", instruction=free, target="0.2,-0.06"))
+    assert over["spec"] == "0.2,-0.06" and over["instruction"] == free
+    assert "spec" not in _twin_overrides(GraphOptions(twin="move_pill_bottle", instruction=free))
+    # the CLI says the same in one line, exit code 1; --target is what it takes instead
+    assert cli(["up", "--twin", "move_pill_bottle", "--instruction", free, "--log-dir", str(tmp_path / "cli")]) == 1
+    assert "give the target itself as a spec" in capsys.readouterr().err
+    assert cli(["up", "--twin", "move_pill_bottle", "--instruction", free, "--target", "0.9,0", "--log-dir", str(tmp_path / "cli")]) == 1
+    assert "outside the feasible range" in capsys.readouterr().err

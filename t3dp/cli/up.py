@@ -38,6 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "--twin move_pill_bottle and none named, the shipped bundle)")
     p.add_argument("--twin", default=None, metavar="TASK", help="run the MuJoCo twin of TASK instead of the robot")
     p.add_argument("--instruction", default=None, help="instruction to publish (and the twin's target)")
+    p.add_argument("--target", default=None, metavar="X,Y[,Z]",
+                   help="the twin's episode target [m, base_link] (default: the one --instruction asks for, parsed "
+                        "in the task's template or one of its phrasings; give it for any other wording)")
     p.add_argument("--duration", type=float, default=0.0, help="wall seconds to run (default: until the twin's "
                    "episodes end, or Ctrl-C)")
     p.add_argument("--episodes", type=int, default=None, help="twin episodes (default: the params file's)")
@@ -70,6 +73,7 @@ def _up(args: argparse.Namespace) -> int:
         bundle=args.bundle,
         twin=args.twin,
         instruction=args.instruction,
+        target=args.target,
         duration_s=args.duration,
         episodes=args.episodes,
         rrd=args.rrd,
