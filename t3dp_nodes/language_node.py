@@ -19,7 +19,9 @@ with the encoder fingerprint and the instruction in the layout labels). A late s
 after the instruction was given) still gets the last embedding.
 
 A rejected instruction produces ``language: warn: instruction rejected: <why>`` on ``/t3dp/status`` and in the
-log, and no embedding: the policy keeps the previous one.
+log, and no embedding: a rejection message on the embedding topic (:func:`t3dp_nodes.codecs.rejection_to_msg`)
+withdraws the instruction in force, and the policy holds the arm until an accepted one arrives (its
+``on_refusal``, ``t3dp_nodes.policy_node``).
 
 Embeddings are cached per instruction text (LRU, ``cache_size``): repeating an instruction re-publishes it
 without running the encoder. The encoder is built in ``on_configure`` by :func:`build_embedder` (the one place
