@@ -12,9 +12,10 @@ scenes) and the evaluators share one definition.
 Location format: integer centimetres, "x 31 cm, y -4 cm" (other formats - metres, millimetres, polar - were
 considered; this one reads as the paper's templates do, and every integer is one MiniLM token; it is fixed per
 task). Every demonstration's instruction uses the task's ``template`` (phrasing :data:`TRAINED_PHRASING`), and it
-is the only one :meth:`TaskSpec.parse_instruction` (so the language node) accepts. ``TaskSpec.phrasings`` are
-other wordings of the same numbers that no demonstration uses, for measuring what a text side makes of them
-(``t3dp sim eval --phrasing``, ``t3dp bundle geometry --phrasing``):
+is the only one :meth:`TaskSpec.parse_instruction` accepts by default (so the language node, for a bundle that
+reads the template only). ``TaskSpec.phrasings`` are other wordings of the same numbers that no demonstration
+uses, for measuring what a text side makes of them (``t3dp sim eval --phrasing``, ``t3dp bundle geometry
+--phrasing``); ``parse_instruction(..., accept="phrasings")`` (the twin's target) parses them too:
 
     >>> task.format_instruction((0.31, -0.04), phrasing="swapped")
     'Pick up the pill bottle and place it at y -4 cm, x 31 cm.'
@@ -47,7 +48,8 @@ UNIT = "cm"
 
 
 class InstructionError(ValueError):
-    """An instruction does not follow the task's template or asks for an infeasible specification."""
+    """An instruction does not follow the task's template (or the wordings accepted) or asks for an infeasible
+    specification."""
 
 
 def parse_numbers(text: str) -> np.ndarray:
@@ -76,7 +78,7 @@ class TaskSpec:
     start_jitter: float = 0.015
     start_yaw_range: float = 0.0  # [rad], +- around 0
     #: (name, template) pairs: other wordings with the same placeholders that no demonstration uses (see the
-    #: module doc); :meth:`parse_instruction` does not accept them.
+    #: module doc); :meth:`parse_instruction` accepts them only with ``accept="phrasings"``.
     phrasings: tuple[tuple[str, str], ...] = ()
     #: What every wording of the task names (the object moved, "gripper" for reach): a text side that reads any
     #: wording (``slots``) is still given only instructions that name it (:meth:`check_subject`).
@@ -147,20 +149,22 @@ class TaskSpec:
         return re.compile(r"^\s*" + escaped + r"\s*$", re.IGNORECASE)
 
     def parse_instruction(self, text: str, *, check_feasible: bool = True,
-                          phrasings: Literal["template", "known"] = "template") -> np.ndarray:
+                          accept: Literal["template", "phrasings"] = "template") -> np.ndarray:
         """The specification [m] an instruction asks for; InstructionError naming the problem otherwise.
 
-        ``phrasings="template"`` parses the template only (what the language node accepts for a bundle that reads
-        only the template); ``"known"`` also each of :attr:`phrasings` (the twin, judging an episode whose
+        ``accept="template"`` parses the template only (what the language node accepts for a bundle that reads
+        only the template); ``"phrasings"`` also each of :attr:`phrasings` (the twin, judging an episode whose
         instruction a ``slots`` bundle took in another wording)."""
+        if accept not in ("template", "phrasings"):
+            raise ValueError(f"accept must be 'template' or 'phrasings', got {accept!r}")
         if not isinstance(text, str) or not text.strip():
             raise InstructionError(f"{self.name}: empty instruction")
-        names = (TRAINED_PHRASING,) if phrasings == "template" else self.phrasing_names
+        names = (TRAINED_PHRASING,) if accept == "template" else self.phrasing_names
         m = next((m for m in (self._pattern(p).match(text) for p in names) if m is not None), None)
         if m is None:
             example = self.format_instruction(np.add(self.spec_low, self.spec_high) / 2)
-            which = "the template" if phrasings == "template" else "the template or any of the task's phrasings"
-            hint = "" if phrasings == "template" else f" (or give the target itself as a spec '{', '.join(self.spec_names)}' [m])"
+            which = "the template" if accept == "template" else "the template or any of the task's phrasings"
+            hint = "" if accept == "template" else f" (or give the target itself as a spec '{', '.join(self.spec_names)}' [m])"
             raise InstructionError(f"{self.name}: instruction {text!r} does not follow {which}, e.g. {example!r}{hint}")
         spec = np.array([int(m.group(n)) / 100.0 for n in self.spec_names])
         if check_feasible:
@@ -186,7 +190,7 @@ class TaskSpec:
         if spec.strip():
             return self.parse_spec(spec)
         if instruction.strip():
-            return self.parse_instruction(" ".join(instruction.split()), phrasings="known")
+            return self.parse_instruction(" ".join(instruction.split()), accept="phrasings")
         return np.asarray(self.splits()["train"][0], dtype=np.float64)
 
     def feasible(self, spec) -> bool:

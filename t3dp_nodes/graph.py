@@ -12,7 +12,8 @@ over the file:
 * ``policy.bundle`` = ``bundle`` when given; ``language.text_encoder`` = the policy's bundle folder (so the
   embedding carries the bundle's fingerprint) and ``language.task`` = the twin's task, else the bundle's task;
 * with a twin: ``use_sim_time`` true on every node but the twin (the twin publishes ``/clock``), ``twin.task``,
-  ``twin.instruction`` = ``instruction`` and ``twin.episodes``;
+  ``twin.instruction`` = ``instruction``, ``twin.spec`` = ``target`` and ``twin.episodes``; the twin's target is
+  checked before any node starts, and an instruction a template-only bundle cannot read is refused then too;
 * ``viz.rrd`` = ``rrd``;
 * ``overrides`` (``{node: {name: value}}``) win over all of the above.
 
@@ -247,12 +248,48 @@ def _check(options: GraphOptions) -> tuple[tuple[Path, ...], bool, bool]:
         raise GraphError(f"duration_s must be >= 0 [s], got {options.duration_s}")
     if options.twin is not None and options.twin not in TASKS:
         raise GraphError(f"unknown twin task {options.twin!r}; choose from {', '.join(TASKS)}")
+    if options.target and options.twin is None:
+        raise GraphError("a target is the twin's episode target: it needs a twin (t3dp up --twin TASK --target X,Y[,Z])")
     config = params_files(options.config)
     for path in config:
         if not path.is_file():
             raise GraphError(f"params file not found: {path}")
     sim = options.twin is not None
     return config, sim, options.enable_bridge if options.enable_bridge is not None else sim
+
+
+def _twin_target(options: GraphOptions, meta: dict[str, Any], *, with_language: bool,
+                 log: Callable[[str], None]) -> np.ndarray:
+    """The twin's episode target [m, base_link], checked before any node starts (the twin would refuse it at
+    configure, the language node an instruction the bundle does not read): GraphError naming the fix. Warns when
+    the instruction asks for another place than a target given beside it."""
+    from t3dp_core.models.variants import VARIANTS
+    from t3dp_core.tasks import InstructionError, get_task
+
+    task = get_task(options.twin)
+    values = {**file_params(options.config, "twin"), **_twin_overrides(options), **options.overrides.get("twin", {})}
+    target, instruction = str(values.get("spec") or ""), str(values.get("instruction") or "")
+    try:
+        spec = task.resolve_target(spec=target, instruction=instruction)
+    except InstructionError as exc:
+        raise GraphError(f"twin: {exc}" + ("" if target else "; with t3dp up: --target X,Y[,Z]")) from None
+    text = " ".join((options.instruction or "").split())
+    variant = VARIANTS.get(str(meta.get("variant")))
+    if text and with_language and variant is not None and not variant.reads_wording:
+        try:
+            task.parse_instruction(text)
+        except InstructionError as exc:
+            raise GraphError(f"language: {exc} (a {variant.name!r} bundle reads the template only; a 'slots' "
+                             "bundle reads other wordings)") from None
+    if text and target:
+        try:
+            asked = task.parse_instruction(text, accept="phrasings")
+        except InstructionError:
+            asked = None  # a wording the twin does not parse: the target is the only statement of the place
+        if asked is not None and not np.allclose(asked, spec, atol=5e-3):
+            log(f"warning: the instruction asks for {np.round(asked, 3).tolist()} m, the twin's target is "
+                f"{np.round(spec, 3).tolist()} m: the episode is judged against the target")
+    return spec
 
 
 def file_params(config: str | Path | Sequence[str | Path] | None, node: str) -> dict[str, Any]:
@@ -474,7 +511,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     from std_srvs.srv import SetBool
     from trajectory_msgs.msg import JointTrajectory
 
-    from t3dp_core.tasks import InstructionError, get_task
+    from t3dp_core.tasks import get_task
     from t3dp_nodes import qos
     from t3dp_nodes.bag_tools import GRAPH_TOPICS, BagRecorder
     from t3dp_nodes.supervisor import LIFECYCLE_NODES, NODE_MODULES, LifecycleWatch, Supervisor, describe_exit
@@ -509,12 +546,7 @@ def _run_processes(options: GraphOptions, *, log: Callable[[str], None],
     text = options.instruction
     if sim:
         params["twin"] = node_params("twin", _twin_overrides(options))
-        values = {**in_file["twin"], **params["twin"]}
-        try:  # the twin's target, checked before bring-up (the twin node would refuse it at configure)
-            spec = get_task(options.twin).resolve_target(spec=str(values.get("spec") or ""),
-                                                         instruction=str(values.get("instruction") or ""))
-        except InstructionError as exc:
-            raise GraphError(f"twin: {exc}") from None
+        spec = _twin_target(options, meta, with_language=with_language, log=log)
         if text is None and with_language:
             text = get_task(options.twin).format_instruction(spec)
     period = float(meta.get("control_period_s", 0.1))
@@ -777,7 +809,10 @@ def _run_single_process(options: GraphOptions, *, log: Callable[[str], None],
         bundle_path = policy.get_parameter("bundle").value
         if not bundle_path:
             raise GraphError("no bundle: pass --bundle or set policy.bundle in the params file")
-        lang_over = _language_overrides(options, _bundle_meta(bundle_path), str(bundle_path))
+        meta = _bundle_meta(bundle_path)
+        lang_over = _language_overrides(options, meta, str(bundle_path))
+        if sim:
+            _twin_target(options, meta, with_language=lang_over is not None, log=log)
         language = None
         if lang_over is not None:
             language = LanguageNode(context=ctx, parameter_overrides=params("language", lang_over))

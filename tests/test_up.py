@@ -221,15 +221,21 @@ def test_the_demo_runs_the_shipped_bundle_in_the_template_then_in_a_wording_it_n
     (tmp_path / "demo").mkdir()
     _closed_loop(tmp_path / "demo", SHIPPED_BUNDLE, episodes=2)
     assert len(seen) == 2 and all(params_files(o.config) == (PARAMS_FILE, DEMO_PARAMS_OVERLAY) for o in seen)
-    # the twin gets the episode's start and its specification (so it judges by the numbers, not the wording) only
-    assert all(set(o.overrides) == {"twin"} and set(o.overrides["twin"]) == {"start", "spec"} for o in seen)
+    # the twin gets the episode's start and, as its target, the specification (it judges by the numbers)
+    assert all(set(o.overrides) == {"twin"} and set(o.overrides["twin"]) == {"start"} for o in seen)
     # the shipped bundle (slots) reads any wording: the first episode in the template, the second in another one
     task, jobs = get_task("move_pill_bottle"), split_jobs("move_pill_bottle", "heldout")[:2]
     assert [o.instruction for o in seen] == [task.format_instruction(jobs[0].spec),
                                              task.format_instruction(jobs[1].spec, phrasing=task.phrasing_names[1])]
-    assert seen[0].instruction != task.format_instruction(jobs[1].spec, phrasing=task.phrasing_names[1])
     for o, job in zip(seen, jobs):
-        assert np.allclose([float(v) for v in o.overrides["twin"]["spec"].split(",")], job.spec, atol=1e-6)
+        assert np.allclose([float(v) for v in o.target.split(",")], job.spec, atol=1e-6)
+    # a bundle that reads the template only gets the template in every episode
+    from t3dp_core.models.condition import TextConditioner
+
+    monkeypatch.setattr(TextConditioner, "reads_wording", property(lambda self: False))
+    seen.clear()
+    _closed_loop(tmp_path / "demo", SHIPPED_BUNDLE, episodes=2)
+    assert [o.instruction for o in seen] == [task.format_instruction(job.spec) for job in jobs]
 
 
 # ------------------------------------------------------------------------------------------------ graph
@@ -413,7 +419,9 @@ def test_the_twins_target_is_checked_before_bring_up_and_a_free_wording_needs_ta
     use is a GraphError before any node starts, naming the fix."""
     from t3dp.cli import main as cli
     from t3dp_core.paths import SHIPPED_BUNDLE
-    from t3dp_nodes.graph import GraphError, GraphOptions, _twin_overrides, run_graph
+    import numpy as np
+
+    from t3dp_nodes.graph import GraphError, GraphOptions, _twin_overrides, _twin_target, run_graph
 
     free = "pill bottle over at x 20, y -6"
     for options, problem in ((GraphOptions(twin="move_pill_bottle", instruction=free), "give the target itself as a spec"),
@@ -422,6 +430,20 @@ def test_the_twins_target_is_checked_before_bring_up_and_a_free_wording_needs_ta
         with pytest.raises(GraphError, match=problem):
             run_graph(replace(options, bundle=str(SHIPPED_BUNDLE), log_dir=tmp_path / "logs"), log=lambda s: None)
         assert not list((tmp_path / "logs").glob("*.log"))  # no node was started
+    with pytest.raises(GraphError, match="needs a twin"):
+        run_graph(GraphOptions(target="0.2,-0.06", bundle=str(SHIPPED_BUNDLE)), log=lambda s: None)
+    # a bundle that reads the template only: an instruction in another wording is refused before bring-up too (its
+    # language node would refuse it, and the arm would hold all episode); with one that reads any wording it is not
+    reworded = "Put the pill bottle down at x 20 cm, y -6 cm."
+    options = GraphOptions(twin="move_pill_bottle", instruction=reworded)
+    with pytest.raises(GraphError, match="a 'readout' bundle reads the template only"):
+        _twin_target(options, {"variant": "readout"}, with_language=True, log=print)
+    np.testing.assert_allclose(_twin_target(options, {"variant": "slots"}, with_language=True, log=print), [0.2, -0.06])
+    # an instruction beside a target for another place: judged against the target, with a warning
+    said: list[str] = []
+    got = _twin_target(replace(options, target="0.25,0.0"), {"variant": "slots"}, with_language=True, log=said.append)
+    np.testing.assert_allclose(got, [0.25, 0.0])
+    assert len(said) == 1 and "judged against the target" in said[0]
     over = _twin_overrides(GraphOptions(twin="move_pill_bottle", instruction=free, target="0.2,-0.06"))
     assert over["spec"] == "0.2,-0.06" and over["instruction"] == free
     assert "spec" not in _twin_overrides(GraphOptions(twin="move_pill_bottle", instruction=free))

@@ -99,7 +99,7 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
     print(f"[closed loop] bundle {bundle.name}: task {task.name}, variant {info['variant']}, fingerprint {info['fingerprint']}")
     # a bundle that reads numbers in any wording (slots) gets episode k in the task's k-th phrasing (the template
     # first, then wordings it was never trained on); any other bundle reads the template only
-    reads_wording = loaded.conditioner.cond_dim > 0 and loaded.conditioner.reads_wording
+    reads_wording = loaded.conditioner.reads_wording
     phrasings = task.phrasing_names if reads_wording else (TRAINED_PHRASING,)
     topics = tuple(t for t in GRAPH_TOPICS if t != graph.CLOUD)
     results = []
@@ -114,7 +114,7 @@ def _closed_loop(out: Path, bundle: Path, *, episodes: int) -> None:
         # is given the specification itself, so it judges the episode by the numbers, not by parsing the wording
         spec = ",".join(f"{v:.6f}" for v in job.spec)
         res = run_graph(GraphOptions(config=(PARAMS_FILE, DEMO_PARAMS_OVERLAY), bundle=bundle, twin=task.name,
-                                     instruction=instruction, episodes=1, overrides={"twin": {"start": start, "spec": spec}},
+                                     instruction=instruction, target=spec, episodes=1, overrides={"twin": {"start": start}},
                                      rrd=out / ("demo.rrd" if k == 0 else f"demo_{k + 1}.rrd"), bag=out / f"bag_{k + 1}",
                                      bag_topics=topics), log=lambda s: None)
         for line in res.summary_lines(first_episode=k + 1):  # one twin episode per run_graph call

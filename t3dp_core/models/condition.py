@@ -197,7 +197,7 @@ class TextConditioner:
     def reads_wording(self) -> bool:
         """Whether this text side reads an instruction's numbers in any wording that names them (``slots``), so it,
         not the task's template, decides which instructions it takes (:meth:`check_instruction`)."""
-        return self.readout is not None and self.variant.readout_features == "numeral_words"
+        return self.readout is not None and self.variant.reads_wording
 
     def named_numbers(self, instruction: str) -> list[tuple[str, float, str]]:
         """``slots``: each numeral of ``instruction`` in reading order as (the word before it, its value, the token

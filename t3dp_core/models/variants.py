@@ -30,6 +30,12 @@ class Variant:
     readout_features: str = "pooled"
 
     @property
+    def reads_wording(self) -> bool:
+        """Whether the variant reads an instruction's numbers in any wording that names them (``slots``), so its
+        text side, not the task's template, decides which instructions it takes."""
+        return self.reads_outcome and self.readout_features == "numeral_words"
+
+    @property
     def needs_behavior(self) -> bool:
         """Whether stage II needs the stage I behaviour encoder (it aligns the text to it); only these variants
         train stage I."""
