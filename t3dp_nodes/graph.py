@@ -265,6 +265,7 @@ def _twin_target(options: GraphOptions, meta: dict[str, Any], *, with_language: 
     the instruction asks for another place than a target given beside it."""
     from t3dp_core.models.variants import VARIANTS
     from t3dp_core.tasks import InstructionError, get_task
+    from t3dp_nodes.language_node import LanguageLogic
 
     task = get_task(options.twin)
     values = {**file_params(options.config, "twin"), **_twin_overrides(options), **options.overrides.get("twin", {})}
@@ -273,7 +274,7 @@ def _twin_target(options: GraphOptions, meta: dict[str, Any], *, with_language: 
         spec = task.resolve_target(spec=target, instruction=instruction)
     except InstructionError as exc:
         raise GraphError(f"twin: {exc}" + ("" if target else "; with t3dp up: --target X,Y[,Z]")) from None
-    text = " ".join((options.instruction or "").split())
+    text = LanguageLogic.normalise(options.instruction or "")  # the text as the language node will check it
     variant = VARIANTS.get(str(meta.get("variant")))
     if text and with_language and variant is not None and not variant.reads_wording:
         try:
